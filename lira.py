@@ -1,0 +1,743 @@
+"""LIRA: Local cross-layer Information Routing for vision-language-Action decoding.
+
+One file, read top to bottom next to the paper (../shared/lira_paper.tex):
+
+    Sec. 3.1  depth-aligned interface   LiraConfig, TinyVLM, split_features
+    Sec. 3.2  local cross-layer routing window_layers, route_window (Eq. 1),
+                                        BridgeAttention, ParallelFusionBlock (Eq. 2)
+    Sec. 3.3  action prediction, loss   ActionDecoder, l1_chunk_loss (Eq. 3), LiraPolicy
+
+Symbols (used in every shape comment):
+    B  batch                     L  VLM layers (= number of PFBs)
+    M  LIRA Query tokens         N  task tokens (image patches + keypoints + words)
+    H  action chunk length       A  action dim          P  proprio dim
+    D  VLM width                 d  decoder width       W  routed layers |W_r(i)|
+
+The paper indexes layers 1..L; the code indexes PFBs and VLM layers 0..L-1, so PFB i (0-based)
+is matched to VLM layer i, i.e. to HF ``hidden_states[i + 1]`` (index 0 is the embedding output).
+
+``route_window`` and ``l1_chunk_loss`` depend on torch alone: paste them into another codebase.
+Nothing runs on import; ``python lira.py`` prints routing tables, parameter counts and a
+decoder benchmark for the ``tiny`` and ``paper`` presets.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field, fields
+from typing import Sequence, Union
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# ---------------------------------------------------------------------------------------------
+# Configuration
+# ---------------------------------------------------------------------------------------------
+
+# Routing topologies of the ablations (paper Tables 4-5) as data: (layers before, layers after)
+# the matched layer; None means "use cfg.radius on both sides". Even widths cannot be centred:
+# the extra layer goes to the deeper side (two-layer = {i, i+1}, four-layer = {i-1, ..., i+2}),
+# and every window is clipped to [0, L-1], as Eq. 1 clips LIRA's.
+TOPOLOGIES = {
+    "one-to-one": (0, 0),  # VLA-Adapter: the matched layer only
+    "lira": None,  # Eq. 1: {l : |l - i| <= r}, r = cfg.radius
+    "two-layer": (0, 1),
+    "four-layer": (1, 2),
+    "global": "all",  # every VLM layer feeds every PFB
+}
+
+# A small fixed word-level vocabulary (lower case). Words outside it map to <unk>.
+VOCAB = (
+    "<pad> <unk> "
+    "the a an this that it its of on onto in into to at and then with from over top up down "
+    "put place pick lift move set drop grab take bring carry transfer stack leave lay "
+    "red green blue yellow orange purple white black gray grey pink brown "
+    "cube block box plate dish tray table object one thing item "
+    "please could would you can kindly i want need like me robot now carefully gently "
+    "left right front back near far big small other first"
+).split()
+
+
+@dataclass
+class LiraConfig:
+    # --- observations --------------------------------------------------------------------
+    image_size: int = 64  # both cameras, square, pixels
+    n_cameras: int = 2  # third-person (agentview) and gripper (wrist) view
+    patch_size: int = 16  # pixels per patch side -> (image_size / patch_size)^2 patches/camera
+    stem_channels: tuple = (32, 32)  # stride-2 3x3 convs before patchify; () = plain ViT patchify
+    keypoints: int = 16  # spatial-softmax keypoint tokens per camera (0 = none)
+    film: bool = True  # instruction modulates the conv stem (early fusion); needs stem_channels
+    max_words: int = 12  # instruction tokens (truncated / padded)
+    proprio_dim: int = 8  # P
+    # --- VLM stand-in -------------------------------------------------------------------
+    width: int = 64  # D
+    layers: int = 4  # L, also the number of PFBs
+    heads: int = 4
+    mlp_hidden: int = 256
+    queries: int = 8  # M, LIRA Query tokens
+    # --- action decoder -------------------------------------------------------------------
+    chunk: int = 8  # H, actions predicted per call
+    action_dim: int = 4  # A
+    decoder_width: int = 64  # d
+    decoder_heads: int = 4
+    decoder_mlp_hidden: int = 256
+    # --- routing (Sec. 3.2) -------------------------------------------------------------
+    routing: str = "lira"  # one of TOPOLOGIES
+    radius: int = 1  # r of Eq. 1 (used by routing="lira")
+    # --- auxiliary training head (not in the paper; off = 0) ----------------------------
+    aux_dim: int = 0  # size of a privileged target regressed from R^(L) during training only
+    aux_weight: float = 1.0
+
+    def __post_init__(self):
+        self.stem_channels = tuple(self.stem_channels)
+        if self.routing not in TOPOLOGIES:
+            raise ValueError(f"routing={self.routing!r}: expected one of {sorted(TOPOLOGIES)}")
+        if self.radius < 0:
+            raise ValueError(f"radius={self.radius}: expected r >= 0 (0 = one-to-one)")
+        for name in ("image_size", "patch_size", "width", "layers", "heads", "queries", "chunk",
+                     "action_dim", "decoder_width", "decoder_heads", "proprio_dim", "max_words"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)}: expected a positive integer")
+        if self.image_size % self.patch_size:
+            raise ValueError(f"image_size={self.image_size} is not a multiple of "
+                             f"patch_size={self.patch_size}: change one of them")
+        down = 2 ** len(self.stem_channels)
+        if self.patch_size % down:
+            raise ValueError(f"patch_size={self.patch_size} must be a multiple of the stem's "
+                             f"downsampling 2^{len(self.stem_channels)}={down}")
+        if self.width % self.heads or self.decoder_width % self.decoder_heads:
+            raise ValueError("width must be divisible by heads and decoder_width by decoder_heads")
+        if (self.film or self.keypoints) and not self.stem_channels:
+            raise ValueError("film and keypoints act on conv-stem features: set stem_channels "
+                             "or film=False, keypoints=0")
+
+    @classmethod
+    def tiny(cls, **overrides) -> "LiraConfig":
+        """Trains on a laptop CPU in minutes (64 px, D=64, L=4, M=8)."""
+        return cls(**{"aux_dim": 6, **overrides})
+
+    @classmethod
+    def paper(cls, **overrides) -> "LiraConfig":
+        """The paper's sizes: Qwen2.5-0.5B-like VLM (D=896, L=24, 14 heads, MLP 4864), M=64,
+        H=8, A=7 (LIBERO), P=8, two 224 px cameras with 14 px ViT patches."""
+        sizes = dict(image_size=224, patch_size=14, stem_channels=(), keypoints=0, film=False,
+                     max_words=32, width=896, layers=24, heads=14, mlp_hidden=4864, queries=64,
+                     chunk=8, action_dim=7, proprio_dim=8, decoder_width=512, decoder_heads=8,
+                     decoder_mlp_hidden=2048)
+        return cls(**{**sizes, **overrides})
+
+    # Derived sizes --------------------------------------------------------------------------
+    @property
+    def grid(self) -> int:  # patches per image side
+        return self.image_size // self.patch_size
+
+    @property
+    def n_task(self) -> int:  # N: task tokens per sample
+        return self.n_cameras * (self.grid ** 2 + self.keypoints) + self.max_words
+
+    @property
+    def vocab_size(self) -> int:
+        return len(VOCAB)
+
+
+# ---------------------------------------------------------------------------------------------
+# Sec. 3.2, Eq. 1: the routing window (copyable core: torch only)
+# ---------------------------------------------------------------------------------------------
+
+def window_layers(i: int, r, L: int) -> list:
+    """W_r(i) of Eq. 1 as 0-based layer indices, ascending: {l in [0, L) : |l - i| <= r}.
+
+    ``r`` is an int (the paper's centred window) or a pair ``(before, after)`` for the
+    uncentrable even widths of the ablations (e.g. ``(0, 1)``: the two-layer window {i, i+1}).
+    The window is clipped to the valid range, never shifted: r=1 gives 3 layers inside, 2 at
+    the ends; r=0 gives [i]; r >= L-1 gives all L layers.
+    """
+    before, after = (r, r) if isinstance(r, int) else tuple(r)
+    if before < 0 or after < 0:
+        raise ValueError(f"r={r}: expected r >= 0")
+    if not 0 <= i < L:
+        raise ValueError(f"i={i}: expected a 0-based PFB index in [0, {L})")
+    return list(range(max(0, i - before), min(L - 1, i + after) + 1))
+
+
+def route_window(layers: Union[torch.Tensor, Sequence[torch.Tensor]], i: int, r=1) -> torch.Tensor:
+    """Eq. 1: concatenate the LIRA Query features of the layers {l : |l - i| <= r} on the token
+    axis, in ascending layer order, clipped to [0, L-1].
+
+    layers: a stacked tensor (B, L, M, D), or a sequence of L tensors (B, M, D).
+    i:      0-based PFB index; PFB i is matched to layer i.
+    r:      window radius (int >= 0), or (before, after) for an off-centre window.
+    returns (B, W * M, D) with W = |W_r(i)|: 3M inside and 2M at the ends for r = 1.
+
+    A contiguous stacked tensor gives a view (the window is a slice: no copy); a sequence is
+    concatenated. HF convention: ``output_hidden_states=True`` returns L+1 tensors whose index 0
+    is the embedding output, so pass ``[h[:, -M:] for h in hidden_states[1:]]``. VLA-Adapter's
+    block i reads ``hidden_states[i + 1]``, which is r = 0 here.
+    """
+    before, after = (r, r) if isinstance(r, int) else tuple(r)
+    if not (isinstance(before, int) and isinstance(after, int)) or before < 0 or after < 0:
+        raise ValueError(f"r={r!r}: expected an int >= 0 or a pair of them")
+    if isinstance(layers, torch.Tensor):
+        if layers.dim() != 4:
+            raise ValueError(f"layers: expected a stacked (B, L, M, D) tensor, got shape "
+                             f"{tuple(layers.shape)}")
+        L = layers.shape[1]
+    else:
+        layers = list(layers)
+        if not layers or not all(isinstance(t, torch.Tensor) and t.dim() == 3 for t in layers):
+            raise ValueError("layers: expected a non-empty sequence of (B, M, D) tensors")
+        if any(t.shape != layers[0].shape for t in layers):
+            raise ValueError(f"layers: all tensors must share one (B, M, D) shape, got "
+                             f"{sorted({tuple(t.shape) for t in layers})}")
+        L = len(layers)
+    if not isinstance(i, int) or not 0 <= i < L:
+        raise ValueError(f"i={i!r}: expected a 0-based PFB index in [0, {L})")
+    lo, hi = max(0, i - before), min(L - 1, i + after)  # clipped window [lo, hi]
+    if isinstance(layers, torch.Tensor):
+        B, _, M, D = layers.shape
+        window = layers[:, lo:hi + 1]  # (B, W, M, D), a slice
+        return window.reshape(B, (hi - lo + 1) * M, D)  # (B, W*M, D), a view when contiguous
+    return torch.cat(layers[lo:hi + 1], dim=1)  # (B, W*M, D)
+
+
+def routing_radius(cfg: LiraConfig):
+    """The r passed to route_window for cfg.routing (TOPOLOGIES)."""
+    topo = TOPOLOGIES[cfg.routing]
+    if topo is None:
+        return cfg.radius
+    if topo == "all":
+        return cfg.layers - 1
+    return topo
+
+
+def routing_table(cfg: LiraConfig) -> list:
+    """[(PFB i, routed layers, query tokens, keys attended)] for printing and tests."""
+    r = routing_radius(cfg)
+    rows = []
+    for i in range(cfg.layers):
+        w = window_layers(i, r, cfg.layers)
+        n_query = len(w) * cfg.queries
+        keys = cfg.chunk + (n_query + 1) + cfg.n_task  # self + [R~; E^p] + T
+        rows.append((i, w, n_query, keys))
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# Sec. 3.3, Eq. 3: the L1 chunk loss (copyable core: torch only)
+# ---------------------------------------------------------------------------------------------
+
+def l1_chunk_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Eq. 3: E_D[(1/H) sum_h ||a^_{t+h} - a_{t+h}||_1].
+
+    pred, target: (B, H, A). The L1 norm sums over the action dimension A, then the mean runs
+    over the H chunk steps and the batch. (F.l1_loss's mean is smaller by a factor A.)
+    """
+    if pred.shape != target.shape or pred.dim() != 3:
+        raise ValueError(f"pred {tuple(pred.shape)} and target {tuple(target.shape)}: expected "
+                         f"two (B, H, A) tensors of one shape")
+    return (pred - target).abs().sum(dim=-1).mean()
+
+
+# ---------------------------------------------------------------------------------------------
+# Sec. 3.1: the VLM stand-in and the depth-aligned interface
+# ---------------------------------------------------------------------------------------------
+
+def tokenize(texts: Sequence[str], max_words: int) -> torch.Tensor:
+    """Word-level tokenizer over VOCAB: lower case, punctuation dropped, unknown words -> <unk>,
+    truncated / padded with <pad> (id 0) to max_words. Returns (B, max_words) int64."""
+    index = {w: k for k, w in enumerate(VOCAB)}
+    out = torch.zeros(len(texts), max_words, dtype=torch.long)
+    for b, text in enumerate(texts):
+        words = re.findall(r"[a-z]+", text.lower())[:max_words]
+        out[b, :len(words)] = torch.tensor([index.get(w, 1) for w in words], dtype=torch.long)
+    return out
+
+
+def images_to_float(images: torch.Tensor) -> torch.Tensor:
+    """The one place images change type: uint8 (B, S, S, 3) -> float (B, 3, S, S) in [-1, 1]."""
+    if images.dtype != torch.uint8 or images.dim() != 4 or images.shape[-1] != 3:
+        raise ValueError(f"images: expected uint8 (B, S, S, 3), got {images.dtype} "
+                         f"{tuple(images.shape)}")
+    return images.permute(0, 3, 1, 2).float().div(127.5).sub(1.0)  # (B, 3, S, S)
+
+
+def attention(q, k, v, mask=None):
+    """Scaled dot-product attention, batch-first. q (B, h, Tq, hs), k/v (B, h, Tk, hs);
+    mask: bool, broadcastable to (B, h, Tq, Tk), True = may attend."""
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+
+
+class SelfAttention(nn.Module):
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x, mask=None):
+        B, T, C = x.shape
+        q, k, v = self.qkv(x).split(C, dim=2)
+        q, k, v = (t.view(B, T, self.heads, C // self.heads).transpose(1, 2) for t in (q, k, v))
+        y = attention(q, k, v, mask)  # (B, heads, T, hs)
+        return self.proj(y.transpose(1, 2).reshape(B, T, C))  # (B, T, C)
+
+
+class MLP(nn.Module):
+    def __init__(self, dim: int, hidden: int):
+        super().__init__()
+        self.fc = nn.Linear(dim, hidden)
+        self.proj = nn.Linear(hidden, dim)
+
+    def forward(self, x):
+        return self.proj(F.gelu(self.fc(x)))
+
+
+class VLMLayer(nn.Module):
+    """One pre-norm transformer layer of the VLM stand-in."""
+
+    def __init__(self, cfg: LiraConfig):
+        super().__init__()
+        self.ln1, self.ln2 = nn.LayerNorm(cfg.width), nn.LayerNorm(cfg.width)
+        self.attn = SelfAttention(cfg.width, cfg.heads)
+        self.mlp = MLP(cfg.width, cfg.mlp_hidden)
+
+    def forward(self, x, mask):
+        x = x + self.attn(self.ln1(x), mask)
+        x = x + self.mlp(self.ln2(x))
+        return x
+
+
+class VisionEncoder(nn.Module):
+    """One camera -> task tokens: patch tokens, plus spatial-softmax keypoint tokens.
+
+    The paper's VLM is a Prismatic ViT + Qwen2.5; here a small conv stem (optionally modulated
+    by the instruction: FiLM, an early fusion that stays inside the VLM) feeds a patchify conv.
+    Keypoints (the expected (x, y) of K softmax maps) locate small objects to sub-patch
+    precision, which a 16 px patch grid alone does not. With stem_channels=() and keypoints=0
+    this is a plain ViT patch embedding (the paper preset).
+    """
+
+    def __init__(self, cfg: LiraConfig):
+        super().__init__()
+        chans = (3,) + cfg.stem_channels
+        self.stem = nn.ModuleList(nn.Conv2d(c_in, c_out, 3, stride=2, padding=1)
+                                  for c_in, c_out in zip(chans[:-1], chans[1:]))
+        self.film = nn.Linear(cfg.width, 2 * chans[1]) if cfg.film else None
+        k = cfg.patch_size // 2 ** len(cfg.stem_channels)
+        self.patchify = nn.Conv2d(chans[-1], cfg.width, k, stride=k)
+        self.pos = nn.Parameter(torch.randn(cfg.grid ** 2, cfg.width) * 0.02)
+        self.keypoints = nn.Conv2d(chans[-1], cfg.keypoints, 1) if cfg.keypoints else None
+        if self.keypoints is not None:
+            self.kp_embed = nn.Parameter(torch.randn(cfg.keypoints, cfg.width) * 0.02)
+            self.kp_proj = nn.Linear(2, cfg.width)
+
+    def forward(self, img, text_summary):
+        x = img  # (B, 3, S, S)
+        for j, conv in enumerate(self.stem):
+            x = F.gelu(conv(x))  # (B, C, S/2^(j+1), S/2^(j+1))
+            if j == 0 and self.film is not None:
+                gamma, beta = self.film(text_summary)[:, :, None, None].chunk(2, dim=1)
+                x = x * (1 + gamma) + beta  # (B, C, s, s)
+        tokens = self.patchify(x).flatten(2).transpose(1, 2) + self.pos  # (B, grid^2, D)
+        if self.keypoints is None:
+            return tokens
+        B, _, h, w = x.shape
+        heat = self.keypoints(x).flatten(2).softmax(dim=-1)  # (B, K, h*w)
+        ys = torch.linspace(-1, 1, h, device=x.device)
+        xs = torch.linspace(-1, 1, w, device=x.device)
+        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+        coords = torch.stack([grid_x.flatten(), grid_y.flatten()], dim=-1)  # (h*w, 2)
+        kp = heat @ coords  # (B, K, 2): expected image coordinates
+        return torch.cat([tokens, self.kp_proj(kp) + self.kp_embed], dim=1)  # (B, grid^2+K, D)
+
+
+class LiraQuery(nn.Module):
+    """M learnable LIRA Query tokens appended to the VLM input (Sec. 3.1)."""
+
+    def __init__(self, cfg: LiraConfig):
+        super().__init__()
+        self.tokens = nn.Parameter(torch.randn(cfg.queries, cfg.width) * 0.02)
+
+    def forward(self, B: int):
+        return self.tokens.expand(B, -1, -1)  # (B, M, D)
+
+
+class TinyVLM(nn.Module):
+    """Prismatic-style stand-in: [camera tokens; word tokens; LIRA Query tokens] -> L layers.
+
+    Attention is causal with padded words masked, as in the decoder-only Qwen2.5 it stands for:
+    the LIRA Queries come last and see everything. forward returns the HF convention: a tuple
+    of L+1 hidden states (B, N+M, D), index 0 = embeddings.
+    """
+
+    def __init__(self, cfg: LiraConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.cameras = nn.ModuleList(VisionEncoder(cfg) for _ in range(cfg.n_cameras))
+        self.word_embed = nn.Embedding(cfg.vocab_size, cfg.width)
+        self.word_pos = nn.Parameter(torch.randn(cfg.max_words, cfg.width) * 0.02)
+        self.query = LiraQuery(cfg)
+        self.layers = nn.ModuleList(VLMLayer(cfg) for _ in range(cfg.layers))
+
+    def forward(self, images: Sequence[torch.Tensor], words: torch.Tensor):
+        B = words.shape[0]
+        word_valid = words != 0  # (B, max_words)
+        w = self.word_embed(words)  # (B, max_words, D)
+        summary = (w * word_valid[..., None]).sum(1) / word_valid.sum(1, keepdim=True).clamp(min=1)
+        cams = [enc(images_to_float(img), summary) for enc, img in zip(self.cameras, images)]
+        x = torch.cat(cams + [w + self.word_pos, self.query(B)], dim=1)  # (B, N+M, D)
+        S = x.shape[1]
+        valid = torch.ones(B, S, dtype=torch.bool, device=x.device)
+        n_img = S - self.cfg.max_words - self.cfg.queries
+        valid[:, n_img:n_img + self.cfg.max_words] = word_valid
+        causal = torch.ones(S, S, dtype=torch.bool, device=x.device).tril()
+        mask = causal[None, None] & valid[:, None, None, :]  # (B, 1, N+M, N+M)
+        hidden = [x]
+        for layer in self.layers:
+            x = layer(x, mask)
+            hidden.append(x)
+        return tuple(hidden), valid[:, :self.cfg.n_task]
+
+
+def split_features(hidden_state: torch.Tensor, M: int):
+    """One layer's hidden state (B, N+M, D) -> task-token features T (B, N, D) and LIRA Query
+    features R (B, M, D): the queries are the last M positions."""
+    return hidden_state[:, :-M], hidden_state[:, -M:]
+
+
+# ---------------------------------------------------------------------------------------------
+# Sec. 3.2, Eq. 2: Bridge Attention and the Parallel Fusion Blocks
+# ---------------------------------------------------------------------------------------------
+
+class BridgeAttention(nn.Module):
+    """Action Queries attend to themselves, to [R~^(i); E^p], and to T^(i) behind tanh(g).
+
+        y = W_o [ attn(X, X) + attn(X, [R~; E^p]) + tanh(g) * attn(X, T) ],   g = 0 at init.
+
+    Choice: three separate softmaxes with the gate on the task-token output, as the paper
+    describes, not the official VLA-Adapter code's single joint softmax with tanh(g) scaling the
+    task-token logits. Why: (1) this is the paper's reference; (2) at init the gate really shuts
+    the task tokens (the joint form gives them uniform, not zero, weight); (3) with separate
+    softmaxes, widening the routed window from M to 3M query keys does not dilute the attention
+    mass on the task tokens and on the Action Queries themselves, so a routing ablation changes
+    only what R~ contains. Conditioning features get a LayerNorm since VLM layers differ in
+    scale. The number of routed keys changes no parameter shape.
+    """
+
+    def __init__(self, cfg: LiraConfig):
+        super().__init__()
+        d, D = cfg.decoder_width, cfg.width
+        self.heads = cfg.decoder_heads
+        self.q = nn.Linear(d, d)
+        self.kv_self = nn.Linear(d, 2 * d)
+        self.kv_query = nn.Linear(D, 2 * d)
+        self.kv_task = nn.Linear(D, 2 * d)
+        self.ln_query, self.ln_task = nn.LayerNorm(D), nn.LayerNorm(D)
+        self.gate = nn.Parameter(torch.zeros(1))  # g
+        self.proj = nn.Linear(d, d)
+
+    def _heads(self, t):
+        B, T, C = t.shape
+        return t.view(B, T, self.heads, C // self.heads).transpose(1, 2)  # (B, heads, T, hs)
+
+    def _attend(self, q, kv, mask=None):
+        k, v = kv.chunk(2, dim=-1)
+        return attention(q, self._heads(k), self._heads(v), mask)  # (B, heads, H, hs)
+
+    def forward(self, x, task, cond, task_valid):
+        # x (B, H, d); task T^(i) (B, N, D); cond [R~^(i); E^p] (B, W*M+1, D); task_valid (B, N)
+        B, H, d = x.shape
+        q = self._heads(self.q(x))  # (B, heads, H, hs)
+        y = self._attend(q, self.kv_self(x))
+        y = y + self._attend(q, self.kv_query(self.ln_query(cond)))
+        y = y + torch.tanh(self.gate) * self._attend(q, self.kv_task(self.ln_task(task)),
+                                                     task_valid[:, None, None, :])
+        return self.proj(y.transpose(1, 2).reshape(B, H, d))  # (B, H, d)
+
+
+class ParallelFusionBlock(nn.Module):
+    """Eq. 2: X^(i) = PFB_i(X^(i-1); T^(i), R~^(i), E^p): Bridge Attention, then an FFN."""
+
+    def __init__(self, cfg: LiraConfig):
+        super().__init__()
+        self.ln1, self.ln2 = nn.LayerNorm(cfg.decoder_width), nn.LayerNorm(cfg.decoder_width)
+        self.bridge = BridgeAttention(cfg)
+        self.ffn = MLP(cfg.decoder_width, cfg.decoder_mlp_hidden)
+
+    def forward(self, x, task, cond, task_valid):
+        x = x + self.bridge(self.ln1(x), task, cond, task_valid)
+        x = x + self.ffn(self.ln2(x))
+        return x
+
+
+class ActionDecoder(nn.Module):
+    """Action Queries X^(0) -> L PFBs (Eq. 2) -> output head -> (B, H, A).
+
+    X^(0) has one distinct learnable row per chunk step (VLA-Adapter's original head starts
+    from identical rows, so all H predicted actions come out equal; we don't reproduce that).
+    PFB i gets the depth-aligned task tokens T^(i) and the routed R~^(i) = route_window(R, i, r).
+    """
+
+    def __init__(self, cfg: LiraConfig):
+        super().__init__()
+        self.radius = routing_radius(cfg)
+        self.action_queries = nn.Parameter(torch.randn(cfg.chunk, cfg.decoder_width) * 0.02)
+        self.proprio = nn.Linear(cfg.proprio_dim, cfg.width)  # phi_p
+        self.blocks = nn.ModuleList(ParallelFusionBlock(cfg) for _ in range(cfg.layers))
+        self.ln_out = nn.LayerNorm(cfg.decoder_width)
+        self.head = nn.Linear(cfg.decoder_width, cfg.action_dim)
+
+    def forward(self, task_feats, query_feats, proprio, task_valid):
+        # task_feats: L tensors (B, N, D); query_feats: (B, L, M, D); proprio: (B, P), normalised
+        B = proprio.shape[0]
+        e_p = self.proprio(proprio)[:, None]  # (B, 1, D)
+        x = self.action_queries.expand(B, -1, -1)  # (B, H, d)
+        for i, block in enumerate(self.blocks):
+            routed = route_window(query_feats, i, self.radius)  # (B, W*M, D), Eq. 1
+            cond = torch.cat([routed, e_p], dim=1)  # (B, W*M+1, D)
+            x = block(x, task_feats[i], cond, task_valid)
+        return self.head(self.ln_out(x))  # (B, H, A)
+
+
+# ---------------------------------------------------------------------------------------------
+# Sec. 3.3: the policy, training objective (Eq. 3) and checkpoints
+# ---------------------------------------------------------------------------------------------
+
+CHECKPOINT_FORMAT = "lira-policy-v1"
+
+
+class LiraPolicy(nn.Module):
+    """TinyVLM + ActionDecoder, with normalisation statistics stored as buffers.
+
+    batch / obs keys: "agentview", "wrist" uint8 (B, S, S, 3); "proprio" float (B, P); and
+    "words" int64 (B, max_words) from ``tokenize`` (or "instruction": list of str). Training
+    batches add "actions" (B, H, A) in raw units and, with aux_dim > 0, "privileged" (B, aux_dim).
+    Eq. 3 is applied to normalised actions ((a - mean) / std), as VLA-Adapter normalises too.
+    """
+
+    def __init__(self, cfg: LiraConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.vlm = TinyVLM(cfg)
+        self.decoder = ActionDecoder(cfg)
+        # Auxiliary head (training signal only, not used to act): regresses privileged targets
+        # (e.g. the named cube's and the plate's positions) from the last layer's LIRA Queries.
+        self.aux_head = nn.Linear(cfg.width, cfg.aux_dim) if cfg.aux_dim else None
+        self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
+        self.register_buffer("action_std", torch.ones(cfg.action_dim))
+        self.register_buffer("proprio_mean", torch.zeros(cfg.proprio_dim))
+        self.register_buffer("proprio_std", torch.ones(cfg.proprio_dim))
+        self.register_buffer("aux_mean", torch.zeros(cfg.aux_dim))
+        self.register_buffer("aux_std", torch.ones(cfg.aux_dim))
+        self.apply(self._init_weights)
+        for cam in self.vlm.cameras:  # FiLM starts as the identity modulation
+            if cam.film is not None:
+                nn.init.zeros_(cam.film.weight)
+                nn.init.zeros_(cam.film.bias)
+
+    @staticmethod
+    def _init_weights(m):
+        if isinstance(m, nn.Linear):
+            nn.init.normal_(m.weight, std=0.02)
+            nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.Embedding):
+            nn.init.normal_(m.weight, std=0.02)
+
+    def set_normalization(self, actions, proprio, privileged=None):
+        """Fit mean/std from training data: actions (..., A), proprio (..., P)."""
+        def stats(x, dim):
+            x = torch.as_tensor(x, dtype=torch.float32).reshape(-1, dim)
+            return x.mean(0), x.std(0).clamp(min=1e-2)
+        self.action_mean[:], self.action_std[:] = stats(actions, self.cfg.action_dim)
+        self.proprio_mean[:], self.proprio_std[:] = stats(proprio, self.cfg.proprio_dim)
+        if privileged is not None and self.cfg.aux_dim:
+            self.aux_mean[:], self.aux_std[:] = stats(privileged, self.cfg.aux_dim)
+
+    def features(self, batch):
+        """Run the VLM; return per-layer T^(l) (L tensors (B, N, D)), R (B, L, M, D), mask."""
+        words = batch["words"] if "words" in batch else tokenize(batch["instruction"],
+                                                                  self.cfg.max_words)
+        words = words.to(self.action_mean.device)
+        hidden, task_valid = self.vlm([batch["agentview"], batch["wrist"]], words)
+        split = [split_features(h, self.cfg.queries) for h in hidden[1:]]  # drop embeddings
+        task_feats = [t for t, _ in split]
+        query_feats = torch.stack([r for _, r in split], dim=1)  # (B, L, M, D)
+        return task_feats, query_feats, task_valid
+
+    def _chunk(self, batch):
+        task_feats, query_feats, task_valid = self.features(batch)
+        proprio = (batch["proprio"] - self.proprio_mean) / self.proprio_std  # (B, P)
+        pred = self.decoder(task_feats, query_feats, proprio, task_valid)  # (B, H, A), normalised
+        return pred, query_feats
+
+    def forward(self, batch):
+        """Training: returns (loss, info). loss = Eq. 3 (+ aux_weight * aux L1 if enabled)."""
+        pred, query_feats = self._chunk(batch)
+        target = (batch["actions"] - self.action_mean) / self.action_std  # (B, H, A)
+        action_loss = l1_chunk_loss(pred, target)
+        info = {"action_l1": action_loss.item()}
+        loss = action_loss
+        if self.aux_head is not None and "privileged" in batch:
+            aux = self.aux_head(query_feats[:, -1].mean(1))  # (B, aux_dim)
+            aux_target = (batch["privileged"] - self.aux_mean) / self.aux_std
+            aux_loss = (aux - aux_target).abs().mean()
+            info["aux_l1"] = aux_loss.item()
+            loss = loss + self.cfg.aux_weight * aux_loss
+        info["loss"] = loss.item()
+        return loss, info
+
+    @torch.no_grad()
+    def predict_chunk(self, obs) -> torch.Tensor:
+        """Inference: obs (batched, see class docstring) -> actions (B, H, A) in raw units."""
+        pred, _ = self._chunk(obs)
+        return pred * self.action_std + self.action_mean
+
+    @torch.no_grad()
+    def predict_privileged(self, obs) -> torch.Tensor:
+        """The aux head's estimate in raw units (B, aux_dim): a probe of what the VLM locates."""
+        _, query_feats, _ = self.features(obs)
+        return self.aux_head(query_feats[:, -1].mean(1)) * self.aux_std + self.aux_mean
+
+    # Checkpoints ------------------------------------------------------------------------------
+    def save(self, path: str, extra: dict = None):
+        """Weights + config (+ extra, e.g. optimizer state), written to a temp file then renamed."""
+        payload = {"format": CHECKPOINT_FORMAT, "config": asdict(self.cfg),
+                   "state_dict": self.state_dict(), **(extra or {})}
+        save_atomic(payload, path)
+
+    @classmethod
+    def load(cls, path: str, cfg: LiraConfig = None, map_location="cpu"):
+        """Build a policy from a checkpoint; with cfg given, refuse a checkpoint of another config.
+        Returns (policy, payload)."""
+        payload = read_checkpoint(path, map_location)
+        saved = LiraConfig(**payload["config"])
+        if cfg is not None:
+            diff = [f"{f.name}: checkpoint {getattr(saved, f.name)!r}, expected "
+                    f"{getattr(cfg, f.name)!r}" for f in fields(LiraConfig)
+                    if getattr(saved, f.name) != getattr(cfg, f.name)]
+            if diff:
+                raise ValueError(f"{path}: checkpoint config does not match: " + "; ".join(diff))
+        policy = cls(saved)
+        policy.load_state_dict(payload["state_dict"], strict=True)
+        return policy, payload
+
+
+def save_atomic(payload: dict, path: str):
+    """torch.save to a temp file in the same directory, then rename: a crash loses nothing."""
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def read_checkpoint(path: str, map_location="cpu") -> dict:
+    """torch.load(weights_only=True) with one-line errors for a missing or foreign file."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such checkpoint file")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:
+        raise ValueError(f"{path}: not a lira checkpoint ({type(e).__name__})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a lira checkpoint (expected format {CHECKPOINT_FORMAT!r})")
+    return payload
+
+
+# ---------------------------------------------------------------------------------------------
+# python lira.py: routing tables, parameter counts, decoder benchmark
+# ---------------------------------------------------------------------------------------------
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def parameter_table(cfg: LiraConfig) -> dict:
+    """Parameters per part, counted on the meta device (no memory, works for the paper size)."""
+    with torch.device("meta"):
+        policy = LiraPolicy(cfg)
+    parts = {"vision": policy.vlm.cameras, "words": [policy.vlm.word_embed],
+             "LIRA queries": [policy.vlm.query], "VLM layers": policy.vlm.layers,
+             "action decoder": [policy.decoder]}
+    table = {k: sum(count_parameters(m) for m in v) + (policy.vlm.word_pos.numel()
+                                                       if k == "words" else 0)
+             for k, v in parts.items()}
+    table["aux head"] = count_parameters(policy.aux_head) if policy.aux_head else 0
+    table["total"] = count_parameters(policy)
+    return table
+
+
+def benchmark_decoder(cfg: LiraConfig, batch: int, repeats: int, seed: int = 0) -> float:
+    """Median seconds of one decoder forward on random conditioning features (no VLM)."""
+    torch.manual_seed(seed)
+    dec = ActionDecoder(cfg).eval()
+    task = [torch.randn(batch, cfg.n_task, cfg.width) for _ in range(cfg.layers)]
+    query = torch.randn(batch, cfg.layers, cfg.queries, cfg.width)
+    proprio = torch.randn(batch, cfg.proprio_dim)
+    valid = torch.ones(batch, cfg.n_task, dtype=torch.bool)
+    times = []
+    with torch.inference_mode():
+        dec(task, query, proprio, valid)  # warm-up
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            dec(task, query, proprio, valid)
+            times.append(time.perf_counter() - t0)
+    return sorted(times)[len(times) // 2]
+
+
+def _report(name: str, cfg: LiraConfig, batch: int, repeats: int):
+    print(f"\n=== preset {name}: D={cfg.width} L={cfg.layers} M={cfg.queries} N={cfg.n_task} "
+          f"H={cfg.chunk} A={cfg.action_dim} d={cfg.decoder_width} ===")
+    base = LiraConfig(**{**asdict(cfg), "routing": "one-to-one"})
+    for label, c in (("one-to-one (VLA-Adapter)", base), (f"lira r={cfg.radius}", cfg)):
+        print(f"\nrouting: {label}")
+        print(f"  {'PFB':>4}  {'VLM layers':<14} {'query tokens':>12}  {'keys attended':>13}")
+        rows = routing_table(c)
+        show = rows if len(rows) <= 8 else rows[:3] + [None] + rows[-3:]
+        for row in show:
+            if row is None:
+                print(f"  {'...':>4}")
+                continue
+            i, w, nq, keys = row
+            print(f"  {i:>4}  {str(w):<14} {nq:>12}  {keys:>13}")
+    params = {label: parameter_table(c) for label, c in (("one-to-one", base), ("lira", cfg))}
+    print(f"\n  {'parameters':<16} {'one-to-one':>14} {'lira':>14}")
+    for part in params["lira"]:
+        print(f"  {part:<16} {params['one-to-one'][part]:>14,} {params['lira'][part]:>14,}")
+    keys_base = sum(r[3] for r in routing_table(base))
+    keys_lira = sum(r[3] for r in routing_table(cfg))
+    t_base = benchmark_decoder(base, batch, repeats)
+    t_lira = benchmark_decoder(cfg, batch, repeats)
+    print(f"\n  decoder forward, batch {batch}, median of {repeats} "
+          f"(threads={torch.get_num_threads()}):")
+    print(f"    one-to-one {t_base * 1e3:9.2f} ms   lira {t_lira * 1e3:9.2f} ms   "
+          f"ratio {t_lira / t_base:.3f}   key-count ratio {keys_lira / keys_base:.3f}")
+    return {"params": params, "t_base": t_base, "t_lira": t_lira,
+            "key_ratio": keys_lira / keys_base}
+
+
+def main():
+    import argparse
+    p = argparse.ArgumentParser(description="LIRA routing tables, parameters, decoder timing")
+    p.add_argument("--repeats", type=int, default=21, help="timed decoder forwards per setting")
+    p.add_argument("--batch", type=int, default=8, help="batch size of the timed forward")
+    p.add_argument("--preset", choices=["tiny", "paper", "both"], default="both")
+    args = p.parse_args()
+    if args.preset in ("tiny", "both"):
+        _report("tiny", LiraConfig.tiny(), args.batch, args.repeats)
+    if args.preset in ("paper", "both"):
+        _report("paper", LiraConfig.paper(), args.batch, max(3, args.repeats // 4))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,307 @@
+"""Tests for lira.py (model), sim.py (task) and train.py (the loop). Run: python -m pytest -q"""
+
+import math
+
+import pytest
+import torch
+
+import lira
+from lira import LiraConfig, LiraPolicy, l1_chunk_loss, route_window, window_layers
+
+
+# ---------------------------------------------------------------------------------------------
+# Eq. 1: the window
+# ---------------------------------------------------------------------------------------------
+
+def brute_window(i, r, L):
+    return [l for l in range(L) if abs(l - i) <= r]
+
+
+@pytest.mark.parametrize("L", range(1, 9))
+@pytest.mark.parametrize("r", range(0, 5))
+def test_window_matches_brute_force(L, r):
+    for i in range(L):
+        got = window_layers(i, r, L)
+        assert got == brute_window(i, r, L), (i, r, L, got)
+
+
+def test_window_sizes():
+    L = 8
+    assert [len(window_layers(i, 1, L)) for i in range(L)] == [2, 3, 3, 3, 3, 3, 3, 2]
+    assert all(window_layers(i, 0, L) == [i] for i in range(L))
+    for r in (L - 1, L, L + 3):
+        assert all(window_layers(i, r, L) == list(range(L)) for i in range(L))
+
+
+def test_off_centre_windows_are_clipped_not_shifted():
+    assert [window_layers(i, (0, 1), 4) for i in range(4)] == [[0, 1], [1, 2], [2, 3], [3]]
+    assert [window_layers(i, (1, 2), 4) for i in range(4)] == [
+        [0, 1, 2], [0, 1, 2, 3], [1, 2, 3], [2, 3]]
+
+
+def make_cfg(**kw):
+    return LiraConfig.tiny(**kw)
+
+
+@pytest.mark.parametrize("routing,expect", [
+    ("one-to-one", [1, 1, 1, 1]),
+    ("lira", [2, 3, 3, 2]),
+    ("two-layer", [2, 2, 2, 1]),
+    ("four-layer", [3, 4, 3, 2]),
+    ("global", [4, 4, 4, 4]),
+])
+def test_token_counts_per_topology(routing, expect):
+    cfg = make_cfg(routing=routing)
+    M = cfg.queries
+    rows = lira.routing_table(cfg)
+    assert [nq for _, _, nq, _ in rows] == [w * M for w in expect], rows
+    # keys a PFB attends: H self + routed queries + 1 proprio + N task tokens
+    assert [k for *_, k in rows] == [cfg.chunk + w * M + 1 + cfg.n_task for w in expect]
+
+
+def test_decoder_receives_routed_tokens():
+    """What a PFB actually gets: 3M query tokens plus the proprio token inside, 2M at the ends."""
+    cfg = make_cfg()
+    policy = LiraPolicy(cfg)
+    seen = []
+    for block in policy.decoder.blocks:
+        block.bridge.kv_query.register_forward_hook(lambda m, inp, out: seen.append(inp[0].shape[1]))
+    policy.predict_chunk(fake_batch(cfg, 2))
+    M = cfg.queries
+    assert seen == [2 * M + 1, 3 * M + 1, 3 * M + 1, 2 * M + 1], seen
+
+
+# ---------------------------------------------------------------------------------------------
+# route_window
+# ---------------------------------------------------------------------------------------------
+
+def test_route_window_view_and_sequence_form():
+    B, L, M, D = 2, 5, 3, 4
+    x = torch.randn(B, L, M, D)
+    for i in range(L):
+        for r in range(0, 4):
+            out = route_window(x, i, r)
+            w = brute_window(i, r, L)
+            assert out.shape == (B, len(w) * M, D)
+            assert out.untyped_storage().data_ptr() == x.untyped_storage().data_ptr()
+            assert torch.equal(out, route_window([x[:, l] for l in range(L)], i, r))
+            ref = torch.cat([x[:, l] for l in w], dim=1)  # ascending layer order
+            assert torch.equal(out, ref)
+    # a view: writing through it changes the input
+    out = route_window(x, 2, 1)
+    out[0, 0, 0] = 123.0
+    assert x[0, 1, 0, 0] == 123.0
+
+
+@pytest.mark.parametrize("args,needle", [
+    ((torch.randn(2, 3, 4, 5), 0, -1), "r="),
+    ((torch.randn(2, 3, 4, 5), 3, 1), "i="),
+    ((torch.randn(2, 3, 4, 5), -1, 1), "i="),
+    ((torch.randn(3, 4, 5), 0, 1), "layers"),
+    (([torch.randn(2, 4, 5), torch.randn(2, 3, 5)], 0, 1), "shape"),
+    (([torch.randn(2, 4, 5, 1)], 0, 1), "layers"),
+    (([], 0, 1), "layers"),
+])
+def test_route_window_rejects_bad_arguments(args, needle):
+    with pytest.raises(ValueError, match=needle):
+        route_window(*args)
+
+
+def test_r0_is_vla_adapter_mapping():
+    """r = 0: PFB i is conditioned on hidden_states[i + 1] (HF convention, index 0 = embeddings)."""
+    cfg = make_cfg(routing="lira", radius=0)
+    policy = LiraPolicy(cfg).eval()
+    batch = fake_batch(cfg, 2)
+    words = lira.tokenize(batch["instruction"], cfg.max_words)
+    hidden, _ = policy.vlm([batch["agentview"], batch["wrist"]], words)
+    got = []
+    for block in policy.decoder.blocks:
+        block.bridge.kv_query.register_forward_hook(lambda m, inp, out: got.append(inp[0]))
+        block.bridge.kv_task.register_forward_hook(lambda m, inp, out: got.append(inp[0]))
+    policy.predict_chunk(batch)
+    M = cfg.queries
+    for i in range(cfg.layers):
+        cond, task = got[2 * i], got[2 * i + 1]
+        ln_q, ln_t = policy.decoder.blocks[i].bridge.ln_query, policy.decoder.blocks[i].bridge.ln_task
+        torch.testing.assert_close(cond[:, :M], ln_q(hidden[i + 1][:, -M:]))
+        torch.testing.assert_close(task, ln_t(hidden[i + 1][:, :-M]))
+
+
+# ---------------------------------------------------------------------------------------------
+# Parameter parity across topologies
+# ---------------------------------------------------------------------------------------------
+
+def test_parameter_parity_and_strict_load(tmp_path):
+    shapes = {}
+    for routing, radius in (("one-to-one", 1), ("lira", 1), ("lira", 2), ("global", 1),
+                            ("two-layer", 1), ("four-layer", 1)):
+        torch.manual_seed(0)
+        p = LiraPolicy(make_cfg(routing=routing, radius=radius))
+        shapes[(routing, radius)] = {k: tuple(v.shape) for k, v in p.state_dict().items()}
+    ref = shapes[("one-to-one", 1)]
+    for key, s in shapes.items():
+        assert s == ref, key
+    base = LiraPolicy(make_cfg(routing="one-to-one"))
+    target = LiraPolicy(make_cfg(routing="lira"))
+    target.load_state_dict(base.state_dict(), strict=True)
+    assert lira.count_parameters(base) == lira.count_parameters(target)
+
+
+# ---------------------------------------------------------------------------------------------
+# Eq. 3 and training
+# ---------------------------------------------------------------------------------------------
+
+def test_l1_chunk_loss_by_hand():
+    pred = torch.tensor([[[1.0, 2.0], [0.0, 0.0]], [[0.5, -0.5], [3.0, 1.0]]])  # (B=2, H=2, A=2)
+    target = torch.zeros(2, 2, 2)
+    # per step L1 norms: [3, 0], [1, 4]; mean over H then B: (1.5 + 2.5) / 2 = 2.0
+    assert l1_chunk_loss(pred, target).item() == pytest.approx(2.0)
+    assert torch.nn.functional.l1_loss(pred, target).item() == pytest.approx(2.0 / 2)
+    with pytest.raises(ValueError, match="pred"):
+        l1_chunk_loss(pred, target[:, :1])
+
+
+def fake_batch(cfg, B, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    S = cfg.image_size
+    colors = ["red", "green", "blue"]
+    return {
+        "agentview": torch.randint(0, 256, (B, S, S, 3), generator=g, dtype=torch.uint8),
+        "wrist": torch.randint(0, 256, (B, S, S, 3), generator=g, dtype=torch.uint8),
+        "instruction": [f"put the {colors[b % 3]} cube on the plate" for b in range(B)],
+        "proprio": torch.randn(B, cfg.proprio_dim, generator=g),
+        "actions": torch.randn(B, cfg.chunk, cfg.action_dim, generator=g),
+        "privileged": torch.randn(B, cfg.aux_dim, generator=g),
+    }
+
+
+def test_gradients_reach_every_parameter():
+    cfg = make_cfg()
+    torch.manual_seed(0)
+    policy = LiraPolicy(cfg)
+    # The gate starts at 0 and FiLM at zero, which blocks the gradient of what lies behind them;
+    # open them so that every parameter's path is exercised.
+    with torch.no_grad():
+        for b in policy.decoder.blocks:
+            b.bridge.gate.fill_(0.5)
+        for cam in policy.vlm.cameras:
+            cam.film.weight.normal_(std=0.1)
+    loss, _ = policy(fake_batch(cfg, 4))
+    loss.backward()
+    missing = [n for n, p in policy.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
+    assert not missing, missing
+
+
+def test_gate_gets_gradient_at_init():
+    cfg = make_cfg()
+    torch.manual_seed(0)
+    policy = LiraPolicy(cfg)
+    loss, _ = policy(fake_batch(cfg, 4))
+    loss.backward()
+    assert all(b.bridge.gate.grad.abs().item() > 0 for b in policy.decoder.blocks)
+
+
+def overfit(cfg, steps, seed=0):
+    torch.manual_seed(seed)
+    policy = LiraPolicy(cfg)
+    batch = fake_batch(cfg, 4)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3, weight_decay=0.0)
+    losses = []
+    for _ in range(steps):
+        loss, info = policy(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(info["action_l1"])
+    return losses
+
+
+def test_overfit_one_batch_and_determinism():
+    cfg = make_cfg(image_size=32, layers=2)  # small, so that it runs in seconds
+    losses = overfit(cfg, 200)
+    assert losses[-1] < losses[0] / 10, (losses[0], losses[-1])
+    again = overfit(cfg, 5)
+    assert again == losses[:5], (again, losses[:5])
+
+
+def test_action_queries_distinct_and_chunk_varies():
+    cfg = make_cfg()
+    torch.manual_seed(0)
+    policy = LiraPolicy(cfg)
+    q = policy.decoder.action_queries
+    assert all(not torch.equal(q[0], q[h]) for h in range(1, cfg.chunk))
+    out = policy.predict_chunk(fake_batch(cfg, 2))
+    assert out.shape == (2, cfg.chunk, cfg.action_dim)
+    assert (out[:, 0] - out[:, 1]).abs().max() > 0
+
+
+def test_unknown_word_does_not_crash():
+    ids = lira.tokenize(["Put the zorblax cube, please!", ""], 6)
+    assert ids.shape == (2, 6)
+    assert ids[0, 2].item() == 1  # <unk>
+    assert ids[1].tolist() == [0] * 6
+    cfg = make_cfg()
+    batch = fake_batch(cfg, 2)
+    batch["instruction"] = ["zorblax quux", ""]
+    assert torch.isfinite(LiraPolicy(cfg).predict_chunk(batch)).all()
+
+
+def test_save_load_round_trip(tmp_path):
+    cfg = make_cfg()
+    torch.manual_seed(0)
+    policy = LiraPolicy(cfg).eval()
+    policy.set_normalization(torch.randn(100, cfg.action_dim) * 3, torch.randn(100, cfg.proprio_dim))
+    path = tmp_path / "ckpt.pt"
+    policy.save(str(path))
+    loaded, _ = LiraPolicy.load(str(path), cfg)
+    batch = fake_batch(cfg, 3)
+    assert torch.equal(policy.predict_chunk(batch), loaded.eval().predict_chunk(batch))
+    for k, v in policy.state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k]), k
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_load_rejects_foreign_files(tmp_path):
+    cfg = make_cfg()
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a lira checkpoint"):
+        LiraPolicy.load(str(junk))
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(2)}, other)
+    with pytest.raises(ValueError, match="not a lira checkpoint"):
+        LiraPolicy.load(str(other))
+    with pytest.raises(FileNotFoundError):
+        LiraPolicy.load(str(tmp_path / "missing.pt"))
+    good = tmp_path / "good.pt"
+    LiraPolicy(cfg).save(str(good))
+    with pytest.raises(ValueError, match="width"):
+        LiraPolicy.load(str(good), make_cfg(width=32))
+
+
+@pytest.mark.parametrize("kw,needle", [
+    ({"routing": "diagonal"}, "routing"),
+    ({"radius": -1}, "radius"),
+    ({"patch_size": 15}, "patch_size"),
+    ({"width": 62}, "divisible"),
+])
+def test_config_validation(kw, needle):
+    with pytest.raises(ValueError, match=needle):
+        LiraConfig.tiny(**kw)
+
+
+def test_paper_preset_shapes():
+    cfg = LiraConfig.paper()
+    assert (cfg.width, cfg.layers, cfg.queries, cfg.chunk, cfg.action_dim, cfg.proprio_dim) == (
+        896, 24, 64, 8, 7, 8)
+    assert cfg.image_size == 224 and cfg.n_cameras == 2
+    with torch.device("meta"):
+        policy = LiraPolicy(cfg)
+        B = 2
+        task = [torch.empty(B, cfg.n_task, cfg.width) for _ in range(cfg.layers)]
+        query = torch.empty(B, cfg.layers, cfg.queries, cfg.width)
+        out = policy.decoder(task, query, torch.empty(B, cfg.proprio_dim),
+                             torch.ones(B, cfg.n_task, dtype=torch.bool))
+    assert out.shape == (B, cfg.chunk, cfg.action_dim)
+    rows = lira.routing_table(cfg)
+    assert rows[0][2] == 2 * 64 and rows[5][2] == 3 * 64 and rows[-1][2] == 2 * 64
