@@ -69,7 +69,7 @@ class LiraConfig:
     image_size: int = 64  # both cameras, square, pixels
     n_cameras: int = 2  # third-person (agentview) and gripper (wrist) view
     patch_size: int = 16  # pixels per patch side -> (image_size / patch_size)^2 patches/camera
-    stem_channels: tuple = (32, 32)  # stride-2 3x3 convs before patchify; () = plain ViT patchify
+    stem_channels: tuple = (16, 32)  # stride-2 3x3 convs before patchify; () = plain ViT patchify
     keypoints: int = 16  # spatial-softmax keypoint tokens per camera (0 = none)
     film: bool = True  # instruction modulates the conv stem (early fusion); needs stem_channels
     max_words: int = 12  # instruction tokens (truncated / padded)
@@ -339,7 +339,7 @@ class VisionEncoder(nn.Module):
     def forward(self, img, text_summary):
         x = img  # (B, 3, S, S)
         for j, conv in enumerate(self.stem):
-            x = F.gelu(conv(x))  # (B, C, S/2^(j+1), S/2^(j+1))
+            x = F.relu(conv(x))  # (B, C, S/2^(j+1), S/2^(j+1))
             if j == 0 and self.film is not None:
                 gamma, beta = self.film(text_summary)[:, :, None, None].chunk(2, dim=1)
                 x = x * (1 + gamma) + beta  # (B, C, s, s)

@@ -305,3 +305,118 @@ def test_paper_preset_shapes():
     assert out.shape == (B, cfg.chunk, cfg.action_dim)
     rows = lira.routing_table(cfg)
     assert rows[0][2] == 2 * 64 and rows[5][2] == 3 * 64 and rows[-1][2] == 2 * 64
+
+
+# ---------------------------------------------------------------------------------------------
+# train.py: the loop, its artifacts, resume, eval-only, DDP, bad input
+# ---------------------------------------------------------------------------------------------
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+SMALL = ["--image-size", "32", "--width", "32", "--heads", "2", "--mlp-hidden", "64",
+         "--decoder-width", "32", "--decoder-heads", "2", "--decoder-mlp-hidden", "64",
+         "--keypoints", "4", "--demos", "3", "--steps", "10", "--batch-size", "4",
+         "--eval-episodes", "2", "--eval-batch", "2", "--workers", "1", "--ckpt-every", "3",
+         "--warmup", "2", "--log-every", "100"]
+
+
+def small_args(tmp_path, out="run", *extra):
+    return SMALL + ["--cache", str(tmp_path / "cache"), "--out", str(tmp_path / out), *extra]
+
+
+def read_losses(path):
+    with open(os.path.join(path, "loss.csv")) as f:
+        return [(int(r["step"]), float(r["loss"])) for r in csv.DictReader(f)]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    import train
+    tmp = tmp_path_factory.mktemp("train")
+    assert train.main(small_args(tmp)) == 0
+    return tmp
+
+
+def test_smoke_run_writes_every_artifact(trained):
+    out = trained / "run"
+    for name in ("checkpoint.pt", "metrics.json", "loss.csv", "loss.png", "rollout.gif"):
+        assert (out / name).stat().st_size > 0, name
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["n_episodes"] == 2 and len(m["episodes"]) == 2
+    assert 0.0 <= m["success_rate"] <= 1.0 and len(m["ci95"]) == 2
+    assert {"demos_s", "train_s", "eval_s"} <= set(m["phases"])
+    assert {"torch", "mujoco", "numpy", "python"} <= set(m["versions"])
+    assert all(e["seed"] >= 10_000_000 for e in m["episodes"])  # disjoint from training seeds
+    assert [s for s, _ in read_losses(out)] == list(range(1, 11))
+
+
+def test_same_seed_same_loss_curve_and_resume_after_interrupt(trained, tmp_path, monkeypatch):
+    import train
+    ref = read_losses(trained / "run")
+    original = train.save_checkpoint
+
+    def save_then_interrupt(*args, **kw):  # Ctrl-C right after the step-6 checkpoint
+        original(*args, **kw)
+        if args[5] == 6:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "save_checkpoint", save_then_interrupt)
+    args = small_args(trained, "interrupted")
+    assert train.main(args) == 130
+    monkeypatch.setattr(train, "save_checkpoint", original)
+    payload = torch.load(trained / "interrupted" / "checkpoint.pt", weights_only=True)
+    assert payload["step"] == 6
+    assert train.main(args + ["--resume"]) == 0
+    got = read_losses(trained / "interrupted")
+    assert got == ref, (got, ref)
+
+
+def test_eval_only_reproduces_metrics(trained):
+    import train
+    out = trained / "reeval"
+    ckpt = str(trained / "run" / "checkpoint.pt")
+    assert train.main(["--eval-only", ckpt, "--eval-episodes", "2", "--eval-batch", "2",
+                       "--out", str(out), "--log-every", "100"]) == 0
+    a = json.loads((trained / "run" / "metrics.json").read_text())
+    b = json.loads((out / "metrics.json").read_text())
+    assert a["episodes"] == b["episodes"]
+    assert a["success_rate"] == b["success_rate"]
+
+
+@pytest.mark.parametrize("extra,needle", [
+    (["--routing", "diagonal"], "routing"),
+    (["--radius", "-1"], "radius"),
+    (["--eval-only", "/nonexistent/ckpt.pt"], "no such checkpoint"),
+    (["--eval-seed", "0"], "overlap"),
+])
+def test_bad_input_one_line_exit_2(tmp_path, capsys, extra, needle):
+    import train
+    assert train.main(small_args(tmp_path, "bad", *extra)) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err, err
+
+
+def test_resume_from_other_config_exit_2(trained, capsys):
+    import train
+    ckpt = str(trained / "run" / "checkpoint.pt")
+    args = small_args(trained, "other") + ["--width", "64", "--resume", ckpt]
+    assert train.main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "width" in err, err
+
+
+def test_ddp_two_processes_identical_weights(trained):
+    out = trained / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "train.py"] + small_args(trained, "ddp") + ["--steps", "4", "--eval-episodes", "1"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env,
+                       cwd=os.path.dirname(os.path.abspath(__file__)))
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    shas = m["ddp"]["weight_sha256"]
+    assert m["ddp"]["world_size"] == 2 and len(shas) == 2 and shas[0] == shas[1], shas

@@ -1,0 +1,718 @@
+"""train.py: scripted demos -> a trained LIRA policy -> its closed-loop success rate, in one run.
+
+    python train.py --tiny                      # demos, training, evaluation (a laptop CPU)
+    python train.py --tiny --compare            # one-to-one (VLA-Adapter) vs LIRA, same demos/seeds
+    python train.py --eval-only runs/tiny/checkpoint.pt --perturb all --levels 1 3 5
+    torchrun --nproc_per_node 2 train.py --tiny # DistributedDataParallel (gloo on CPU, nccl on GPU)
+
+Phases (each prints a progress line every few seconds):
+ 1. demos: sim.collect_demos on seeds seed*100000 + j, cached under .cache/demos by a key of
+    everything that determines them (including the source of sim.py, so a stale cache is
+    never used);
+ 2. training: AdamW, linear warm-up then cosine decay, Eq. 3 on normalised action chunks;
+ 3. evaluation: closed loop on seeds eval_seed.. (disjoint from every training seed): predict
+    H = chunk actions, execute the first n_action_steps, re-plan. Success with a Wilson 95% CI.
+Artifacts in --out: checkpoint.pt (weights, both configs, normalisation statistics, optimizer,
+step and RNG state), metrics.json, loss.csv, loss.png, rollout.gif.
+
+Flags come from the LiraConfig (model) and TrainConfig (training) dataclass fields.
+Diagnostics of the learning problem ("the ladder"): --obs privileged replaces the images by the
+true cube and plate positions (an MLP, same objective and chunk execution); --target red
+fixes the named cube (vision without language).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import asdict, dataclass, fields, replace
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+import lira
+import sim
+from lira import LiraConfig, LiraPolicy
+
+
+@dataclass
+class TrainConfig:
+    # --- seeds and data ---------------------------------------------------------------------
+    seed: int = 0  # seeds torch, the batch sampler and the demo seeds (seed*100000 + j)
+    demos: int = 1000  # scripted-expert episodes
+    demo_noise: float = 0.3  # std of noise on executed actions (labels stay clean): DART
+    workers: int = 2  # processes collecting demos
+    cache: str = ".cache/demos"  # demo cache directory
+    # --- optimisation -------------------------------------------------------------------
+    steps: int = 4000
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    warmup: int = 200  # linear warm-up steps, then cosine decay to lr/10
+    grad_clip: float = 1.0
+    ckpt_every: int = 500  # steps between checkpoints (and at the end)
+    # --- evaluation ---------------------------------------------------------------------
+    eval_episodes: int = 100
+    eval_seed: int = 10_000_000  # first evaluation seed; never a training seed
+    n_action_steps: int = 4  # actions executed from each predicted chunk before re-planning
+    eval_batch: int = 25  # environments stepped in lockstep (one batched forward)
+    # --- diagnostics (the ladder) ---------------------------------------------------------
+    obs: str = "pixels"  # "pixels" (LIRA) or "privileged" (true positions, an MLP)
+    target: str = ""  # "" = language picks the cube; a colour fixes it (no language needed)
+    # --- run ------------------------------------------------------------------------------
+    device: str = "auto"  # auto: cuda, then mps, then cpu
+    out: str = "runs/tiny"
+    threads: int = 0  # torch threads (0 = torch's default)
+    log_every: float = 5.0  # seconds between progress lines
+
+    def __post_init__(self):
+        if self.obs not in ("pixels", "privileged"):
+            raise ValueError(f"obs={self.obs!r}: expected 'pixels' or 'privileged'")
+        if self.target and self.target not in sim.COLORS:
+            raise ValueError(f"target={self.target!r}: expected '' or one of {sim.COLORS}")
+        for name in ("demos", "steps", "batch_size", "eval_batch", "n_action_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)}: expected a positive integer")
+        if self.eval_episodes < 0 or self.demos > 100_000:
+            raise ValueError("eval_episodes must be >= 0 and demos <= 100000")
+        train = range(self.seed * 100_000, self.seed * 100_000 + self.demos)
+        evals = range(self.eval_seed, self.eval_seed + self.eval_episodes)
+        if max(train.start, evals.start) < min(train.stop, evals.stop):
+            raise ValueError(f"evaluation seeds {evals.start}..{evals.stop - 1} overlap the "
+                             f"training seeds {train.start}..{train.stop - 1}: change --eval-seed")
+
+    @classmethod
+    def tiny(cls, **overrides):
+        return cls(**overrides)
+
+    @property
+    def demo_seeds(self):
+        return range(self.seed * 100_000, self.seed * 100_000 + self.demos)
+
+
+def log(msg: str):
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(msg, flush=True)
+
+
+class Progress:
+    """Prints 'phase k/n ... ETA' at most every `every` seconds (and at the end)."""
+
+    def __init__(self, phase: str, total: int, every: float):
+        self.phase, self.total, self.every = phase, total, every
+        self.t0 = self.last = time.perf_counter()
+
+    def __call__(self, done: int, total: int = None, extra: str = ""):
+        total = total or self.total
+        now = time.perf_counter()
+        if now - self.last < self.every and done < total:
+            return
+        self.last = now
+        rate = done / max(now - self.t0, 1e-9)
+        eta = (total - done) / rate if rate > 0 else float("nan")
+        log(f"[{self.phase}] {done}/{total} {extra} elapsed {now - self.t0:.0f}s ETA {eta:.0f}s")
+
+
+# ---------------------------------------------------------------------------------------------
+# 1. Demos
+# ---------------------------------------------------------------------------------------------
+
+DEMO_KEYS = ("agentview", "wrist", "proprio", "actions", "privileged")
+
+
+def demo_cache_path(sim_cfg: sim.SimConfig, tcfg: TrainConfig) -> str:
+    """A cache file named by a hash of everything that determines the demos."""
+    with open(sim.__file__, "rb") as f:
+        source = hashlib.sha256(f.read()).hexdigest()
+    key = json.dumps({"sim": asdict(sim_cfg), "seeds": [tcfg.demo_seeds.start, tcfg.demos],
+                      "noise": tcfg.demo_noise, "target": tcfg.target, "source": source},
+                     sort_keys=True)
+    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
+    return os.path.join(tcfg.cache, f"demos-{digest}.npz")
+
+
+def load_or_collect_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig, rank: int = 0) -> dict:
+    """Episodes flattened into arrays, plus 'starts'/'lengths'/'instructions'."""
+    path = demo_cache_path(sim_cfg, tcfg)
+    if rank == 0 and not os.path.exists(path):
+        progress = Progress("demos", tcfg.demos, tcfg.log_every)
+        options = {"target": tcfg.target} if tcfg.target else None
+        episodes = sim.collect_demos(tcfg.demos, tcfg.demo_seeds.start, cfg=sim_cfg,
+                                     noise=tcfg.demo_noise, workers=tcfg.workers,
+                                     progress=progress, options=options)
+        flat = {k: np.concatenate([e[k] for e in episodes]) for k in DEMO_KEYS}
+        flat["lengths"] = np.array([len(e["actions"]) for e in episodes])
+        flat["success"] = np.array([e["success"] for e in episodes])
+        flat["instructions"] = np.array([e["instruction"] for e in episodes])
+        flat["seeds"] = np.array([e["seed"] for e in episodes])
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        tmp = path + f".{os.getpid()}.tmp.npz"
+        np.savez(tmp, **flat)
+        os.replace(tmp, path)
+    if torch.distributed.is_initialized():
+        torch.distributed.barrier()
+    with np.load(path) as data:
+        demos = {k: data[k] for k in data.files}
+    demos["cache"] = path
+    return demos
+
+
+class ChunkDataset:
+    """Frames of all episodes; a sample is a frame plus the H actions from it (padded by
+    repeating the episode's last action past its end)."""
+
+    def __init__(self, demos: dict, cfg: LiraConfig):
+        self.d = demos
+        lengths = demos["lengths"]
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        ends = np.repeat(starts + lengths, lengths)  # (frames,) end of each frame's episode
+        frame = np.arange(lengths.sum())
+        self.chunk_idx = np.minimum(frame[:, None] + np.arange(cfg.chunk), ends[:, None] - 1)
+        self.episode = np.repeat(np.arange(len(lengths)), lengths)  # (frames,)
+        self.words = lira.tokenize([str(s) for s in demos["instructions"]], cfg.max_words)
+        self.n = int(lengths.sum())
+
+    def batch(self, idx: np.ndarray) -> dict:
+        d = self.d
+        return {
+            "agentview": torch.from_numpy(d["agentview"][idx]),  # (B, S, S, 3) uint8
+            "wrist": torch.from_numpy(d["wrist"][idx]),
+            "words": self.words[self.episode[idx]],  # (B, max_words)
+            "proprio": torch.from_numpy(d["proprio"][idx]),  # (B, P)
+            "actions": torch.from_numpy(d["actions"][self.chunk_idx[idx]]),  # (B, H, A)
+            "privileged": torch.from_numpy(d["privileged"][idx]),  # (B, 6)
+        }
+
+
+# ---------------------------------------------------------------------------------------------
+# The ladder's first rung: a policy on privileged state (no images)
+# ---------------------------------------------------------------------------------------------
+
+class PrivilegedPolicy(nn.Module):
+    """MLP on [true target cube and plate positions; proprio] -> (B, H, A), same Eq. 3 loss.
+    A diagnostic: if it fails, the action interface or the evaluation loop is broken."""
+
+    def __init__(self, cfg: LiraConfig, hidden: int = 256):
+        super().__init__()
+        self.cfg = cfg
+        self.net = nn.Sequential(nn.Linear(6 + cfg.proprio_dim, hidden), nn.GELU(),
+                                 nn.Linear(hidden, hidden), nn.GELU(),
+                                 nn.Linear(hidden, cfg.chunk * cfg.action_dim))
+        for name, dim in (("action", cfg.action_dim), ("proprio", cfg.proprio_dim), ("aux", 6)):
+            self.register_buffer(f"{name}_mean", torch.zeros(dim))
+            self.register_buffer(f"{name}_std", torch.ones(dim))
+
+    set_normalization = LiraPolicy.set_normalization
+
+    def _chunk(self, batch):
+        x = torch.cat([(batch["privileged"] - self.aux_mean) / self.aux_std,
+                       (batch["proprio"] - self.proprio_mean) / self.proprio_std], dim=-1)
+        return self.net(x).view(-1, self.cfg.chunk, self.cfg.action_dim)  # (B, H, A)
+
+    def forward(self, batch):
+        target = (batch["actions"] - self.action_mean) / self.action_std
+        loss = lira.l1_chunk_loss(self._chunk(batch), target)
+        return loss, {"loss": loss.item(), "action_l1": loss.item()}
+
+    @torch.no_grad()
+    def predict_chunk(self, obs):
+        return self._chunk(obs) * self.action_std + self.action_mean
+
+    def save(self, path, extra=None):
+        lira.save_atomic({"format": lira.CHECKPOINT_FORMAT, "config": asdict(self.cfg),
+                          "policy": "privileged", "state_dict": self.state_dict(),
+                          **(extra or {})}, path)
+
+
+def build_policy(cfg: LiraConfig, tcfg: TrainConfig):
+    return PrivilegedPolicy(cfg) if tcfg.obs == "privileged" else LiraPolicy(cfg)
+
+
+def load_policy(path: str, cfg: LiraConfig = None):
+    """(policy, payload) from a checkpoint of either policy class."""
+    payload = lira.read_checkpoint(path)
+    if payload.get("policy") == "privileged":
+        saved = LiraConfig(**payload["config"])
+        policy = PrivilegedPolicy(saved)
+        policy.load_state_dict(payload["state_dict"], strict=True)
+        return policy, payload
+    return LiraPolicy.load(path, cfg)
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. Training
+# ---------------------------------------------------------------------------------------------
+
+def lr_at(step: int, tcfg: TrainConfig) -> float:
+    """Linear warm-up, then cosine decay from lr to lr/10."""
+    if step < tcfg.warmup:
+        return tcfg.lr * (step + 1) / tcfg.warmup
+    frac = (step - tcfg.warmup) / max(1, tcfg.steps - tcfg.warmup)
+    return tcfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+
+
+def to_device(batch: dict, device) -> dict:
+    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v
+            for k, v in batch.items()}
+
+
+def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device, out: str,
+          resume: dict = None, rank: int = 0, world: int = 1):
+    """Trains in place; returns the loss history [(step, loss, action_l1, aux_l1, lr)]."""
+    model = policy
+    if world > 1:
+        model = nn.parallel.DistributedDataParallel(policy)
+    decay = [p for n, p in policy.named_parameters() if p.dim() >= 2]
+    no_decay = [p for n, p in policy.named_parameters() if p.dim() < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": tcfg.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=tcfg.lr)
+    sampler = torch.Generator().manual_seed(tcfg.seed * 1000 + rank)
+    start, history = 0, []
+    if resume is not None:
+        opt.load_state_dict(resume["optimizer"])
+        sampler.set_state(resume["sampler_state"][rank] if world > 1 else resume["sampler_state"][0])
+        torch.set_rng_state(resume["torch_rng"])
+        history = [(int(h[0]), *h[1:]) for h in resume["history"].tolist()]
+        start = int(resume["step"])
+        log(f"[train] resumed from step {start}")
+    progress = Progress("train", tcfg.steps, tcfg.log_every)
+    t_last, s_last = time.perf_counter(), start
+    policy.train()
+    for step in range(start, tcfg.steps):
+        lr = lr_at(step, tcfg)
+        for group in opt.param_groups:
+            group["lr"] = lr
+        idx = torch.randint(data.n, (tcfg.batch_size,), generator=sampler).numpy()
+        loss, info = model(to_device(data.batch(idx), device))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if tcfg.grad_clip > 0:
+            nn.utils.clip_grad_norm_(policy.parameters(), tcfg.grad_clip)
+        opt.step()
+        history.append((step + 1, info["loss"], info["action_l1"], info.get("aux_l1", float("nan")),
+                        lr))
+        done = step + 1
+        if time.perf_counter() - progress.last >= tcfg.log_every or done == tcfg.steps:
+            now = time.perf_counter()
+            ms = (now - t_last) / max(1, done - s_last) * 1e3
+            t_last, s_last = now, done
+            recent = np.mean([h[1] for h in history[-50:]])
+            progress(done - start, tcfg.steps - start,
+                     f"step {done}/{tcfg.steps} loss {recent:.4f} lr {lr:.2e} {ms:.0f} ms/step")
+        if rank == 0 and (done % tcfg.ckpt_every == 0 or done == tcfg.steps):
+            save_checkpoint(policy, cfg, tcfg, opt, sampler, done, history, out, world)
+    return history
+
+
+def save_checkpoint(policy, cfg, tcfg, opt, sampler, step, history, out, world):
+    states = [sampler.get_state()]
+    if world > 1:  # every rank's sampler, so that --resume under torchrun continues each stream
+        states = [None] * world
+        torch.distributed.all_gather_object(states, sampler.get_state())
+    policy.save(os.path.join(out, "checkpoint.pt"), extra={
+        "train_config": asdict(tcfg), "optimizer": opt.state_dict(), "step": step,
+        "sampler_state": states, "torch_rng": torch.get_rng_state(),
+        "history": torch.tensor(history, dtype=torch.float64)})
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. Closed-loop evaluation
+# ---------------------------------------------------------------------------------------------
+
+def wilson(k: int, n: int, z: float = 1.96):
+    """Wilson score 95% interval for k successes in n trials."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def obs_batch(observations: list, infos: list, device) -> dict:
+    return {
+        "agentview": torch.from_numpy(np.stack([o["agentview"] for o in observations])).to(device),
+        "wrist": torch.from_numpy(np.stack([o["wrist"] for o in observations])).to(device),
+        "proprio": torch.from_numpy(np.stack([o["proprio"] for o in observations])).to(device),
+        "instruction": [o["instruction"] for o in observations],
+        "privileged": torch.from_numpy(np.stack([i["privileged"] for i in infos])).to(device),
+    }
+
+
+def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options_for=None,
+             record: bool = False, phase: str = "eval") -> dict:
+    """Roll out one episode per seed, len(envs) at a time in lockstep, re-planning every
+    n_action_steps with one batched forward. options_for(seed, env) -> reset options or None.
+    Returns per-episode results and totals; with record, frames of a success and a failure."""
+    policy.eval()
+    results, clips = [], {}
+    progress = Progress(phase, len(seeds), tcfg.log_every)
+    for w0 in range(0, len(seeds), len(envs)):
+        wave = seeds[w0:w0 + len(envs)]
+        obs, infos, queues, frames, done = [], [], [], [], []
+        for env, seed in zip(envs, wave):
+            o, info = env.reset(seed=int(seed), options=options_for(seed, env) if options_for else None)
+            obs.append(o), infos.append(info), queues.append([]), frames.append([]), done.append(None)
+        steps = [0] * len(wave)
+        while any(d is None for d in done):
+            live = [j for j, d in enumerate(done) if d is None]
+            need = [j for j in live if not queues[j]]
+            if need:
+                chunk = policy.predict_chunk(obs_batch([obs[j] for j in need],
+                                                       [infos[j] for j in need], device))
+                chunk = chunk[:, :tcfg.n_action_steps].cpu().numpy()
+                for j, actions in zip(need, chunk):
+                    queues[j] = list(actions)
+            for j in live:
+                if record:
+                    frames[j].append(np.concatenate([obs[j]["agentview"], obs[j]["wrist"]], 1))
+                obs[j], _, terminated, truncated, infos[j] = envs[j].step(queues[j].pop(0))
+                steps[j] += 1
+                if terminated or truncated:
+                    done[j] = bool(infos[j]["is_success"])
+        for j, seed in enumerate(wave):
+            results.append({"seed": int(seed), "success": done[j], "steps": steps[j],
+                            "instruction": obs[j]["instruction"], "target": infos[j]["target"]})
+            key = "success" if done[j] else "failure"
+            if record and key not in clips:
+                clips[key] = (frames[j], obs[j]["instruction"])
+        progress(len(results), extra=f"success {sum(r['success'] for r in results)}/{len(results)}")
+    k, n = sum(r["success"] for r in results), len(results)
+    return {"success_rate": k / max(n, 1), "n_episodes": n, "n_success": k, "ci95": wilson(k, n),
+            "mean_length": float(np.mean([r["steps"] for r in results])) if results else 0.0,
+            "episodes": results, "clips": clips}
+
+
+def grounding_options(seed, env):
+    """The language-grounding control: same scene, the instruction names another cube."""
+    _, info = env.reset(seed=int(seed))
+    other = sim.COLORS[(sim.COLORS.index(info["target"]) + 1) % len(sim.COLORS)]
+    return {"target": other}
+
+
+def evaluate_perturbations(policy, envs, seeds, tcfg, device, categories, levels) -> dict:
+    table = {}
+    for cat in categories:
+        if cat == "grounding":
+            r = evaluate(policy, envs, seeds, tcfg, device, grounding_options, phase="grounding")
+            table["grounding"] = {"-": strip(r)}
+            continue
+        table[cat] = {}
+        for level in levels:
+            r = evaluate(policy, envs, seeds, tcfg, device,
+                         lambda s, e, c=cat, lv=level: {"perturbation": (c, lv)},
+                         phase=f"{cat} L{level}")
+            table[cat][str(level)] = strip(r)
+    return table
+
+
+def strip(result: dict) -> dict:
+    return {k: v for k, v in result.items() if k != "clips"}
+
+
+def format_perturbations(table: dict, levels) -> str:
+    lines = [f"{'category':<12}" + "".join(f"{'L' + str(l):>16}" for l in levels)]
+    for cat, row in table.items():
+        cells = []
+        for l in levels if cat != "grounding" else ["-"]:
+            r = row[str(l)]
+            lo, hi = r["ci95"]
+            cells.append(f"{100 * r['success_rate']:5.1f} [{100 * lo:3.0f},{100 * hi:3.0f}]")
+        lines.append(f"{cat:<12}" + "".join(f"{c:>16}" for c in cells))
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Artifacts
+# ---------------------------------------------------------------------------------------------
+
+def write_loss_curve(history, out: str):
+    with open(os.path.join(out, "loss.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["step", "loss", "action_l1", "aux_l1", "lr"])
+        w.writerows(history)
+    from PIL import Image, ImageDraw
+    W, H, pad = 640, 320, 40
+    img = Image.new("RGB", (W, H), "white")
+    draw = ImageDraw.Draw(img)
+    steps = np.array([h[0] for h in history])
+    loss = np.log10(np.maximum([h[1] for h in history], 1e-6))
+    k = max(1, len(loss) // 200)  # smooth over windows for a readable curve
+    loss_s = np.convolve(loss, np.ones(k) / k, mode="valid")
+    steps_s = steps[k - 1:]
+    lo, hi = loss_s.min(), loss_s.max() + 1e-9
+    pts = [(pad + (W - 2 * pad) * (s - steps_s[0]) / max(1, steps_s[-1] - steps_s[0]),
+            H - pad - (H - 2 * pad) * (v - lo) / (hi - lo)) for s, v in zip(steps_s, loss_s)]
+    draw.rectangle([pad, pad, W - pad, H - pad], outline="black")
+    if len(pts) > 1:
+        draw.line(pts, fill=(200, 30, 30), width=2)
+    draw.text((pad, 10), f"training loss (log10, smoothed over {k}); steps {int(steps[0])}-"
+                         f"{int(steps[-1])}", fill="black")
+    draw.text((pad, H - pad + 8), f"log10 loss from {lo:.2f} to {hi:.2f}", fill="black")
+    img.save(os.path.join(out, "loss.png"))
+
+
+def write_gif(clips: dict, out: str, scale: int = 3):
+    """Both cameras side by side, instruction and outcome on top; success first, then failure."""
+    from PIL import Image, ImageDraw
+    frames = []
+    for key in ("success", "failure"):
+        if key not in clips:
+            continue
+        images, instruction = clips[key]
+        for im in images:
+            h, w, _ = im.shape
+            canvas = Image.new("RGB", (w * scale, h * scale + 28), "black")
+            canvas.paste(Image.fromarray(im).resize((w * scale, h * scale), Image.NEAREST), (0, 28))
+            draw = ImageDraw.Draw(canvas)
+            draw.text((4, 2), instruction, fill="white")
+            draw.text((4, 14), f"{key} (agentview | wrist)",
+                      fill=(90, 230, 90) if key == "success" else (240, 90, 90))
+            frames.append(canvas)
+    if frames:
+        frames[0].save(os.path.join(out, "rollout.gif"), save_all=True, append_images=frames[1:],
+                       duration=50, loop=0)
+
+
+def versions() -> dict:
+    import mujoco
+    return {"python": platform.python_version(), "torch": torch.__version__,
+            "mujoco": mujoco.__version__, "numpy": np.__version__, "platform": platform.platform()}
+
+
+def write_json(obj, path):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------------
+# The command line
+# ---------------------------------------------------------------------------------------------
+
+def add_dataclass_flags(parser, cls, title):
+    """One flag per dataclass field (underscores -> dashes); defaults come from the preset."""
+    group = parser.add_argument_group(title)
+    for f in fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default
+        if isinstance(default, bool):
+            group.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
+        elif isinstance(default, tuple):
+            group.add_argument(flag, type=int, nargs="*", default=None, metavar="N")
+        else:
+            group.add_argument(flag, type=type(default), default=None, metavar=type(default).__name__.upper())
+
+
+def build_parser():
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tiny", action="store_true", help="the tiny preset (the default)")
+    p.add_argument("--paper", action="store_true", help="the paper-sized model (needs a GPU)")
+    p.add_argument("--resume", nargs="?", const="", default=None, metavar="CHECKPOINT",
+                   help="continue training from CHECKPOINT (default OUT/checkpoint.pt)")
+    p.add_argument("--eval-only", default=None, metavar="CHECKPOINT",
+                   help="skip demos and training; evaluate CHECKPOINT")
+    p.add_argument("--perturb", default=None, metavar="CATEGORY|all",
+                   help=f"also evaluate under perturbations: one of {sim.CATEGORIES}, "
+                        f"'grounding', or 'all'")
+    p.add_argument("--levels", type=int, nargs="+", default=[1, 3, 5], help="perturbation levels")
+    p.add_argument("--compare", action="store_true",
+                   help="train one-to-one and LIRA on the same demos; evaluate on the same seeds")
+    add_dataclass_flags(p, LiraConfig, "model (LiraConfig)")
+    add_dataclass_flags(p, TrainConfig, "training (TrainConfig)")
+    return p
+
+
+def configs_from_args(args):
+    def overrides(cls):
+        return {f.name: getattr(args, f.name) for f in fields(cls)
+                if getattr(args, f.name, None) is not None}
+    model_kw, train_kw = overrides(LiraConfig), overrides(TrainConfig)
+    cfg = LiraConfig.paper(**model_kw) if args.paper else LiraConfig.tiny(**model_kw)
+    tcfg = TrainConfig.tiny(**train_kw)
+    return cfg, tcfg
+
+
+def pick_device(name: str):
+    if name == "auto":
+        if torch.cuda.is_available():
+            return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available():
+            return torch.device("mps")
+        return torch.device("cpu")
+    return torch.device(name)
+
+
+def make_envs(cfg: LiraConfig, tcfg: TrainConfig) -> list:
+    sim_cfg = sim_config(cfg)
+    return [sim.PickPlaceEnv(sim_cfg) for _ in range(min(tcfg.eval_batch, max(1, tcfg.eval_episodes)))]
+
+
+def sim_config(cfg: LiraConfig) -> sim.SimConfig:
+    return sim.SimConfig(image_size=cfg.image_size)
+
+
+def check_sim_shapes(cfg: LiraConfig):
+    if cfg.action_dim != sim.ACTION_DIM or cfg.proprio_dim != sim.PROPRIO_DIM:
+        raise ValueError(f"the model has action_dim={cfg.action_dim}, proprio_dim="
+                         f"{cfg.proprio_dim}; sim.py needs {sim.ACTION_DIM} and {sim.PROPRIO_DIM}")
+
+
+def run_one(cfg: LiraConfig, tcfg: TrainConfig, args, demos=None, rank=0, world=1) -> dict:
+    """Demos (unless given) -> training -> evaluation, artifacts in tcfg.out. Returns metrics."""
+    os.makedirs(tcfg.out, exist_ok=True)
+    device = pick_device(tcfg.device)
+    phases = {}
+    resume = None
+    ckpt_path = os.path.join(tcfg.out, "checkpoint.pt")
+    if args.resume is not None:
+        path = args.resume or ckpt_path
+        policy, resume = load_policy(path, cfg)
+        if "optimizer" not in resume:
+            raise ValueError(f"{path}: holds weights but no training state to resume from")
+        tcfg = replace(tcfg, **{k: v for k, v in resume["train_config"].items()
+                                if k in ("seed", "demos", "demo_noise", "target", "obs")})
+    t0 = time.perf_counter()
+    if demos is None:
+        demos = load_or_collect_demos(sim_config(cfg), tcfg, rank)
+    phases["demos_s"] = time.perf_counter() - t0
+    n_ok = int(demos["success"].sum())
+    log(f"[demos] {len(demos['lengths'])} episodes ({n_ok} successful), {int(demos['lengths'].sum())} "
+        f"frames, mean length {demos['lengths'].mean():.1f}, cache {demos['cache']}, "
+        f"{phases['demos_s']:.1f}s")
+    torch.manual_seed(tcfg.seed)
+    if resume is None:
+        policy = build_policy(cfg, tcfg)
+        policy.set_normalization(demos["actions"], demos["proprio"], demos["privileged"])
+    policy.to(device)
+    n_params = lira.count_parameters(policy)
+    log(f"[model] {type(policy).__name__} routing={cfg.routing} r={cfg.radius} "
+        f"parameters {n_params:,} device {device}")
+    data = ChunkDataset(demos, cfg)
+    t0 = time.perf_counter()
+    history = train(policy, data, cfg, tcfg, device, tcfg.out, resume, rank, world)
+    phases["train_s"] = time.perf_counter() - t0
+    metrics = {"routing": cfg.routing, "radius": cfg.radius, "parameters": n_params,
+               "train_steps": tcfg.steps, "config": asdict(cfg), "train_config": asdict(tcfg),
+               "versions": versions(), "demo_cache": demos["cache"]}
+    if world > 1:  # both ranks must hold the same weights after DDP training
+        digest = hashlib.sha256(b"".join(p.detach().cpu().numpy().tobytes()
+                                         for p in policy.parameters())).hexdigest()
+        digests = [None] * world
+        torch.distributed.all_gather_object(digests, digest)
+        metrics["ddp"] = {"world_size": world, "weight_sha256": digests}
+    if rank == 0:
+        write_loss_curve(history, tcfg.out)
+        metrics.update(evaluate_and_report(policy, cfg, tcfg, args, device, phases))
+        write_json(metrics, os.path.join(tcfg.out, "metrics.json"))
+    return metrics
+
+
+def evaluate_and_report(policy, cfg, tcfg, args, device, phases) -> dict:
+    envs = make_envs(cfg, tcfg)
+    seeds = list(range(tcfg.eval_seed, tcfg.eval_seed + tcfg.eval_episodes))
+    options_for = (lambda s, e: {"target": tcfg.target}) if tcfg.target else None
+    t0 = time.perf_counter()
+    result = evaluate(policy, envs, seeds, tcfg, device, options_for, record=True)
+    phases["eval_s"] = time.perf_counter() - t0
+    write_gif(result.pop("clips"), tcfg.out)
+    out = dict(result)
+    if args.perturb:
+        cats = list(sim.CATEGORIES) + ["grounding"] if args.perturb == "all" else [args.perturb]
+        t0 = time.perf_counter()
+        out["perturbation"] = evaluate_perturbations(policy, envs, seeds, tcfg, device, cats,
+                                                     args.levels)
+        phases["perturb_s"] = time.perf_counter() - t0
+        log("\n" + format_perturbations(out["perturbation"], args.levels))
+    for env in envs:
+        env.close()
+    out["phases"] = phases
+    return out
+
+
+def summary(metrics: dict) -> str:
+    lo, hi = metrics["ci95"]
+    ph = metrics["phases"]
+    return (f"{metrics['routing']:<11} r={metrics['radius']}  params {metrics['parameters']:>9,}  "
+            f"steps {metrics['train_steps']:>6}  demos {ph.get('demos_s', 0):6.1f}s  "
+            f"train {ph.get('train_s', 0):6.1f}s  eval {ph.get('eval_s', 0):6.1f}s  success "
+            f"{metrics['n_success']}/{metrics['n_episodes']} = {100 * metrics['success_rate']:.1f}% "
+            f"[{100 * lo:.1f}, {100 * hi:.1f}]  mean length {metrics['mean_length']:.1f}")
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return _main(args)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"train.py: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\ntrain.py: interrupted; the last complete checkpoint is intact (--resume "
+              "continues from it)", file=sys.stderr)
+        return 130
+
+
+def _main(args) -> int:
+    cfg, tcfg = configs_from_args(args)
+    check_sim_shapes(cfg)
+    if tcfg.threads:
+        torch.set_num_threads(tcfg.threads)
+    t_start = time.perf_counter()
+    if args.eval_only:
+        policy, payload = load_policy(args.eval_only)
+        cfg = policy.cfg
+        device = pick_device(tcfg.device)
+        policy.to(device)
+        os.makedirs(tcfg.out, exist_ok=True)
+        metrics = {"routing": cfg.routing, "radius": cfg.radius,
+                   "parameters": lira.count_parameters(policy),
+                   "train_steps": int(payload.get("step", 0)), "checkpoint": args.eval_only,
+                   "versions": versions()}
+        metrics.update(evaluate_and_report(policy, cfg, tcfg, args, device, {}))
+        write_json(metrics, os.path.join(tcfg.out, "metrics.json"))
+        log("\n" + summary(metrics))
+        return 0
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1:
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        torch.distributed.init_process_group(backend=backend)
+    try:
+        if args.compare:
+            demos = load_or_collect_demos(sim_config(cfg), tcfg, rank)
+            rows = []
+            for routing in ("one-to-one", "lira"):
+                c = replace(cfg, routing=routing)
+                t = replace(tcfg, out=os.path.join(tcfg.out, routing))
+                log(f"\n===== {routing} =====")
+                rows.append(run_one(c, t, args, demos, rank, world))
+            if rank == 0:
+                log("\n===== compare (same demos, same evaluation seeds) =====")
+                for m in rows:
+                    log(summary(m))
+                write_json([{k: v for k, v in m.items() if k != "episodes"} for m in rows],
+                           os.path.join(tcfg.out, "compare.json"))
+        else:
+            m = run_one(cfg, tcfg, args, None, rank, world)
+            if rank == 0:
+                log(f"\n===== summary (total {time.perf_counter() - t_start:.0f}s) =====")
+                log(summary(m))
+    finally:
+        if world > 1:
+            torch.distributed.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
