@@ -2,10 +2,12 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 import lira
+import sim
 from lira import LiraConfig, LiraPolicy, l1_chunk_loss, route_window, window_layers
 
 
@@ -308,6 +310,377 @@ def test_paper_preset_shapes():
 
 
 # ---------------------------------------------------------------------------------------------
+# sim.py: the contract, determinism, an honest success check and the expert
+# ---------------------------------------------------------------------------------------------
+
+SIM_FAST = sim.SimConfig(render=False)
+SIM_SMALL = sim.SimConfig(image_size=32)
+
+
+def run_expert(env, seed, options=None, max_steps=None):
+    env.reset(seed=seed, options=options)
+    for _ in range(max_steps or env.cfg.max_steps):
+        obs, reward, terminated, truncated, info = env.step(sim.expert_action(env))
+        if terminated or truncated:
+            return terminated, info
+    return False, info
+
+
+def project(env, point):
+    """Pixel (row, col) of a world point in agentview, from the camera pose and fovy alone."""
+    m, d = env.model, env.data
+    cam = m.camera("agentview").id
+    rot = d.cam_xmat[cam].reshape(3, 3)
+    p = rot.T @ (point - d.cam_xpos[cam])  # camera frame: x right, y up, looking along -z
+    f = (env.cfg.image_size / 2) / np.tan(np.radians(m.cam_fovy[cam]) / 2)
+    half = env.cfg.image_size / 2
+    return half - f * p[1] / -p[2], half + f * p[0] / -p[2]
+
+
+def color_mask(img, channel):
+    img = img.astype(int)
+    others = [k for k in range(3) if k != channel]
+    return img[..., channel] - img[..., others].max(-1) > 60
+
+
+# ----- the contract -----
+def test_observation_contract():
+    env = sim.PickPlaceEnv(SIM_SMALL)
+    obs, info = env.reset(seed=3)
+    assert set(obs) == {"agentview", "wrist", "instruction", "proprio"}
+    for key in ("agentview", "wrist"):
+        assert obs[key].shape == (32, 32, 3) and obs[key].dtype == np.uint8, (key, obs[key].shape, obs[key].dtype)
+    assert obs["proprio"].shape == (sim.PROPRIO_DIM,) and obs["proprio"].dtype == np.float32
+    assert info["target"] in sim.COLORS and info["target"] in obs["instruction"], (info["target"], obs["instruction"])
+    assert obs["instruction"] in {t.format(color=c) for t in sim.TRAIN_TEMPLATES for c in sim.COLORS}
+    priv = env.privileged_state()
+    assert priv.shape == (6,) and priv.dtype == np.float32
+    assert np.array_equal(info["privileged"], priv)
+    assert np.allclose(priv[:3], env.cube_positions()[info["target"]])
+    p = obs["proprio"]
+    assert np.allclose(p[:3], env.ee_pos(), atol=1e-6) and 0.1 < p[2] < 0.2, p
+    assert abs(p[6] - 2 * sim.FINGER_OPEN) < 1e-3 and p[7] == -1.0, p  # starts open
+    obs, reward, terminated, truncated, info = env.step(np.array([0.0, 0.0, 0.0, 1.0], np.float32))
+    assert isinstance(reward, float) and 0.0 <= reward <= 1.0
+    assert (terminated, truncated) == (False, False) and info["is_success"] is False
+    assert info["stage"] in sim.STAGES
+    assert obs["proprio"][7] == 1.0 and obs["proprio"][6] < 2 * sim.FINGER_OPEN - 0.005, obs["proprio"]
+    env.close()
+    env = sim.PickPlaceEnv(SIM_FAST)
+    obs, _ = env.reset(seed=3)
+    assert set(obs) == {"instruction", "proprio"}
+
+
+def test_agentview_is_upright_and_not_mirrored():
+    # each cube's pixels sit where the camera model projects its centre: a flipped or mirrored
+    # image would put the far cubes at the bottom or the +y cubes on the left
+    env = sim.PickPlaceEnv(sim.SimConfig())
+    checked = 0
+    for seed in range(4):
+        obs, _ = env.reset(seed=seed)
+        for channel, color in enumerate(sim.COLORS):
+            rows, cols = np.nonzero(color_mask(obs["agentview"], channel))
+            if len(rows) < 30:  # partly hidden behind the gripper
+                continue
+            r, c = project(env, env.cube_positions()[color])
+            assert abs(rows.mean() + 0.5 - r) < 3 and abs(cols.mean() + 0.5 - c) < 3, (seed, color, rows.mean(), cols.mean(), r, c)
+            assert cols.max() - cols.min() + 1 >= 6, f"{color} cube only {cols.max() - cols.min() + 1} px wide"
+            checked += 1
+    assert checked >= 9, checked
+    # the floor beyond the far table edge shows at the top, never at the bottom
+    floor = np.array([0.32, 0.3, 0.28]) * 255
+    top, bottom = obs["agentview"][:2].astype(float), obs["agentview"][-2:].astype(float)
+    assert np.abs(top - floor).sum(-1).min() < np.abs(bottom - floor).sum(-1).min()
+
+
+def test_wrist_camera_centres_the_cube_above_it():
+    env = sim.PickPlaceEnv(sim.SimConfig())
+    env.reset(seed=5)
+    for _ in range(40):
+        cube = env.privileged_state()[:3]
+        if np.linalg.norm(env.ee_pos()[:2] - cube[:2]) < 0.004:
+            break
+        obs, *_ = env.step(sim.expert_action(env))
+    rows, cols = np.nonzero(color_mask(obs["wrist"], sim.COLORS.index(env.target)))
+    assert len(rows) > 100, len(rows)
+    assert abs(rows.mean() - 32) < 6 and abs(cols.mean() - 32) < 6, (rows.mean(), cols.mean())
+
+
+# ----- determinism -----
+def test_same_seed_same_observations_different_seeds_differ():
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(15, 4))
+
+    def rollout(seed, options=None):
+        env = sim.PickPlaceEnv(SIM_SMALL)
+        obs, _ = env.reset(seed=seed, options=options)
+        for a in actions:
+            obs, *_ = env.step(a)
+        env.close()
+        return obs
+
+    for options in (None, {"perturbation": ("noise", 4)}, {"perturbation": ("layout", 5)}):
+        a, b = rollout(11, options), rollout(11, options)
+        for key in ("agentview", "wrist", "proprio"):
+            assert np.array_equal(a[key], b[key]), (options, key)
+    c = rollout(12)
+    assert not np.array_equal(a["agentview"], c["agentview"])
+    assert not np.array_equal(a["proprio"], c["proprio"])
+
+
+def test_reset_restores_the_nominal_scene_after_a_perturbation():
+    env = sim.PickPlaceEnv(SIM_SMALL)
+    first, _ = env.reset(seed=4)
+    for category in sim.CATEGORIES:
+        env.reset(seed=4, options={"perturbation": (category, 5)})
+        again, _ = env.reset(seed=4)
+        for key in ("agentview", "wrist", "proprio"):
+            assert np.array_equal(first[key], again[key]), (category, key)
+
+
+# ----- the expert -----
+def test_expert_succeeds_nominal():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    results = [run_expert(env, seed)[0] for seed in range(20)]
+    assert np.mean(results) >= 0.98, f"expert nominal success {np.mean(results):.2f}, failed seeds {[s for s, r in enumerate(results) if not r]}"
+
+
+@pytest.mark.parametrize("category", sim.CATEGORIES)
+def test_expert_succeeds_at_level_5(category):
+    env = sim.PickPlaceEnv(SIM_FAST)
+    results = [run_expert(env, 100 + seed, {"perturbation": (category, 5)})[0] for seed in range(10)]
+    assert np.mean(results) >= 0.95, f"{category} level 5 success {np.mean(results):.2f}"
+
+
+def test_expert_retries_after_a_miss():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    env.reset(seed=2)
+    for _ in range(60):  # until the fingers have closed around the cube
+        env.step(sim.expert_action(env))
+        if env.grip_closed():
+            break
+    assert env.grasped()
+    # snatch the cube away to the free spot farthest from every other object
+    others = [p for c, p in env.cube_positions().items() if c != env.target] + [env.plate_top()]
+    grid = np.stack(np.meshgrid(np.linspace(-0.12, 0.12, 13), np.linspace(-0.12, 0.12, 13)), -1).reshape(-1, 2)
+    spot = grid[np.argmax([min(np.linalg.norm(g - o[:2]) for o in others) for g in grid])]
+    adr = env.model.jnt_qposadr[env.model.body(f"cube_{env.target}").jntadr[0]]
+    env.data.qpos[adr:adr + 7] = (*spot, sim.CUBE_HALF, 1, 0, 0, 0)
+    env.data.qvel[:] = 0
+    for _ in range(100):
+        _, _, terminated, truncated, _ = env.step(sim.expert_action(env))
+        if terminated or truncated:
+            break
+    assert terminated, f"no success after the miss (t={env.t})"
+
+
+def test_expert_starts_from_a_closed_gripper():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    obs, _ = env.reset(seed=8, options={"perturbation": ("robot", 5)})
+    assert obs["proprio"][6] < 0.005 and obs["proprio"][7] == 1.0, obs["proprio"]
+    assert run_expert(env, 8, {"perturbation": ("robot", 5)})[0]
+
+
+def test_staged_reward_rises_to_one():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    env.reset(seed=1)
+    stages = []
+    for _ in range(120):
+        _, reward, terminated, _, info = env.step(sim.expert_action(env))
+        stages.append(info["stage"])
+        if terminated:
+            break
+    assert reward == 1.0 and stages[-1] == "placed"
+    assert {"reached", "grasped", "lifted"} <= set(stages), set(stages)
+
+
+# ----- success is honest -----
+def test_hovering_is_not_success():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    env.reset(seed=0)
+    for t in range(env.cfg.max_steps):
+        _, _, terminated, truncated, info = env.step(np.zeros(4))
+        assert not terminated and not info["is_success"]
+    assert truncated and env.t == env.cfg.max_steps
+
+
+def test_holding_the_cube_over_the_plate_is_not_success():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    env.reset(seed=0)
+    held_low = 0
+    for _ in range(env.cfg.max_steps):
+        action = sim.expert_action(env)
+        if env.grasped():
+            action[3] = 1.0  # never let go
+        _, _, terminated, truncated, _ = env.step(action)
+        assert not terminated, "success while holding the cube"
+        held_low += env.on_plate() and bool(env.finger_contacts())
+        if truncated:
+            break
+    assert held_low > 10, f"the test never held the cube at plate height ({held_low} steps)"
+
+
+def place_cube(env, color, xyz):
+    adr = env.model.jnt_qposadr[env.model.body(f"cube_{color}").jntadr[0]]
+    env.data.qpos[adr:adr + 7] = (*xyz, 1, 0, 0, 0)
+    env.data.qvel[:] = 0
+    sim.mujoco.mj_forward(env.model, env.data)  # positions and contacts for the new pose
+
+
+def test_success_check_by_hand():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    env.reset(seed=0)
+    plate = env.plate_top()
+    resting = plate + np.array([0.02, 0.0, sim.CUBE_HALF])
+    place_cube(env, env.target, resting)
+    assert env.is_success(), "cube resting on the plate, released and still"
+    place_cube(env, env.target, resting + [0, 0, 0.03])
+    assert not env.is_success(), "3 cm above the plate"
+    place_cube(env, env.target, resting + [sim.PLATE_RADIUS - 0.01, 0, 0])
+    assert not env.is_success(), "beyond plate radius - 1 cm"
+
+
+# ----- language grounding -----
+def test_counterfactual_target_changes_which_cube_counts():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    obs, info = env.reset(seed=6)
+    original, cubes = info["target"], env.cube_positions()
+    actions = []
+    for _ in range(120):
+        actions.append(sim.expert_action(env))
+        _, _, terminated, _, _ = env.step(actions[-1])
+        if terminated:
+            break
+    assert terminated
+    other = next(c for c in sim.COLORS if c != original)
+    obs, info = env.reset(seed=6, options={"target": other})
+    assert info["target"] == other and other in obs["instruction"] and original not in obs["instruction"]
+    for c, p in env.cube_positions().items():
+        assert np.array_equal(p, cubes[c]), "the counterfactual must keep the scene"
+    for a in actions:  # the same motions now put the wrong cube on the plate
+        _, _, terminated, _, info = env.step(a)
+        assert not terminated
+    assert env.is_success(original) and not info["is_success"]
+    assert run_expert(env, 6, {"target": other})[0]
+
+
+def test_held_out_language_is_never_used_for_training():
+    train = {t.format(color=c) for t in sim.TRAIN_TEMPLATES for c in sim.COLORS}
+    env = sim.PickPlaceEnv(SIM_FAST)
+    for level in range(1, 6):
+        for seed in range(6):
+            obs, info = env.reset(seed=seed, options={"perturbation": ("language", level), "target": "blue"})
+            assert obs["instruction"] not in train, obs["instruction"]
+            assert set(sim.PERTURBATIONS["language"][level - 1]["template"]).isdisjoint(sim.TRAIN_TEMPLATES)
+            assert info["target"] == "blue"
+
+
+def test_each_category_changes_what_it_says():
+    env = sim.PickPlaceEnv(SIM_SMALL)
+    nominal, _ = env.reset(seed=9)
+    changes = {}
+    for category in sim.CATEGORIES:
+        obs, _ = env.reset(seed=9, options={"perturbation": (category, 5)})
+        changes[category] = {k for k in ("agentview", "wrist", "instruction", "proprio")
+                             if not np.array_equal(obs[k], nominal[k])}
+    assert changes["camera"] == {"agentview"}, changes
+    assert changes["noise"] >= {"agentview"} and "wrist" not in changes["noise"], changes
+    assert changes["language"] == {"instruction"}, changes
+    assert {"agentview", "wrist"} <= changes["light"] and "instruction" not in changes["light"], changes
+    assert {"agentview", "wrist"} <= changes["background"], changes
+    assert "proprio" in changes["robot"] and "proprio" in changes["noise"], changes
+    assert "agentview" in changes["layout"], changes
+
+
+def test_layout_5_puts_objects_outside_the_training_region():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    cfg = env.cfg
+    for seed in range(5):
+        env.reset(seed=seed, options={"perturbation": ("layout", 5)})
+        priv = env.privileged_state()
+        assert np.abs(priv[:2]).max() > cfg.region_m and np.abs(priv[3:5]).max() > cfg.region_m, priv
+        visible = [b for b in ("cube_yellow", "cube_purple", "cube_orange") if env.data.xpos[env.model.body(b).id][2] > 0]
+        assert len(visible) == 3, visible
+
+
+# ----- bad input -----
+def test_bad_actions_and_options_are_rejected():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    env.reset(seed=0)
+    for bad in (np.zeros(3), np.zeros((4, 1)), np.zeros((2, 2)), [0, 0, np.nan, 0], [np.inf, 0, 0, 0]):
+        with pytest.raises(ValueError, match=r"\(4,\)"):
+            env.step(bad)
+    for options, word in (({"perturbation": ("weather", 1)}, "camera"), ({"perturbation": ("camera", 0)}, "1..5"),
+                          ({"perturbation": ("camera", 6)}, "1..5"), ({"target": "purple"}, "green"), ({"colour": "red"}, "target")):
+        with pytest.raises(ValueError, match=word):
+            env.reset(seed=0, options=options)
+
+
+def test_out_of_range_actions_are_clipped():
+    a, b = sim.PickPlaceEnv(SIM_FAST), sim.PickPlaceEnv(SIM_FAST)
+    a.reset(seed=0), b.reset(seed=0)
+    oa, *_ = a.step([5.0, -3.0, 0.2, 9.0])
+    ob, *_ = b.step([1.0, -1.0, 0.2, 1.0])
+    assert np.array_equal(oa["proprio"], ob["proprio"])
+
+
+def test_step_after_the_end_raises():
+    env = sim.PickPlaceEnv(sim.SimConfig(render=False, max_steps=3))
+    env.reset(seed=0)
+    for _ in range(3):
+        *_, truncated, _ = env.step(np.zeros(4))
+    assert truncated
+    with pytest.raises(RuntimeError):
+        env.step(np.zeros(4))
+
+
+def test_bad_config_is_rejected():
+    for kwargs in ({"image_size": 8}, {"control_hz": 30}, {"max_steps": 0}):
+        with pytest.raises(ValueError):
+            sim.SimConfig(**kwargs)
+
+
+def test_random_actions_do_not_blow_up():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    rng = np.random.default_rng(0)
+    for seed in range(3):
+        env.reset(seed=seed)
+        for _ in range(env.cfg.max_steps):
+            obs, *_ = env.step(rng.uniform(-1.5, 1.5, size=4))
+            assert np.all(np.isfinite(obs["proprio"])) and np.all(np.isfinite(env.data.qpos))
+            assert np.abs(obs["proprio"][:3]).max() < 0.35 and np.abs(obs["proprio"][3:6]).max() < 3, obs["proprio"]
+            cubes = np.stack(list(env.cube_positions().values()))
+            assert np.abs(cubes[:, :2]).max() < 0.5 and -0.05 < cubes[:, 2].min() and cubes[:, 2].max() < 0.4, cubes
+
+
+# ----- demos -----
+def test_collect_demos_is_the_same_for_any_number_of_workers():
+    a = sim.collect_demos(4, 20, SIM_SMALL, noise=0.2, workers=1)
+    b = sim.collect_demos(4, 20, SIM_SMALL, noise=0.2, workers=2)
+    assert [e["seed"] for e in a] == [20, 21, 22, 23]
+    for ea, eb in zip(a, b):
+        assert ea.keys() == eb.keys()
+        for k in ea:
+            assert np.array_equal(ea[k], eb[k]), k
+    e = a[0]
+    T = e["length"]
+    assert e["agentview"].shape == (T, 32, 32, 3) and e["wrist"].dtype == np.uint8
+    assert e["proprio"].shape == (T, 8) and e["actions"].shape == (T, 4) and e["executed"].shape == (T, 4)
+    assert e["privileged"].shape == (T, 6) and e["actions"].dtype == np.float32
+    assert not np.array_equal(e["actions"], e["executed"]) and np.array_equal(e["actions"][:, 3], e["executed"][:, 3])
+    assert all(ep["success"] for ep in a)
+
+
+def test_replaying_executed_actions_reproduces_success():
+    (episode,) = sim.collect_demos(1, 31, SIM_FAST, noise=0.2)
+    env = sim.PickPlaceEnv(SIM_FAST)
+    obs, _ = env.reset(seed=episode["seed"])
+    for t, a in enumerate(episode["executed"]):
+        assert np.array_equal(obs["proprio"], episode["proprio"][t]), t
+        obs, _, terminated, truncated, _ = env.step(a)
+    assert terminated and episode["success"]
+
+
+# ---------------------------------------------------------------------------------------------
 # train.py: the loop, its artifacts, resume, eval-only, DDP, bad input
 # ---------------------------------------------------------------------------------------------
 
@@ -361,7 +734,7 @@ def test_same_seed_same_loss_curve_and_resume_after_interrupt(trained, tmp_path,
 
     def save_then_interrupt(*args, **kw):  # Ctrl-C right after the step-6 checkpoint
         original(*args, **kw)
-        if args[5] == 6:
+        if args[4] == 6:
             raise KeyboardInterrupt
 
     monkeypatch.setattr(train, "save_checkpoint", save_then_interrupt)

@@ -307,16 +307,17 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
             recent = np.mean([h[1] for h in history[-50:]])
             progress(done - start, tcfg.steps - start,
                      f"step {done}/{tcfg.steps} loss {recent:.4f} lr {lr:.2e} {ms:.0f} ms/step")
-        if rank == 0 and (done % tcfg.ckpt_every == 0 or done == tcfg.steps):
-            save_checkpoint(policy, cfg, tcfg, opt, sampler, done, history, out, world)
+        if done % tcfg.ckpt_every == 0 or done == tcfg.steps:
+            states = [sampler.get_state()]
+            if world > 1:  # every rank's sampler, so that a resumed torchrun continues each stream
+                states = [None] * world
+                torch.distributed.all_gather_object(states, sampler.get_state())
+            if rank == 0:
+                save_checkpoint(policy, tcfg, opt, states, done, history, out)
     return history
 
 
-def save_checkpoint(policy, cfg, tcfg, opt, sampler, step, history, out, world):
-    states = [sampler.get_state()]
-    if world > 1:  # every rank's sampler, so that --resume under torchrun continues each stream
-        states = [None] * world
-        torch.distributed.all_gather_object(states, sampler.get_state())
+def save_checkpoint(policy, tcfg, opt, states, step, history, out):
     policy.save(os.path.join(out, "checkpoint.pt"), extra={
         "train_config": asdict(tcfg), "optimizer": opt.state_dict(), "step": step,
         "sampler_state": states, "torch_rng": torch.get_rng_state(),

@@ -1,0 +1,949 @@
+"""A MuJoCo pick-and-place task with two cameras, language, a scripted expert and a
+seven-category perturbation suite (after LIBERO-Plus), used by `train.py` to train and
+evaluate LIRA.
+
+The scene: a grey table, a floating two-finger gripper, three coloured 4 cm cubes (red, green,
+blue; 50 g; yaw within +-45 deg) and a white plate, at random non-overlapping positions. The
+instruction names one cube ("put the red cube on the plate"), so a policy that ignores
+language succeeds about a third of the time at most.
+
+There is no arm: the gripper is a free body welded to a mocap target, which keeps this file
+small and the task about perception and grounding rather than kinematics.
+
+Observation (dict), S = `SimConfig.image_size`:
+    agentview    uint8 (S, S, 3)  third-person camera, upright (row 0 = top of the picture),
+                                  looking down steeply from the front of the table
+    wrist        uint8 (S, S, 3)  camera inside the hand looking down between the fingers,
+                                  upright with the same orientation as agentview (image up = far
+                                  side of the table, image right = +y)
+    instruction  str              e.g. "put the red cube on the plate"
+    proprio      float32 (8,)     [ee_x, ee_y, ee_z (m), ee_vx, ee_vy, ee_vz (m/s),
+                                   finger_gap (m, 0 closed .. 0.076 open),
+                                   grip_command (-1 open, +1 closed; the last one sent)]
+With `SimConfig.render=False` the two image keys are omitted.
+The end effector (ee) is the grasp point between the fingers; world frame: table top at
+z = 0, x towards the agentview camera, y to the right in both images.
+
+Action: float32 (4,) = [dx, dy, dz, grip], each in [-1, 1] (values outside are clipped).
+    dx, dy, dz   end-effector motion, `SimConfig.max_delta_m` (2 cm) per step at full action
+                 (LIBERO-style deltas; converted in `action_to_ee_target` only)
+    grip         > 0 closes the fingers, <= 0 opens them
+Control runs at 20 Hz: each step is 25 physics steps of 2 ms.
+
+Success: the named cube rests on the plate (xy within plate radius - 1 cm of its centre,
+height within 1 cm of resting on it), no finger touches it and it is at rest. Holding it over
+the plate is not success. `terminated = is_success`; `truncated` after `max_steps`.
+Reward is staged for debugging: 0 none, 0.25 reached, 0.5 grasped, 0.75 lifted, 1 placed.
+"""
+
+import os
+import sys
+
+# Headless by default; never override what the user set.
+if sys.platform.startswith("linux") and "DISPLAY" not in os.environ and "MUJOCO_GL" not in os.environ:
+    os.environ["MUJOCO_GL"] = "egl"
+
+import argparse
+import dataclasses
+import multiprocessing
+import time
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+ACTION_DIM = 4
+PROPRIO_DIM = 8
+COLORS = ("red", "green", "blue")
+CATEGORIES = ("camera", "robot", "language", "light", "background", "noise", "layout")
+STAGES = ("none", "reached", "grasped", "lifted", "placed")  # reward = index / 4
+
+TRAIN_TEMPLATES = (
+    "put the {color} cube on the plate",
+    "place the {color} cube onto the plate",
+    "pick up the {color} cube and put it on the plate",
+    "move the {color} cube onto the plate",
+)
+
+# Geometry (m, kg). The cube "radius" is its half diagonal, used for spacing.
+CUBE_HALF = 0.02
+CUBE_MASS = 0.05
+CUBE_RADIUS = CUBE_HALF * np.sqrt(2.0)
+PLATE_RADIUS = 0.065
+PLATE_HALF_HEIGHT = 0.006
+FINGER_OPEN = 0.038  # per finger; open gap 7.6 cm fits a 45-deg cube (5.7 cm) with margin
+RGBA = {
+    "red": (0.90, 0.08, 0.08, 1), "green": (0.08, 0.75, 0.12, 1), "blue": (0.10, 0.22, 0.95, 1),
+    # new-colour distractors (layout category only)
+    "yellow": (0.95, 0.85, 0.10, 1), "purple": (0.55, 0.12, 0.75, 1), "orange": (1.0, 0.50, 0.05, 1),
+}
+DISTRACTOR_COLORS = ("yellow", "purple", "orange")
+TABLE_GREY = (0.5, 0.5, 0.5, 1)
+
+# ---------------------------------------------------------------------------------------------
+# The perturbation suite: one literal table. A (lo, hi) pair of numbers is sampled uniformly, a
+# tuple of strings is a choice of one, anything else is used as is. Signs and directions are
+# drawn by the category's apply function. Training never uses any of these.
+# ---------------------------------------------------------------------------------------------
+PERTURBATIONS = {
+    # third-person camera only: orbit about the look-at point (offsets with random sign)
+    "camera": (
+        {"azimuth_deg": (5, 10), "elevation_deg": (2, 5), "distance_scale": (0.95, 1.05), "fovy_deg": (1, 3)},
+        {"azimuth_deg": (10, 25), "elevation_deg": (5, 8), "distance_scale": (0.9, 1.1), "fovy_deg": (3, 5)},
+        {"azimuth_deg": (25, 40), "elevation_deg": (8, 12), "distance_scale": (0.85, 1.2), "fovy_deg": (5, 7)},
+        {"azimuth_deg": (40, 55), "elevation_deg": (12, 16), "distance_scale": (0.8, 1.35), "fovy_deg": (7, 9)},
+        {"azimuth_deg": (55, 75), "elevation_deg": (16, 20), "distance_scale": (0.75, 1.5), "fovy_deg": (9, 12)},
+    ),
+    # initial end-effector offset in a random direction; finger closure at start (0 open, 1 closed)
+    "robot": (
+        {"offset_m": (0.02, 0.03), "grip_start": 0.0},
+        {"offset_m": (0.05, 0.06), "grip_start": 0.0},
+        {"offset_m": (0.08, 0.09), "grip_start": 0.0},
+        {"offset_m": (0.11, 0.12), "grip_start": 0.5},
+        {"offset_m": (0.14, 0.15), "grip_start": 1.0},
+    ),
+    # held-out phrasings; {other1}/{other2} are the two cubes not named
+    "language": (
+        {"template": ("transfer the {color} cube to the plate",
+                      "set the {color} cube down on the plate",
+                      "grab the {color} cube and drop it on the plate"), "color_words": None},
+        {"template": ("put the {color} block on the dish",
+                      "place the {color} box onto the dish",
+                      "move the {color} block to the platter"),
+         "color_words": {"red": "crimson", "green": "emerald", "blue": "azure"}},
+        {"template": ("could you please put the {color} cube on the plate?",
+                      "would you mind placing the {color} cube on the plate",
+                      "i would like the {color} cube to end up on the plate"), "color_words": None},
+        {"template": ("onto the round white plate, place the small {color} cube",
+                      "the plate is empty; the {color} cube belongs on it",
+                      "of the cubes on the table, take the {color} one and set it on the white plate"),
+         "color_words": None},
+        {"template": ("there are a few cubes on the grey table, leave the {other1} one and the {other2} one "
+                      "where they are and carefully put the {color} cube on the white plate, thanks",
+                      "okay so after looking around the table for a moment i need you to find the {color} "
+                      "cube, not the {other1} one, and put it down gently on the plate",
+                      "the {other1} cube is fine where it is, and so is the {other2} cube; what should go "
+                      "on the plate is the {color} cube, please move it there"), "color_words": None},
+    ),
+    # directional light intensity, tilt of its direction, colour tint, headlight ambient
+    "light": (
+        {"intensity": (0.8, 1.2), "tilt_deg": (5, 15), "tint": (0.0, 0.08), "ambient": (0.9, 1.1)},
+        {"intensity": (0.65, 1.45), "tilt_deg": (15, 25), "tint": (0.04, 0.16), "ambient": (0.75, 1.3)},
+        {"intensity": (0.5, 1.75), "tilt_deg": (25, 35), "tint": (0.1, 0.24), "ambient": (0.6, 1.5)},
+        {"intensity": (0.35, 2.1), "tilt_deg": (35, 45), "tint": (0.15, 0.32), "ambient": (0.45, 1.75)},
+        {"intensity": (0.25, 2.5), "tilt_deg": (45, 60), "tint": (0.2, 0.4), "ambient": (0.3, 2.0)},
+    ),
+    # table / floor materials ("shift": nominal grey moved by `shift` in a random rgb direction)
+    "background": (
+        {"table": "shift", "shift": (0.08, 0.15), "floor": "nominal"},
+        {"table": ("flat_wood", "flat_slate", "flat_cream", "flat_olive"), "floor": "nominal"},
+        {"table": ("checker_wood", "speckle_slate", "grid_cream"), "floor": "nominal"},
+        {"table": ("checker_wood", "speckle_slate", "grid_cream"), "floor": ("checker_dark", "speckle_sand")},
+        {"table": ("checker_red_green", "checker_blue_white", "speckle_red"),
+         "floor": ("checker_red_green", "checker_blue_white")},
+    ),
+    # one corruption of the third-person image per episode (its severity listed per kind);
+    # gaussian std and brightness in 0..255 units, blur and motion in pixels at 64 px
+    "noise": (
+        {"kind": ("gaussian", "blur", "motion", "fog", "salt_pepper", "contrast"), "gaussian_std": 5,
+         "blur_sigma": 0.5, "motion_px": 2, "fog": 0.15, "salt_pepper": 0.01, "contrast": 0.85,
+         "brightness": 10, "proprio_std": 0.0},
+        {"kind": ("gaussian", "blur", "motion", "fog", "salt_pepper", "contrast"), "gaussian_std": 10,
+         "blur_sigma": 0.8, "motion_px": 3, "fog": 0.25, "salt_pepper": 0.02, "contrast": 0.7,
+         "brightness": 20, "proprio_std": 0.0},
+        {"kind": ("gaussian", "blur", "motion", "fog", "salt_pepper", "contrast"), "gaussian_std": 16,
+         "blur_sigma": 1.1, "motion_px": 4, "fog": 0.35, "salt_pepper": 0.04, "contrast": 0.55,
+         "brightness": 30, "proprio_std": 0.0},
+        {"kind": ("gaussian", "blur", "motion", "fog", "salt_pepper", "contrast"), "gaussian_std": 24,
+         "blur_sigma": 1.5, "motion_px": 6, "fog": 0.5, "salt_pepper": 0.07, "contrast": 0.45,
+         "brightness": 40, "proprio_std": 0.005},
+        {"kind": ("gaussian", "blur", "motion", "fog", "salt_pepper", "contrast"), "gaussian_std": 34,
+         "blur_sigma": 2.0, "motion_px": 8, "fog": 0.65, "salt_pepper": 0.1, "contrast": 0.35,
+         "brightness": 50, "proprio_std": 0.01},
+    ),
+    # distractors of new colours, a same-colour cylinder, spacing, positions outside the region
+    "layout": (
+        {"distractors": 1, "same_color_shape": False, "tight": False, "outside": False},
+        {"distractors": 0, "same_color_shape": True, "tight": False, "outside": False},
+        {"distractors": 2, "same_color_shape": False, "tight": True, "outside": False},
+        {"distractors": 0, "same_color_shape": False, "tight": False, "outside": True},
+        {"distractors": 3, "same_color_shape": False, "tight": True, "outside": True},
+    ),
+}
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    # --- observations and episodes ---
+    image_size: int = 64  # both cameras, square
+    max_steps: int = 120  # truncated after
+    control_hz: int = 20  # each step = round(1 / (control_hz * timestep)) physics steps
+    render: bool = True  # False: obs images are omitted (fast expert / privileged runs)
+    # --- physics and control ---
+    timestep: float = 0.002  # s
+    max_delta_m: float = 0.02  # end-effector motion per step at full action
+    max_lead_m: float = 0.03  # mocap target kept within this distance of the hand
+    # --- scene ---
+    region_m: float = 0.12  # training region: object centres in [-region_m, region_m]^2
+    outside_region_m: float = 0.18  # layout perturbation: positions out to this
+    gap_m: float = 0.04  # minimum clearance between objects (tight layouts use gap_m / 2)
+    home: tuple = (0.0, 0.0, 0.16)  # gripper start (grasp point), m
+    home_jitter_m: float = 0.02  # uniform +- per axis
+    # --- third-person camera (an orbit about the look-at point) ---
+    camera_lookat: tuple = (0.0, 0.0, 0.02)
+    camera_distance: float = 0.52  # m
+    camera_azimuth_deg: float = 0.0  # 0 = camera on the +x side, looking towards -x
+    camera_elevation_deg: float = 62.0
+    camera_fovy_deg: float = 42.0
+    wrist_fovy_deg: float = 75.0
+
+    def __post_init__(self):
+        if not 16 <= self.image_size <= 512:
+            raise ValueError(f"image_size={self.image_size}: use 16..512 pixels")
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps={self.max_steps}: use at least 1")
+        substeps = 1.0 / (self.control_hz * self.timestep) if self.control_hz > 0 else 0
+        if self.control_hz <= 0 or abs(substeps - round(substeps)) > 1e-6:
+            raise ValueError(f"control_hz={self.control_hz} with timestep={self.timestep}: "
+                             "1 / (control_hz * timestep) must be a whole number of physics steps, e.g. 20 Hz")
+        if not 0 < self.max_delta_m <= self.max_lead_m:
+            raise ValueError(f"max_delta_m={self.max_delta_m}: use 0 < max_delta_m <= max_lead_m={self.max_lead_m}")
+        if not 0.05 <= self.region_m < self.outside_region_m <= 0.22:
+            raise ValueError(f"region_m={self.region_m}, outside_region_m={self.outside_region_m}: "
+                             "use 0.05 <= region_m < outside_region_m <= 0.22 (the table is 0.26 x 0.34 m half size)")
+        if not 10 < self.camera_elevation_deg < 89:
+            raise ValueError(f"camera_elevation_deg={self.camera_elevation_deg}: use 10..89 (looking down)")
+
+    @property
+    def substeps(self) -> int:
+        return int(round(1.0 / (self.control_hz * self.timestep)))
+
+
+def action_to_ee_target(mocap_pos, ee_pos, action, cfg):
+    """The one place where an action becomes a motion target.
+
+    Returns (target xyz for the mocap body, grip closed bool). The target accumulates the deltas
+    (so a zero action holds position, even under load), stays within `max_lead_m` of the hand (so a
+    blocked hand cannot wind up a large force) and inside the workspace.
+    """
+    target = mocap_pos + cfg.max_delta_m * action[:3]
+    lead = target - ee_pos
+    dist = np.linalg.norm(lead)
+    if dist > cfg.max_lead_m:
+        target = ee_pos + lead * (cfg.max_lead_m / dist)
+    lo = np.array([-0.25, -0.25, 0.012])  # the fingertips stop just above the table
+    hi = np.array([0.25, 0.25, 0.30])
+    return np.clip(target, lo, hi), bool(action[3] > 0)
+
+
+def _orbit_camera(lookat, distance, azimuth_deg, elevation_deg):
+    """Camera position and quaternion looking at `lookat` (MuJoCo cameras look along -z, up +y)."""
+    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
+    pos = np.asarray(lookat, float) + distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    forward = (np.asarray(lookat) - pos) / distance
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    rot = np.stack([right, up, -forward], axis=1)  # columns = camera axes in world
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, rot.flatten())
+    return pos, quat
+
+
+def _scene_xml(cfg):
+    """The MJCF model. Held-out background materials are defined here (textures load when a
+    renderer is created) and swapped in through `geom_matid`."""
+    hx, hy, hz = cfg.home
+    s = cfg.image_size
+    cubes = "\n".join(
+        f'    <body name="cube_{c}" pos="0 0 -0.3"><freejoint/>'
+        f'<geom name="cube_{c}" type="box" size="{CUBE_HALF} {CUBE_HALF} {CUBE_HALF}" mass="{CUBE_MASS}" '
+        f'rgba="{" ".join(map(str, RGBA[c]))}" class="grippy"/></body>'
+        for c in COLORS + DISTRACTOR_COLORS)
+    return f"""
+<mujoco model="lira_pick_place">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{cfg.timestep}" cone="elliptic" impratio="10" noslip_iterations="3" integrator="implicitfast"/>
+  <statistic extent="1" center="0 0 0"/>
+  <visual>
+    <quality shadowsize="0" offsamples="0"/>
+    <headlight ambient="0.4 0.4 0.4" diffuse="0.3 0.3 0.3" specular="0 0 0"/>
+    <map znear="0.005" zfar="10"/>
+    <global offwidth="{max(s, 128)}" offheight="{max(s, 128)}"/>
+  </visual>
+  <default>
+    <geom solref="0.005 1"/>
+    <default class="grippy"><geom condim="4" friction="1.5 0.01 0.001"/></default>
+  </default>
+  <asset>
+    <texture name="checker_wood" type="2d" builtin="checker" rgb1="0.62 0.45 0.28" rgb2="0.42 0.3 0.18" width="64" height="64"/>
+    <texture name="speckle_slate" type="2d" builtin="flat" mark="random" random="0.15" rgb1="0.3 0.35 0.42" markrgb="0.85 0.85 0.85" width="128" height="128"/>
+    <texture name="grid_cream" type="2d" builtin="flat" mark="edge" rgb1="0.82 0.78 0.66" markrgb="0.3 0.3 0.3" width="64" height="64"/>
+    <texture name="checker_dark" type="2d" builtin="checker" rgb1="0.15 0.15 0.15" rgb2="0.6 0.6 0.6" width="64" height="64"/>
+    <texture name="speckle_sand" type="2d" builtin="flat" mark="random" random="0.2" rgb1="0.75 0.65 0.45" markrgb="0.3 0.2 0.1" width="128" height="128"/>
+    <texture name="checker_red_green" type="2d" builtin="checker" rgb1="0.85 0.15 0.1" rgb2="0.15 0.7 0.15" width="64" height="64"/>
+    <texture name="checker_blue_white" type="2d" builtin="checker" rgb1="0.1 0.2 0.9" rgb2="0.95 0.95 0.95" width="64" height="64"/>
+    <texture name="speckle_red" type="2d" builtin="flat" mark="random" random="0.25" rgb1="0.9 0.12 0.1" markrgb="0.1 0.25 0.9" width="128" height="128"/>
+    <material name="table" rgba="{" ".join(map(str, TABLE_GREY))}" specular="0" shininess="0"/>
+    <material name="floor" rgba="0.32 0.3 0.28 1" specular="0" shininess="0"/>
+    <material name="bg_shift" rgba="0.5 0.5 0.5 1" specular="0" shininess="0"/>
+    <material name="bg_flat_wood" rgba="0.55 0.38 0.22 1" specular="0" shininess="0"/>
+    <material name="bg_flat_slate" rgba="0.28 0.32 0.4 1" specular="0" shininess="0"/>
+    <material name="bg_flat_cream" rgba="0.85 0.8 0.68 1" specular="0" shininess="0"/>
+    <material name="bg_flat_olive" rgba="0.4 0.42 0.22 1" specular="0" shininess="0"/>
+    <material name="bg_checker_wood" texture="checker_wood" texrepeat="4 4" texuniform="true" specular="0"/>
+    <material name="bg_speckle_slate" texture="speckle_slate" texrepeat="3 3" texuniform="true" specular="0"/>
+    <material name="bg_grid_cream" texture="grid_cream" texrepeat="10 10" texuniform="true" specular="0"/>
+    <material name="bg_checker_dark" texture="checker_dark" texrepeat="6 6" texuniform="true" specular="0"/>
+    <material name="bg_speckle_sand" texture="speckle_sand" texrepeat="3 3" texuniform="true" specular="0"/>
+    <material name="bg_checker_red_green" texture="checker_red_green" texrepeat="12 12" texuniform="true" specular="0"/>
+    <material name="bg_checker_blue_white" texture="checker_blue_white" texrepeat="12 12" texuniform="true" specular="0"/>
+    <material name="bg_speckle_red" texture="speckle_red" texrepeat="3 3" texuniform="true" specular="0"/>
+  </asset>
+  <worldbody>
+    <light name="sun" directional="true" castshadow="false" pos="0 0 2" dir="-0.3 0.2 -1" diffuse="0.45 0.45 0.45" specular="0 0 0"/>
+    <camera name="agentview" pos="0.3 0 0.5" fovy="{cfg.camera_fovy_deg}"/>
+    <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -0.4" material="floor"/>
+    <geom name="table" type="box" size="0.26 0.34 0.02" pos="0 0 -0.02" material="table"/>
+    <body name="plate" mocap="true" pos="0 0 0">
+      <geom name="plate" type="cylinder" size="{PLATE_RADIUS} {PLATE_HALF_HEIGHT}" pos="0 0 {PLATE_HALF_HEIGHT}" rgba="0.95 0.95 0.95 1"/>
+    </body>
+    <body name="hand_target" mocap="true" pos="{hx} {hy} {hz}"/>
+    <body name="hand" pos="{hx} {hy} {hz}" gravcomp="1">
+      <freejoint/>
+      <geom name="palm" type="box" size="0.016 0.055 0.01" pos="0 0 0.055" mass="0.3" rgba="0.2 0.2 0.22 1"/>
+      <geom name="wrist_stub" type="cylinder" size="0.012 0.03" pos="0 0 0.095" mass="0.05" rgba="0.2 0.2 0.22 1"/>
+      <camera name="wrist" pos="0 0 0.04" xyaxes="0 1 0 -1 0 0" fovy="{cfg.wrist_fovy_deg}"/>
+      <body name="finger_l" gravcomp="1">
+        <joint name="finger_l" type="slide" axis="0 1 0" range="0 {FINGER_OPEN}" armature="0.01"/>
+        <geom name="finger_l" type="box" size="0.01 0.005 0.03" pos="0 0.005 0.015" mass="0.05" rgba="0.35 0.35 0.38 1" class="grippy"/>
+      </body>
+      <body name="finger_r" gravcomp="1">
+        <joint name="finger_r" type="slide" axis="0 -1 0" range="0 {FINGER_OPEN}" armature="0.01"/>
+        <geom name="finger_r" type="box" size="0.01 0.005 0.03" pos="0 -0.005 0.015" mass="0.05" rgba="0.35 0.35 0.38 1" class="grippy"/>
+      </body>
+    </body>
+{cubes}
+    <body name="cylinder" pos="0 0 -0.3"><freejoint/>
+      <geom name="cylinder" type="cylinder" size="{CUBE_HALF} {CUBE_HALF}" mass="{CUBE_MASS}" rgba="1 0 0 1" class="grippy"/></body>
+  </worldbody>
+  <equality><weld body1="hand_target" body2="hand" solref="0.02 1" solimp="0.9 0.95 0.001"/></equality>
+  <contact><exclude body1="finger_l" body2="finger_r"/></contact>
+  <actuator>
+    <position name="finger_l" joint="finger_l" kp="400" kv="10" ctrlrange="0 {FINGER_OPEN}" forcerange="-20 20"/>
+    <position name="finger_r" joint="finger_r" kp="400" kv="10" ctrlrange="0 {FINGER_OPEN}" forcerange="-20 20"/>
+  </actuator>
+</mujoco>"""
+
+
+# ---------------------------------------------------------------------------------------------
+# Scene sampling. A scene is a plain dict; perturbations edit it (or the model) before it is
+# written into the simulation.
+# ---------------------------------------------------------------------------------------------
+def _place(rng, radii, outside, inner, outer, gap, tries=2000):
+    """Non-overlapping xy centres for discs of `radii`; those flagged `outside` lie beyond the
+    training square `inner` (all within `outer`). Rejection sampling, restarted when stuck."""
+    for _ in range(tries):
+        placed = []
+        for r, out in zip(radii, outside):
+            for _ in range(200):
+                xy = rng.uniform(-outer, outer, size=2)
+                if out and np.max(np.abs(xy)) <= inner:
+                    continue
+                if all(np.linalg.norm(xy - p) >= r + q + gap for p, q in placed):
+                    placed.append((xy, r))
+                    break
+            else:
+                break
+        if len(placed) == len(radii):
+            return [p for p, _ in placed]
+    raise RuntimeError("could not place objects: lower gap_m or raise region_m")
+
+
+def _layout(rng, cfg, n_distractors=0, same_color_shape=False, tight=False, outside=False):
+    """Positions and yaws: plate, the three cubes, then any distractors (as names)."""
+    names = ["plate", *[f"cube_{c}" for c in COLORS], *[f"cube_{c}" for c in DISTRACTOR_COLORS[:n_distractors]]]
+    if same_color_shape:
+        names.append("cylinder")
+    radii = [PLATE_RADIUS] + [CUBE_RADIUS] * (len(names) - 1)
+    # out of region: the plate and the cubes (so whichever is named is outside too)
+    flags = [outside and (n == "plate" or n in [f"cube_{c}" for c in COLORS]) for n in names]
+    outer = cfg.outside_region_m if outside else cfg.region_m
+    xys = _place(rng, radii, flags, cfg.region_m, outer, cfg.gap_m / 2 if tight else cfg.gap_m)
+    yaws = rng.uniform(-np.pi / 4, np.pi / 4, size=len(names))
+    return {n: (xy[0], xy[1], yaw) for n, xy, yaw in zip(names, xys, yaws)}
+
+
+def _sample_setting(spec, rng):
+    """One draw from a row of PERTURBATIONS (see the table's header comment)."""
+    setting = {}
+    for key, value in spec.items():
+        if isinstance(value, tuple) and all(isinstance(v, str) for v in value):
+            setting[key] = value[rng.integers(len(value))]
+        elif isinstance(value, tuple) and len(value) == 2:
+            setting[key] = float(rng.uniform(*value))
+        else:
+            setting[key] = value
+    return setting
+
+
+def _random_unit(rng, dim=3):
+    v = rng.normal(size=dim)
+    return v / np.linalg.norm(v)
+
+
+# One small function per category: apply a sampled setting to the env's model or to the scene.
+def apply_camera(env, scene, s, rng):
+    cfg = env.cfg
+    sign = lambda: rng.choice([-1.0, 1.0])
+    az = cfg.camera_azimuth_deg + sign() * s["azimuth_deg"]
+    el = np.clip(cfg.camera_elevation_deg + sign() * s["elevation_deg"], 25.0, 88.0)
+    pos, quat = _orbit_camera(cfg.camera_lookat, cfg.camera_distance * s["distance_scale"], az, el)
+    cam = env.model.camera("agentview")
+    cam.pos[:], cam.quat[:] = pos, quat
+    cam.fovy[0] = cfg.camera_fovy_deg + sign() * s["fovy_deg"]
+
+
+def apply_robot(env, scene, s, rng):
+    direction = _random_unit(rng)
+    direction[2] = abs(direction[2]) * rng.choice([-0.5, 1.0])  # mostly sideways or up: the start stays clear of the cubes
+    start = scene["hand"] + s["offset_m"] * direction / np.linalg.norm(direction)
+    scene["hand"] = np.clip(start, [-0.2, -0.2, 0.09], [0.2, 0.2, 0.28])
+    scene["grip_start"] = s["grip_start"]
+
+
+def apply_language(env, scene, s, rng):
+    scene["template"] = s["template"]
+    scene["color_words"] = s["color_words"]
+
+
+def apply_light(env, scene, s, rng):
+    light = env.model.light("sun")
+    nominal = env._nominal["light_dir"]
+    # tilt the nominal direction by tilt_deg about a random horizontal axis
+    axis = np.cross(nominal, _random_unit(rng))
+    axis /= np.linalg.norm(axis)
+    t = np.radians(s["tilt_deg"])
+    new_dir = nominal * np.cos(t) + np.cross(axis, nominal) * np.sin(t) + axis * np.dot(axis, nominal) * (1 - np.cos(t))
+    if new_dir[2] > -0.1:  # keep it shining downwards
+        new_dir[2] = -0.1
+    light.dir[:] = new_dir / np.linalg.norm(new_dir)
+    tint = (1 - s["tint"]) * np.ones(3) + s["tint"] * rng.uniform(0, 1, size=3) * 1.5
+    light.diffuse[:] = env._nominal["light_diffuse"] * s["intensity"] * tint
+    env.model.vis.headlight.diffuse[:] = env._nominal["headlight_diffuse"] * s["intensity"]
+    env.model.vis.headlight.ambient[:] = env._nominal["headlight_ambient"] * s["ambient"]
+
+
+def apply_background(env, scene, s, rng):
+    m = env.model
+    for geom, choice in (("table", s["table"]), ("floor", s["floor"])):
+        if choice == "nominal":
+            continue
+        if choice == "shift":
+            m.mat_rgba[m.material("bg_shift").id, :3] = np.clip(
+                np.array(TABLE_GREY[:3]) + s["shift"] * _random_unit(rng), 0, 1)
+        m.geom_matid[m.geom(geom).id] = m.material(f"bg_{choice}").id
+
+
+def apply_noise(env, scene, s, rng):
+    env._corruption = s
+    env._motion_dir = [(0, 1), (1, 0), (1, 1), (1, -1)][rng.integers(4)]
+
+
+def apply_layout(env, scene, s, rng):
+    scene["objects"] = _layout(rng, env.cfg, s["distractors"], s["same_color_shape"], s["tight"], s["outside"])
+
+
+APPLY = {"camera": apply_camera, "robot": apply_robot, "language": apply_language, "light": apply_light,
+         "background": apply_background, "noise": apply_noise, "layout": apply_layout}
+
+
+# ---------------------------------------------------------------------------------------------
+# Image corruptions (noise category), numpy only, uint8 (S, S, 3) in and out.
+# ---------------------------------------------------------------------------------------------
+def _convolve_axis(img, kernel, axis):
+    r = len(kernel) // 2
+    pad = [(0, 0)] * 3
+    pad[axis] = (r, r)
+    padded = np.pad(img, pad, mode="edge")
+    n = img.shape[axis]
+    return sum(w * np.take(padded, np.arange(i, i + n), axis=axis) for i, w in enumerate(kernel))
+
+
+def gaussian_blur(img, sigma):
+    r = max(1, int(np.ceil(2 * sigma)))
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    k /= k.sum()
+    out = _convolve_axis(_convolve_axis(img.astype(np.float32), k, 0), k, 1)
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def motion_blur(img, length, direction):
+    """Average of `length` copies shifted along (drow, dcol)."""
+    n = max(2, int(round(length)))
+    padded = np.pad(img.astype(np.float32), ((n, n), (n, n), (0, 0)), mode="edge")
+    h, w = img.shape[:2]
+    dr, dc = direction
+    out = sum(padded[n + i * dr:n + i * dr + h, n + i * dc:n + i * dc + w] for i in range(n)) / n
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def corrupt(img, s, kind, rng, direction=(0, 1)):
+    """Apply one corruption of severity row `s` (a sampled PERTURBATIONS["noise"] level)."""
+    scale = img.shape[0] / 64.0  # pixel sizes in the table are at 64 px
+    x = img.astype(np.float32)
+    if kind == "gaussian":
+        x = x + rng.normal(0, s["gaussian_std"], size=x.shape)
+    elif kind == "blur":
+        return gaussian_blur(img, s["blur_sigma"] * scale)
+    elif kind == "motion":
+        return motion_blur(img, s["motion_px"] * scale, direction)
+    elif kind == "fog":
+        # denser towards the top of the picture (the far side)
+        rows = np.linspace(1.0, 0.5, img.shape[0], dtype=np.float32)[:, None, None]
+        a = s["fog"] * rows
+        x = x * (1 - a) + 200.0 * a
+    elif kind == "salt_pepper":
+        u = rng.uniform(size=img.shape[:2])
+        x[u < s["salt_pepper"] / 2] = 0
+        x[u > 1 - s["salt_pepper"] / 2] = 255
+    elif kind == "contrast":
+        brightness = s["brightness"] * rng.choice([-1.0, 1.0])
+        x = (x - 128.0) * s["contrast"] + 128.0 + brightness
+    return np.clip(x + 0.5, 0, 255).astype(np.uint8)
+
+
+# ---------------------------------------------------------------------------------------------
+# The environment
+# ---------------------------------------------------------------------------------------------
+class PickPlaceEnv:
+    """Gymnasium-shaped (without depending on gymnasium): reset(seed, options) and step(action)."""
+
+    def __init__(self, cfg: SimConfig = SimConfig()):
+        self.cfg = cfg
+        self.model = mujoco.MjModel.from_xml_string(_scene_xml(cfg))
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._hand_body = m.body("hand").id
+        self._hand_mocap = m.body("hand_target").mocapid[0]
+        self._plate_mocap = m.body("plate").mocapid[0]
+        self._hand_qadr = m.jnt_qposadr[m.body("hand").jntadr[0]]
+        self._finger_qadr = [m.jnt_qposadr[m.joint(f).id] for f in ("finger_l", "finger_r")]
+        self._finger_geoms = {m.geom("finger_l").id, m.geom("finger_r").id}
+        self._cube_geom = {c: m.geom(f"cube_{c}").id for c in COLORS}
+        self._objects = [f"cube_{c}" for c in COLORS + DISTRACTOR_COLORS] + ["cylinder"]
+        pos, quat = _orbit_camera(cfg.camera_lookat, cfg.camera_distance, cfg.camera_azimuth_deg, cfg.camera_elevation_deg)
+        m.camera("agentview").pos[:], m.camera("agentview").quat[:] = pos, quat
+        # everything a perturbation may change, restored at every reset
+        self._nominal = {
+            "cam_pos": m.cam_pos.copy(), "cam_quat": m.cam_quat.copy(), "cam_fovy": m.cam_fovy.copy(),
+            "light_dir": m.light("sun").dir.copy(), "light_diffuse": m.light("sun").diffuse.copy(),
+            "headlight_diffuse": m.vis.headlight.diffuse.copy(), "headlight_ambient": m.vis.headlight.ambient.copy(),
+            "geom_matid": m.geom_matid.copy(), "mat_rgba": m.mat_rgba.copy(), "geom_rgba": m.geom_rgba.copy(),
+        }
+        self._renderer = mujoco.Renderer(m, cfg.image_size, cfg.image_size) if cfg.render else None
+        self._done = True
+
+    # ----- reset -----
+    def reset(self, seed=None, options=None):
+        options = dict(options or {})
+        unknown = set(options) - {"perturbation", "target"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}: valid keys are 'perturbation', 'target'")
+        if seed is None:
+            seed = int(np.random.default_rng().integers(2**31))
+        category, level = options.get("perturbation", (None, 0))
+        if category is not None:
+            if category not in CATEGORIES:
+                raise ValueError(f"unknown perturbation category {category!r}: use one of {CATEGORIES}")
+            if not (isinstance(level, (int, np.integer)) and 1 <= level <= 5):
+                raise ValueError(f"perturbation level {level!r}: use an integer 1..5")
+        target_override = options.get("target")
+        if target_override is not None and target_override not in COLORS:
+            raise ValueError(f"unknown target colour {target_override!r}: use one of {COLORS}")
+
+        m, d, cfg = self.model, self.data, self.cfg
+        for key in ("cam_pos", "cam_quat", "cam_fovy", "geom_matid", "mat_rgba", "geom_rgba"):
+            getattr(m, key)[:] = self._nominal[key]
+        m.light("sun").dir[:] = self._nominal["light_dir"]
+        m.light("sun").diffuse[:] = self._nominal["light_diffuse"]
+        m.vis.headlight.diffuse[:] = self._nominal["headlight_diffuse"]
+        m.vis.headlight.ambient[:] = self._nominal["headlight_ambient"]
+        self._corruption, self._motion_dir = None, (0, 1)
+
+        # nominal scene from the seed; a perturbation draws from its own stream
+        rng = np.random.default_rng(seed)
+        scene = {
+            "hand": np.array(cfg.home) + rng.uniform(-cfg.home_jitter_m, cfg.home_jitter_m, size=3),
+            "grip_start": 0.0,
+            "target": COLORS[rng.integers(len(COLORS))],
+            "template": TRAIN_TEMPLATES[rng.integers(len(TRAIN_TEMPLATES))],
+            "color_words": None,
+            "objects": _layout(rng, cfg),
+        }
+        if target_override is not None:
+            scene["target"] = target_override
+        self._noise_rng = np.random.default_rng([seed, 7919])
+        if category is not None:
+            prng = np.random.default_rng([seed, 1 + CATEGORIES.index(category), level])
+            APPLY[category](self, scene, _sample_setting(PERTURBATIONS[category][level - 1], prng), prng)
+            self._noise_rng = prng
+
+        target = scene["target"]
+        others = [c for c in COLORS if c != target]
+        words = scene["color_words"] or {}
+        self.instruction = scene["template"].format(color=words.get(target, target), other1=others[0], other2=others[1])
+        self.target = target
+        m.geom_rgba[m.geom("cylinder").id] = RGBA[target]  # the same-colour other-shape distractor
+
+        # write the scene into a fully reset mjData
+        mujoco.mj_resetData(m, d)
+        objects = scene["objects"]
+        px, py, _ = objects["plate"]
+        d.mocap_pos[self._plate_mocap] = (px, py, 0.0)
+        for i, name in enumerate(self._objects):
+            adr = m.jnt_qposadr[m.body(name).jntadr[0]]
+            if name in objects:
+                x, y, yaw = objects[name]
+                d.qpos[adr:adr + 3] = (x, y, CUBE_HALF)
+                d.qpos[adr + 3:adr + 7] = (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2))
+            else:  # parked under the table, out of every view, floating and without contacts (cheaper)
+                d.qpos[adr:adr + 3] = (-0.15 + 0.06 * i, 0.0, -0.3)
+                d.qpos[adr + 3:adr + 7] = (1, 0, 0, 0)
+            geom, body = m.geom(name).id, m.body(name).id
+            m.geom_contype[geom] = m.geom_conaffinity[geom] = int(name in objects)
+            m.body_gravcomp[body] = float(name not in objects)
+        d.qpos[self._hand_qadr:self._hand_qadr + 3] = scene["hand"]
+        d.mocap_pos[self._hand_mocap] = scene["hand"]
+        q0 = FINGER_OPEN * (1.0 - scene["grip_start"])
+        for adr in self._finger_qadr:
+            d.qpos[adr] = q0
+        self._grip_closed = scene["grip_start"] >= 1.0
+        d.ctrl[:] = 0.0 if self._grip_closed else FINGER_OPEN
+        mujoco.mj_forward(m, d)
+
+        self.seed, self.perturbation, self.t, self._done = seed, (category, level) if category else None, 0, False
+        obs = self._observe()
+        return obs, self._info(False)
+
+    # ----- step -----
+    def step(self, action):
+        if self._done:
+            raise RuntimeError("step() called after the episode ended: call reset() first")
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},) = [dx, dy, dz, grip], got shape {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"action of shape ({ACTION_DIM},) must be finite, got {action.tolist()}")
+        action = np.clip(action, -1.0, 1.0)
+        m, d = self.model, self.data
+        target, self._grip_closed = action_to_ee_target(d.mocap_pos[self._hand_mocap].copy(), self.ee_pos(), action, self.cfg)
+        d.mocap_pos[self._hand_mocap] = target
+        d.ctrl[:] = 0.0 if self._grip_closed else FINGER_OPEN
+        mujoco.mj_step(m, d, nstep=self.cfg.substeps)
+        self.t += 1
+        success = self.is_success()
+        truncated = self.t >= self.cfg.max_steps and not success
+        self._done = success or truncated
+        obs = self._observe()
+        info = self._info(success)
+        return obs, STAGES.index(info["stage"]) / 4.0, success, truncated, info
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ----- state -----
+    def ee_pos(self):
+        return self.data.xpos[self._hand_body].copy()
+
+    def finger_gap(self):
+        return float(sum(self.data.qpos[a] for a in self._finger_qadr))
+
+    def grip_closed(self):
+        return self._grip_closed
+
+    def cube_positions(self):
+        """{colour: xyz} of the three cubes (m)."""
+        return {c: self.data.xpos[self.model.body(f"cube_{c}").id].copy() for c in COLORS}
+
+    def plate_top(self):
+        """Centre of the plate's top surface (m)."""
+        return self.data.mocap_pos[self._plate_mocap] + np.array([0.0, 0.0, 2 * PLATE_HALF_HEIGHT])
+
+    def privileged_state(self):
+        """float32 (6,): named target cube centre xyz, plate top-surface centre xyz (m)."""
+        return np.concatenate([self.cube_positions()[self.target], self.plate_top()]).astype(np.float32)
+
+    def finger_contacts(self, color=None):
+        """Set of finger geom ids touching the named (default: target) cube."""
+        cube = self._cube_geom[color or self.target]
+        d = self.data
+        touching = set()
+        for g1, g2 in zip(d.contact.geom1[:d.ncon], d.contact.geom2[:d.ncon]):
+            if g1 == cube and g2 in self._finger_geoms:
+                touching.add(int(g2))
+            elif g2 == cube and g1 in self._finger_geoms:
+                touching.add(int(g1))
+        return touching
+
+    def grasped(self):
+        """Both fingers on the target with the grip closed."""
+        return self._grip_closed and len(self.finger_contacts()) == 2
+
+    def on_plate(self, color=None):
+        """The cube lies on the plate (position only; `is_success` also needs release and rest)."""
+        cube = self.cube_positions()[color or self.target]
+        plate = self.plate_top()
+        return (np.linalg.norm(cube[:2] - plate[:2]) < PLATE_RADIUS - 0.01
+                and abs(cube[2] - (plate[2] + CUBE_HALF)) < 0.01)
+
+    def is_success(self, color=None):
+        color = color or self.target
+        body = self.model.body(f"cube_{color}").id
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_BODY, body, vel, 0)
+        at_rest = np.linalg.norm(vel[3:]) < 0.02 and np.linalg.norm(vel[:3]) < 0.5
+        return bool(self.on_plate(color) and not self.finger_contacts(color) and at_rest)
+
+    # ----- observation -----
+    def _proprio(self):
+        d = self.data
+        vel = d.qvel[self.model.jnt_dofadr[self.model.body("hand").jntadr[0]]:][:3]  # free joint: world linear velocity
+        p = np.concatenate([self.ee_pos(), vel, [self.finger_gap(), 1.0 if self._grip_closed else -1.0]]).astype(np.float32)
+        if self._corruption is not None and self._corruption["proprio_std"] > 0:
+            p[:7] += self._noise_rng.normal(0, self._corruption["proprio_std"], size=7).astype(np.float32)
+        return p
+
+    def _render(self, camera):
+        self._renderer.update_scene(self.data, camera=camera)
+        return self._renderer.render()
+
+    def _observe(self):
+        obs = {"instruction": self.instruction, "proprio": self._proprio()}
+        if self._renderer is not None:
+            agentview = self._render("agentview")
+            if self._corruption is not None:
+                agentview = corrupt(agentview, self._corruption, self._corruption["kind"], self._noise_rng, self._motion_dir)
+            obs["agentview"], obs["wrist"] = agentview, self._render("wrist")
+        return obs
+
+    def _stage_name(self, success):
+        if success:
+            return "placed"
+        cube = self.cube_positions()[self.target]
+        if self.grasped():
+            return "lifted" if cube[2] > CUBE_HALF + 0.03 else "grasped"
+        if np.linalg.norm(self.ee_pos() - cube) < 0.02:
+            return "reached"
+        return "none"
+
+    def _info(self, success):
+        return {"is_success": success, "stage": self._stage_name(success), "target": self.target,
+                "privileged": self.privileged_state(), "seed": self.seed, "perturbation": self.perturbation}
+
+
+# ---------------------------------------------------------------------------------------------
+# Scripted expert: stateless, so it re-plans from whatever happened (a miss, a drop, a closed
+# gripper at start) on every step. Acts on privileged state and the true gripper state.
+# ---------------------------------------------------------------------------------------------
+TRAVEL_Z = 0.10  # grasp-point height for moving sideways (held cube clears the others)
+
+
+def expert_action(env) -> np.ndarray:
+    """float32 (4,): above the cube, down, close, lift, above the plate, down, open, retreat."""
+    priv = env.privileged_state().astype(np.float64)
+    cube, plate = priv[:3], priv[3:]
+    hand, gap = env.ee_pos(), env.finger_gap()
+    close = False
+    if env.grasped():
+        close = True
+        err = np.linalg.norm(plate[:2] - hand[:2])
+        place_z = plate[2] + CUBE_HALF + 0.004
+        if err > 0.008:
+            lift_first = hand[2] < TRAVEL_Z - 0.01 and err > 0.02
+            goal = np.array([*(hand[:2] if lift_first else plate[:2]), TRAVEL_Z])
+        else:
+            goal = np.array([*plate[:2], place_z])
+            close = hand[2] - place_z > 0.005  # release once low enough
+    elif env.on_plate():
+        goal = np.array([*hand[:2], TRAVEL_Z + 0.04])  # released: retreat upwards, open
+    else:
+        err = np.linalg.norm(cube[:2] - hand[:2])
+        at_grasp = err < 0.006 and hand[2] - cube[2] < 0.008
+        if env.grip_closed() and at_grasp and gap > 2 * CUBE_HALF - 0.006:
+            goal, close = np.array([*cube[:2], cube[2]]), True  # closing: wait for both contacts
+        elif err > 0.01:
+            lift_first = hand[2] < TRAVEL_Z - 0.015 and err > 0.02
+            goal = np.array([*(hand[:2] if lift_first else cube[:2]), TRAVEL_Z])
+        else:
+            goal = np.array([*cube[:2], cube[2]])
+            # close only from a fully open gripper (after a miss it reopens first)
+            close = at_grasp and gap > 2 * FINGER_OPEN - 0.006 and not env.grip_closed()
+    delta = np.clip((goal - hand) / env.cfg.max_delta_m, -1.0, 1.0)
+    return np.array([*delta, 1.0 if close else -1.0], dtype=np.float32)
+
+
+def _run_episodes(args):
+    seeds, cfg, noise, options = args
+    env = PickPlaceEnv(cfg)
+    episodes = [_run_episode(env, seed, noise, options) for seed in seeds]
+    env.close()
+    return episodes
+
+
+def _run_episode(env, seed, noise, options=None):
+    obs, info = env.reset(seed=seed, options=options)
+    noise_rng = np.random.default_rng([seed, 104729])
+    keys = [k for k in ("agentview", "wrist") if k in obs]
+    record = {k: [] for k in keys + ["proprio", "actions", "executed", "privileged"]}
+    success = False
+    while True:
+        clean = expert_action(env)
+        executed = clean.copy()
+        if noise > 0:
+            executed[:3] = np.clip(clean[:3] + noise_rng.normal(0, noise, size=3), -1, 1)
+        for k in keys + ["proprio"]:
+            record[k].append(obs[k])
+        record["actions"].append(clean)
+        record["executed"].append(executed)
+        record["privileged"].append(info["privileged"])
+        obs, _, terminated, truncated, info = env.step(executed)
+        if terminated or truncated:
+            success = terminated
+            break
+    episode = {"seed": seed, "instruction": env.instruction, "target": env.target}
+    for k, v in record.items():
+        episode[k] = np.stack(v).astype(np.uint8 if k in keys else np.float32)
+    episode["success"], episode["length"] = bool(success), len(record["actions"])
+    return episode
+
+
+def collect_demos(n, seed, cfg=SimConfig(), noise=0.0, workers=1, progress=None, options=None):
+    """n expert episodes; episode j uses seed + j (identical for any number of workers).
+
+    Each: {"seed", "instruction", "target", "agentview" uint8 (T,S,S,3), "wrist" uint8 (T,S,S,3)
+    (both omitted with cfg.render=False), "proprio" float32 (T,8), "actions" float32 (T,4) the clean
+    expert label at each visited state, "executed" float32 (T,4) what was run (clean xyz + N(0, noise),
+    clipped: DART-style, labels stay clean), "privileged" float32 (T,6), "success" bool, "length" int}.
+    Episodes end at success or max_steps. progress: optional callable(done, total). options: passed
+    to every reset, e.g. {"perturbation": ("layout", 5)}.
+    """
+    seeds = [seed + j for j in range(n)]
+    chunk = max(1, min(25, n // (4 * max(1, workers))))  # a few chunks per worker, for progress
+    jobs = [(seeds[i:i + chunk], cfg, noise, options) for i in range(0, n, chunk)]
+    episodes = []
+    if workers <= 1:
+        results = map(_run_episodes, jobs)
+        pool = None
+    else:
+        # spawn: a forked child would inherit the parent's GL contexts
+        pool = multiprocessing.get_context("spawn").Pool(workers)
+        results = pool.imap(_run_episodes, jobs)
+    try:
+        for batch in results:
+            episodes.extend(batch)
+            if progress is not None:
+                progress(len(episodes), n)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+    return episodes
+
+
+# ---------------------------------------------------------------------------------------------
+# python sim.py: expert success per category, speed, and a picture of the suite
+# ---------------------------------------------------------------------------------------------
+def _success_rate(n, seed, cfg, options):
+    eps = collect_demos(n, seed, dataclasses.replace(cfg, render=False), options=options)
+    return np.mean([e["success"] for e in eps]), np.mean([e["length"] for e in eps])
+
+
+def _steps_per_second(cfg, seconds=3.0):
+    env = PickPlaceEnv(dataclasses.replace(cfg, render=True))
+    steps, elapsed, seed = 0, 0.0, 0
+    while elapsed < seconds:
+        env.reset(seed=seed)
+        done = False
+        while not done:
+            action = expert_action(env)
+            t0 = time.perf_counter()
+            _, _, terminated, truncated, _ = env.step(action)
+            elapsed += time.perf_counter() - t0
+            steps, done = steps + 1, terminated or truncated
+        seed += 1
+    env.close()
+    return steps / elapsed
+
+
+def _grid(path, seed, cfg, steps=6):
+    """Rows of (agentview | wrist) pairs: nominal, then each category at level 3 and 5."""
+    from PIL import Image, ImageDraw
+
+    conditions = [("nominal", None)] + [(f"{c} {lv}", (c, lv)) for c in CATEGORIES for lv in (3, 5)]
+    env = PickPlaceEnv(dataclasses.replace(cfg, render=True))
+    size = cfg.image_size
+    tiles, scale, per_row, label_h = [], 2, 5, 14
+    for name, pert in conditions:
+        obs, _ = env.reset(seed=seed, options={"perturbation": pert} if pert else None)
+        for _ in range(steps):
+            obs, *_ = env.step(expert_action(env))
+        pair = np.concatenate([obs["agentview"], obs["wrist"]], axis=1)
+        tiles.append((name, obs["instruction"], Image.fromarray(pair).resize((2 * size * scale, size * scale), Image.NEAREST)))
+    env.close()
+    tw, th = 2 * size * scale + 6, size * scale + label_h + 6
+    rows = (len(tiles) + per_row - 1) // per_row
+    grid = Image.new("RGB", (per_row * tw, rows * th), "white")
+    draw = ImageDraw.Draw(grid)
+    for i, (name, _, img) in enumerate(tiles):
+        x, y = (i % per_row) * tw, (i // per_row) * th
+        draw.text((x + 2, y + 1), name, fill="black")
+        grid.paste(img, (x, y + label_h))
+    grid.save(path)
+    return [(name, instr) for name, instr, _ in tiles]
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=50, help="expert episodes per condition")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="runs/sim")
+    # SimConfig's scalar fields become flags too (e.g. --image_size 96)
+    fields = [f for f in dataclasses.fields(SimConfig) if f.type in (int, float, "int", "float")]
+    for f in fields:
+        parser.add_argument(f"--{f.name}", type=int if f.type in (int, "int") else float, default=f.default)
+    args = parser.parse_args()
+    cfg = SimConfig(**{f.name: getattr(args, f.name) for f in fields})
+    os.makedirs(args.out, exist_ok=True)
+
+    n = args.episodes
+    print(f"expert success over {n} seeds from {args.seed} (render off; the expert uses privileged state, "
+          "so camera, language, light, background and noise cannot change its physics)")
+    rate, length = _success_rate(n, args.seed, cfg, None)
+    print(f"  nominal            success {rate:6.1%}  mean length {length:5.1f}", flush=True)
+    for c in CATEGORIES:
+        rate, length = _success_rate(n, args.seed, cfg, {"perturbation": (c, 5)})
+        print(f"  {c:<10} level 5  success {rate:6.1%}  mean length {length:5.1f}", flush=True)
+
+    sps = _steps_per_second(cfg)
+    print(f"env steps/s with both {cfg.image_size} px renders, one process: {sps:.0f}", flush=True)
+
+    path = os.path.join(args.out, "sim_grid.png")
+    for name, instruction in _grid(path, args.seed, cfg):
+        print(f"  {name:<14} {instruction}")
+    print(f"wrote {path} (agentview | wrist pairs, left to right, top to bottom in the order above)")
+
+    from PIL import Image
+
+    env = PickPlaceEnv(dataclasses.replace(cfg, image_size=128, render=True))
+    obs, _ = env.reset(seed=args.seed)
+    env.close()
+    ref = os.path.join(args.out, "sim_nominal_128.png")
+    Image.fromarray(np.concatenate([obs["agentview"], obs["wrist"]], axis=1)).save(ref)
+    print(f"wrote {ref}")
+
+
+if __name__ == "__main__":
+    main()
