@@ -89,8 +89,9 @@ class LiraConfig:
     # --- routing (Sec. 3.2) -------------------------------------------------------------
     routing: str = "lira"  # one of TOPOLOGIES
     radius: int = 1  # r of Eq. 1 (used by routing="lira")
-    # --- auxiliary training head (not in the paper; off = 0) ----------------------------
-    aux_dim: int = 0  # size of a privileged target regressed from R^(L) during training only
+    # --- auxiliary training heads (not in the paper; training signal only; off = 0) -------
+    aux_dim: int = 0  # privileged target regressed from the last layer's LIRA Queries
+    scene_dim: int = 0  # privileged target regressed from the first camera's keypoints
     aux_weight: float = 1.0
 
     def __post_init__(self):
@@ -112,6 +113,8 @@ class LiraConfig:
                              f"downsampling 2^{len(self.stem_channels)}={down}")
         if self.width % self.heads or self.decoder_width % self.decoder_heads:
             raise ValueError("width must be divisible by heads and decoder_width by decoder_heads")
+        if self.scene_dim and not self.keypoints:
+            raise ValueError("scene_dim > 0 reads the keypoints: set keypoints > 0 or scene_dim=0")
         if (self.film or self.keypoints) and not self.stem_channels:
             raise ValueError("film and keypoints act on conv-stem features: set stem_channels "
                              "or film=False, keypoints=0")
@@ -119,7 +122,7 @@ class LiraConfig:
     @classmethod
     def tiny(cls, **overrides) -> "LiraConfig":
         """Trains on a laptop CPU in minutes (64 px, D=64, L=4, M=8)."""
-        return cls(**{"aux_dim": 6, **overrides})
+        return cls(**{"aux_dim": 6, "scene_dim": 12, **overrides})
 
     @classmethod
     def paper(cls, **overrides) -> "LiraConfig":
@@ -335,6 +338,9 @@ class VisionEncoder(nn.Module):
         if self.keypoints is not None:
             self.kp_embed = nn.Parameter(torch.randn(cfg.keypoints, cfg.width) * 0.02)
             self.kp_proj = nn.Linear(2, cfg.width)
+            # Learned softmax temperature, starting sharp: with a flat softmax the gradient that
+            # moves a keypoint onto a small object is ~1/(h*w) and learning stalls.
+            self.kp_log_temp = nn.Parameter(torch.tensor(math.log(10.0)))
 
     def forward(self, img, text_summary):
         x = img  # (B, 3, S, S)
@@ -345,15 +351,16 @@ class VisionEncoder(nn.Module):
                 x = x * (1 + gamma) + beta  # (B, C, s, s)
         tokens = self.patchify(x).flatten(2).transpose(1, 2) + self.pos  # (B, grid^2, D)
         if self.keypoints is None:
-            return tokens
+            return tokens, None
         B, _, h, w = x.shape
-        heat = self.keypoints(x).flatten(2).softmax(dim=-1)  # (B, K, h*w)
+        logits = self.keypoints(x).flatten(2) * self.kp_log_temp.exp()  # (B, K, h*w)
+        heat = logits.softmax(dim=-1)
         ys = torch.linspace(-1, 1, h, device=x.device)
         xs = torch.linspace(-1, 1, w, device=x.device)
         grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
         coords = torch.stack([grid_x.flatten(), grid_y.flatten()], dim=-1)  # (h*w, 2)
         kp = heat @ coords  # (B, K, 2): expected image coordinates
-        return torch.cat([tokens, self.kp_proj(kp) + self.kp_embed], dim=1)  # (B, grid^2+K, D)
+        return torch.cat([tokens, self.kp_proj(kp) + self.kp_embed], dim=1), kp  # (B, grid^2+K, D)
 
 
 class LiraQuery(nn.Module):
@@ -371,8 +378,10 @@ class TinyVLM(nn.Module):
     """Prismatic-style stand-in: [camera tokens; word tokens; LIRA Query tokens] -> L layers.
 
     Attention is causal with padded words masked, as in the decoder-only Qwen2.5 it stands for:
-    the LIRA Queries come last and see everything. forward returns the HF convention: a tuple
-    of L+1 hidden states (B, N+M, D), index 0 = embeddings.
+    the LIRA Queries come last and see everything. forward returns (hidden, task_valid,
+    keypoints): hidden in the HF convention, a tuple of L+1 hidden states (B, N+M, D) with
+    index 0 = embeddings; task_valid (B, N) False at padded words; keypoints, per camera,
+    (B, K, 2) image coordinates in [-1, 1] or None.
     """
 
     def __init__(self, cfg: LiraConfig):
@@ -390,7 +399,7 @@ class TinyVLM(nn.Module):
         w = self.word_embed(words)  # (B, max_words, D)
         summary = (w * word_valid[..., None]).sum(1) / word_valid.sum(1, keepdim=True).clamp(min=1)
         cams = [enc(images_to_float(img), summary) for enc, img in zip(self.cameras, images)]
-        x = torch.cat(cams + [w + self.word_pos, self.query(B)], dim=1)  # (B, N+M, D)
+        x = torch.cat([c for c, _ in cams] + [w + self.word_pos, self.query(B)], dim=1)  # (B, N+M, D)
         S = x.shape[1]
         valid = torch.ones(B, S, dtype=torch.bool, device=x.device)
         n_img = S - self.cfg.max_words - self.cfg.queries
@@ -401,7 +410,7 @@ class TinyVLM(nn.Module):
         for layer in self.layers:
             x = layer(x, mask)
             hidden.append(x)
-        return tuple(hidden), valid[:, :self.cfg.n_task]
+        return tuple(hidden), valid[:, :self.cfg.n_task], [kp for _, kp in cams]
 
 
 def split_features(hidden_state: torch.Tensor, M: int):
@@ -516,7 +525,8 @@ class LiraPolicy(nn.Module):
 
     batch / obs keys: "agentview", "wrist" uint8 (B, S, S, 3); "proprio" float (B, P); and
     "words" int64 (B, max_words) from ``tokenize`` (or "instruction": list of str). Training
-    batches add "actions" (B, H, A) in raw units and, with aux_dim > 0, "privileged" (B, aux_dim).
+    batches add "actions" (B, H, A) in raw units and, for the auxiliary heads, "aux_target"
+    (B, aux_dim) and "scene_target" (B, scene_dim).
     Eq. 3 is applied to normalised actions ((a - mean) / std), as VLA-Adapter normalises too.
     """
 
@@ -525,15 +535,22 @@ class LiraPolicy(nn.Module):
         self.cfg = cfg
         self.vlm = TinyVLM(cfg)
         self.decoder = ActionDecoder(cfg)
-        # Auxiliary head (training signal only, not used to act): regresses privileged targets
-        # (e.g. the named cube's and the plate's positions) from the last layer's LIRA Queries.
+        # Auxiliary heads (training signal only, never used to act). aux_head regresses the
+        # named cube and the plate (train.py) from the last layer's LIRA Queries: grounding the
+        # instruction. scene_head regresses every object from the first camera's keypoints: a
+        # short gradient path that teaches the stem to find small objects in a few hundred
+        # steps (through the whole VLM it took thousands).
         self.aux_head = nn.Linear(cfg.width, cfg.aux_dim) if cfg.aux_dim else None
+        self.scene_head = (nn.Linear(2 * cfg.keypoints, cfg.scene_dim) if cfg.scene_dim
+                           else None)
         self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
         self.register_buffer("action_std", torch.ones(cfg.action_dim))
         self.register_buffer("proprio_mean", torch.zeros(cfg.proprio_dim))
         self.register_buffer("proprio_std", torch.ones(cfg.proprio_dim))
         self.register_buffer("aux_mean", torch.zeros(cfg.aux_dim))
         self.register_buffer("aux_std", torch.ones(cfg.aux_dim))
+        self.register_buffer("scene_mean", torch.zeros(cfg.scene_dim))
+        self.register_buffer("scene_std", torch.ones(cfg.scene_dim))
         self.apply(self._init_weights)
         for cam in self.vlm.cameras:  # FiLM starts as the identity modulation
             if cam.film is not None:
@@ -548,44 +565,52 @@ class LiraPolicy(nn.Module):
         elif isinstance(m, nn.Embedding):
             nn.init.normal_(m.weight, std=0.02)
 
-    def set_normalization(self, actions, proprio, privileged=None):
-        """Fit mean/std from training data: actions (..., A), proprio (..., P)."""
+    def set_normalization(self, actions, proprio, aux_target=None, scene_target=None):
+        """Fit mean/std from training data: actions (..., A), proprio (..., P), and the
+        auxiliary targets (..., aux_dim), (..., scene_dim)."""
         def stats(x, dim):
             x = torch.as_tensor(x, dtype=torch.float32).reshape(-1, dim)
             return x.mean(0), x.std(0).clamp(min=1e-2)
         self.action_mean[:], self.action_std[:] = stats(actions, self.cfg.action_dim)
         self.proprio_mean[:], self.proprio_std[:] = stats(proprio, self.cfg.proprio_dim)
-        if privileged is not None and self.cfg.aux_dim:
-            self.aux_mean[:], self.aux_std[:] = stats(privileged, self.cfg.aux_dim)
+        if aux_target is not None and self.cfg.aux_dim:
+            self.aux_mean[:], self.aux_std[:] = stats(aux_target, self.cfg.aux_dim)
+        if scene_target is not None and self.cfg.scene_dim:
+            self.scene_mean[:], self.scene_std[:] = stats(scene_target, self.cfg.scene_dim)
 
     def features(self, batch):
-        """Run the VLM; return per-layer T^(l) (L tensors (B, N, D)), R (B, L, M, D), mask."""
+        """Run the VLM; return per-layer T^(l) (L tensors (B, N, D)), R (B, L, M, D), the task
+        token mask (B, N) and the per-camera keypoints."""
         words = batch["words"] if "words" in batch else tokenize(batch["instruction"],
                                                                   self.cfg.max_words)
         words = words.to(self.action_mean.device)
-        hidden, task_valid = self.vlm([batch["agentview"], batch["wrist"]], words)
+        hidden, task_valid, keypoints = self.vlm([batch["agentview"], batch["wrist"]], words)
         split = [split_features(h, self.cfg.queries) for h in hidden[1:]]  # drop embeddings
         task_feats = [t for t, _ in split]
         query_feats = torch.stack([r for _, r in split], dim=1)  # (B, L, M, D)
-        return task_feats, query_feats, task_valid
+        return task_feats, query_feats, task_valid, keypoints
 
     def _chunk(self, batch):
-        task_feats, query_feats, task_valid = self.features(batch)
+        task_feats, query_feats, task_valid, keypoints = self.features(batch)
         proprio = (batch["proprio"] - self.proprio_mean) / self.proprio_std  # (B, P)
         pred = self.decoder(task_feats, query_feats, proprio, task_valid)  # (B, H, A), normalised
-        return pred, query_feats
+        return pred, query_feats, keypoints
 
     def forward(self, batch):
         """Training: returns (loss, info). loss = Eq. 3 (+ aux_weight * aux L1 if enabled)."""
-        pred, query_feats = self._chunk(batch)
+        pred, query_feats, keypoints = self._chunk(batch)
         target = (batch["actions"] - self.action_mean) / self.action_std  # (B, H, A)
         action_loss = l1_chunk_loss(pred, target)
         info = {"action_l1": action_loss.item()}
         loss = action_loss
-        if self.aux_head is not None and "privileged" in batch:
+        if self.aux_head is not None and "aux_target" in batch:
             aux = self.aux_head(query_feats[:, -1].mean(1))  # (B, aux_dim)
-            aux_target = (batch["privileged"] - self.aux_mean) / self.aux_std
+            aux_target = (batch["aux_target"] - self.aux_mean) / self.aux_std
             aux_loss = (aux - aux_target).abs().mean()
+            if self.scene_head is not None and "scene_target" in batch:
+                scene = self.scene_head(keypoints[0].flatten(1))  # (B, scene_dim)
+                scene_target = (batch["scene_target"] - self.scene_mean) / self.scene_std
+                aux_loss = aux_loss + (scene - scene_target).abs().mean()
             info["aux_l1"] = aux_loss.item()
             loss = loss + self.cfg.aux_weight * aux_loss
         info["loss"] = loss.item()
@@ -594,13 +619,13 @@ class LiraPolicy(nn.Module):
     @torch.no_grad()
     def predict_chunk(self, obs) -> torch.Tensor:
         """Inference: obs (batched, see class docstring) -> actions (B, H, A) in raw units."""
-        pred, _ = self._chunk(obs)
+        pred, _, _ = self._chunk(obs)
         return pred * self.action_std + self.action_mean
 
     @torch.no_grad()
     def predict_privileged(self, obs) -> torch.Tensor:
         """The aux head's estimate in raw units (B, aux_dim): a probe of what the VLM locates."""
-        _, query_feats, _ = self.features(obs)
+        _, query_feats, _, _ = self.features(obs)
         return self.aux_head(query_feats[:, -1].mean(1)) * self.aux_std + self.aux_mean
 
     # Checkpoints ------------------------------------------------------------------------------

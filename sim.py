@@ -797,7 +797,7 @@ def _run_episode(env, seed, noise, options=None):
     obs, info = env.reset(seed=seed, options=options)
     noise_rng = np.random.default_rng([seed, 104729])
     keys = [k for k in ("agentview", "wrist") if k in obs]
-    record = {k: [] for k in keys + ["proprio", "actions", "executed", "privileged"]}
+    record = {k: [] for k in keys + ["proprio", "actions", "executed", "privileged", "cubes"]}
     success = False
     while True:
         clean = expert_action(env)
@@ -809,6 +809,7 @@ def _run_episode(env, seed, noise, options=None):
         record["actions"].append(clean)
         record["executed"].append(executed)
         record["privileged"].append(info["privileged"])
+        record["cubes"].append(np.concatenate([env.cube_positions()[c] for c in COLORS]))
         obs, _, terminated, truncated, info = env.step(executed)
         if terminated or truncated:
             success = terminated
@@ -826,7 +827,8 @@ def collect_demos(n, seed, cfg=SimConfig(), noise=0.0, workers=1, progress=None,
     Each: {"seed", "instruction", "target", "agentview" uint8 (T,S,S,3), "wrist" uint8 (T,S,S,3)
     (both omitted with cfg.render=False), "proprio" float32 (T,8), "actions" float32 (T,4) the clean
     expert label at each visited state, "executed" float32 (T,4) what was run (clean xyz + N(0, noise),
-    clipped: DART-style, labels stay clean), "privileged" float32 (T,6), "success" bool, "length" int}.
+    clipped: DART-style, labels stay clean), "privileged" float32 (T,6), "cubes" float32 (T,9) the
+    red, green and blue cube centres (m), "success" bool, "length" int}.
     Episodes end at success or max_steps. progress: optional callable(done, total). options: passed
     to every reset, e.g. {"perturbation": ("layout", 5)}.
     """

@@ -115,7 +115,7 @@ def test_r0_is_vla_adapter_mapping():
     policy = LiraPolicy(cfg).eval()
     batch = fake_batch(cfg, 2)
     words = lira.tokenize(batch["instruction"], cfg.max_words)
-    hidden, _ = policy.vlm([batch["agentview"], batch["wrist"]], words)
+    hidden, _, _ = policy.vlm([batch["agentview"], batch["wrist"]], words)
     got = []
     for block in policy.decoder.blocks:
         block.bridge.kv_query.register_forward_hook(lambda m, inp, out: got.append(inp[0]))
@@ -173,7 +173,8 @@ def fake_batch(cfg, B, seed=0):
         "instruction": [f"put the {colors[b % 3]} cube on the plate" for b in range(B)],
         "proprio": torch.randn(B, cfg.proprio_dim, generator=g),
         "actions": torch.randn(B, cfg.chunk, cfg.action_dim, generator=g),
-        "privileged": torch.randn(B, cfg.aux_dim, generator=g),
+        "aux_target": torch.randn(B, cfg.aux_dim, generator=g),
+        "scene_target": torch.randn(B, cfg.scene_dim, generator=g),
     }
 
 

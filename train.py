@@ -125,7 +125,7 @@ class Progress:
 # 1. Demos
 # ---------------------------------------------------------------------------------------------
 
-DEMO_KEYS = ("agentview", "wrist", "proprio", "actions", "privileged")
+DEMO_KEYS = ("agentview", "wrist", "proprio", "actions", "privileged", "cubes")
 
 
 def demo_cache_path(sim_cfg: sim.SimConfig, tcfg: TrainConfig) -> str:
@@ -161,8 +161,20 @@ def load_or_collect_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig, rank: int =
         torch.distributed.barrier()
     with np.load(path) as data:
         demos = {k: data[k] for k in data.files}
+    demos = successful_only(demos)
     demos["cache"] = path
     return demos
+
+
+def successful_only(demos: dict) -> dict:
+    """Drop the (rare) episodes the noisy expert failed: they would teach the failure."""
+    ok = demos["success"].astype(bool)
+    if ok.all():
+        return demos
+    frame_ok = np.repeat(ok, demos["lengths"])
+    out = {k: demos[k][frame_ok] for k in DEMO_KEYS}
+    out.update({k: demos[k][ok] for k in ("lengths", "success", "instructions", "seeds")})
+    return out
 
 
 class ChunkDataset:
@@ -179,6 +191,7 @@ class ChunkDataset:
         self.episode = np.repeat(np.arange(len(lengths)), lengths)  # (frames,)
         self.words = lira.tokenize([str(s) for s in demos["instructions"]], cfg.max_words)
         self.n = int(lengths.sum())
+        self.aux, self.scene = aux_targets(demos)  # (frames, 6), (frames, 12)
 
     def batch(self, idx: np.ndarray) -> dict:
         d = self.d
@@ -189,7 +202,15 @@ class ChunkDataset:
             "proprio": torch.from_numpy(d["proprio"][idx]),  # (B, P)
             "actions": torch.from_numpy(d["actions"][self.chunk_idx[idx]]),  # (B, H, A)
             "privileged": torch.from_numpy(d["privileged"][idx]),  # (B, 6)
+            "aux_target": torch.from_numpy(self.aux[idx]),  # (B, 6)
+            "scene_target": torch.from_numpy(self.scene[idx]),  # (B, 12)
         }
+
+
+def aux_targets(demos: dict):
+    """What the auxiliary heads regress (training only): from the LIRA Queries, the named cube
+    and the plate (6); from the agentview keypoints, the red, green, blue cubes and the plate (12)."""
+    return demos["privileged"], np.concatenate([demos["cubes"], demos["privileged"][:, 3:]], 1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -210,7 +231,8 @@ class PrivilegedPolicy(nn.Module):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
 
-    set_normalization = LiraPolicy.set_normalization
+    def set_normalization(self, actions, proprio, aux_target, scene_target=None):
+        LiraPolicy.set_normalization(self, actions, proprio, aux_target)
 
     def _chunk(self, batch):
         x = torch.cat([(batch["privileged"] - self.aux_mean) / self.aux_std,
@@ -587,14 +609,13 @@ def run_one(cfg: LiraConfig, tcfg: TrainConfig, args, demos=None, rank=0, world=
     if demos is None:
         demos = load_or_collect_demos(sim_config(cfg), tcfg, rank)
     phases["demos_s"] = time.perf_counter() - t0
-    n_ok = int(demos["success"].sum())
-    log(f"[demos] {len(demos['lengths'])} episodes ({n_ok} successful), {int(demos['lengths'].sum())} "
-        f"frames, mean length {demos['lengths'].mean():.1f}, cache {demos['cache']}, "
-        f"{phases['demos_s']:.1f}s")
+    log(f"[demos] {len(demos['lengths'])} successful episodes of {tcfg.demos}, "
+        f"{int(demos['lengths'].sum())} frames, mean length {demos['lengths'].mean():.1f}, "
+        f"cache {demos['cache']}, {phases['demos_s']:.1f}s")
     torch.manual_seed(tcfg.seed)
     if resume is None:
         policy = build_policy(cfg, tcfg)
-        policy.set_normalization(demos["actions"], demos["proprio"], demos["privileged"])
+        policy.set_normalization(demos["actions"], demos["proprio"], *aux_targets(demos))
     policy.to(device)
     n_params = lira.count_parameters(policy)
     log(f"[model] {type(policy).__name__} routing={cfg.routing} r={cfg.radius} "
