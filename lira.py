@@ -68,7 +68,7 @@ class LiraConfig:
     # --- observations --------------------------------------------------------------------
     image_size: int = 64  # both cameras, square, pixels
     n_cameras: int = 2  # third-person (agentview) and gripper (wrist) view
-    patch_size: int = 16  # pixels per patch side -> (image_size / patch_size)^2 patches/camera
+    patch_size: int = 32  # pixels per patch side -> (image_size / patch_size)^2 patches/camera
     stem_channels: tuple = (16, 32)  # stride-2 3x3 convs before patchify; () = plain ViT patchify
     keypoints: int = 16  # spatial-softmax keypoint tokens per camera (0 = none)
     film: bool = True  # instruction modulates the conv stem (early fusion); needs stem_channels
@@ -78,20 +78,20 @@ class LiraConfig:
     width: int = 64  # D
     layers: int = 4  # L, also the number of PFBs
     heads: int = 4
-    mlp_hidden: int = 256
+    mlp_hidden: int = 128
     queries: int = 8  # M, LIRA Query tokens
     # --- action decoder -------------------------------------------------------------------
     chunk: int = 8  # H, actions predicted per call
     action_dim: int = 4  # A
     decoder_width: int = 64  # d
     decoder_heads: int = 4
-    decoder_mlp_hidden: int = 256
+    decoder_mlp_hidden: int = 128
     # --- routing (Sec. 3.2) -------------------------------------------------------------
     routing: str = "lira"  # one of TOPOLOGIES
     radius: int = 1  # r of Eq. 1 (used by routing="lira")
     # --- auxiliary training heads (not in the paper; training signal only; off = 0) -------
     aux_dim: int = 0  # privileged target regressed from the last layer's LIRA Queries
-    scene_dim: int = 0  # privileged target regressed from the first camera's keypoints
+    scene_dim: int = 0  # privileged target regressed from all cameras' keypoints
     aux_weight: float = 1.0
 
     def __post_init__(self):
@@ -122,7 +122,7 @@ class LiraConfig:
     @classmethod
     def tiny(cls, **overrides) -> "LiraConfig":
         """Trains on a laptop CPU in minutes (64 px, D=64, L=4, M=8)."""
-        return cls(**{"aux_dim": 6, "scene_dim": 12, **overrides})
+        return cls(**{"aux_dim": 12, "scene_dim": 24, **overrides})
 
     @classmethod
     def paper(cls, **overrides) -> "LiraConfig":
@@ -537,12 +537,12 @@ class LiraPolicy(nn.Module):
         self.decoder = ActionDecoder(cfg)
         # Auxiliary heads (training signal only, never used to act). aux_head regresses the
         # named cube and the plate (train.py) from the last layer's LIRA Queries: grounding the
-        # instruction. scene_head regresses every object from the first camera's keypoints: a
-        # short gradient path that teaches the stem to find small objects in a few hundred
-        # steps (through the whole VLM it took thousands).
+        # instruction. scene_head regresses every object from the cameras' keypoints: a short
+        # gradient path that teaches the stems to find small objects in a few hundred steps
+        # (through the whole VLM it took thousands).
         self.aux_head = nn.Linear(cfg.width, cfg.aux_dim) if cfg.aux_dim else None
-        self.scene_head = (nn.Linear(2 * cfg.keypoints, cfg.scene_dim) if cfg.scene_dim
-                           else None)
+        self.scene_head = (nn.Linear(cfg.n_cameras * cfg.keypoints * 2, cfg.scene_dim)
+                           if cfg.scene_dim else None)
         self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
         self.register_buffer("action_std", torch.ones(cfg.action_dim))
         self.register_buffer("proprio_mean", torch.zeros(cfg.proprio_dim))
@@ -608,7 +608,8 @@ class LiraPolicy(nn.Module):
             aux_target = (batch["aux_target"] - self.aux_mean) / self.aux_std
             aux_loss = (aux - aux_target).abs().mean()
             if self.scene_head is not None and "scene_target" in batch:
-                scene = self.scene_head(keypoints[0].flatten(1))  # (B, scene_dim)
+                kp = torch.cat([k.flatten(1) for k in keypoints], dim=1)  # (B, cams*K*2)
+                scene = self.scene_head(kp)  # (B, scene_dim)
                 scene_target = (batch["scene_target"] - self.scene_mean) / self.scene_std
                 aux_loss = aux_loss + (scene - scene_target).abs().mean()
             info["aux_l1"] = aux_loss.item()
@@ -648,7 +649,11 @@ class LiraPolicy(nn.Module):
             if diff:
                 raise ValueError(f"{path}: checkpoint config does not match: " + "; ".join(diff))
         policy = cls(saved)
-        policy.load_state_dict(payload["state_dict"], strict=True)
+        try:
+            policy.load_state_dict(payload["state_dict"], strict=True)
+        except RuntimeError as e:  # written by another version of this file
+            first = str(e).strip().splitlines()[-1].strip()
+            raise ValueError(f"{path}: weights do not fit this LiraPolicy ({first})") from None
         return policy, payload
 
 

@@ -54,7 +54,7 @@ class TrainConfig:
     # --- optimisation -------------------------------------------------------------------
     steps: int = 4000
     batch_size: int = 32
-    lr: float = 1e-3
+    lr: float = 2e-3
     weight_decay: float = 0.01
     warmup: int = 200  # linear warm-up steps, then cosine decay to lr/10
     grad_clip: float = 1.0
@@ -191,7 +191,7 @@ class ChunkDataset:
         self.episode = np.repeat(np.arange(len(lengths)), lengths)  # (frames,)
         self.words = lira.tokenize([str(s) for s in demos["instructions"]], cfg.max_words)
         self.n = int(lengths.sum())
-        self.aux, self.scene = aux_targets(demos)  # (frames, 6), (frames, 12)
+        self.aux, self.scene = aux_targets(demos)  # (frames, 12), (frames, 24)
 
     def batch(self, idx: np.ndarray) -> dict:
         d = self.d
@@ -202,15 +202,22 @@ class ChunkDataset:
             "proprio": torch.from_numpy(d["proprio"][idx]),  # (B, P)
             "actions": torch.from_numpy(d["actions"][self.chunk_idx[idx]]),  # (B, H, A)
             "privileged": torch.from_numpy(d["privileged"][idx]),  # (B, 6)
-            "aux_target": torch.from_numpy(self.aux[idx]),  # (B, 6)
-            "scene_target": torch.from_numpy(self.scene[idx]),  # (B, 12)
+            "aux_target": torch.from_numpy(self.aux[idx]),  # (B, 12)
+            "scene_target": torch.from_numpy(self.scene[idx]),  # (B, 24)
         }
 
 
 def aux_targets(demos: dict):
-    """What the auxiliary heads regress (training only): from the LIRA Queries, the named cube
-    and the plate (6); from the agentview keypoints, the red, green, blue cubes and the plate (12)."""
-    return demos["privileged"], np.concatenate([demos["cubes"], demos["privileged"][:, 3:]], 1)
+    """What the auxiliary heads regress (training only), in metres.
+    From the LIRA Queries (12): the named cube and the plate, absolute and relative to the hand.
+    From the keypoints of both cameras (24): the red, green, blue cubes and the plate, absolute
+    (what agentview sees) and relative to the hand (what the wrist camera sees)."""
+    ee = demos["proprio"][:, None, :3]  # (frames, 1, 3)
+    named = demos["privileged"].reshape(-1, 2, 3)  # (frames, 2, 3): target cube, plate
+    scene = np.concatenate([demos["cubes"].reshape(-1, 3, 3), named[:, 1:]], 1)  # (frames, 4, 3)
+    aux = np.concatenate([named, named - ee], 1).reshape(len(ee), -1)  # (frames, 12)
+    scene = np.concatenate([scene, scene - ee], 1).reshape(len(ee), -1)  # (frames, 24)
+    return aux.astype(np.float32), scene.astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -232,7 +239,9 @@ class PrivilegedPolicy(nn.Module):
             self.register_buffer(f"{name}_std", torch.ones(dim))
 
     def set_normalization(self, actions, proprio, aux_target, scene_target=None):
-        LiraPolicy.set_normalization(self, actions, proprio, aux_target)
+        LiraPolicy.set_normalization(self, actions, proprio, None)
+        x = torch.as_tensor(aux_target[:, :6], dtype=torch.float32)  # target cube, plate
+        self.aux_mean[:], self.aux_std[:] = x.mean(0), x.std(0).clamp(min=1e-2)
 
     def _chunk(self, batch):
         x = torch.cat([(batch["privileged"] - self.aux_mean) / self.aux_std,
@@ -522,18 +531,31 @@ def write_json(obj, path):
 # The command line
 # ---------------------------------------------------------------------------------------------
 
+def field_comments(cls) -> dict:
+    """{field: its trailing comment} read from the dataclass source: the help text of each flag."""
+    import inspect
+    import re
+    found = re.findall(r"^\s+(\w+): [^=]+=.*?#\s*(.*)$", inspect.getsource(cls), re.M)
+    return dict(found)
+
+
 def add_dataclass_flags(parser, cls, title):
-    """One flag per dataclass field (underscores -> dashes); defaults come from the preset."""
+    """One flag per dataclass field (underscores -> dashes); unset flags keep the preset's value."""
     group = parser.add_argument_group(title)
+    comments = field_comments(cls)
     for f in fields(cls):
         flag = "--" + f.name.replace("_", "-")
-        default = f.default
+        default, doc = f.default, comments.get(f.name, "")
+        helptext = f"{doc} (class default {default!r})" if doc else f"(class default {default!r})"
+        helptext = helptext.replace("%", "%%")
         if isinstance(default, bool):
-            group.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
+            group.add_argument(flag, action=argparse.BooleanOptionalAction, default=None,
+                               help=helptext)
         elif isinstance(default, tuple):
-            group.add_argument(flag, type=int, nargs="*", default=None, metavar="N")
+            group.add_argument(flag, type=int, nargs="*", default=None, metavar="N", help=helptext)
         else:
-            group.add_argument(flag, type=type(default), default=None, metavar=type(default).__name__.upper())
+            group.add_argument(flag, type=type(default), default=None, help=helptext,
+                               metavar=type(default).__name__.upper())
 
 
 def build_parser():
@@ -687,6 +709,11 @@ def main(argv=None) -> int:
 
 def _main(args) -> int:
     cfg, tcfg = configs_from_args(args)
+    valid = set(sim.CATEGORIES) | {"grounding", "all"}
+    if args.perturb is not None and args.perturb not in valid:
+        raise ValueError(f"--perturb {args.perturb!r}: expected one of {sorted(valid)}")
+    if any(not 1 <= lv <= 5 for lv in args.levels):
+        raise ValueError(f"--levels {args.levels}: expected levels between 1 and 5")
     check_sim_shapes(cfg)
     if tcfg.threads:
         torch.set_num_threads(tcfg.threads)
