@@ -121,7 +121,8 @@ class LiraConfig:
 
     @classmethod
     def tiny(cls, **overrides) -> "LiraConfig":
-        """Trains on a laptop CPU in minutes (64 px, D=64, L=4, M=8)."""
+        """Trains on a laptop CPU in minutes (64 px, D=64, L=4, M=8), with the auxiliary heads
+        on (the named cube and plate: 12 numbers; every object: 24; see train.aux_targets)."""
         return cls(**{"aux_dim": 12, "scene_dim": 24, **overrides})
 
     @classmethod
@@ -321,8 +322,10 @@ class VisionEncoder(nn.Module):
     The paper's VLM is a Prismatic ViT + Qwen2.5; here a small conv stem (optionally modulated
     by the instruction: FiLM, an early fusion that stays inside the VLM) feeds a patchify conv.
     Keypoints (the expected (x, y) of K softmax maps) locate small objects to sub-patch
-    precision, which a 16 px patch grid alone does not. With stem_channels=() and keypoints=0
+    precision, which the coarse patch grid alone does not. With stem_channels=() and keypoints=0
     this is a plain ViT patch embedding (the paper preset).
+    forward(img (B, 3, S, S), text_summary (B, D)) -> tokens (B, grid^2 + K, D), keypoints
+    (B, K, 2) in [-1, 1] (None without keypoints).
     """
 
     def __init__(self, cfg: LiraConfig):
@@ -539,7 +542,7 @@ class LiraPolicy(nn.Module):
         # named cube and the plate (train.py) from the last layer's LIRA Queries: grounding the
         # instruction. scene_head regresses every object from the cameras' keypoints: a short
         # gradient path that teaches the stems to find small objects in a few hundred steps
-        # (through the whole VLM it took thousands).
+        # (with aux_head alone, 3000 steps located the plate but none of the cubes).
         self.aux_head = nn.Linear(cfg.width, cfg.aux_dim) if cfg.aux_dim else None
         self.scene_head = (nn.Linear(cfg.n_cameras * cfg.keypoints * 2, cfg.scene_dim)
                            if cfg.scene_dim else None)
@@ -702,7 +705,8 @@ def parameter_table(cfg: LiraConfig) -> dict:
     table = {k: sum(count_parameters(m) for m in v) + (policy.vlm.word_pos.numel()
                                                        if k == "words" else 0)
              for k, v in parts.items()}
-    table["aux head"] = count_parameters(policy.aux_head) if policy.aux_head else 0
+    table["aux heads"] = sum(count_parameters(m) for m in (policy.aux_head, policy.scene_head)
+                             if m is not None)
     table["total"] = count_parameters(policy)
     return table
 

@@ -613,8 +613,10 @@ def check_sim_shapes(cfg: LiraConfig):
                          f"{cfg.proprio_dim}; sim.py needs {sim.ACTION_DIM} and {sim.PROPRIO_DIM}")
 
 
-def run_one(cfg: LiraConfig, tcfg: TrainConfig, args, demos=None, rank=0, world=1) -> dict:
-    """Demos (unless given) -> training -> evaluation, artifacts in tcfg.out. Returns metrics."""
+def run_one(cfg: LiraConfig, tcfg: TrainConfig, args, demos=None, rank=0, world=1,
+            demos_s=0.0) -> dict:
+    """Demos (unless given, with the seconds they took) -> training -> evaluation, artifacts in
+    tcfg.out. Returns metrics."""
     os.makedirs(tcfg.out, exist_ok=True)
     device = pick_device(tcfg.device)
     phases = {}
@@ -630,7 +632,7 @@ def run_one(cfg: LiraConfig, tcfg: TrainConfig, args, demos=None, rank=0, world=
     t0 = time.perf_counter()
     if demos is None:
         demos = load_or_collect_demos(sim_config(cfg), tcfg, rank)
-    phases["demos_s"] = time.perf_counter() - t0
+    phases["demos_s"] = time.perf_counter() - t0 + demos_s
     log(f"[demos] {len(demos['lengths'])} successful episodes of {tcfg.demos}, "
         f"{int(demos['lengths'].sum())} frames, mean length {demos['lengths'].mean():.1f}, "
         f"cache {demos['cache']}, {phases['demos_s']:.1f}s")
@@ -687,7 +689,8 @@ def evaluate_and_report(policy, cfg, tcfg, args, device, phases) -> dict:
 def summary(metrics: dict) -> str:
     lo, hi = metrics["ci95"]
     ph = metrics["phases"]
-    return (f"{metrics['routing']:<11} r={metrics['radius']}  params {metrics['parameters']:>9,}  "
+    radius = metrics["radius"] if metrics["routing"] == "lira" else "-"
+    return (f"{metrics['routing']:<11} r={radius}  params {metrics['parameters']:>9,}  "
             f"steps {metrics['train_steps']:>6}  demos {ph.get('demos_s', 0):6.1f}s  "
             f"train {ph.get('train_s', 0):6.1f}s  eval {ph.get('eval_s', 0):6.1f}s  success "
             f"{metrics['n_success']}/{metrics['n_episodes']} = {100 * metrics['success_rate']:.1f}% "
@@ -739,13 +742,15 @@ def _main(args) -> int:
         torch.distributed.init_process_group(backend=backend)
     try:
         if args.compare:
+            t0 = time.perf_counter()
             demos = load_or_collect_demos(sim_config(cfg), tcfg, rank)
+            demos_s = time.perf_counter() - t0  # collected once, shared by both runs
             rows = []
             for routing in ("one-to-one", "lira"):
                 c = replace(cfg, routing=routing)
                 t = replace(tcfg, out=os.path.join(tcfg.out, routing))
                 log(f"\n===== {routing} =====")
-                rows.append(run_one(c, t, args, demos, rank, world))
+                rows.append(run_one(c, t, args, demos, rank, world, demos_s))
             if rank == 0:
                 log("\n===== compare (same demos, same evaluation seeds) =====")
                 for m in rows:
@@ -757,6 +762,8 @@ def _main(args) -> int:
             if rank == 0:
                 log(f"\n===== summary (total {time.perf_counter() - t_start:.0f}s) =====")
                 log(summary(m))
+        if world > 1:  # the other ranks wait for rank 0's evaluation, then all leave together
+            torch.distributed.barrier()
     finally:
         if world > 1:
             torch.distributed.destroy_process_group()
