@@ -764,13 +764,14 @@ def main():
     import argparse
     p = argparse.ArgumentParser(description="LIRA routing tables, parameters, decoder timing")
     p.add_argument("--repeats", type=int, default=21, help="timed decoder forwards per setting")
-    p.add_argument("--batch", type=int, default=8, help="batch size of the timed forward")
+    p.add_argument("--batch", type=int, default=None,
+                   help="batch of the timed forward (default: tiny 32, its training batch; paper 8)")
     p.add_argument("--preset", choices=["tiny", "paper", "both"], default="both")
     args = p.parse_args()
     if args.preset in ("tiny", "both"):
-        _report("tiny", LiraConfig.tiny(), args.batch, args.repeats)
+        _report("tiny", LiraConfig.tiny(), args.batch or 32, args.repeats)
     if args.preset in ("paper", "both"):
-        _report("paper", LiraConfig.paper(), args.batch, max(3, args.repeats // 4))
+        _report("paper", LiraConfig.paper(), args.batch or 8, max(3, args.repeats // 4))
 
 
 if __name__ == "__main__":

@@ -648,7 +648,8 @@ def run_one(cfg: LiraConfig, tcfg: TrainConfig, args, demos=None, rank=0, world=
     t0 = time.perf_counter()
     history = train(policy, data, cfg, tcfg, device, tcfg.out, resume, rank, world)
     phases["train_s"] = time.perf_counter() - t0
-    metrics = {"routing": cfg.routing, "radius": cfg.radius, "parameters": n_params,
+    routing = cfg.routing if tcfg.obs == "pixels" else "privileged MLP (no routing)"
+    metrics = {"routing": routing, "radius": cfg.radius, "parameters": n_params,
                "train_steps": tcfg.steps, "config": asdict(cfg), "train_config": asdict(tcfg),
                "versions": versions(), "demo_cache": demos["cache"]}
     if world > 1:  # both ranks must hold the same weights after DDP training
