@@ -562,7 +562,9 @@ def build_parser():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tiny", action="store_true", help="the tiny preset (the default)")
-    p.add_argument("--paper", action="store_true", help="the paper-sized model (needs a GPU)")
+    p.add_argument("--paper", action="store_true",
+                   help="the paper-sized model: A=7 (LIBERO), so it needs --action-dim 4 for "
+                        "sim.py, and a GPU")
     p.add_argument("--resume", nargs="?", const="", default=None, metavar="CHECKPOINT",
                    help="continue training from CHECKPOINT (default OUT/checkpoint.pt)")
     p.add_argument("--eval-only", default=None, metavar="CHECKPOINT",
