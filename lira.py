@@ -28,7 +28,7 @@ import os
 import re
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from typing import Sequence, Union
 
 import torch
@@ -61,6 +61,7 @@ VOCAB = (
     "please could would you can kindly i want need like me robot now carefully gently "
     "left right front back near far big small other first"
 ).split()
+VOCAB_INDEX = {w: k for k, w in enumerate(VOCAB)}  # word -> id, built once
 
 
 @dataclass
@@ -254,11 +255,10 @@ def l1_chunk_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 def tokenize(texts: Sequence[str], max_words: int) -> torch.Tensor:
     """Word-level tokenizer over VOCAB: lower case, punctuation dropped, unknown words -> <unk>,
     truncated / padded with <pad> (id 0) to max_words. Returns (B, max_words) int64."""
-    index = {w: k for k, w in enumerate(VOCAB)}
     out = torch.zeros(len(texts), max_words, dtype=torch.long)
     for b, text in enumerate(texts):
         words = re.findall(r"[a-z]+", text.lower())[:max_words]
-        out[b, :len(words)] = torch.tensor([index.get(w, 1) for w in words], dtype=torch.long)
+        out[b, :len(words)] = torch.tensor([VOCAB_INDEX.get(w, 1) for w in words], dtype=torch.long)
     return out
 
 

@@ -1,6 +1,10 @@
 """Tests for lira.py (model), sim.py (task) and train.py (the loop). Run: python -m pytest -q"""
 
-import math
+import csv
+import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -684,12 +688,6 @@ def test_replaying_executed_actions_reproduces_success():
 # ---------------------------------------------------------------------------------------------
 # train.py: the loop, its artifacts, resume, eval-only, DDP, bad input
 # ---------------------------------------------------------------------------------------------
-
-import csv
-import json
-import os
-import subprocess
-import sys
 
 SMALL = ["--image-size", "32", "--width", "32", "--heads", "2", "--mlp-hidden", "64",
          "--decoder-width", "32", "--decoder-heads", "2", "--decoder-mlp-hidden", "64",
