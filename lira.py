@@ -79,6 +79,7 @@ TOPOLOGIES = {
 }
 BRIDGE_FORMS = ("separate", "joint")  # Bridge Attention: see BridgeAttention
 CONDITIONS = ("both", "task", "query")  # what a PFB attends to besides itself (Fig. 3 ablation)
+AUX_READS = ("last", "all", "task", "keypoints")  # what the auxiliary head reads (LiraConfig)
 
 
 @dataclass
@@ -91,6 +92,8 @@ class LiraConfig:
     keypoints: int = 16  # spatial-softmax keypoint tokens per camera (0 = none)
     film: bool = True  # instruction modulates the conv stem (early fusion); needs stem_channels
     max_words: int = 12  # instruction tokens, padded; >= sim.MAX_INSTRUCTION_WORDS: none is cut
+    words_first: bool = False  # VLM input order [words; cameras; queries] instead of Prismatic's
+    #                            [cameras; words; queries]: see TinyVLM
     proprio_dim: int = 8  # P
     # --- VLM stand-in -------------------------------------------------------------------
     width: int = 64  # D
@@ -113,8 +116,9 @@ class LiraConfig:
     aux_dim: int = 0  # privileged target regressed from the features aux_layers names
     scene_dim: int = 0  # privileged target regressed from all cameras' keypoints
     aux_weight: float = 1.0
-    aux_layers: str = "last"  # aux_head reads: "last" (R^(L)), "all" layers' queries alike, or
+    aux_layers: str = "last"  # aux_head reads: "last" (R^(L)), "all" layers' queries alike,
     #                           "task" (the last layer's task tokens, routed alike by every topology)
+    #                           or "keypoints" (the cameras' keypoints, before any routing)
 
     def __post_init__(self):
         channels = self.stem_channels
@@ -133,8 +137,8 @@ class LiraConfig:
             raise ValueError(f"stem_channels={self.stem_channels}: expected positive integers")
         if self.routing not in TOPOLOGIES:
             raise ValueError(f"routing={self.routing!r}: expected one of {sorted(TOPOLOGIES)}")
-        if self.aux_layers not in ("all", "last", "task"):
-            raise ValueError(f"aux_layers={self.aux_layers!r}: expected 'all', 'last' or 'task'")
+        if self.aux_layers not in AUX_READS:
+            raise ValueError(f"aux_layers={self.aux_layers!r}: expected one of {AUX_READS}")
         if self.bridge not in BRIDGE_FORMS:
             raise ValueError(f"bridge={self.bridge!r}: expected one of {BRIDGE_FORMS}")
         if self.condition not in CONDITIONS:
@@ -166,6 +170,9 @@ class LiraConfig:
             raise ValueError("width must be divisible by heads and decoder_width by decoder_heads")
         if self.scene_dim and not self.keypoints:
             raise ValueError("scene_dim > 0 reads the keypoints: set keypoints > 0 or scene_dim=0")
+        if self.aux_dim and self.aux_layers == "keypoints" and not self.keypoints:
+            raise ValueError("aux_layers='keypoints' reads the keypoints: set keypoints > 0 or "
+                             "choose another aux_layers")
         if (self.film or self.keypoints) and not self.stem_channels:
             raise ValueError("film and keypoints act on conv-stem features: set stem_channels "
                              "or film=False, keypoints=0")
@@ -341,7 +348,11 @@ class TinyVLM(nn.Module):
     """Prismatic-style stand-in: [camera tokens; word tokens; LIRA Query tokens] -> L layers.
 
     Attention is causal with padded words masked, as in the decoder-only Qwen2.5 it stands for:
-    the LIRA Queries come last and see everything. forward returns (hidden, task_valid,
+    the LIRA Queries come last and see everything. So in Prismatic's order no camera token
+    ever sees the instruction (only FiLM, in the stem, does). cfg.words_first puts the words
+    first, [words; cameras; queries], so that every camera token can attend to them: a choice
+    for a VLM trained from scratch (a pretrained one arrives grounded); routing is unaffected,
+    since T^(l) stays depth-aligned and the queries stay last. forward returns (hidden, task_valid,
     keypoints): hidden in the HF convention, a tuple of L+1 hidden states (B, N+M, D) with
     index 0 = embeddings; task_valid (B, N) False at padded words; keypoints, per camera,
     (B, K, 2) image coordinates in [-1, 1] or None. There is no final norm, so all L+1 states
@@ -363,19 +374,30 @@ class TinyVLM(nn.Module):
         w = self.word_embed(words)  # (B, max_words, D)
         summary = (w * word_valid[..., None]).sum(1) / word_valid.sum(1, keepdim=True).clamp(min=1)
         cams = [enc(images_to_float(img), summary) for enc, img in zip(self.cameras, images)]
-        tokens = [c for c, _ in cams] + [w + self.word_pos, self.query(B)]  # [T; R] inputs
+        image_tokens = [c for c, _ in cams]
+        image_valid = torch.ones(B, sum(c.shape[1] for c in image_tokens), dtype=torch.bool,
+                                 device=words.device)  # (B, cams*(grid^2+K))
+        if self.cfg.words_first:
+            tokens = [w + self.word_pos, *image_tokens, self.query(B)]  # [T; R] inputs
+            task_valid = torch.cat([word_valid, image_valid], dim=1)  # (B, N)
+        else:
+            tokens = [*image_tokens, w + self.word_pos, self.query(B)]
+            task_valid = torch.cat([image_valid, word_valid], dim=1)  # (B, N)
         x = torch.cat(tokens, dim=1)  # (B, S = N+M, D)
         S = x.shape[1]
-        valid = torch.ones(B, S, dtype=torch.bool, device=x.device)
-        n_img = S - self.cfg.max_words - self.cfg.queries
-        valid[:, n_img:n_img + self.cfg.max_words] = word_valid
+        queries_valid = torch.ones(B, self.cfg.queries, dtype=torch.bool, device=x.device)
+        valid = torch.cat([task_valid, queries_valid], dim=1)  # (B, S)
         causal = torch.ones(S, S, dtype=torch.bool, device=x.device).tril()
-        mask = causal[None, None] & valid[:, None, None, :]  # (B, 1, N+M, N+M)
+        # every position may attend to itself, so that a padded word with no valid key before
+        # it (an empty instruction, words first) gets no all-masked softmax row; padded
+        # positions are never keys, so nothing else sees them
+        mask = (causal[None, None] & valid[:, None, None, :]) | torch.eye(
+            S, dtype=torch.bool, device=x.device)  # (B, 1, N+M, N+M)
         hidden = [x]
         for layer in self.layers:
             x = layer(x, mask)
             hidden.append(x)
-        return tuple(hidden), valid[:, :self.cfg.n_task], [kp for _, kp in cams]
+        return tuple(hidden), task_valid, [kp for _, kp in cams]
 
 
 def split_features(hidden_state: torch.Tensor, M: int):
@@ -752,7 +774,8 @@ class LiraPolicy(nn.Module):
         # scene_head regresses every object from the cameras' keypoints: a short gradient path
         # that teaches the stems to find small objects in a few hundred steps (with aux_head
         # alone, 3000 steps located the plate but none of the cubes).
-        self.aux_head = nn.Linear(cfg.width, cfg.aux_dim) if cfg.aux_dim else None
+        aux_in = cfg.n_cameras * cfg.keypoints * 2 if cfg.aux_layers == "keypoints" else cfg.width
+        self.aux_head = nn.Linear(aux_in, cfg.aux_dim) if cfg.aux_dim else None
         self.scene_head = (nn.Linear(cfg.n_cameras * cfg.keypoints * 2, cfg.scene_dim)
                            if cfg.scene_dim else None)
         self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
@@ -807,10 +830,12 @@ class LiraPolicy(nn.Module):
         task_feats, query_feats, task_valid, keypoints = self.features(batch)
         proprio = (batch["proprio"] - self.proprio_mean) / self.proprio_std  # (B, P)
         pred = self.decoder(task_feats, query_feats, proprio, task_valid)  # (B, H, A), normalised
-        return pred, self._aux_input(task_feats, query_feats, task_valid), keypoints
+        return pred, self._aux_input(task_feats, query_feats, task_valid, keypoints), keypoints
 
-    def _aux_input(self, task_feats, query_feats, task_valid):
-        """What aux_head reads, (B, layers read, D): see LiraConfig.aux_layers."""
+    def _aux_input(self, task_feats, query_feats, task_valid, keypoints):
+        """What aux_head reads, (B, layers read, D or cams*K*2): see LiraConfig.aux_layers."""
+        if self.cfg.aux_layers == "keypoints":  # upstream of the VLM: no topology sees more
+            return torch.cat([k.flatten(1) for k in keypoints], dim=1)[:, None]  # (B, 1, cams*K*2)
         if self.cfg.aux_layers == "task":  # masked mean over the last layer's task tokens
             w = task_valid[..., None].float()  # (B, N, 1)
             return ((task_feats[-1] * w).sum(1) / w.sum(1).clamp(min=1))[:, None]  # (B, 1, D)
@@ -848,8 +873,8 @@ class LiraPolicy(nn.Module):
     def predict_privileged(self, obs) -> torch.Tensor:
         """The aux head's estimates in raw units (B, layers read, aux_dim): a probe of what the
         features it reads (LiraConfig.aux_layers) locate."""
-        task_feats, query_feats, task_valid, _ = self.features(obs)
-        aux = self.aux_head(self._aux_input(task_feats, query_feats, task_valid))
+        task_feats, query_feats, task_valid, keypoints = self.features(obs)
+        aux = self.aux_head(self._aux_input(task_feats, query_feats, task_valid, keypoints))
         return aux * self.aux_std + self.aux_mean  # (B, layers read, aux_dim)
 
     # Checkpoints ------------------------------------------------------------------------------

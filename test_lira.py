@@ -1351,7 +1351,7 @@ def test_eval_only_labels_a_privileged_checkpoint(tmp_path):
 
 
 # ----- the recipe: a fair auxiliary signal, the weight average, the profile -----
-@pytest.mark.parametrize("aux_layers", ["last", "all", "task"])
+@pytest.mark.parametrize("aux_layers", lira.AUX_READS)
 def test_aux_signal_is_the_same_for_every_routing(aux_layers):
     """The auxiliary heads read only VLM features (queries or task tokens, and the keypoints):
     with the same weights and batch, every topology gets the same aux targets and loss."""
@@ -1369,6 +1369,27 @@ def test_aux_signal_is_the_same_for_every_routing(aux_layers):
         losses[routing] = info["aux_l1"]
         assert p.cfg.aux_weight == cfg.aux_weight
     assert len(set(losses.values())) == 1, losses
+
+
+def test_keypoint_aux_signal_stays_upstream_of_the_vlm_layers():
+    """aux_layers='keypoints': the aux loss trains the vision encoders only, never a VLM layer,
+    the queries or the decoder, so it cannot favour a topology."""
+    torch.manual_seed(0)
+    cfg = LiraConfig.tiny(image_size=32, width=32, heads=2, mlp_hidden=64, decoder_width=32,
+                          decoder_heads=2, decoder_mlp_hidden=64, keypoints=4, layers=4,
+                          aux_layers="keypoints", scene_dim=0)
+    p = LiraPolicy(cfg)
+    batch = fake_batch(cfg, 3)
+    pred, aux_input, _ = p._chunk(batch)
+    assert aux_input.shape == (3, 1, cfg.n_cameras * cfg.keypoints * 2)
+    p.aux_head(aux_input).abs().mean().backward()
+    for name, param in p.named_parameters():
+        reached = param.grad is not None and bool(param.grad.abs().sum() > 0)
+        upstream = name.startswith(("vlm.cameras.", "vlm.word_embed", "aux_head."))
+        assert reached <= upstream, f"the keypoint aux loss reached {name}"
+    assert p.vlm.cameras[0].keypoints.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="keypoints"):
+        LiraConfig.tiny(aux_layers="keypoints", keypoints=0, scene_dim=0)
 
 
 def test_compare_gives_both_routings_the_same_aux_setup(tmp_path):
@@ -1507,3 +1528,59 @@ def test_demo_collection_lock(tmp_path):
     threading.Timer(0.5, lambda: open(path, "wb").close()).start()  # the "other" collector ends
     assert train.claim_collection(path) is None  # we hold the lock as that other process here
     os.remove(lock)
+
+
+# ----- augmentation and the evaluation record -----
+def test_random_shift_crops_a_shifted_window_of_the_padded_image():
+    import train
+    g = torch.Generator().manual_seed(0)
+    img = torch.arange(2 * 8 * 8 * 3, dtype=torch.int64).remainder(251).to(torch.uint8)
+    img = img.view(2, 8, 8, 3)  # (B, S, S, 3)
+    batch = {"agentview": img, "wrist": img.clone(), "proprio": torch.zeros(2, 8)}
+    out = train.random_shift(batch, 2, g)
+    assert out["agentview"].shape == img.shape and out["agentview"].dtype == torch.uint8
+    assert out["proprio"] is batch["proprio"]
+    padded = torch.nn.functional.pad(img.permute(0, 3, 1, 2).float(), (2,) * 4, mode="replicate")
+    padded = padded.permute(0, 2, 3, 1).to(torch.uint8)  # (B, 12, 12, 3)
+    for b in range(2):  # every output is some 8x8 window of the padded image
+        windows = [(dy, dx) for dy in range(5) for dx in range(5)
+                   if torch.equal(padded[b, dy:dy + 8, dx:dx + 8], out["agentview"][b])]
+        assert windows, f"sample {b} is not a crop of its padded image"
+    again = train.random_shift(batch, 2, torch.Generator().manual_seed(0))
+    assert torch.equal(again["agentview"], out["agentview"]), "the same generator state must give the same shifts"
+    assert torch.equal(train.random_shift(batch, 0, g)["wrist"], img)
+
+
+def test_evaluation_records_how_far_each_failure_got(tmp_path):
+    import train
+    assert train.main(small_args(tmp_path, "stages", "--steps", "2", "--eval-episodes", "2")) == 0
+    m = json.loads((tmp_path / "stages" / "metrics.json").read_text())
+    stages = dict(m["failures_by_stage"])
+    wrong = stages.pop("hand_at_another_cube")
+    assert set(stages) == set(sim.STAGES[:-1])
+    assert sum(stages.values()) == m["n_episodes"] - m["n_success"] >= wrong >= 0
+    assert all(e["nearest_cube_at_end"] in sim.COLORS for e in m["episodes"])
+    assert all(e["best_stage"] in sim.STAGES for e in m["episodes"])
+
+
+@pytest.mark.parametrize("words_first", [False, True])
+def test_word_order_decides_whether_camera_tokens_see_the_instruction(words_first):
+    """Causal attention: camera tokens see the words only when the words come first; the
+    queries (last) see them either way; an empty instruction gives finite features."""
+    torch.manual_seed(0)
+    cfg = LiraConfig.tiny(image_size=32, width=32, heads=2, mlp_hidden=64, keypoints=4,
+                          film=False, words_first=words_first)
+    vlm = lira.TinyVLM(cfg).eval()
+    img = torch.randint(0, 255, (1, 32, 32, 3), dtype=torch.uint8)
+    a = lira.tokenize(["put the red cube on the plate"], cfg.max_words)
+    b = lira.tokenize(["put the blue cube on the plate"], cfg.max_words)
+    with torch.no_grad():
+        (ha, va, _), (hb, _, _) = vlm([img, img], a), vlm([img, img], b)
+        h0, _, _ = vlm([img, img], lira.tokenize([""], cfg.max_words))
+    n_cam = cfg.n_cameras * (cfg.grid ** 2 + cfg.keypoints)
+    cams = slice(cfg.max_words, cfg.n_task) if words_first else slice(0, n_cam)
+    moved = (ha[-1][:, cams] - hb[-1][:, cams]).abs().max().item()
+    assert (moved > 1e-4) == words_first, moved
+    assert (ha[-1][:, -cfg.queries:] - hb[-1][:, -cfg.queries:]).abs().max() > 1e-4
+    assert va.shape == (1, cfg.n_task) and int(va.sum()) == n_cam + 7
+    assert all(torch.isfinite(h).all() for h in h0)

@@ -64,6 +64,7 @@ class TrainConfig:
     warmup: int = 200  # linear warm-up steps, then cosine decay to lr/10
     grad_clip: float = 1.0
     ema: float = 0.0  # decay of a weight average to save and evaluate instead (0 = off)
+    augment: int = 0  # random shift of each training image by up to this many pixels (0 = off)
     ckpt_every: int = 500  # steps between checkpoints (and at the end)
     # --- evaluation ---------------------------------------------------------------------
     eval_episodes: int = 100
@@ -84,7 +85,7 @@ class TrainConfig:
     def __post_init__(self):
         for name in ("seed", "demos", "workers", "steps", "batch_size", "warmup", "ckpt_every",
                      "eval_episodes", "eval_seed", "n_action_steps", "eval_batch", "threads",
-                     "suite_episodes", "eval_steps"):
+                     "suite_episodes", "eval_steps", "augment"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
                 raise ValueError(f"{name}={v!r}: expected an integer")
@@ -100,7 +101,7 @@ class TrainConfig:
                      "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)}: expected a positive integer")
-        for name in ("workers", "warmup", "threads", "suite_episodes", "eval_steps"):
+        for name in ("workers", "warmup", "threads", "suite_episodes", "eval_steps", "augment"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)}: expected an integer >= 0")
         for name in ("demo_noise", "weight_decay", "grad_clip"):
@@ -324,6 +325,23 @@ class ChunkDataset:
         }
 
 
+def random_shift(batch: dict, pad: int, generator: torch.Generator) -> dict:
+    """Image augmentation (DrQ's random shift; not in the paper): pad each camera image by
+    `pad` pixels (edge replicated) and crop it back at an offset drawn per sample and camera
+    from `generator`, so a resumed run draws the same shifts. Other keys pass through."""
+    out = dict(batch)
+    for cam in ("agentview", "wrist"):
+        img = batch[cam]  # (B, S, S, 3) uint8
+        B, S = img.shape[0], img.shape[1]
+        padded = nn.functional.pad(img.permute(0, 3, 1, 2).float(), (pad,) * 4, mode="replicate")
+        padded = padded.permute(0, 2, 3, 1).to(img.dtype)  # (B, S+2p, S+2p, 3)
+        dy, dx = torch.randint(2 * pad + 1, (2, B, 1), generator=generator)  # (B, 1) each
+        rows = dy + torch.arange(S)  # (B, S)
+        cols = dx + torch.arange(S)  # (B, S)
+        out[cam] = padded[torch.arange(B)[:, None, None], rows[:, :, None], cols[:, None, :]]
+    return out
+
+
 def aux_targets(demos: dict):
     """What the auxiliary heads regress (training only), in metres.
     From the LIRA Queries (12): the named cube and the plate, absolute and relative to the hand.
@@ -440,7 +458,10 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
         for group in opt.param_groups:
             group["lr"] = lr
         idx = torch.randint(data.n, (tcfg.batch_size,), generator=sampler).numpy()
-        loss, info = model(to_device(data.batch(idx), device))
+        batch = data.batch(idx)
+        if tcfg.augment:
+            batch = random_shift(batch, tcfg.augment, sampler)
+        loss, info = model(to_device(batch, device))
         if not math.isfinite(info["loss"]):
             kept = (f"the last good checkpoint (step {last_saved}) is kept in {out}"
                     if last_saved else "no checkpoint was written")
@@ -561,7 +582,7 @@ def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options
         for env, seed in zip(envs, wave):
             o, info = env.reset(seed=int(seed), options=options_for(seed, env) if options_for else None)
             obs.append(o), infos.append(info), queues.append([]), frames.append([]), done.append(None)
-        steps = [0] * len(wave)
+        steps, best, nearest = [0] * len(wave), [0] * len(wave), [None] * len(wave)
         while any(d is None for d in done):
             live = [j for j, d in enumerate(done) if d is None]
             need = [j for j in live if not queues[j]]
@@ -574,21 +595,29 @@ def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options
             for j in live:
                 if record:
                     frames[j].append(np.concatenate([obs[j]["agentview"], obs[j]["wrist"]], 1))
-                obs[j], _, terminated, truncated, infos[j] = envs[j].step(queues[j].pop(0))
+                obs[j], reward, terminated, truncated, infos[j] = envs[j].step(queues[j].pop(0))
                 steps[j] += 1
+                best[j] = max(best[j], round(4 * reward))
                 if terminated or truncated:
                     done[j] = bool(infos[j]["is_success"])
+                    cubes, hand = envs[j].cube_positions(), envs[j].ee_pos()
+                    nearest[j] = min(cubes, key=lambda c: np.linalg.norm(cubes[c] - hand))
         for j, seed in enumerate(wave):
             results.append({"seed": int(seed), "success": done[j], "steps": steps[j],
-                            "instruction": obs[j]["instruction"], "target": infos[j]["target"]})
+                            "instruction": obs[j]["instruction"], "target": infos[j]["target"],
+                            "best_stage": sim.STAGES[best[j]], "final_stage": infos[j]["stage"],
+                            "nearest_cube_at_end": nearest[j]})
             key = "success" if done[j] else "failure"
             if record and key not in clips:
                 clips[key] = (frames[j], obs[j]["instruction"])
         progress(len(results), extra=f"success {sum(r['success'] for r in results)}/{len(results)}")
     k, n = sum(r["success"] for r in results), len(results)
+    failed = [r for r in results if not r["success"]]
+    stages = {st: sum(r["best_stage"] == st for r in failed) for st in sim.STAGES[:-1]}
+    stages["hand_at_another_cube"] = sum(r["nearest_cube_at_end"] != r["target"] for r in failed)
     return {"success_rate": k / max(n, 1), "n_episodes": n, "n_success": k, "ci95": wilson(k, n),
             "mean_length": float(np.mean([r["steps"] for r in results])) if results else 0.0,
-            "episodes": results, "clips": clips}
+            "failures_by_stage": stages, "episodes": results, "clips": clips}
 
 
 class AttentionProbe:
@@ -1140,7 +1169,10 @@ def profile_training(cfg: LiraConfig, tcfg: TrainConfig, data: "ChunkDataset", s
             t_start = time.perf_counter()
         with sw("data"):
             idx = torch.randint(data.n, (tcfg.batch_size,), generator=gen).numpy()
-            batch = to_device(data.batch(idx), device)
+            batch = data.batch(idx)
+            if tcfg.augment:
+                batch = random_shift(batch, tcfg.augment, gen)
+            batch = to_device(batch, device)
         loss, _ = policy(batch)
         with sw("backward"):
             opt.zero_grad(set_to_none=True)
@@ -1267,7 +1299,7 @@ def versions() -> dict:
 
 
 def write_json(obj, path):
-    tmp = path + ".tmp"
+    tmp = f"{path}.{os.getpid()}.tmp"  # per process: two studies side by side share a report
     with open(tmp, "w") as f:
         json.dump(obj, f, indent=1, allow_nan=False)  # NaN is not JSON: fail loudly
     os.replace(tmp, path)
@@ -1449,6 +1481,8 @@ def evaluate_and_report(policy, cfg, tcfg, args, device, phases) -> dict:
     phases["eval_s"] = time.perf_counter() - t0
     write_gif(result.pop("clips"), tcfg.out)
     out = dict(result)
+    fails = ", ".join(f"{st} {k}" for st, k in result["failures_by_stage"].items())
+    log(f"[eval] failures by the furthest stage reached (and where the hand ended): {fails}")
     if probe is not None:  # measured on the nominal held-out frames the policy re-planned on
         out["attention"] = probe.close()
         log(format_attention(out["attention"]))
