@@ -92,8 +92,8 @@ class LiraConfig:
     keypoints: int = 16  # spatial-softmax keypoint tokens per camera (0 = none)
     film: bool = True  # instruction modulates the conv stem (early fusion); needs stem_channels
     max_words: int = 12  # instruction tokens, padded; >= sim.MAX_INSTRUCTION_WORDS: none is cut
-    words_first: bool = False  # VLM input order [words; cameras; queries] instead of Prismatic's
-    #                            [cameras; words; queries]: see TinyVLM
+    words_first: bool = True  # VLM input order [words; cameras; queries] instead of Prismatic's
+    #                           [cameras; words; queries] (paper preset): see TinyVLM
     proprio_dim: int = 8  # P
     # --- VLM stand-in -------------------------------------------------------------------
     width: int = 64  # D
@@ -116,7 +116,7 @@ class LiraConfig:
     aux_dim: int = 0  # privileged target regressed from the features aux_layers names
     scene_dim: int = 0  # privileged target regressed from all cameras' keypoints
     aux_weight: float = 1.0
-    aux_layers: str = "last"  # aux_head reads: "last" (R^(L)), "all" layers' queries alike,
+    aux_layers: str = "task"  # aux_head reads: "last" (R^(L)), "all" layers' queries alike,
     #                           "task" (the last layer's task tokens, routed alike by every topology)
     #                           or "keypoints" (the cameras' keypoints, before any routing)
 
@@ -201,6 +201,7 @@ class LiraConfig:
                                     32 instruction words, a plain ViT patchify for the encoder.
         """
         sizes = dict(image_size=224, patch_size=14, stem_channels=(), keypoints=0, film=False,
+                     words_first=False,
                      max_words=32, width=896, layers=24, heads=14, mlp_hidden=4864, queries=64,
                      chunk=8, action_dim=7, proprio_dim=8, decoder_width=512, decoder_heads=8,
                      decoder_mlp_hidden=2048)
