@@ -116,7 +116,7 @@ class LiraConfig:
     aux_dim: int = 0  # privileged target regressed from the features aux_layers names
     scene_dim: int = 0  # privileged target regressed from all cameras' keypoints
     aux_weight: float = 1.0
-    aux_layers: str = "task"  # aux_head reads: "last" (R^(L)), "all" layers' queries alike,
+    aux_layers: str = "last"  # aux_head reads: "last" (R^(L)), "all" layers' queries alike,
     #                           "task" (the last layer's task tokens, routed alike by every topology)
     #                           or "keypoints" (the cameras' keypoints, before any routing)
 
@@ -768,10 +768,11 @@ class LiraPolicy(nn.Module):
         self.decoder = ActionDecoder(cfg)
         # Auxiliary heads (training signal only, never used to act). aux_head regresses the
         # named cube and the plate (train.py), grounding the instruction, from what
-        # cfg.aux_layers names: "last" (the default: R^(L), the recipe that learns here, but
-        # LIRA routes R^(L) to two PFBs and one-to-one to one: it may favour LIRA), "all" (one
-        # shared probe per layer's queries, losses averaged) or "task" (the last layer's task
-        # tokens, which every topology routes alike); README, Results, has what each measured.
+        # cfg.aux_layers names: "last" (the default: R^(L), the reading that learned on every
+        # seed tried, but LIRA routes R^(L) to two PFBs and one-to-one to one, so it may favour
+        # LIRA), "task" (the last layer's task tokens, which every topology routes alike), "all"
+        # (one shared probe per layer's queries, losses averaged) or "keypoints" (upstream of
+        # the VLM); README, Results, has what each measured.
         # scene_head regresses every object from the cameras' keypoints: a short gradient path
         # that teaches the stems to find small objects in a few hundred steps (with aux_head
         # alone, 3000 steps located the plate but none of the cubes).
