@@ -57,7 +57,7 @@ class TrainConfig:
     workers: int = 2  # processes collecting demos
     cache: str = ".cache/demos"  # demo cache directory
     # --- optimisation -------------------------------------------------------------------
-    steps: int = 4000
+    steps: int = 6000
     batch_size: int = 32
     lr: float = 2e-3
     weight_decay: float = 0.01
