@@ -1351,7 +1351,7 @@ def test_eval_only_labels_a_privileged_checkpoint(tmp_path):
 
 
 # ----- the recipe: a fair auxiliary signal, the weight average, the profile -----
-@pytest.mark.parametrize("aux_layers", lira.AUX_READS)
+@pytest.mark.parametrize("aux_layers", [a for a in lira.AUX_READS if a != "decoder"])
 def test_aux_signal_is_the_same_for_every_routing(aux_layers):
     """The auxiliary heads read only VLM features (queries or task tokens, and the keypoints):
     with the same weights and batch, every topology gets the same aux targets and loss."""
@@ -1390,6 +1390,30 @@ def test_keypoint_aux_signal_stays_upstream_of_the_vlm_layers():
     assert p.vlm.cameras[0].keypoints.weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="keypoints"):
         LiraConfig.tiny(aux_layers="keypoints", keypoints=0, scene_dim=0)
+
+
+def test_decoder_aux_reading_has_one_head_for_every_routing():
+    """aux_layers='decoder': aux_head reads the last PFB's Action Queries, so its loss differs
+    by routing (the decoder does), but every topology has the same head, targets and weights:
+    a routing's checkpoint loads into every other, aux head included."""
+    torch.manual_seed(0)
+    cfg = LiraConfig.tiny(image_size=32, width=32, heads=2, mlp_hidden=64, decoder_width=32,
+                          decoder_heads=2, decoder_mlp_hidden=64, keypoints=4, layers=4,
+                          aux_layers="decoder")
+    ref = LiraPolicy(cfg)
+    batch = fake_batch(cfg, 3)
+    pred, aux_input, _ = ref._chunk(batch)
+    assert pred.shape == (3, cfg.chunk, cfg.action_dim) and aux_input.shape == (3, 1, 32)
+    losses = {}
+    for routing in lira.TOPOLOGIES:
+        p = LiraPolicy(LiraConfig(**{**vars(cfg), "routing": routing}))
+        p.load_state_dict(ref.state_dict(), strict=True)
+        losses[routing] = p(batch)[1]["aux_l1"]
+        assert p.aux_head.weight.shape == ref.aux_head.weight.shape
+    assert len(set(losses.values())) > 1, "the decoder reading should see the routing"
+    ref.zero_grad()
+    ref.aux_head(aux_input).abs().mean().backward()
+    assert ref.decoder.blocks[-1].bridge.gate.grad is not None  # the signal trains the decoder
 
 
 def test_compare_gives_both_routings_the_same_aux_setup(tmp_path):
@@ -1584,3 +1608,26 @@ def test_word_order_decides_whether_camera_tokens_see_the_instruction(words_firs
     assert (ha[-1][:, -cfg.queries:] - hb[-1][:, -cfg.queries:]).abs().max() > 1e-4
     assert va.shape == (1, cfg.n_task) and int(va.sum()) == n_cam + 7
     assert all(torch.isfinite(h).all() for h in h0)
+
+
+def test_study_side_by_side_skips_a_run_another_process_holds(tmp_path, capsys, monkeypatch):
+    """Two studies in one folder: a run whose lock a live process holds is skipped, not run
+    twice; a lock left by a dead process is taken over; no lock is left behind."""
+    import train
+    args = ["--study", "--smoke", "--study-configs", "last-layer", "--study-other-seeds", "0", "1",
+            "--levels", "1", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "study")]
+    held, stale = tmp_path / "study" / "last-layer-seed0", tmp_path / "study" / "last-layer-seed1"
+    held.mkdir(parents=True), stale.mkdir(parents=True)
+    (held / "study-run.lock").write_text(str(os.getppid()))  # alive, and not us
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True).stdout.strip()
+    (stale / "study-run.lock").write_text(dead)
+    ran = []
+    real = train.study_run
+    monkeypatch.setattr(train, "study_run", lambda name, c, t, *a: ran.append(t.seed) or real(name, c, t, *a))
+    assert train.main(args) == 0
+    assert ran == [1], ran
+    assert "is running it; skipped" in capsys.readouterr().out
+    assert not (stale / "study-run.lock").exists() and (held / "study-run.lock").exists()
+    report = json.loads((tmp_path / "study" / "study.json").read_text())
+    assert {(r["config"], r["seed"]) for r in report["runs"]} == {("last-layer", 1)}

@@ -227,14 +227,10 @@ def read_demo_cache(path: str) -> dict:
     return demos
 
 
-def claim_collection(path: str):
-    """A lock file (path.lock holding our pid) so that runs side by side collect the same demos
-    once: returns the lock when this process should collect, or None once another process has
-    written the cache. A lock whose process is gone is taken over."""
-    lock = path + ".lock"
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    said = False
-    while not os.path.exists(path):
+def try_lock(lock: str):
+    """Create `lock` holding our pid. Returns None if we hold it now, else the pid of the live
+    process that does. A lock whose process is gone is taken over."""
+    while True:
         try:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
         except FileExistsError:
@@ -244,19 +240,33 @@ def claim_collection(path: str):
                 os.kill(pid, 0)  # raises if that process is gone
             except (ProcessLookupError, ValueError, FileNotFoundError):
                 try:
-                    os.remove(lock)  # stale: its collector died
+                    os.remove(lock)  # stale: its holder died
                 except FileNotFoundError:
                     pass
                 continue
             except PermissionError:
                 pass  # alive, another user's
+            return pid
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        return None
+
+
+def claim_collection(path: str):
+    """A lock file (path.lock holding our pid) so that runs side by side collect the same demos
+    once: returns the lock when this process should collect, or None once another process has
+    written the cache. A lock whose process is gone is taken over."""
+    lock = path + ".lock"
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    said = False
+    while not os.path.exists(path):
+        pid = try_lock(lock)
+        if pid is not None:
             if not said:
                 log(f"[demos] process {pid} is collecting these demos ({path}); waiting for it")
                 said = True
             time.sleep(2.0)
             continue
-        os.write(fd, str(os.getpid()).encode())
-        os.close(fd)
         if os.path.exists(path):  # finished between our check and the claim
             os.remove(lock)
             return None
@@ -841,26 +851,46 @@ def run_study(cfg: LiraConfig, tcfg: TrainConfig, args) -> int:
             continue
         if args.report_only:
             continue
-        resume = "" if os.path.exists(os.path.join(t.out, "checkpoint.pt")) else None
-        run_args = argparse.Namespace(**{**vars(args), "resume": resume, "perturb": "all"})
-        log(f"\n[study] {k + 1}/{len(plan)} {name} seed {seed}" +
-            (" (resuming its checkpoint)" if resume is not None else ""))
-        t_run = time.perf_counter()
-        metrics = run_one(c, t, run_args)
-        record = study_record(name, c, t, args.levels, metrics)
-        write_json(record, record_path)
+        os.makedirs(t.out, exist_ok=True)
+        lock = os.path.join(t.out, "study-run.lock")  # two studies side by side: one per run
+        holder = try_lock(lock)
+        if holder is not None:
+            log(f"[study] {k + 1}/{len(plan)} {name} seed {seed}: process {holder} is running "
+                f"it; skipped (its report has it when it ends)")
+            continue
+        try:
+            if os.path.exists(record_path):  # finished by another process since the check
+                with open(record_path) as f:
+                    records.append(json.load(f))
+                continue
+            record = study_run(name, c, t, args, k, len(plan))
+        finally:
+            os.remove(lock)
         records.append(record)
         write_study_report(records, report_dir, manifest)
         ran += 1
         per_run = (time.perf_counter() - t0) / ran
         left = len(plan) - k - 1
         log(f"[study] {k + 1}/{len(plan)} {name} seed {seed}: nominal "
-            f"{record['nominal']['successes']}/{record['nominal']['episodes']}, run "
-            f"{time.perf_counter() - t_run:.0f}s, elapsed {time.perf_counter() - t0:.0f}s, "
-            f"ETA {left * per_run:.0f}s")
+            f"{record['nominal']['successes']}/{record['nominal']['episodes']}, elapsed "
+            f"{time.perf_counter() - t0:.0f}s, ETA {left * per_run:.0f}s")
     report = write_study_report(records, report_dir, manifest)
     log("\n" + report)
     return 0
+
+
+def study_run(name: str, c: LiraConfig, t: TrainConfig, args, k: int, n: int) -> dict:
+    """Run k of n: trains (or resumes its checkpoint), evaluates, writes study-record.json."""
+    resume = "" if os.path.exists(os.path.join(t.out, "checkpoint.pt")) else None
+    run_args = argparse.Namespace(**{**vars(args), "resume": resume, "perturb": "all"})
+    log(f"\n[study] {k + 1}/{n} {name} seed {t.seed}" +
+        (" (resuming its checkpoint)" if resume is not None else ""))
+    t_run = time.perf_counter()
+    metrics = run_one(c, t, run_args)
+    record = study_record(name, c, t, args.levels, metrics)
+    write_json(record, os.path.join(t.out, "study-record.json"))
+    log(f"[study] {k + 1}/{n} {name} seed {t.seed}: run {time.perf_counter() - t_run:.0f}s")
+    return record
 
 
 # Statistics ----------------------------------------------------------------------------------
