@@ -79,7 +79,7 @@ TOPOLOGIES = {
 }
 BRIDGE_FORMS = ("separate", "joint")  # Bridge Attention: see BridgeAttention
 CONDITIONS = ("both", "task", "query")  # what a PFB attends to besides itself (Fig. 3 ablation)
-AUX_READS = ("last", "all", "task", "keypoints")  # what the auxiliary head reads (LiraConfig)
+AUX_READS = ("last", "all", "task", "keypoints", "decoder")  # what aux_head reads (LiraConfig)
 
 
 @dataclass
@@ -118,7 +118,8 @@ class LiraConfig:
     aux_weight: float = 1.0
     aux_layers: str = "last"  # aux_head reads: "last" (R^(L)), "all" layers' queries alike,
     #                           "task" (the last layer's task tokens, routed alike by every topology)
-    #                           or "keypoints" (the cameras' keypoints, before any routing)
+    #                           "keypoints" (the cameras' keypoints, before any routing) or
+    #                           "decoder" (the last PFB's Action Queries: every topology alike)
 
     def __post_init__(self):
         channels = self.stem_channels
@@ -705,8 +706,9 @@ class ActionDecoder(nn.Module):
         self.ln_out = nn.LayerNorm(cfg.decoder_width)
         self.head = nn.Linear(cfg.decoder_width, cfg.action_dim)
 
-    def forward(self, task_feats, query_feats, proprio, task_valid):
+    def forward(self, task_feats, query_feats, proprio, task_valid, return_hidden=False):
         # task_feats: L tensors (B, N, D); query_feats: (B, L, M, D); proprio: (B, P), normalised
+        # return_hidden: also return the last PFB's normed Action Queries (B, H, d)
         B = proprio.shape[0]
         e_p = self.proprio(proprio)[:, None]  # (B, 1, D)
         x = self.action_queries.expand(B, -1, -1)  # (B, H, d)
@@ -716,7 +718,8 @@ class ActionDecoder(nn.Module):
                 routed = route_window(query_feats, centre, r)  # (B, W*M, D), Eq. 1
                 cond = torch.cat([routed, e_p], dim=1)  # (B, W*M+1, D)
             x = block(x, task_feats[i], cond, task_valid)  # Eq. 2: T^(i) stays depth-aligned
-        return self.head(self.ln_out(x))  # (B, H, A)
+        x = self.ln_out(x)  # (B, H, d)
+        return (self.head(x), x) if return_hidden else self.head(x)  # (B, H, A)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -776,7 +779,8 @@ class LiraPolicy(nn.Module):
         # scene_head regresses every object from the cameras' keypoints: a short gradient path
         # that teaches the stems to find small objects in a few hundred steps (with aux_head
         # alone, 3000 steps located the plate but none of the cubes).
-        aux_in = cfg.n_cameras * cfg.keypoints * 2 if cfg.aux_layers == "keypoints" else cfg.width
+        aux_in = {"keypoints": cfg.n_cameras * cfg.keypoints * 2,
+                  "decoder": cfg.decoder_width}.get(cfg.aux_layers, cfg.width)
         self.aux_head = nn.Linear(aux_in, cfg.aux_dim) if cfg.aux_dim else None
         self.scene_head = (nn.Linear(cfg.n_cameras * cfg.keypoints * 2, cfg.scene_dim)
                            if cfg.scene_dim else None)
@@ -831,6 +835,9 @@ class LiraPolicy(nn.Module):
     def _chunk(self, batch):
         task_feats, query_feats, task_valid, keypoints = self.features(batch)
         proprio = (batch["proprio"] - self.proprio_mean) / self.proprio_std  # (B, P)
+        if self.cfg.aux_layers == "decoder":  # aux_head reads the decoder's output features
+            pred, hidden = self.decoder(task_feats, query_feats, proprio, task_valid, True)
+            return pred, hidden.mean(1, keepdim=True), keypoints  # (B, H, A), (B, 1, d)
         pred = self.decoder(task_feats, query_feats, proprio, task_valid)  # (B, H, A), normalised
         return pred, self._aux_input(task_feats, query_feats, task_valid, keypoints), keypoints
 
@@ -875,8 +882,8 @@ class LiraPolicy(nn.Module):
     def predict_privileged(self, obs) -> torch.Tensor:
         """The aux head's estimates in raw units (B, layers read, aux_dim): a probe of what the
         features it reads (LiraConfig.aux_layers) locate."""
-        task_feats, query_feats, task_valid, keypoints = self.features(obs)
-        aux = self.aux_head(self._aux_input(task_feats, query_feats, task_valid, keypoints))
+        _, aux_input, _ = self._chunk(obs)
+        aux = self.aux_head(aux_input)
         return aux * self.aux_std + self.aux_mean  # (B, layers read, aux_dim)
 
     # Checkpoints ------------------------------------------------------------------------------
