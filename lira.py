@@ -774,8 +774,9 @@ class LiraPolicy(nn.Module):
         # cfg.aux_layers names: "last" (the default: R^(L), the reading that learned on every
         # seed tried, but LIRA routes R^(L) to two PFBs and one-to-one to one, so it may favour
         # LIRA), "task" (the last layer's task tokens, which every topology routes alike), "all"
-        # (one shared probe per layer's queries, losses averaged) or "keypoints" (upstream of
-        # the VLM); README, Results, has what each measured.
+        # (one shared probe per layer's queries, losses averaged), "keypoints" (upstream of
+        # the VLM) or "decoder" (the last PFB's Action Queries: one head for every topology,
+        # though its loss depends on the routing); README, Results, has what each measured.
         # scene_head regresses every object from the cameras' keypoints: a short gradient path
         # that teaches the stems to find small objects in a few hundred steps (with aux_head
         # alone, 3000 steps located the plate but none of the cubes).
@@ -835,14 +836,15 @@ class LiraPolicy(nn.Module):
     def _chunk(self, batch):
         task_feats, query_feats, task_valid, keypoints = self.features(batch)
         proprio = (batch["proprio"] - self.proprio_mean) / self.proprio_std  # (B, P)
-        if self.cfg.aux_layers == "decoder":  # aux_head reads the decoder's output features
-            pred, hidden = self.decoder(task_feats, query_feats, proprio, task_valid, True)
-            return pred, hidden.mean(1, keepdim=True), keypoints  # (B, H, A), (B, 1, d)
-        pred = self.decoder(task_feats, query_feats, proprio, task_valid)  # (B, H, A), normalised
-        return pred, self._aux_input(task_feats, query_feats, task_valid, keypoints), keypoints
+        # pred (B, H, A), normalised; hidden (B, H, d): the last PFB's normed Action Queries
+        pred, hidden = self.decoder(task_feats, query_feats, proprio, task_valid, True)
+        aux_input = self._aux_input(task_feats, query_feats, task_valid, keypoints, hidden)
+        return pred, aux_input, keypoints
 
-    def _aux_input(self, task_feats, query_feats, task_valid, keypoints):
-        """What aux_head reads, (B, layers read, D or cams*K*2): see LiraConfig.aux_layers."""
+    def _aux_input(self, task_feats, query_feats, task_valid, keypoints, hidden):
+        """What aux_head reads, (B, layers read, D, d or cams*K*2): see LiraConfig.aux_layers."""
+        if self.cfg.aux_layers == "decoder":  # the decoder's output, after routing
+            return hidden.mean(1, keepdim=True)  # (B, 1, d)
         if self.cfg.aux_layers == "keypoints":  # upstream of the VLM: no topology sees more
             return torch.cat([k.flatten(1) for k in keypoints], dim=1)[:, None]  # (B, 1, cams*K*2)
         if self.cfg.aux_layers == "task":  # masked mean over the last layer's task tokens

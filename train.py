@@ -605,9 +605,9 @@ def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options
             for j in live:
                 if record:
                     frames[j].append(np.concatenate([obs[j]["agentview"], obs[j]["wrist"]], 1))
-                obs[j], reward, terminated, truncated, infos[j] = envs[j].step(queues[j].pop(0))
+                obs[j], _, terminated, truncated, infos[j] = envs[j].step(queues[j].pop(0))
                 steps[j] += 1
-                best[j] = max(best[j], round(4 * reward))
+                best[j] = max(best[j], sim.STAGES.index(infos[j]["stage"]))
                 if terminated or truncated:
                     done[j] = bool(infos[j]["is_success"])
                     cubes, hand = envs[j].cube_positions(), envs[j].ee_pos()
