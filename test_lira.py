@@ -1468,6 +1468,22 @@ def test_paired_bootstrap_on_known_data():
         train.paired_bootstrap({0: np.ones(3)}, {0: np.ones(4)})
 
 
+def test_beside_paper_tables_pool_what_ran_and_mark_the_rest():
+    import train
+    stats = {"one-to-one": {"seeds": [0, 1], "nominal": [190, 200, 0.9, 0.97],
+                            "suite": [700, 1400, 0.47, 0.53]},
+             "lira": {"seeds": [0], "nominal": [99, 100, 0.9, 1.0], "suite": None}}
+    text = train.format_beside_paper(stats)
+    window, budget = text.split("\n\n")
+    rows = {line.split(" | ")[0].strip("| "): line.strip("|").split(" | ")[1:]
+            for line in window.splitlines()[2:]}
+    assert [x.strip() for x in rows["paper, LIBERO-Long"]] == ["95.4", "96.2", "97.6", "96.4", "93.7"]
+    assert [x.strip() for x in rows["here, nominal (seeds)"]] == ["95.0 (2)", "-", "99.0 (1)", "-", "-"]
+    assert [x.strip() for x in rows["here, suite average (seeds)"]] == ["50.0 (2)", "-", "-", "-", "-"]
+    assert budget.splitlines()[0] == "| query budget | last-layer | last-layer-3M | lira |"
+    assert "| here, nominal (seeds) | - | - | 99.0 (1) |" in budget
+
+
 def test_attention_probe_shares(tmp_path):
     import train
     cfg = LiraConfig.tiny(image_size=32, width=32, heads=2, mlp_hidden=64, decoder_width=32,

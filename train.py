@@ -995,7 +995,7 @@ def write_study_report(records: list, report_dir: str, manifest: dict) -> str:
         runs_n = [r for r in records if r["config"] == n and r["attention_mass"]]
         if runs_n:
             draw_attention_heatmap(n, runs_n, os.path.join(report_dir, f"attention-{n}.png"))
-    text = format_study(stats)
+    text = format_study(stats) + "\n\n" + format_beside_paper(stats)
     with open(os.path.join(report_dir, "study.md"), "w") as f:
         f.write(text + "\n")
     return text
@@ -1037,6 +1037,36 @@ def format_study(stats: dict) -> str:
                 f"{pct(pc[c][0] / pc[c][1])}" if c in pc and pc[c][1] else "-" for c in cats) +
                 f" | {pct(g[0] / g[1]) if g[1] else '-'} |")
     return "\n".join(lines)
+
+
+# The paper's LIBERO-Long success (%) that the study's configurations are set beside.
+PAPER_WINDOW = {"one-to-one": 95.4, "two-layer": 96.2, "lira": 97.6, "four-layer": 96.4,
+                "global": 93.7}  # Table tab:window_width (one-to-one = "matched layer")
+PAPER_BUDGET = {"last-layer": "90.2 (64 queries = M)",  # Table tab:query_budget
+                "last-layer-3M": "91.2 / 92.8 (128 / 256 queries; 3M = 192 not run)",
+                "lira": "97.6 (64 queries)"}
+
+
+def format_beside_paper(stats: dict) -> str:
+    """The window-width and query-budget tables: the paper's figure, then this study's pooled
+    nominal and suite-average success (%) with the number of seeds; '-' where a configuration
+    has no run yet."""
+    def here(n, key):
+        r = stats.get(n)
+        if not r or not r.get(key):
+            return "-"
+        k, e = r[key][0], r[key][1]
+        return f"{100 * k / e:.1f} ({len(r['seeds'])})"
+    blocks = []
+    for title, paper in (("window width", PAPER_WINDOW), ("query budget", PAPER_BUDGET)):
+        names = list(paper)
+        blocks.append("\n".join([
+            f"| {title} | " + " | ".join(names) + " |",
+            "|---|" + "---|" * len(names),
+            "| paper, LIBERO-Long | " + " | ".join(str(paper[n]) for n in names) + " |",
+            "| here, nominal (seeds) | " + " | ".join(here(n, "nominal") for n in names) + " |",
+            "| here, suite average (seeds) | " + " | ".join(here(n, "suite") for n in names) + " |"]))
+    return "\n\n".join(blocks)
 
 
 def draw_study_png(stats: dict, path: str):
