@@ -1484,6 +1484,21 @@ def test_beside_paper_tables_pool_what_ran_and_mark_the_rest():
     assert "| here, nominal (seeds) | - | - | 99.0 (1) |" in budget
 
 
+def test_attention_by_distance_on_a_known_case():
+    import train
+    # PFB 0 sees layers 0, 1; PFB 1 sees 0, 1, 2 (+ a far layer 3); shares with E^p sum to 1
+    rec = {"config": "x", "attention_mass": [
+        {"layers": {"0": 0.5, "1": 0.25}, "proprio": 0.25},
+        {"layers": {"0": 0.1, "1": 0.2, "2": 0.3, "3": 0.3}, "proprio": 0.1}]}
+    rows = train.attention_by_distance([rec, {**rec, "attention_mass": []}])
+    matched, near, far, prop, seeds = rows["x"]
+    assert seeds == 1
+    assert matched == pytest.approx((0.5 + 0.2) / 2) and near == pytest.approx((0.25 + 0.4) / 2)
+    assert far == pytest.approx(0.3 / 2) and prop == pytest.approx(0.35 / 2)
+    assert matched + near + far + prop == pytest.approx(1.0)
+    assert "| x | 0.35 | 0.33 | 0.15 | 0.17 | 1 |" in train.format_attention_by_distance([rec])
+
+
 def test_attention_probe_shares(tmp_path):
     import train
     cfg = LiraConfig.tiny(image_size=32, width=32, heads=2, mlp_hidden=64, decoder_width=32,

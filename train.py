@@ -988,14 +988,16 @@ def write_study_report(records: list, report_dir: str, manifest: dict) -> str:
     records = sorted(runs.values(), key=lambda r: (order.index(r["config"]), r["seed"]))
     names = [n for n in order if any(r["config"] == n for r in records)]
     stats = study_stats(records, names)
-    write_json({"manifest": manifest, "runs": records, "stats": stats, "versions": versions()},
+    write_json({"manifest": manifest, "runs": records, "stats": stats,
+                "attention_by_distance": attention_by_distance(records), "versions": versions()},
                os.path.join(report_dir, "study.json"))
     draw_study_png(stats, os.path.join(report_dir, "study.png"))
     for n in names:
         runs_n = [r for r in records if r["config"] == n and r["attention_mass"]]
         if runs_n:
             draw_attention_heatmap(n, runs_n, os.path.join(report_dir, f"attention-{n}.png"))
-    text = format_study(stats) + "\n\n" + format_beside_paper(stats)
+    text = "\n\n".join([format_study(stats), format_beside_paper(stats),
+                        format_attention_by_distance(records)])
     with open(os.path.join(report_dir, "study.md"), "w") as f:
         f.write(text + "\n")
     return text
@@ -1036,6 +1038,35 @@ def format_study(stats: dict) -> str:
             lines.append(f"| {n} | " + " | ".join(
                 f"{pct(pc[c][0] / pc[c][1])}" if c in pc and pc[c][1] else "-" for c in cats) +
                 f" | {pct(g[0] / g[1]) if g[1] else '-'} |")
+    return "\n".join(lines)
+
+
+def attention_by_distance(records: list) -> dict:
+    """Where each configuration's routed branch looks, relative to the PFB: the branch's
+    attention share on the matched layer (l = i), on layers at |l - i| = 1, on layers farther
+    away, and on E^p, averaged over PFBs and then over seeds. The four sum to 1 per PFB. It says
+    whether a wide window (e.g. global) still attends locally."""
+    out = {}
+    for r in records:
+        if not r["attention_mass"]:
+            continue
+        per_pfb = []
+        for i, m in enumerate(r["attention_mass"]):
+            near = {0: 0.0, 1: 0.0, 2: 0.0}
+            for l, share in m["layers"].items():
+                near[min(abs(int(l) - i), 2)] += share
+            per_pfb.append([near[0], near[1], near[2], m["proprio"]])
+        out.setdefault(r["config"], []).append(np.mean(per_pfb, axis=0))  # (4,)
+    return {n: [float(x) for x in np.mean(v, axis=0)] + [len(v)] for n, v in out.items()}
+
+
+def format_attention_by_distance(records: list) -> str:
+    rows = attention_by_distance(records)
+    lines = ["| configuration | matched layer (l = i) | distance 1 (l = i +- 1) | distance >= 2 | E^p "
+             "| seeds |",
+             "|---|---|---|---|---|---|"]
+    lines += [f"| {n} | {a:.2f} | {b:.2f} | {c:.2f} | {p:.2f} | {k} |"
+              for n, (a, b, c, p, k) in rows.items()]
     return "\n".join(lines)
 
 
