@@ -1010,8 +1010,9 @@ def format_study(stats: dict) -> str:
     def diff(d):
         if not d or d[3] == 0:
             return "-"
-        verdict = "" if d[1] > 0 or d[2] < 0 else " (interval covers 0)"
-        return f"{100 * d[0]:+.1f} [{100 * d[1]:+.1f}, {100 * d[2]:+.1f}]{verdict}"
+        verdict = "" if d[1] > 0 or d[2] < 0 else ", covers 0"
+        return (f"{100 * d[0]:+.1f} [{100 * d[1]:+.1f}, {100 * d[2]:+.1f}] "
+                f"({d[3]} paired seed{'s' if d[3] > 1 else ''}{verdict})")
     lines = ["| configuration | seeds | nominal (pooled, Wilson 95%) | per seed | vs one-to-one "
              "(paired, bootstrap 95%) | suite average | per seed | vs one-to-one |",
              "|---|---|---|---|---|---|---|---|"]
