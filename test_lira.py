@@ -1496,7 +1496,7 @@ def test_attention_by_distance_on_a_known_case():
     assert matched == pytest.approx((0.5 + 0.2) / 2) and near == pytest.approx((0.25 + 0.4) / 2)
     assert far == pytest.approx(0.3 / 2) and prop == pytest.approx(0.35 / 2)
     assert matched + near + far + prop == pytest.approx(1.0)
-    assert "| x | 0.35 | 0.33 | 0.15 | 0.17 | 1 |" in train.format_attention_by_distance([rec])
+    assert "| x | 0.35 | 0.33 | 0.15 | 0.17 | 1 |" in train.format_attention_by_distance(train.attention_by_distance([rec]))
 
 
 def test_attention_probe_shares(tmp_path):

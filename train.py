@@ -988,8 +988,9 @@ def write_study_report(records: list, report_dir: str, manifest: dict) -> str:
     records = sorted(runs.values(), key=lambda r: (order.index(r["config"]), r["seed"]))
     names = [n for n in order if any(r["config"] == n for r in records)]
     stats = study_stats(records, names)
+    by_distance = attention_by_distance(records)
     write_json({"manifest": manifest, "runs": records, "stats": stats,
-                "attention_by_distance": attention_by_distance(records), "versions": versions()},
+                "attention_by_distance": by_distance, "versions": versions()},
                os.path.join(report_dir, "study.json"))
     draw_study_png(stats, os.path.join(report_dir, "study.png"))
     for n in names:
@@ -997,7 +998,7 @@ def write_study_report(records: list, report_dir: str, manifest: dict) -> str:
         if runs_n:
             draw_attention_heatmap(n, runs_n, os.path.join(report_dir, f"attention-{n}.png"))
     text = "\n\n".join([format_study(stats), format_beside_paper(stats),
-                        format_attention_by_distance(records)])
+                        format_attention_by_distance(by_distance)])
     with open(os.path.join(report_dir, "study.md"), "w") as f:
         f.write(text + "\n")
     return text
@@ -1053,16 +1054,16 @@ def attention_by_distance(records: list) -> dict:
             continue
         per_pfb = []
         for i, m in enumerate(r["attention_mass"]):
-            near = {0: 0.0, 1: 0.0, 2: 0.0}
+            near = [0.0, 0.0, 0.0]  # matched, distance 1, distance >= 2
             for l, share in m["layers"].items():
                 near[min(abs(int(l) - i), 2)] += share
-            per_pfb.append([near[0], near[1], near[2], m["proprio"]])
+            per_pfb.append(near + [m["proprio"]])
         out.setdefault(r["config"], []).append(np.mean(per_pfb, axis=0))  # (4,)
     return {n: [float(x) for x in np.mean(v, axis=0)] + [len(v)] for n, v in out.items()}
 
 
-def format_attention_by_distance(records: list) -> str:
-    rows = attention_by_distance(records)
+def format_attention_by_distance(rows: dict) -> str:
+    """attention_by_distance's rows as a markdown table."""
     lines = ["| configuration | matched layer (l = i) | distance 1 (l = i +- 1) | distance >= 2 | E^p "
              "| seeds |",
              "|---|---|---|---|---|---|"]
