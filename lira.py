@@ -79,7 +79,7 @@ TOPOLOGIES = {
 }
 BRIDGE_FORMS = ("separate", "joint")  # Bridge Attention: see BridgeAttention
 CONDITIONS = ("both", "task", "query")  # what a PFB attends to besides itself (Fig. 3 ablation)
-AUX_READS = ("last", "all", "task", "keypoints", "decoder")  # what aux_head reads (LiraConfig)
+AUX_READS = ("last", "all", "each", "task", "keypoints", "decoder")  # aux_head's input (LiraConfig)
 
 
 @dataclass
@@ -117,7 +117,8 @@ class LiraConfig:
     scene_dim: int = 0  # privileged target regressed from all cameras' keypoints
     aux_weight: float = 1.0
     aux_layers: str = "last"  # aux_head reads: "last" (R^(L)), "all" layers' queries alike,
-    #                           "task" (the last layer's task tokens, routed alike by every topology)
+    #                           "each" (every layer's queries, own head, full weight each),
+    #                           "task" (the last layer's task tokens, routed alike by all),
     #                           "keypoints" (the cameras' keypoints, before any routing) or
     #                           "decoder" (the last PFB's Action Queries: every topology alike)
 
@@ -749,6 +750,19 @@ def l1_chunk_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 # The policy: VLM + decoder, normalisation, training and inference
 # ---------------------------------------------------------------------------------------------
 
+class LayerwiseLinear(nn.Module):
+    """L independent linear maps, one per layer read: (B, L, n_in) -> (B, L, n_out). The probe
+    of aux_layers="each", so that no layer's estimate is tied to another's basis."""
+
+    def __init__(self, n_layers: int, n_in: int, n_out: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.randn(n_layers, n_in, n_out) * 0.02)  # as _init_weights
+        self.bias = nn.Parameter(torch.zeros(n_layers, n_out))
+
+    def forward(self, x):
+        return torch.einsum("bli,lio->blo", x, self.weight) + self.bias  # (B, L, n_out)
+
+
 class LiraPolicy(nn.Module):
     """TinyVLM + ActionDecoder, with normalisation statistics stored as buffers.
 
@@ -774,15 +788,22 @@ class LiraPolicy(nn.Module):
         # cfg.aux_layers names: "last" (the default: R^(L), the reading that learned on every
         # seed tried, but LIRA routes R^(L) to two PFBs and one-to-one to one, so it may favour
         # LIRA), "task" (the last layer's task tokens, which every topology routes alike), "all"
-        # (one shared probe per layer's queries, losses averaged), "keypoints" (upstream of
-        # the VLM) or "decoder" (the last PFB's Action Queries: one head for every topology,
-        # though its loss depends on the routing); README, Results, has what each measured.
+        # (one shared probe per layer's queries, losses averaged), "each" (one probe per
+        # layer's queries, losses added: every layer gets what "last" gives R^(L)),
+        # "keypoints" (upstream of the VLM) or "decoder" (the last PFB's Action Queries: one
+        # head for every topology, though its loss depends on the routing); README, Results,
+        # has what each measured.
         # scene_head regresses every object from the cameras' keypoints: a short gradient path
         # that teaches the stems to find small objects in a few hundred steps (with aux_head
         # alone, 3000 steps located the plate but none of the cubes).
         aux_in = {"keypoints": cfg.n_cameras * cfg.keypoints * 2,
                   "decoder": cfg.decoder_width}.get(cfg.aux_layers, cfg.width)
-        self.aux_head = nn.Linear(aux_in, cfg.aux_dim) if cfg.aux_dim else None
+        if not cfg.aux_dim:
+            self.aux_head = None
+        elif cfg.aux_layers == "each":
+            self.aux_head = LayerwiseLinear(cfg.layers, aux_in, cfg.aux_dim)
+        else:
+            self.aux_head = nn.Linear(aux_in, cfg.aux_dim)
         self.scene_head = (nn.Linear(cfg.n_cameras * cfg.keypoints * 2, cfg.scene_dim)
                            if cfg.scene_dim else None)
         self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
@@ -850,7 +871,7 @@ class LiraPolicy(nn.Module):
         if self.cfg.aux_layers == "task":  # masked mean over the last layer's task tokens
             w = task_valid[..., None].float()  # (B, N, 1)
             return ((task_feats[-1] * w).sum(1) / w.sum(1).clamp(min=1))[:, None]  # (B, 1, D)
-        read = query_feats if self.cfg.aux_layers == "all" else query_feats[:, -1:]
+        read = query_feats if self.cfg.aux_layers in ("all", "each") else query_feats[:, -1:]
         return read.mean(2)  # (B, L or 1, D): each layer's queries pooled
 
     def forward(self, batch):
@@ -863,7 +884,10 @@ class LiraPolicy(nn.Module):
         if self.aux_head is not None and "aux_target" in batch:
             aux = self.aux_head(aux_input)  # (B, layers read, aux_dim): one estimate each
             aux_target = (batch["aux_target"] - self.aux_mean) / self.aux_std  # (B, aux_dim)
-            aux_loss = (aux - aux_target[:, None]).abs().mean()  # every layer read weighs the same
+            per_read = (aux - aux_target[:, None]).abs().mean(dim=(0, 2))  # (layers read,)
+            # every layer read weighs the same: "all" averages them (R^(L) gets 1/L of what
+            # "last" gives it), "each" adds them (every layer gets what "last" gives R^(L))
+            aux_loss = per_read.sum() if self.cfg.aux_layers == "each" else per_read.mean()
             if self.scene_head is not None and "scene_target" in batch:
                 kp = torch.cat([k.flatten(1) for k in keypoints], dim=1)  # (B, cams*K*2)
                 scene = self.scene_head(kp)  # (B, scene_dim)

@@ -1371,6 +1371,33 @@ def test_aux_signal_is_the_same_for_every_routing(aux_layers):
     assert len(set(losses.values())) == 1, losses
 
 
+def test_each_aux_reading_supervises_every_layer_at_the_weight_last_gives_the_last():
+    """aux_layers='each': one head per layer, and the aux loss is the sum of the per-layer L1s,
+    so every layer's queries get the supervision that 'last' gives R^(L); 'all' averages them."""
+    torch.manual_seed(0)
+    kw = dict(image_size=32, width=32, heads=2, mlp_hidden=64, decoder_width=32, decoder_heads=2,
+              decoder_mlp_hidden=64, keypoints=4, layers=3, scene_dim=0)
+    each = LiraPolicy(LiraConfig.tiny(aux_layers="each", **kw))
+    batch = fake_batch(each.cfg, 4)
+    _, aux_input, _ = each._chunk(batch)
+    assert aux_input.shape == (4, 3, 32) and each.aux_head.weight.shape == (3, 32, 12)
+    est = each.aux_head(aux_input)  # (B, L, aux_dim)
+    for l in range(3):  # layer l's estimate uses its own head only
+        own = aux_input[:, l] @ each.aux_head.weight[l] + each.aux_head.bias[l]
+        torch.testing.assert_close(est[:, l], own)
+    target = (batch["aux_target"] - each.aux_mean) / each.aux_std
+    per_layer = [(est[:, l] - target).abs().mean() for l in range(3)]
+    _, info = each(batch)
+    assert info["aux_l1"] == pytest.approx(float(sum(per_layer)), rel=1e-5)
+    # "last" with layer L's head is exactly the last term of that sum
+    last = LiraPolicy(LiraConfig.tiny(aux_layers="last", **kw))
+    state = {k: v for k, v in each.state_dict().items() if not k.startswith("aux_head.")}
+    state["aux_head.weight"] = each.aux_head.weight[-1].T.detach().clone()
+    state["aux_head.bias"] = each.aux_head.bias[-1].detach().clone()
+    last.load_state_dict(state, strict=True)
+    assert last(batch)[1]["aux_l1"] == pytest.approx(float(per_layer[-1]), rel=1e-5)
+
+
 def test_keypoint_aux_signal_stays_upstream_of_the_vlm_layers():
     """aux_layers='keypoints': the aux loss trains the vision encoders only, never a VLM layer,
     the queries or the decoder, so it cannot favour a topology."""
