@@ -116,8 +116,9 @@ class LiraConfig:
     aux_dim: int = 0  # privileged target regressed from the features aux_layers names
     scene_dim: int = 0  # privileged target regressed from all cameras' keypoints
     aux_weight: float = 1.0
-    aux_layers: str = "last"  # aux_head reads: "last" (R^(L)), "all" layers' queries alike,
-    #                           "each" (every layer's queries, own head, full weight each),
+    aux_layers: str = "each"  # aux_head reads: "each" (every layer's queries, own probe, full
+    #                           weight each: favours no topology), "last" (R^(L) only: the
+    #                           routing study's reading), "all" layers' queries, one shared probe,
     #                           "task" (the last layer's task tokens, routed alike by all),
     #                           "keypoints" (the cameras' keypoints, before any routing) or
     #                           "decoder" (the last PFB's Action Queries: every topology alike)
@@ -785,11 +786,13 @@ class LiraPolicy(nn.Module):
         self.decoder = ActionDecoder(cfg)
         # Auxiliary heads (training signal only, never used to act). aux_head regresses the
         # named cube and the plate (train.py), grounding the instruction, from what
-        # cfg.aux_layers names: "last" (the default: R^(L), the reading that learned on every
-        # seed tried, but LIRA routes R^(L) to two PFBs and one-to-one to one, so it may favour
-        # LIRA), "task" (the last layer's task tokens, which every topology routes alike), "all"
-        # (one shared probe per layer's queries, losses averaged), "each" (one probe per
-        # layer's queries, losses added: every layer gets what "last" gives R^(L)),
+        # cfg.aux_layers names. "each" (the default): every layer's pooled queries R^(l), each
+        # with its own linear probe, the L per-layer L1s added, so every layer gets the
+        # supervision "last" gives R^(L) and no topology is favoured: a routing changes what
+        # reads R^(l), not what supervises it. "last" (R^(L) alone; the routing study's
+        # reading) favours the topologies that route R^(L) to more PFBs: LIRA to two, one-to-one
+        # to one. The others: "all" (one shared probe on every layer's queries, losses
+        # averaged), "task" (the last layer's task tokens, routed alike by every topology),
         # "keypoints" (upstream of the VLM) or "decoder" (the last PFB's Action Queries: one
         # head for every topology, though its loss depends on the routing); README, Results,
         # has what each measured.
