@@ -1381,9 +1381,9 @@ def test_each_aux_reading_supervises_every_layer_at_the_weight_last_gives_the_la
     batch = fake_batch(each.cfg, 4)
     _, aux_input, _ = each._chunk(batch)
     assert aux_input.shape == (4, 3, 32) and each.aux_head.weight.shape == (3, 32, 12)
-    est = each.aux_head(aux_input)  # (B, L, aux_dim)
+    est = each.aux_head(aux_input).detach()  # (B, L, aux_dim)
     for l in range(3):  # layer l's estimate uses its own head only
-        own = aux_input[:, l] @ each.aux_head.weight[l] + each.aux_head.bias[l]
+        own = (aux_input[:, l] @ each.aux_head.weight[l] + each.aux_head.bias[l]).detach()
         torch.testing.assert_close(est[:, l], own)
     target = (batch["aux_target"] - each.aux_mean) / each.aux_std
     per_layer = [(est[:, l] - target).abs().mean() for l in range(3)]
