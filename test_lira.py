@@ -1643,6 +1643,64 @@ def test_evaluation_records_how_far_each_failure_got(tmp_path):
     assert sum(stages.values()) == m["n_episodes"] - m["n_success"] >= wrong >= 0
     assert all(e["nearest_cube_at_end"] in sim.COLORS for e in m["episodes"])
     assert all(e["best_stage"] in sim.STAGES for e in m["episodes"])
+    probe = m["grounding_probe"]  # the default aux reading, "each": one estimate per layer
+    assert probe["frames"] == m["n_episodes"] and len(probe["layers"]) == m["config"]["layers"]
+    assert all(l["median_cm"] >= 0 and 0 <= l["wrong_cube"] <= 1 for l in probe["layers"])
+
+
+class _CubeOracle:
+    """Stands in for a policy in grounding_probe: puts the named cube (offset=0) or the next
+    colour's cube (offset=1) of each environment's scene at every one of `reads` layers."""
+
+    def __init__(self, envs, offset, reads=2):
+        self.envs, self.offset, self.reads = envs, offset, reads
+
+    def predict_privileged(self, obs):
+        rows = []
+        for env, instruction in zip(self.envs, obs["instruction"]):
+            colour = sim.COLORS[(sim.COLORS.index(env.target) + self.offset) % len(sim.COLORS)]
+            rows.append(np.tile(env.cube_positions()[colour], (self.reads, 1)))
+        est = torch.tensor(np.stack(rows), dtype=torch.float32)  # (B, reads, 3)
+        return torch.cat([est, torch.zeros(len(rows), self.reads, 9)], -1)  # (B, reads, 12)
+
+
+def test_grounding_probe_scores_the_named_cube_right_and_another_cube_wrong():
+    import train
+    envs = [sim.PickPlaceEnv(sim.SimConfig(image_size=32)) for _ in range(2)]
+    seeds = [10_000_000 + k for k in range(3)]  # two waves, the second not full
+    right = train.grounding_probe(_CubeOracle(envs, 0), envs, seeds, torch.device("cpu"))
+    assert right["frames"] == 3 and len(right["layers"]) == 2
+    assert all(l["median_cm"] < 1e-3 and l["wrong_cube"] == 0 for l in right["layers"])
+    wrong = train.grounding_probe(_CubeOracle(envs, 1), envs, seeds, torch.device("cpu"))
+    assert all(l["wrong_cube"] == 1 and l["median_cm"] > 2 for l in wrong["layers"])
+    for env in envs:
+        env.close()
+
+
+def test_batches_oversample_episode_openings_only_when_asked():
+    """start_share = 0 draws exactly what uniform sampling draws; start_share = 0.5 puts half
+    the batch on the first start_frames frames of episodes, the rest anywhere."""
+    import train
+    lengths = np.array([5, 12, 3, 20])
+    n = int(lengths.sum())
+    demos = {"lengths": lengths, "instructions": np.array(["put the red cube on the plate"] * 4),
+             "proprio": np.zeros((n, 8), np.float32), "privileged": np.zeros((n, 6), np.float32),
+             "cubes": np.zeros((n, 9), np.float32), "actions": np.zeros((n, 4), np.float32)}
+    data = train.ChunkDataset(demos, LiraConfig.tiny())
+    uniform = train.TrainConfig(batch_size=64)
+    assert np.array_equal(data.sample(uniform, torch.Generator().manual_seed(3)),
+                          torch.randint(n, (64,), generator=torch.Generator().manual_seed(3)).numpy())
+    tcfg = train.TrainConfig(batch_size=64, start_share=0.5, start_frames=4)
+    idx = data.sample(tcfg, torch.Generator().manual_seed(3))
+    assert idx.shape == (64,) and idx.min() >= 0 and idx.max() < n
+    offset = idx - data.starts[data.episode[idx]]  # frame number inside its episode
+    assert (offset[:32] < 4).all() and len(set(data.episode[idx[:32]])) > 1
+    assert (offset[32:] >= 4).any()
+    assert np.array_equal(idx, data.sample(tcfg, torch.Generator().manual_seed(3)))
+    with pytest.raises(ValueError, match="start_share"):
+        train.TrainConfig(start_share=1.5)
+    with pytest.raises(ValueError, match="start_frames"):
+        train.TrainConfig(start_frames=0)
 
 
 @pytest.mark.parametrize("words_first", [False, True])

@@ -65,6 +65,8 @@ class TrainConfig:
     grad_clip: float = 1.0
     ema: float = 0.0  # decay of a weight average to save and evaluate instead (0 = off)
     augment: int = 0  # random shift of each training image by up to this many pixels (0 = off)
+    start_share: float = 0.0  # share of each batch from episode openings (ChunkDataset.sample)
+    start_frames: int = 4  # an opening: an episode's first frames, where only the words tell
     ckpt_every: int = 500  # steps between checkpoints (and at the end)
     # --- evaluation ---------------------------------------------------------------------
     eval_episodes: int = 100
@@ -85,11 +87,12 @@ class TrainConfig:
     def __post_init__(self):
         for name in ("seed", "demos", "workers", "steps", "batch_size", "warmup", "ckpt_every",
                      "eval_episodes", "eval_seed", "n_action_steps", "eval_batch", "threads",
-                     "suite_episodes", "eval_steps", "augment"):
+                     "suite_episodes", "eval_steps", "augment", "start_frames"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
                 raise ValueError(f"{name}={v!r}: expected an integer")
-        for name in ("demo_noise", "lr", "weight_decay", "grad_clip", "ema", "log_every"):
+        for name in ("demo_noise", "lr", "weight_decay", "grad_clip", "ema", "log_every",
+                     "start_share"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"{name}={v!r}: expected a finite number")
@@ -109,6 +112,11 @@ class TrainConfig:
                 raise ValueError(f"{name}={getattr(self, name)}: expected a number >= 0 (0 = off)")
         if self.lr <= 0 or self.log_every <= 0:
             raise ValueError(f"lr={self.lr}, log_every={self.log_every}: expected numbers > 0")
+        if not 0 <= self.start_share <= 1:
+            raise ValueError(f"start_share={self.start_share}: expected a share in [0, 1] (0 = "
+                             f"uniform over all frames)")
+        if self.start_frames < 1:
+            raise ValueError(f"start_frames={self.start_frames}: expected a positive integer")
         if not 0 <= self.ema < 1:
             raise ValueError(f"ema={self.ema}: expected a decay in [0, 1) (0 = no averaging)")
         if self.demos > 100_000:
@@ -317,9 +325,26 @@ class ChunkDataset:
         frame = np.arange(lengths.sum())
         self.chunk_idx = np.minimum(frame[:, None] + np.arange(cfg.chunk), ends[:, None] - 1)
         self.episode = np.repeat(np.arange(len(lengths)), lengths)  # (frames,)
+        self.starts, self.lengths = starts, lengths  # (episodes,) each
         self.words = lira.tokenize([str(s) for s in demos["instructions"]], cfg.max_words)
         self.n = int(lengths.sum())
         self.aux, self.scene = aux_targets(demos)  # (frames, 12), (frames, 24)
+
+    def sample(self, tcfg: TrainConfig, generator: torch.Generator) -> np.ndarray:
+        """Frame indices of one training batch (B,), drawn from `generator`: uniform over all
+        frames, except that a share tcfg.start_share of the batch comes from the first
+        tcfg.start_frames frames of uniformly drawn episodes (our choice; not in the paper).
+        Why: the scripted expert heads for the named cube from its first step, so after a few
+        frames the hand's position and the wrist view already tell which cube it is, and a
+        policy can fit those frames without reading the instruction. Only the opening frames
+        need the words; uniform sampling gives them ~4/43 of each batch (README, Results)."""
+        idx = torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()
+        n_start = int(round(tcfg.start_share * tcfg.batch_size))
+        if n_start:
+            ep = torch.randint(len(self.starts), (n_start,), generator=generator).numpy()
+            offset = torch.randint(tcfg.start_frames, (n_start,), generator=generator).numpy()
+            idx[:n_start] = self.starts[ep] + np.minimum(offset, self.lengths[ep] - 1)
+        return idx  # (B,)
 
     def batch(self, idx: np.ndarray) -> dict:
         d = self.d
@@ -467,7 +492,7 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
         lr = lr_at(step, tcfg)
         for group in opt.param_groups:
             group["lr"] = lr
-        idx = torch.randint(data.n, (tcfg.batch_size,), generator=sampler).numpy()
+        idx = data.sample(tcfg, sampler)  # (B,)
         batch = data.batch(idx)
         if tcfg.augment:
             batch = random_shift(batch, tcfg.augment, sampler)
@@ -664,6 +689,39 @@ class AttentionProbe:
             mass["gate"] = float(torch.tanh(block.bridge.gate).item())
             pfbs.append(mass)
         return {"frames": self.frames, "pfb": pfbs}
+
+
+def grounding_probe(policy: LiraPolicy, envs: list, seeds: list, device) -> dict:
+    """The grounding diagnostic: on the first frame of each held-out episode (the hand far from
+    every cube, before the policy has acted), where aux_head puts the named cube, per layer read
+    (LiraConfig.aux_layers). Returns {"frames", "layers": [{"median_cm", "wrong_cube"}]}:
+    the median distance from the true named cube (cm) and the share of episodes whose estimate
+    is nearer another cube. A run whose features picked the wrong cube shows it here; one whose
+    features are right but whose actions are not does not."""
+    errors, wrong = [], []
+    for w0 in range(0, len(seeds), len(envs)):
+        obs, infos, cubes = [], [], []
+        for env, seed in zip(envs, seeds[w0:w0 + len(envs)]):
+            o, info = env.reset(seed=int(seed))
+            obs.append(o), infos.append(info), cubes.append(env.cube_positions())
+        est = policy.predict_privileged(obs_batch(obs, infos, device))[..., :3].cpu().numpy()
+        for j, info in enumerate(infos):  # est[j]: (layers read, 3), the named cube per layer
+            true = np.asarray(info["privileged"][:3])
+            errors.append(np.linalg.norm(est[j] - true, axis=-1))
+            dists = {c: np.linalg.norm(est[j] - p, axis=-1) for c, p in cubes[j].items()}
+            wrong.append(np.stack([dists[c] for c in dists if c != info["target"]]).min(0)
+                         < dists[info["target"]])
+    errors, wrong = np.stack(errors), np.stack(wrong)  # (episodes, layers read)
+    return {"frames": len(errors),
+            "layers": [{"median_cm": float(np.median(errors[:, l]) * 100),
+                        "wrong_cube": float(wrong[:, l].mean())} for l in range(errors.shape[1])]}
+
+
+def format_grounding(g: dict) -> str:
+    cells = "  ".join(f"{l + 1}: {m['median_cm']:.1f} cm, {m['wrong_cube']:.0%} wrong"
+                      for l, m in enumerate(g["layers"]))
+    return (f"[grounding] aux_head's named-cube estimate on the first frame of {g['frames']} "
+            f"held-out episodes, per layer read: {cells}")
 
 
 def format_attention(att: dict) -> str:
@@ -1261,7 +1319,7 @@ def profile_training(cfg: LiraConfig, tcfg: TrainConfig, data: "ChunkDataset", s
             sw.total.clear()
             t_start = time.perf_counter()
         with sw("data"):
-            idx = torch.randint(data.n, (tcfg.batch_size,), generator=gen).numpy()
+            idx = data.sample(tcfg, gen)  # (B,)
             batch = data.batch(idx)
             if tcfg.augment:
                 batch = random_shift(batch, tcfg.augment, gen)
@@ -1579,6 +1637,9 @@ def evaluate_and_report(policy, cfg, tcfg, args, device, phases) -> dict:
     if probe is not None:  # measured on the nominal held-out frames the policy re-planned on
         out["attention"] = probe.close()
         log(format_attention(out["attention"]))
+    if isinstance(policy, LiraPolicy) and policy.aux_head is not None:
+        out["grounding_probe"] = grounding_probe(policy, envs, seeds, device)
+        log(format_grounding(out["grounding_probe"]))
     if args.perturb:
         cats = list(sim.CATEGORIES) + ["grounding"] if args.perturb == "all" else [args.perturb]
         suite_seeds = seeds[:tcfg.suite_episodes or len(seeds)]
