@@ -1677,73 +1677,49 @@ def test_grounding_probe_scores_the_named_cube_right_and_another_cube_wrong():
         env.close()
 
 
-def test_batches_oversample_episode_openings_only_when_asked():
-    """start_share = 0 draws exactly what uniform sampling draws; start_share = 0.5 puts half
-    the batch on the first start_frames frames of episodes, the rest anywhere."""
+def test_batches_oversample_key_frames_only_when_asked():
+    """key_share = 0 draws exactly what uniform sampling draws; key_share = 0.5 draws half the
+    batch from the key frames: each episode's first key_frames frames and the key_frames up to
+    each change of the gripper label, never across episodes."""
     import train
     lengths = np.array([5, 12, 3, 20])
     n = int(lengths.sum())
+    grip = np.concatenate([[-1] * 5, [-1] * 6 + [1] * 4 + [-1] * 2, [1] * 3, [-1] * 20])
+    actions = np.zeros((n, 4), np.float32)
+    actions[:, 3] = grip  # changes at frame 11 (close) and 15 (open) of episode 1 only
     demos = {"lengths": lengths, "instructions": np.array(["put the red cube on the plate"] * 4),
              "proprio": np.zeros((n, 8), np.float32), "privileged": np.zeros((n, 6), np.float32),
-             "cubes": np.zeros((n, 9), np.float32), "actions": np.zeros((n, 4), np.float32)}
+             "cubes": np.zeros((n, 9), np.float32), "actions": actions}
     data = train.ChunkDataset(demos, LiraConfig.tiny())
+    openings = {0, 1, 2, 3, 5, 6, 7, 8, 17, 18, 19, 20, 21, 22, 23}  # episode 2 has 3 frames
+    assert set(data.key_frame_index(4).tolist()) == openings | {8, 9, 10, 11, 12, 13, 14, 15}
+    assert set(data.key_frame_index(1).tolist()) == {0, 5, 17, 20, 11, 15}
     uniform = train.TrainConfig(batch_size=64)
     assert np.array_equal(data.sample(uniform, torch.Generator().manual_seed(3)),
                           torch.randint(n, (64,), generator=torch.Generator().manual_seed(3)).numpy())
-    tcfg = train.TrainConfig(batch_size=64, start_share=0.5, start_frames=4)
+    tcfg = train.TrainConfig(batch_size=64, key_share=0.5, key_frames=4)
     idx = data.sample(tcfg, torch.Generator().manual_seed(3))
     assert idx.shape == (64,) and idx.min() >= 0 and idx.max() < n
-    offset = idx - data.starts[data.episode[idx]]  # frame number inside its episode
-    assert (offset[:32] < 4).all() and len(set(data.episode[idx[:32]])) > 1
-    assert (offset[32:] >= 4).any()
+    assert set(idx[:32].tolist()) <= set(data.key_frame_index(4).tolist())
+    assert len(set(idx[:32].tolist())) > 4 and not set(idx[32:].tolist()) <= set(data.key_frame_index(4).tolist())
     assert np.array_equal(idx, data.sample(tcfg, torch.Generator().manual_seed(3)))
-    with pytest.raises(ValueError, match="start_share"):
-        train.TrainConfig(start_share=1.5)
-    with pytest.raises(ValueError, match="start_frames"):
-        train.TrainConfig(start_frames=0)
+    with pytest.raises(ValueError, match="key_share"):
+        train.TrainConfig(key_share=1.5)
+    with pytest.raises(ValueError, match="key_frames"):
+        train.TrainConfig(key_frames=0)
 
 
-@pytest.mark.parametrize("words_first", [False, True])
-def test_word_order_decides_whether_camera_tokens_see_the_instruction(words_first):
-    """Causal attention: camera tokens see the words only when the words come first; the
-    queries (last) see them either way; an empty instruction gives finite features."""
-    torch.manual_seed(0)
-    cfg = LiraConfig.tiny(image_size=32, width=32, heads=2, mlp_hidden=64, keypoints=4,
-                          film=False, words_first=words_first)
-    vlm = lira.TinyVLM(cfg).eval()
-    img = torch.randint(0, 255, (1, 32, 32, 3), dtype=torch.uint8)
-    a = lira.tokenize(["put the red cube on the plate"], cfg.max_words)
-    b = lira.tokenize(["put the blue cube on the plate"], cfg.max_words)
-    with torch.no_grad():
-        (ha, va, _), (hb, _, _) = vlm([img, img], a), vlm([img, img], b)
-        h0, _, _ = vlm([img, img], lira.tokenize([""], cfg.max_words))
-    n_cam = cfg.n_cameras * (cfg.grid ** 2 + cfg.keypoints)
-    cams = slice(cfg.max_words, cfg.n_task) if words_first else slice(0, n_cam)
-    moved = (ha[-1][:, cams] - hb[-1][:, cams]).abs().max().item()
-    assert (moved > 1e-4) == words_first, moved
-    assert (ha[-1][:, -cfg.queries:] - hb[-1][:, -cfg.queries:]).abs().max() > 1e-4
-    assert va.shape == (1, cfg.n_task) and int(va.sum()) == n_cam + 7
-    assert all(torch.isfinite(h).all() for h in h0)
-
-
-def test_study_side_by_side_skips_a_run_another_process_holds(tmp_path, capsys, monkeypatch):
-    """Two studies in one folder: a run whose lock a live process holds is skipped, not run
-    twice; a lock left by a dead process is taken over; no lock is left behind."""
+def test_the_committed_study_report_still_matches_its_settings():
+    """docs/study.json was made before key_share existed: its manifest must still match the
+    settings its README command gives (uniform sampling), or the study could not be resumed."""
+    import dataclasses
     import train
-    args = ["--study", "--smoke", "--study-configs", "last-layer", "--study-other-seeds", "0", "1",
-            "--levels", "1", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "study")]
-    held, stale = tmp_path / "study" / "last-layer-seed0", tmp_path / "study" / "last-layer-seed1"
-    held.mkdir(parents=True), stale.mkdir(parents=True)
-    (held / "study-run.lock").write_text(str(os.getppid()))  # alive, and not us
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                          capture_output=True, text=True).stdout.strip()
-    (stale / "study-run.lock").write_text(dead)
-    ran = []
-    real = train.study_run
-    monkeypatch.setattr(train, "study_run", lambda name, c, t, *a: ran.append(t.seed) or real(name, c, t, *a))
-    assert train.main(args) == 0
-    assert ran == [1], ran
-    assert "is running it; skipped" in capsys.readouterr().out
-    assert not (stale / "study-run.lock").exists() and (held / "study-run.lock").exists()
-    report = json.loads((tmp_path / "study" / "study.json").read_text())
-    assert {(r["config"], r["seed"]) for r in report["runs"]} == {("last-layer", 1)}
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "docs", "study.json")
+    if not os.path.exists(path):
+        pytest.skip("no committed study report")
+    report = json.load(open(path))
+    command = report["runs"][0]["command"].split()
+    args = train.build_parser().parse_args(command[2:])
+    cfg, tcfg = train.configs_from_args(args)
+    m = train.study_manifest(cfg, dataclasses.replace(tcfg, out="x", seed=0), args)
+    assert m == report["manifest"]

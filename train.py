@@ -10,8 +10,12 @@ Phases (each prints a progress line every few seconds):
     everything that determines them (including the source of sim.py, so a stale cache is
     never used);
  2. training: AdamW, linear warm-up then cosine decay, Eq. 3 on normalised action chunks;
+    batches oversample the episodes' opening frames, where only the instruction names the cube
+    (ChunkDataset.sample);
  3. evaluation: closed loop on seeds eval_seed.. (disjoint from every training seed): predict
-    H = chunk actions, execute the first n_action_steps, re-plan. Success with a Wilson 95% CI.
+    H = chunk actions, execute the first n_action_steps, re-plan. Success with a Wilson 95% CI,
+    the furthest stage each failure reached, the attention probe and the grounding probe (where
+    the aux head puts the named cube on each episode's first frame).
 Artifacts in --out: checkpoint.pt (weights, both configs, normalisation statistics, optimizer,
 step and RNG state), metrics.json, loss.csv, loss.png, rollout.gif.
 
@@ -65,8 +69,8 @@ class TrainConfig:
     grad_clip: float = 1.0
     ema: float = 0.0  # decay of a weight average to save and evaluate instead (0 = off)
     augment: int = 0  # random shift of each training image by up to this many pixels (0 = off)
-    start_share: float = 0.0  # share of each batch from episode openings (ChunkDataset.sample)
-    start_frames: int = 4  # an opening: an episode's first frames, where only the words tell
+    key_share: float = 0.0  # share of each batch drawn from key frames (ChunkDataset.sample)
+    key_frames: int = 4  # frames per decision: an episode's first ones, those before a grip change
     ckpt_every: int = 500  # steps between checkpoints (and at the end)
     # --- evaluation ---------------------------------------------------------------------
     eval_episodes: int = 100
@@ -87,12 +91,12 @@ class TrainConfig:
     def __post_init__(self):
         for name in ("seed", "demos", "workers", "steps", "batch_size", "warmup", "ckpt_every",
                      "eval_episodes", "eval_seed", "n_action_steps", "eval_batch", "threads",
-                     "suite_episodes", "eval_steps", "augment", "start_frames"):
+                     "suite_episodes", "eval_steps", "augment", "key_frames"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int):
                 raise ValueError(f"{name}={v!r}: expected an integer")
         for name in ("demo_noise", "lr", "weight_decay", "grad_clip", "ema", "log_every",
-                     "start_share"):
+                     "key_share"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"{name}={v!r}: expected a finite number")
@@ -112,11 +116,11 @@ class TrainConfig:
                 raise ValueError(f"{name}={getattr(self, name)}: expected a number >= 0 (0 = off)")
         if self.lr <= 0 or self.log_every <= 0:
             raise ValueError(f"lr={self.lr}, log_every={self.log_every}: expected numbers > 0")
-        if not 0 <= self.start_share <= 1:
-            raise ValueError(f"start_share={self.start_share}: expected a share in [0, 1] (0 = "
+        if not 0 <= self.key_share <= 1:
+            raise ValueError(f"key_share={self.key_share}: expected a share in [0, 1] (0 = "
                              f"uniform over all frames)")
-        if self.start_frames < 1:
-            raise ValueError(f"start_frames={self.start_frames}: expected a positive integer")
+        if self.key_frames < 1:
+            raise ValueError(f"key_frames={self.key_frames}: expected a positive integer")
         if not 0 <= self.ema < 1:
             raise ValueError(f"ema={self.ema}: expected a decay in [0, 1) (0 = no averaging)")
         if self.demos > 100_000:
@@ -330,20 +334,34 @@ class ChunkDataset:
         self.n = int(lengths.sum())
         self.aux, self.scene = aux_targets(demos)  # (frames, 12), (frames, 24)
 
+    def key_frame_index(self, k: int) -> np.ndarray:
+        """The key frames (sorted frame indices): where the expert takes a decision that the
+        frames after it give away. In each episode, its first k frames (which cube: only the
+        words tell, since the hand then heads for that cube) and the k frames up to each change
+        of the gripper label (when to close and when to open: rare frames, one event each)."""
+        grip = np.sign(self.d["actions"][:, -1])  # (frames,) the gripper label's sign
+        change = np.flatnonzero(grip[1:] != grip[:-1]) + 1  # first frame of each new label
+        change = change[self.starts[self.episode[change]] != change]  # not across episodes
+        first = self.starts[self.episode[change]]  # (changes,) clipped at the episode's start
+        key = [self.starts[:, None] + np.arange(k)[None, :]]  # (episodes, k) openings
+        key = [np.minimum(key[0], (self.starts + self.lengths - 1)[:, None]).ravel()]
+        key.append(np.maximum(change[:, None] - np.arange(k)[None, :], first[:, None]).ravel())
+        return np.unique(np.concatenate(key))
+
     def sample(self, tcfg: TrainConfig, generator: torch.Generator) -> np.ndarray:
         """Frame indices of one training batch (B,), drawn from `generator`: uniform over all
-        frames, except that a share tcfg.start_share of the batch comes from the first
-        tcfg.start_frames frames of uniformly drawn episodes (our choice; not in the paper).
-        Why: the scripted expert heads for the named cube from its first step, so after a few
-        frames the hand's position and the wrist view already tell which cube it is, and a
-        policy can fit those frames without reading the instruction. Only the opening frames
-        need the words; uniform sampling gives them ~4/43 of each batch (README, Results)."""
+        frames, except that a share tcfg.key_share of the batch is drawn uniformly from the key
+        frames (key_frame_index; our choice, not in the paper). Why: uniform sampling gives the
+        frames where the instruction decides the target ~4/43 of a batch, and a policy can fit
+        the rest without reading the words (the hand's path gives the cube away); it then
+        picks a cube at chance. The release is as rare (README, Results)."""
         idx = torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()
-        n_start = int(round(tcfg.start_share * tcfg.batch_size))
-        if n_start:
-            ep = torch.randint(len(self.starts), (n_start,), generator=generator).numpy()
-            offset = torch.randint(tcfg.start_frames, (n_start,), generator=generator).numpy()
-            idx[:n_start] = self.starts[ep] + np.minimum(offset, self.lengths[ep] - 1)
+        n_key = int(round(tcfg.key_share * tcfg.batch_size))
+        if n_key:
+            if getattr(self, "_key", (None,))[0] != tcfg.key_frames:
+                self._key = (tcfg.key_frames, self.key_frame_index(tcfg.key_frames))
+            key = self._key[1]
+            idx[:n_key] = key[torch.randint(len(key), (n_key,), generator=generator).numpy()]
         return idx  # (B,)
 
     def batch(self, idx: np.ndarray) -> dict:
@@ -860,6 +878,8 @@ def study_manifest(cfg, tcfg, args) -> dict:
     """What every run of a study shares; a study folder made with other settings is refused."""
     shared = {k: v for k, v in asdict(tcfg).items()
               if k not in ("out", "seed", "workers", "threads", "device", "log_every", "cache")}
+    if not tcfg.key_share:  # uniform sampling, as before these settings existed: left out,
+        del shared["key_share"], shared["key_frames"]  # so older studies still match
     model = {k: v for k, v in asdict(cfg).items() if k not in ("routing", "radius", "queries")}
     return json.loads(json.dumps({"model": model, "train": shared, "levels": list(args.levels)}))
 
