@@ -1709,6 +1709,52 @@ def test_batches_oversample_key_frames_only_when_asked():
         train.TrainConfig(key_frames=0)
 
 
+@pytest.mark.parametrize("words_first", [False, True])
+def test_word_order_decides_whether_camera_tokens_see_the_instruction(words_first):
+    """Causal attention: camera tokens see the words only when the words come first; the
+    queries (last) see them either way; an empty instruction gives finite features."""
+    torch.manual_seed(0)
+    cfg = LiraConfig.tiny(image_size=32, width=32, heads=2, mlp_hidden=64, keypoints=4,
+                          film=False, words_first=words_first)
+    vlm = lira.TinyVLM(cfg).eval()
+    img = torch.randint(0, 255, (1, 32, 32, 3), dtype=torch.uint8)
+    a = lira.tokenize(["put the red cube on the plate"], cfg.max_words)
+    b = lira.tokenize(["put the blue cube on the plate"], cfg.max_words)
+    with torch.no_grad():
+        (ha, va, _), (hb, _, _) = vlm([img, img], a), vlm([img, img], b)
+        h0, _, _ = vlm([img, img], lira.tokenize([""], cfg.max_words))
+    n_cam = cfg.n_cameras * (cfg.grid ** 2 + cfg.keypoints)
+    cams = slice(cfg.max_words, cfg.n_task) if words_first else slice(0, n_cam)
+    moved = (ha[-1][:, cams] - hb[-1][:, cams]).abs().max().item()
+    assert (moved > 1e-4) == words_first, moved
+    assert (ha[-1][:, -cfg.queries:] - hb[-1][:, -cfg.queries:]).abs().max() > 1e-4
+    assert va.shape == (1, cfg.n_task) and int(va.sum()) == n_cam + 7
+    assert all(torch.isfinite(h).all() for h in h0)
+
+
+def test_study_side_by_side_skips_a_run_another_process_holds(tmp_path, capsys, monkeypatch):
+    """Two studies in one folder: a run whose lock a live process holds is skipped, not run
+    twice; a lock left by a dead process is taken over; no lock is left behind."""
+    import train
+    args = ["--study", "--smoke", "--study-configs", "last-layer", "--study-other-seeds", "0", "1",
+            "--levels", "1", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "study")]
+    held, stale = tmp_path / "study" / "last-layer-seed0", tmp_path / "study" / "last-layer-seed1"
+    held.mkdir(parents=True), stale.mkdir(parents=True)
+    (held / "study-run.lock").write_text(str(os.getppid()))  # alive, and not us
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True).stdout.strip()
+    (stale / "study-run.lock").write_text(dead)
+    ran = []
+    real = train.study_run
+    monkeypatch.setattr(train, "study_run", lambda name, c, t, *a: ran.append(t.seed) or real(name, c, t, *a))
+    assert train.main(args) == 0
+    assert ran == [1], ran
+    assert "is running it; skipped" in capsys.readouterr().out
+    assert not (stale / "study-run.lock").exists() and (held / "study-run.lock").exists()
+    report = json.loads((tmp_path / "study" / "study.json").read_text())
+    assert {(r["config"], r["seed"]) for r in report["runs"]} == {("last-layer", 1)}
+
+
 def test_the_committed_study_report_still_matches_its_settings():
     """docs/study.json was made before key_share existed: its manifest must still match the
     settings its README command gives (uniform sampling), or the study could not be resumed."""

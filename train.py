@@ -10,8 +10,8 @@ Phases (each prints a progress line every few seconds):
     everything that determines them (including the source of sim.py, so a stale cache is
     never used);
  2. training: AdamW, linear warm-up then cosine decay, Eq. 3 on normalised action chunks;
-    batches oversample the episodes' opening frames, where only the instruction names the cube
-    (ChunkDataset.sample);
+    with --key-share, batches oversample the key frames: episode openings, where only the
+    instruction names the cube, and the frames before each gripper change (ChunkDataset.sample);
  3. evaluation: closed loop on seeds eval_seed.. (disjoint from every training seed): predict
     H = chunk actions, execute the first n_action_steps, re-plan. Success with a Wilson 95% CI,
     the furthest stage each failure reached, the attention probe and the grounding probe (where
