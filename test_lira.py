@@ -1703,6 +1703,17 @@ def test_batches_oversample_key_frames_only_when_asked():
     assert set(idx[:32].tolist()) <= set(data.key_frame_index(4).tolist())
     assert len(set(idx[:32].tolist())) > 4 and not set(idx[32:].tolist()) <= set(data.key_frame_index(4).tolist())
     assert np.array_equal(idx, data.sample(tcfg, torch.Generator().manual_seed(3)))
+    start = train.TrainConfig(batch_size=64, key_share=0.5, key_frames=4, key_events="start")
+    idx = data.sample(start, torch.Generator().manual_seed(3))
+    offset = idx - data.starts[data.episode[idx]]  # frame number inside its episode
+    assert (offset[:32] < 4).all() and len(set(data.episode[idx[:32]])) > 1
+    g = torch.Generator().manual_seed(3)  # the draws of commit 3bb8cfd's --start-share 0.5
+    old = torch.randint(n, (64,), generator=g).numpy()
+    ep, off = torch.randint(4, (32,), generator=g).numpy(), torch.randint(4, (32,), generator=g).numpy()
+    old[:32] = data.starts[ep] + np.minimum(off, lengths[ep] - 1)
+    assert np.array_equal(idx, old)
+    with pytest.raises(ValueError, match="key_events"):
+        train.TrainConfig(key_events="grip")
     with pytest.raises(ValueError, match="key_share"):
         train.TrainConfig(key_share=1.5)
     with pytest.raises(ValueError, match="key_frames"):

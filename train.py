@@ -71,6 +71,7 @@ class TrainConfig:
     augment: int = 0  # random shift of each training image by up to this many pixels (0 = off)
     key_share: float = 0.0  # share of each batch drawn from key frames (ChunkDataset.sample)
     key_frames: int = 4  # frames per decision: an episode's first ones, those before a grip change
+    key_events: str = "both"  # key frames: "start" (openings only) or "both" (and grip changes)
     ckpt_every: int = 500  # steps between checkpoints (and at the end)
     # --- evaluation ---------------------------------------------------------------------
     eval_episodes: int = 100
@@ -121,6 +122,9 @@ class TrainConfig:
                              f"uniform over all frames)")
         if self.key_frames < 1:
             raise ValueError(f"key_frames={self.key_frames}: expected a positive integer")
+        if self.key_events not in ("start", "both"):
+            raise ValueError(f"key_events={self.key_events!r}: expected 'start' (episode openings) "
+                             f"or 'both' (and the frames before each gripper change)")
         if not 0 <= self.ema < 1:
             raise ValueError(f"ema={self.ema}: expected a decay in [0, 1) (0 = no averaging)")
         if self.demos > 100_000:
@@ -351,13 +355,19 @@ class ChunkDataset:
     def sample(self, tcfg: TrainConfig, generator: torch.Generator) -> np.ndarray:
         """Frame indices of one training batch (B,), drawn from `generator`: uniform over all
         frames, except that a share tcfg.key_share of the batch is drawn uniformly from the key
-        frames (key_frame_index; our choice, not in the paper). Why: uniform sampling gives the
+        frames (key_frame_index; our choice, not in the paper); with tcfg.key_events = "start",
+        from the openings only (an episode, then one of its first key_frames frames: what commit
+        3bb8cfd's --start-share drew). Why: uniform sampling gives the
         frames where the instruction decides the target ~4/43 of a batch, and a policy can fit
         the rest without reading the words (the hand's path gives the cube away); it then
         picks a cube at chance. The release is as rare (README, Results)."""
         idx = torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()
         n_key = int(round(tcfg.key_share * tcfg.batch_size))
-        if n_key:
+        if n_key and tcfg.key_events == "start":
+            ep = torch.randint(len(self.starts), (n_key,), generator=generator).numpy()
+            offset = torch.randint(tcfg.key_frames, (n_key,), generator=generator).numpy()
+            idx[:n_key] = self.starts[ep] + np.minimum(offset, self.lengths[ep] - 1)
+        elif n_key:
             if getattr(self, "_key", (None,))[0] != tcfg.key_frames:
                 self._key = (tcfg.key_frames, self.key_frame_index(tcfg.key_frames))
             key = self._key[1]
@@ -879,7 +889,7 @@ def study_manifest(cfg, tcfg, args) -> dict:
     shared = {k: v for k, v in asdict(tcfg).items()
               if k not in ("out", "seed", "workers", "threads", "device", "log_every", "cache")}
     if not tcfg.key_share:  # uniform sampling, as before these settings existed: left out,
-        del shared["key_share"], shared["key_frames"]  # so older studies still match
+        del shared["key_share"], shared["key_frames"], shared["key_events"]  # older studies match
     model = {k: v for k, v in asdict(cfg).items() if k not in ("routing", "radius", "queries")}
     return json.loads(json.dumps({"model": model, "train": shared, "levels": list(args.levels)}))
 
