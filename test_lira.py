@@ -1694,10 +1694,10 @@ def test_batches_oversample_key_frames_only_when_asked():
     openings = {0, 1, 2, 3, 5, 6, 7, 8, 17, 18, 19, 20, 21, 22, 23}  # episode 2 has 3 frames
     assert set(data.key_frame_index(4).tolist()) == openings | {8, 9, 10, 11, 12, 13, 14, 15}
     assert set(data.key_frame_index(1).tolist()) == {0, 5, 17, 20, 11, 15}
-    uniform = train.TrainConfig(batch_size=64)
+    uniform = train.TrainConfig(batch_size=64, key_share=0.0)
     assert np.array_equal(data.sample(uniform, torch.Generator().manual_seed(3)),
                           torch.randint(n, (64,), generator=torch.Generator().manual_seed(3)).numpy())
-    tcfg = train.TrainConfig(batch_size=64, key_share=0.5, key_frames=4)
+    tcfg = train.TrainConfig(batch_size=64, key_share=0.5, key_frames=4, key_events="both")
     idx = data.sample(tcfg, torch.Generator().manual_seed(3))
     assert idx.shape == (64,) and idx.min() >= 0 and idx.max() < n
     assert set(idx[:32].tolist()) <= set(data.key_frame_index(4).tolist())

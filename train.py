@@ -10,8 +10,8 @@ Phases (each prints a progress line every few seconds):
     everything that determines them (including the source of sim.py, so a stale cache is
     never used);
  2. training: AdamW, linear warm-up then cosine decay, Eq. 3 on normalised action chunks;
-    with --key-share, batches oversample the key frames: episode openings, where only the
-    instruction names the cube, and the frames before each gripper change (ChunkDataset.sample);
+    a quarter of each batch comes from the episodes' openings, where only the instruction names
+    the cube (key frames, ChunkDataset.sample);
  3. evaluation: closed loop on seeds eval_seed.. (disjoint from every training seed): predict
     H = chunk actions, execute the first n_action_steps, re-plan. Success with a Wilson 95% CI,
     the furthest stage each failure reached, the attention probe and the grounding probe (where
@@ -56,12 +56,12 @@ MAX_SEED = (2**31 - 1) // 100_000 - 1  # the largest --seed whose demo seeds fit
 class TrainConfig:
     # --- seeds and data ---------------------------------------------------------------------
     seed: int = 0  # seeds torch, the batch sampler and the demo seeds (seed*100000 + j)
-    demos: int = 1000  # scripted-expert episodes
+    demos: int = 500  # scripted-expert episodes
     demo_noise: float = 0.3  # std of noise on executed actions (labels stay clean): DART
     workers: int = 2  # processes collecting demos
     cache: str = ".cache/demos"  # demo cache directory
     # --- optimisation -------------------------------------------------------------------
-    steps: int = 6000
+    steps: int = 3500
     batch_size: int = 32
     lr: float = 2e-3
     weight_decay: float = 0.01
@@ -69,9 +69,9 @@ class TrainConfig:
     grad_clip: float = 1.0
     ema: float = 0.0  # decay of a weight average to save and evaluate instead (0 = off)
     augment: int = 0  # random shift of each training image by up to this many pixels (0 = off)
-    key_share: float = 0.0  # share of each batch drawn from key frames (ChunkDataset.sample)
+    key_share: float = 0.25  # share of each batch drawn from key frames (ChunkDataset.sample)
     key_frames: int = 4  # frames per decision: an episode's first ones, those before a grip change
-    key_events: str = "both"  # key frames: "start" (openings only) or "both" (and grip changes)
+    key_events: str = "start"  # key frames: "start" (openings only) or "both" (and grip changes)
     ckpt_every: int = 500  # steps between checkpoints (and at the end)
     # --- evaluation ---------------------------------------------------------------------
     eval_episodes: int = 100
