@@ -334,6 +334,7 @@ class ChunkDataset:
         self.chunk_idx = np.minimum(frame[:, None] + np.arange(cfg.chunk), ends[:, None] - 1)
         self.episode = np.repeat(np.arange(len(lengths)), lengths)  # (frames,)
         self.starts, self.lengths = starts, lengths  # (episodes,) each
+        self._key_index = {}  # key_frames -> key_frame_index(key_frames)
         self.words = lira.tokenize([str(s) for s in demos["instructions"]], cfg.max_words)
         self.n = int(lengths.sum())
         self.aux, self.scene = aux_targets(demos)  # (frames, 12), (frames, 24)
@@ -347,10 +348,10 @@ class ChunkDataset:
         change = np.flatnonzero(grip[1:] != grip[:-1]) + 1  # first frame of each new label
         change = change[self.starts[self.episode[change]] != change]  # not across episodes
         first = self.starts[self.episode[change]]  # (changes,) clipped at the episode's start
-        key = [self.starts[:, None] + np.arange(k)[None, :]]  # (episodes, k) openings
-        key = [np.minimum(key[0], (self.starts + self.lengths - 1)[:, None]).ravel()]
-        key.append(np.maximum(change[:, None] - np.arange(k)[None, :], first[:, None]).ravel())
-        return np.unique(np.concatenate(key))
+        last = self.starts + self.lengths - 1  # (episodes,)
+        openings = np.minimum(self.starts[:, None] + np.arange(k), last[:, None])  # (episodes, k)
+        before = np.maximum(change[:, None] - np.arange(k), first[:, None])  # (changes, k)
+        return np.unique(np.concatenate([openings.ravel(), before.ravel()]))
 
     def sample(self, tcfg: TrainConfig, generator: torch.Generator) -> np.ndarray:
         """Frame indices of one training batch (B,), drawn from `generator`: uniform over all
@@ -368,9 +369,9 @@ class ChunkDataset:
             offset = torch.randint(tcfg.key_frames, (n_key,), generator=generator).numpy()
             idx[:n_key] = self.starts[ep] + np.minimum(offset, self.lengths[ep] - 1)
         elif n_key:
-            if getattr(self, "_key", (None,))[0] != tcfg.key_frames:
-                self._key = (tcfg.key_frames, self.key_frame_index(tcfg.key_frames))
-            key = self._key[1]
+            if tcfg.key_frames not in self._key_index:  # computed once per k
+                self._key_index[tcfg.key_frames] = self.key_frame_index(tcfg.key_frames)
+            key = self._key_index[tcfg.key_frames]
             idx[:n_key] = key[torch.randint(len(key), (n_key,), generator=generator).numpy()]
         return idx  # (B,)
 
