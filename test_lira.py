@@ -13,7 +13,12 @@ import torch
 
 import lira
 import sim
-from lira import LiraConfig, LiraPolicy, l1_chunk_loss, route_window, window_layers
+from lira import LiraConfig, LiraPolicy, l1_chunk_loss, route_window
+
+
+def window_layers(i, r, L):
+    """The layers route_window picks: each 'feature' is its own layer index."""
+    return route_window(torch.arange(L).view(1, L, 1, 1), i, r).flatten().tolist()
 
 # The models here are tiny: one thread is faster for them than two, and immune to the spin-wait
 # slowdown of two threads on a busy 2-core machine. Subprocess tests set their own.
@@ -306,7 +311,7 @@ def test_config_validation(kw, needle):
 
 
 def test_paper_preset_shapes():
-    cfg = LiraConfig.paper()
+    cfg = LiraConfig.paper_sized()
     assert (cfg.width, cfg.layers, cfg.queries, cfg.chunk, cfg.action_dim, cfg.proprio_dim) == (
         896, 24, 64, 8, 7, 8)
     assert cfg.image_size == 224 and cfg.n_cameras == 2
@@ -394,7 +399,7 @@ def test_last_layer_topology():
     """Every PFB gets R^(L) (0-based layer L-1): M query tokens, the same parameters as lira."""
     cfg = make_cfg(routing="last-layer")
     L, M = cfg.layers, cfg.queries
-    assert [lira.routed_layers(cfg, i) for i in range(L)] == [[L - 1]] * L
+    assert [lira.routing_table(cfg)[i][1] for i in range(L)] == [[L - 1]] * L
     assert [nq for _, _, nq, _ in lira.routing_table(cfg)] == [M] * L
     dec = lira.ActionDecoder(cfg).eval()
     seen = []
@@ -411,12 +416,12 @@ def test_last_layer_topology():
 
 def test_proprio_share_paper_size():
     """1/(W*M+1), the numbers python lira.py prints: 0.0154, 0.0052, 0.0007 at the paper size."""
-    share = {r: lira.proprio_share(LiraConfig.paper(routing=r)) for r in lira.TOPOLOGIES}
+    share = {r: lira.proprio_share(LiraConfig.paper_sized(routing=r)) for r in lira.TOPOLOGIES}
     assert [round(share[r][12], 4) for r in ("one-to-one", "lira", "global")] == [
         0.0154, 0.0052, 0.0007], share
     assert share["lira"][0] == share["lira"][23] == 1 / 129
     assert share["last-layer"] == [1 / 65] * 24
-    assert lira.proprio_share(LiraConfig.paper(condition="task")) == [1.0] * 24  # E^p alone
+    assert lira.proprio_share(LiraConfig.paper_sized(condition="task")) == [1.0] * 24  # E^p alone
 
 
 def test_proprio_share_is_what_uniform_attention_gives():
@@ -1351,7 +1356,7 @@ def test_eval_only_labels_a_privileged_checkpoint(tmp_path):
 
 
 # ----- the recipe: a fair auxiliary signal, the weight average, the profile -----
-@pytest.mark.parametrize("aux_layers", [a for a in lira.AUX_READS if a != "decoder"])
+@pytest.mark.parametrize("aux_layers", lira.AUX_READS)
 def test_aux_signal_is_the_same_for_every_routing(aux_layers):
     """The auxiliary heads read only VLM features (queries or task tokens, and the keypoints):
     with the same weights and batch, every topology gets the same aux targets and loss."""
@@ -1373,7 +1378,7 @@ def test_aux_signal_is_the_same_for_every_routing(aux_layers):
 
 def test_each_aux_reading_supervises_every_layer_at_the_weight_last_gives_the_last():
     """aux_layers='each': one head per layer, and the aux loss is the sum of the per-layer L1s,
-    so every layer's queries get the supervision that 'last' gives R^(L); 'all' averages them."""
+    so every layer's queries get the supervision that 'last' gives R^(L)."""
     torch.manual_seed(0)
     kw = dict(image_size=32, width=32, heads=2, mlp_hidden=64, decoder_width=32, decoder_heads=2,
               decoder_mlp_hidden=64, keypoints=4, layers=3, scene_dim=0)
@@ -1396,51 +1401,6 @@ def test_each_aux_reading_supervises_every_layer_at_the_weight_last_gives_the_la
     state["aux_head.bias"] = each.aux_head.bias[-1].detach().clone()
     last.load_state_dict(state, strict=True)
     assert last(batch)[1]["aux_l1"] == pytest.approx(float(per_layer[-1]), rel=1e-5)
-
-
-def test_keypoint_aux_signal_stays_upstream_of_the_vlm_layers():
-    """aux_layers='keypoints': the aux loss trains the vision encoders only, never a VLM layer,
-    the queries or the decoder, so it cannot favour a topology."""
-    torch.manual_seed(0)
-    cfg = LiraConfig.tiny(image_size=32, width=32, heads=2, mlp_hidden=64, decoder_width=32,
-                          decoder_heads=2, decoder_mlp_hidden=64, keypoints=4, layers=4,
-                          aux_layers="keypoints", scene_dim=0)
-    p = LiraPolicy(cfg)
-    batch = fake_batch(cfg, 3)
-    pred, aux_input, _ = p._chunk(batch)
-    assert aux_input.shape == (3, 1, cfg.n_cameras * cfg.keypoints * 2)
-    p.aux_head(aux_input).abs().mean().backward()
-    for name, param in p.named_parameters():
-        reached = param.grad is not None and bool(param.grad.abs().sum() > 0)
-        upstream = name.startswith(("vlm.cameras.", "vlm.word_embed", "aux_head."))
-        assert reached <= upstream, f"the keypoint aux loss reached {name}"
-    assert p.vlm.cameras[0].keypoints.weight.grad.abs().sum() > 0
-    with pytest.raises(ValueError, match="keypoints"):
-        LiraConfig.tiny(aux_layers="keypoints", keypoints=0, scene_dim=0)
-
-
-def test_decoder_aux_reading_has_one_head_for_every_routing():
-    """aux_layers='decoder': aux_head reads the last PFB's Action Queries, so its loss differs
-    by routing (the decoder does), but every topology has the same head, targets and weights:
-    a routing's checkpoint loads into every other, aux head included."""
-    torch.manual_seed(0)
-    cfg = LiraConfig.tiny(image_size=32, width=32, heads=2, mlp_hidden=64, decoder_width=32,
-                          decoder_heads=2, decoder_mlp_hidden=64, keypoints=4, layers=4,
-                          aux_layers="decoder")
-    ref = LiraPolicy(cfg)
-    batch = fake_batch(cfg, 3)
-    pred, aux_input, _ = ref._chunk(batch)
-    assert pred.shape == (3, cfg.chunk, cfg.action_dim) and aux_input.shape == (3, 1, 32)
-    losses = {}
-    for routing in lira.TOPOLOGIES:
-        p = LiraPolicy(LiraConfig(**{**vars(cfg), "routing": routing}))
-        p.load_state_dict(ref.state_dict(), strict=True)
-        losses[routing] = p(batch)[1]["aux_l1"]
-        assert p.aux_head.weight.shape == ref.aux_head.weight.shape
-    assert len(set(losses.values())) > 1, "the decoder reading should see the routing"
-    ref.zero_grad()
-    ref.aux_head(aux_input).abs().mean().backward()
-    assert ref.decoder.blocks[-1].bridge.gate.grad is not None  # the signal trains the decoder
 
 
 def test_compare_gives_both_routings_the_same_aux_setup(tmp_path):
@@ -1536,7 +1496,7 @@ def test_attention_probe_shares(tmp_path):
     att = probe.close()
     assert att["frames"] == 4 and len(att["pfb"]) == 5
     for i, m in enumerate(att["pfb"]):
-        assert [int(l) for l in m["layers"]] == lira.routed_layers(cfg, i)
+        assert [int(l) for l in m["layers"]] == lira.routing_table(cfg)[i][1]
         assert min(m["layers"].values()) >= 0 and m["proprio"] >= 0
         assert abs(sum(m["layers"].values()) + m["proprio"] - 1) < 1e-6, m
         assert m["gate"] == 0.0
@@ -1576,12 +1536,19 @@ def test_study_skips_finished_runs_and_refuses_another_config(tmp_path, capsys, 
     assert (tmp_path / "study" / "study.json").read_text() == before
 
 
-def test_save_removes_temp_files_left_by_a_killed_save(tmp_path):
+def test_save_removes_temp_files_left_by_a_killed_save_only(tmp_path):
+    """A dead process's leftover temp file goes; a live run's (saving into the same folder) and
+    another file's stay."""
     path = tmp_path / "checkpoint.pt"
-    (tmp_path / "checkpoint.pt.abc123.tmp").write_bytes(b"half a checkpoint")
-    (tmp_path / "other.pt.x.tmp").write_bytes(b"not ours")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    live = os.getppid()
+    (tmp_path / f"checkpoint.pt.{dead.pid}.abc123.tmp").write_bytes(b"half a checkpoint")
+    (tmp_path / f"checkpoint.pt.{live}.def456.tmp").write_bytes(b"a live run's save")
+    (tmp_path / "other.pt.1.x.tmp").write_bytes(b"not ours")
     lira.save_atomic({"format": lira.CHECKPOINT_FORMAT, "x": torch.ones(2)}, str(path))
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt", "other.pt.x.tmp"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "checkpoint.pt", f"checkpoint.pt.{live}.def456.tmp", "other.pt.1.x.tmp"]
     assert torch.equal(torch.load(path, weights_only=True)["x"], torch.ones(2))
 
 
@@ -1655,7 +1622,7 @@ class _CubeOracle:
     def __init__(self, envs, offset, reads=2):
         self.envs, self.offset, self.reads = envs, offset, reads
 
-    def predict_privileged(self, obs):
+    def predict_aux(self, obs):
         rows = []
         for env, instruction in zip(self.envs, obs["instruction"]):
             colour = sim.COLORS[(sim.COLORS.index(env.target) + self.offset) % len(sim.COLORS)]

@@ -712,7 +712,7 @@ class AttentionProbe:
         pfbs = []
         for i, block in enumerate(self.policy.decoder.blocks):
             block.bridge.record, block.bridge.routed_weights = False, None
-            layers = lira.routed_layers(cfg, i) if cfg.condition != "task" else []
+            layers = lira.routing_table(cfg)[i][1] if cfg.condition != "task" else []
             mean = self.sums[i] / (self.frames * self.heads_queries)  # (W*M+1,)
             mass = lira.attention_mass(mean.view(1, 1, 1, -1), layers, cfg.queries)
             mass["gate"] = float(torch.tanh(block.bridge.gate).item())
@@ -733,7 +733,7 @@ def grounding_probe(policy: LiraPolicy, envs: list, seeds: list, device) -> dict
         for env, seed in zip(envs, seeds[w0:w0 + len(envs)]):
             o, info = env.reset(seed=int(seed))
             obs.append(o), infos.append(info), cubes.append(env.cube_positions())
-        est = policy.predict_privileged(obs_batch(obs, infos, device))[..., :3].cpu().numpy()
+        est = policy.predict_aux(obs_batch(obs, infos, device))[..., :3].cpu().numpy()
         for j, info in enumerate(infos):  # est[j]: (layers read, 3), the named cube per layer
             true = np.asarray(info["privileged"][:3])
             errors.append(np.linalg.norm(est[j] - true, axis=-1))
@@ -1569,7 +1569,7 @@ def configs_from_args(args):
         return {f.name: getattr(args, f.name) for f in fields(cls)
                 if getattr(args, f.name, None) is not None}
     model_kw, train_kw = overrides(LiraConfig), overrides(TrainConfig)
-    cfg = LiraConfig.paper(**model_kw) if args.paper else LiraConfig.tiny(**model_kw)
+    cfg = LiraConfig.paper_sized(**model_kw) if args.paper else LiraConfig.tiny(**model_kw)
     tcfg = TrainConfig.tiny(**train_kw)
     return cfg, tcfg
 
