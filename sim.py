@@ -991,17 +991,31 @@ def _grid(path, seed, cfg, steps=6):
     return [(name, instr) for name, instr, _ in tiles]
 
 
-def main():
+def _scalar_fields():
+    return [f for f in dataclasses.fields(SimConfig) if f.type in (int, float, "int", "float")]
+
+
+def build_parser():
+    """python sim.py's flags: the report's own, then SimConfig's scalar fields (e.g. --image_size 96)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=50, help="expert episodes per condition")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="runs/sim")
-    # SimConfig's scalar fields become flags too (e.g. --image_size 96)
-    fields = [f for f in dataclasses.fields(SimConfig) if f.type in (int, float, "int", "float")]
-    for f in fields:
-        parser.add_argument(f"--{f.name}", type=int if f.type in (int, "int") else float, default=f.default)
-    args = parser.parse_args()
-    cfg = SimConfig(**{f.name: getattr(args, f.name) for f in fields})
+    parser.add_argument("--episodes", type=int, default=50, help="expert episodes per condition (default 50)")
+    parser.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
+    parser.add_argument("--out", default="runs/sim", help="where the pictures go (default runs/sim)")
+    for f in _scalar_fields():
+        parser.add_argument(f"--{f.name}", type=int if f.type in (int, "int") else float, default=f.default,
+                            help=f"SimConfig.{f.name} (default {f.default})")
+    return parser
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes {args.episodes}: expected a positive integer")
+    try:
+        cfg = SimConfig(**{f.name: getattr(args, f.name) for f in _scalar_fields()})
+    except ValueError as e:
+        parser.error(str(e))
     os.makedirs(args.out, exist_ok=True)
 
     print(f"instructions per language level (0 = training), counted by instruction_words; budget {MAX_INSTRUCTION_WORDS} words")
