@@ -946,9 +946,9 @@ def _report(name: str, cfg: LiraConfig, batch: int, repeats: int):
     print(f"\n=== preset {name}: D={cfg.width} L={cfg.layers} M={cfg.queries} N={cfg.n_task} "
           f"H={cfg.chunk} A={cfg.action_dim} d={cfg.decoder_width} ===")
     variant = {r: LiraConfig(**{**asdict(cfg), "routing": r}) for r in TOPOLOGIES}
-    for label, c in (("one-to-one (VLA-Adapter)", variant["one-to-one"]),
-                     (f"lira r={cfg.radius}", cfg), ("last-layer (query-budget control)",
-                                                    variant["last-layer"])):
+    base = variant["one-to-one"]
+    for label, c in (("one-to-one (VLA-Adapter)", base), (f"lira r={cfg.radius}", cfg),
+                     ("last-layer (query-budget control)", variant["last-layer"])):
         print(f"\nrouting: {label}\n  {'PFB':>4}  {'VLM layers':<14} {'query tokens':>12}  "
               f"{'keys attended':>13}")
         rows = routing_table(c)
@@ -961,19 +961,15 @@ def _report(name: str, cfg: LiraConfig, batch: int, repeats: int):
     for routing, c in variant.items():
         label = f"lira r={c.radius}" if routing == "lira" else routing
         print(f"    {label:<14}" + "".join(f"{proprio_share(c)[i]:>10.4f}" for i in cols))
-    params = {"one-to-one": parameter_table(variant["one-to-one"]), "lira": parameter_table(cfg)}
+    params = {"one-to-one": parameter_table(base), "lira": parameter_table(cfg)}
     print(f"\n  {'parameters':<16} {'one-to-one':>14} {'lira':>14}")
     for part in params["lira"]:
         print(f"  {part:<16} {params['one-to-one'][part]:>14,} {params['lira'][part]:>14,}")
-    keys = {k: sum(r[3] for r in routing_table(c)) for k, c in
-            (("one-to-one", variant["one-to-one"]), ("lira", cfg))}
-    t = {k: benchmark_decoder(c, batch, repeats) for k, c in
-         (("one-to-one", variant["one-to-one"]), ("lira", cfg))}
-    print(f"\n  decoder forward, batch {batch}, median of {repeats} "
-          f"(threads={torch.get_num_threads()}):")
-    print(f"    one-to-one {t['one-to-one'] * 1e3:9.2f} ms   lira {t['lira'] * 1e3:9.2f} ms   "
-          f"ratio {t['lira'] / t['one-to-one']:.3f}   key-count ratio "
-          f"{keys['lira'] / keys['one-to-one']:.3f}")
+    keys = [sum(r[3] for r in routing_table(c)) for c in (base, cfg)]
+    t = [benchmark_decoder(c, batch, repeats) for c in (base, cfg)]
+    print(f"\n  decoder forward, batch {batch}, median of {repeats} (threads="
+          f"{torch.get_num_threads()}):\n    one-to-one {t[0] * 1e3:9.2f} ms   lira "
+          f"{t[1] * 1e3:9.2f} ms   ratio {t[1] / t[0]:.3f}   key-count ratio {keys[1] / keys[0]:.3f}")
 
 
 def main(argv=None):
