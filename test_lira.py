@@ -1,9 +1,12 @@
-"""Tests for lira.py (model), sim.py (task) and train.py (the loop). Run: python -m pytest -q"""
+"""Tests for lira.py (model), sim.py (task), train.py (the loop) and study.py (the study, the
+profiler, the flag reference). Run: python -m pytest -q"""
 
+import argparse
 import csv
 import inspect
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -1207,7 +1210,6 @@ def test_eval_only_reproduces_metrics(trained):
 @pytest.mark.parametrize("extra,needle", [
     (["--routing", "diagonal"], "routing"),
     (["--radius", "-1"], "radius"),
-    (["--eval-only", "/nonexistent/ckpt.pt"], "no such checkpoint"),
     (["--eval-seed", "0"], "overlap"),
 ])
 def test_bad_input_one_line_exit_2(tmp_path, capsys, extra, needle):
@@ -1215,6 +1217,13 @@ def test_bad_input_one_line_exit_2(tmp_path, capsys, extra, needle):
     assert train.main(small_args(tmp_path, "bad", *extra)) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err, err
+
+
+def test_eval_only_of_a_missing_checkpoint_exit_2(tmp_path, capsys):
+    import train
+    assert train.main(["--eval-only", "/nonexistent/ckpt.pt", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no such checkpoint" in err, err
 
 
 def test_resume_from_other_config_exit_2(trained, capsys):
@@ -1259,9 +1268,8 @@ def test_ddp_two_processes_identical_weights(trained):
     (["--ema", "1"], "ema"),
     (["--seed", "100000000000000000000"], "seed"),
     (["--n-action-steps", "9"], "n_action_steps"),
-    (["--study", "--study-configs", "diagonal"], "diagonal"),
-    (["--study", "--routing", "lira"], "--routing"),
     (["--eval-only", __file__, "--width", "64"], "--width"),
+    (["--study"], "--study"),
 ])
 def test_bad_flags_refused_before_any_demo(tmp_path, capsys, extra, needle):
     import train
@@ -1345,8 +1353,12 @@ def test_ctrl_c_during_demo_collection_exits_130(tmp_path):
 
 def test_eval_only_labels_a_privileged_checkpoint(tmp_path):
     import train
-    assert train.main(small_args(tmp_path, "priv", "--obs", "privileged", "--steps", "3",
-                                 "--eval-episodes", "1")) == 0
+    mlp_ignores = {"--width", "--heads", "--mlp-hidden", "--decoder-width", "--decoder-heads",
+                   "--decoder-mlp-hidden", "--keypoints"}
+    args = [x for i, x in enumerate(SMALL) if x not in mlp_ignores and
+            not (i and SMALL[i - 1] in mlp_ignores)]
+    assert train.main(args + ["--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "priv"),
+                              "--obs", "privileged", "--steps", "3", "--eval-episodes", "1"]) == 0
     out = tmp_path / "re"
     assert train.main(["--eval-only", str(tmp_path / "priv" / "checkpoint.pt"), "--eval-episodes",
                        "1", "--eval-batch", "1", "--eval-steps", "20", "--out", str(out),
@@ -1428,11 +1440,17 @@ def test_weight_average_is_what_gets_saved(tmp_path):
     assert all(torch.equal(p0["state_dict"][k], p0["train_state_dict"][k]) for k in avg)
 
 
-def test_profile_command_reports_every_part(tmp_path):
+def test_profile_command_reports_every_part_and_times_the_loops_step(tmp_path, monkeypatch):
+    """study.py --profile times train.train_step, the function the training loop calls: every
+    step it times (5 warm-up + 2) and every step of the train() run after it go through it."""
+    import study
     import train
+    calls, real = [], train.train_step
+    monkeypatch.setattr(train, "train_step", lambda *a, **k: calls.append(1) or real(*a, **k))
     out = tmp_path / "prof"
-    assert train.main(["--profile", "--smoke", "--profile-steps", "2", "--profile-demos", "1",
+    assert study.main(["--profile", "--smoke", "--profile-steps", "2", "--profile-demos", "1",
                        "--cache", str(tmp_path / "cache"), "--out", str(out)]) == 0
+    assert len(calls) == 5 + 2 + 2, len(calls)
     prof = json.loads((out / "profile.json").read_text())
     assert {"data", "vision", "vlm", "decoder", "backward", "optimizer"} <= set(prof["train_step"]["split_ms"])
     assert {"physics", "render", "expert", "save+reload"} <= set(prof["demos"]["per_frame_ms"])
@@ -1441,26 +1459,26 @@ def test_profile_command_reports_every_part(tmp_path):
 
 # ----- the routing study -----
 def test_paired_bootstrap_on_known_data():
-    import train
+    import study
     same = {0: np.ones(40), 1: np.zeros(40)}
-    assert train.paired_bootstrap(same, same)[:3] == (0.0, 0.0, 0.0)
+    assert study.paired_bootstrap(same, same)[:3] == (0.0, 0.0, 0.0)
     a = {s: np.zeros(50) for s in range(3)}
     b = {s: np.r_[np.ones(25), np.zeros(25)] for s in range(3)}
     b[9] = np.ones(50)  # a seed without a partner does not count
-    d, lo, hi, n = train.paired_bootstrap(a, b)
+    d, lo, hi, n = study.paired_bootstrap(a, b)
     assert n == 3 and d == 0.5
     # 150 paired episodes, half improved: the normal approximation gives about +-0.08
     assert 0.38 < lo < 0.46 and 0.54 < hi < 0.62, (lo, hi)
     with pytest.raises(ValueError):
-        train.paired_bootstrap({0: np.ones(3)}, {0: np.ones(4)})
+        study.paired_bootstrap({0: np.ones(3)}, {0: np.ones(4)})
 
 
 def test_beside_paper_tables_pool_what_ran_and_mark_the_rest():
-    import train
+    import study
     stats = {"one-to-one": {"seeds": [0, 1], "nominal": [190, 200, 0.9, 0.97],
                             "suite": [700, 1400, 0.47, 0.53]},
              "lira": {"seeds": [0], "nominal": [99, 100, 0.9, 1.0], "suite": None}}
-    text = train.format_beside_paper(stats)
+    text = study.format_beside_paper(stats)
     window, budget = text.split("\n\n")
     rows = {line.split(" | ")[0].strip("| "): line.strip("|").split(" | ")[1:]
             for line in window.splitlines()[2:]}
@@ -1472,18 +1490,18 @@ def test_beside_paper_tables_pool_what_ran_and_mark_the_rest():
 
 
 def test_attention_by_distance_on_a_known_case():
-    import train
+    import study
     # PFB 0 sees layers 0, 1; PFB 1 sees 0, 1, 2 (+ a far layer 3); shares with E^p sum to 1
     rec = {"config": "x", "attention_mass": [
         {"layers": {"0": 0.5, "1": 0.25}, "proprio": 0.25},
         {"layers": {"0": 0.1, "1": 0.2, "2": 0.3, "3": 0.3}, "proprio": 0.1}]}
-    rows = train.attention_by_distance([rec, {**rec, "attention_mass": []}])
+    rows = study.attention_by_distance([rec, {**rec, "attention_mass": []}])
     matched, near, far, prop, seeds = rows["x"]
     assert seeds == 1
     assert matched == pytest.approx((0.5 + 0.2) / 2) and near == pytest.approx((0.25 + 0.4) / 2)
     assert far == pytest.approx(0.3 / 2) and prop == pytest.approx(0.35 / 2)
     assert matched + near + far + prop == pytest.approx(1.0)
-    assert "| x | 0.35 | 0.33 | 0.15 | 0.17 | 1 |" in train.format_attention_by_distance(train.attention_by_distance([rec]))
+    assert "| x | 0.35 | 0.33 | 0.15 | 0.17 | 1 |" in study.format_attention_by_distance(study.attention_by_distance([rec]))
 
 
 def test_attention_probe_shares(tmp_path):
@@ -1504,15 +1522,21 @@ def test_attention_probe_shares(tmp_path):
 
 
 def test_study_skips_finished_runs_and_refuses_another_config(tmp_path, capsys, monkeypatch):
+    import study
     import train
-    args = ["--study", "--smoke", "--study-configs", "last-layer", "--study-other-seeds", "0",
-            "--levels", "1", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "study")]
-    assert train.main(args) == 0
+    args = ["--smoke", "--configs", "last-layer", "--other-seeds", "0", "--levels", "1",
+            "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "study")]
+    assert study.main(args) == 0
     report = json.loads((tmp_path / "study" / "study.json").read_text())
     runs = {(r["config"], r["seed"]) for r in report["runs"]}
     assert runs == {("last-layer", 0)}
     for r in report["runs"]:
         assert r["command"].startswith("python train.py --tiny") and "--layers 8" in r["command"]
+        parsed = train.build_parser().parse_args(r["command"].split()[2:])  # it reproduces the run
+        train.refuse_ignored(parsed, train.mode_rules(parsed))
+        cfg, tcfg = train.configs_from_args(parsed)
+        assert (cfg.routing, cfg.layers, tcfg.steps, tcfg.out) == (
+            "last-layer", 8, 6, str(tmp_path / "study" / "last-layer-seed0")), r["command"]
         assert set(r["perturbed"]) == set(sim.CATEGORIES) and len(r["attention_mass"]) == 8
         assert r["nominal"]["episodes"] == 2
     assert (tmp_path / "study" / "study.png").exists()
@@ -1522,15 +1546,15 @@ def test_study_skips_finished_runs_and_refuses_another_config(tmp_path, capsys, 
         raise AssertionError("a finished run was run again")
     monkeypatch.setattr(train, "run_one", no_training)
     capsys.readouterr()
-    assert train.main(args) == 0
+    assert study.main(args) == 0
     assert capsys.readouterr().out.count("done earlier, skipped") == 1
     # a committed report is enough: the run folder may be gone (another machine, a new clone)
     import shutil
     shutil.rmtree(tmp_path / "study" / "last-layer-seed0")
-    assert train.main(args) == 0
+    assert study.main(args) == 0
     assert capsys.readouterr().out.count("done earlier, skipped") == 1
     before = (tmp_path / "study" / "study.json").read_text()
-    assert train.main(args + ["--steps", "7"]) == 2  # another recipe in the same folder
+    assert study.main(args + ["--steps", "7"]) == 2  # another recipe in the same folder
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "steps" in err, err
     assert (tmp_path / "study" / "study.json").read_text() == before
@@ -1713,9 +1737,9 @@ def test_word_order_decides_whether_camera_tokens_see_the_instruction(words_firs
 def test_study_side_by_side_skips_a_run_another_process_holds(tmp_path, capsys, monkeypatch):
     """Two studies in one folder: a run whose lock a live process holds is skipped, not run
     twice; a lock left by a dead process is taken over; no lock is left behind."""
-    import train
-    args = ["--study", "--smoke", "--study-configs", "last-layer", "--study-other-seeds", "0", "1",
-            "--levels", "1", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "study")]
+    import study
+    args = ["--smoke", "--configs", "last-layer", "--other-seeds", "0", "1", "--levels", "1",
+            "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "study")]
     held, stale = tmp_path / "study" / "last-layer-seed0", tmp_path / "study" / "last-layer-seed1"
     held.mkdir(parents=True), stale.mkdir(parents=True)
     (held / "study-run.lock").write_text(str(os.getppid()))  # alive, and not us
@@ -1723,9 +1747,9 @@ def test_study_side_by_side_skips_a_run_another_process_holds(tmp_path, capsys, 
                           capture_output=True, text=True).stdout.strip()
     (stale / "study-run.lock").write_text(dead)
     ran = []
-    real = train.study_run
-    monkeypatch.setattr(train, "study_run", lambda name, c, t, *a: ran.append(t.seed) or real(name, c, t, *a))
-    assert train.main(args) == 0
+    real = study.study_run
+    monkeypatch.setattr(study, "study_run", lambda name, c, t, *a: ran.append(t.seed) or real(name, c, t, *a))
+    assert study.main(args) == 0
     assert ran == [1], ran
     assert "is running it; skipped" in capsys.readouterr().out
     assert not (stale / "study-run.lock").exists() and (held / "study-run.lock").exists()
@@ -1737,6 +1761,7 @@ def test_the_committed_study_report_still_matches_its_settings():
     """docs/study.json was made before key_share existed: its manifest must still match the
     settings its README command gives (uniform sampling), or the study could not be resumed."""
     import dataclasses
+    import study
     import train
     path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "docs", "study.json")
     if not os.path.exists(path):
@@ -1744,6 +1769,180 @@ def test_the_committed_study_report_still_matches_its_settings():
     report = json.load(open(path))
     command = report["runs"][0]["command"].split()
     args = train.build_parser().parse_args(command[2:])
+    train.refuse_ignored(args, train.mode_rules(args))
     cfg, tcfg = train.configs_from_args(args)
-    m = train.study_manifest(cfg, dataclasses.replace(tcfg, out="x", seed=0), args)
+    m = study.study_manifest(cfg, dataclasses.replace(tcfg, out="x", seed=0), args.levels)
     assert m == report["manifest"]
+
+
+# ----- the restructure changed nothing that learns; the command line tells the truth -----
+def test_first_losses_and_demos_are_those_of_the_code_before_the_restructure(trained):
+    """Computed with commit 9736552's train.py (SMALL, seed 0, one torch thread): a change in
+    the demos, the sampler, the model, the optimiser or the schedule moves these numbers."""
+    before = [7.242796897888184, 6.588708877563477, 10.071819305419922, 6.790715217590332,
+              8.1243257522583]
+    got = [loss for _, loss in read_losses(trained / "run")[:5]]
+    assert got == pytest.approx(before, rel=1e-5), (got, before)
+    m = json.loads((trained / "run" / "metrics.json").read_text())
+    with np.load(m["demo_cache"]) as d:
+        assert d["lengths"].tolist() == [44, 40, 50] and d["seeds"].tolist() == [0, 1, 2]
+
+
+def test_another_seed_gives_other_demos_and_another_loss_curve(trained):
+    import train
+    assert train.main(small_args(trained, "seed1", "--seed", "1", "--steps", "3",
+                                 "--eval-episodes", "1")) == 0
+    a, b = (json.loads((trained / r / "metrics.json").read_text()) for r in ("run", "seed1"))
+    assert a["demo_cache"] != b["demo_cache"]
+    with np.load(a["demo_cache"]) as da, np.load(b["demo_cache"]) as db:
+        assert db["seeds"].tolist() == [100_000, 100_001, 100_002]
+        assert da["actions"].shape != db["actions"].shape or not np.array_equal(da["actions"], db["actions"])
+    got = [loss for _, loss in read_losses(trained / "seed1")]
+    assert got == pytest.approx([6.75535774230957, 8.809020042419434, 8.758990287780762], rel=1e-5), got
+    assert got != [loss for _, loss in read_losses(trained / "run")[:3]]
+
+
+def test_report_only_rewrites_the_committed_report(tmp_path):
+    """study.py --report-only on a copy of docs/study.json writes the committed docs/study.md."""
+    import shutil
+    import study
+    root = os.path.dirname(os.path.abspath(__file__))
+    if not os.path.exists(os.path.join(root, "docs", "study.json")):
+        pytest.skip("no committed study report")
+    (tmp_path / "rep").mkdir()
+    shutil.copy(os.path.join(root, "docs", "study.json"), tmp_path / "rep")
+    assert study.main(["--demos", "1000", "--steps", "6000", "--key-share", "0", "--aux-layers",
+                       "last", "--out", str(tmp_path / "runs"), "--report", str(tmp_path / "rep"),
+                       "--report-only"]) == 0
+    with open(os.path.join(root, "docs", "study.md")) as f:
+        assert (tmp_path / "rep" / "study.md").read_text() == f.read()
+
+
+TRAIN_REFUSED = [  # (flags, a flag the refusal names): each combination would ignore that flag
+    (["--eval-only", __file__, "--compare"], "--compare"),
+    (["--eval-only", __file__, "--resume"], "--resume"),
+    (["--eval-only", __file__, "--steps", "5"], "--steps"),
+    (["--eval-only", __file__, "--demos", "5"], "--demos"),
+    (["--eval-only", __file__, "--lr", "0.1"], "--lr"),
+    (["--eval-only", __file__, "--seed", "1"], "--seed"),
+    (["--eval-only", __file__, "--layers", "8"], "--layers"),
+    (["--eval-only", __file__, "--obs", "privileged"], "--obs"),
+    (["--levels", "1"], "--levels"),
+    (["--suite-episodes", "3"], "--suite-episodes"),
+    (["--compare", "--routing", "global"], "--routing"),
+    (["--compare", "--resume", "x.pt"], "--resume"),
+    (["--routing", "global", "--radius", "2"], "--radius"),
+    (["--obs", "privileged", "--width", "32"], "--width"),
+    (["--obs", "privileged", "--compare"], "--compare"),
+    (["--key-share", "0", "--key-frames", "2"], "--key-frames"),
+]
+TRAIN_READ = [  # combinations whose every flag is read
+    ["--eval-only", "x.pt", "--tiny", "--perturb", "all", "--levels", "1", "--eval-episodes", "3",
+     "--suite-episodes", "2", "--target", "red", "--threads", "1", "--device", "cpu"],
+    ["--compare", "--resume", "--radius", "2", "--steps", "5"],
+    ["--routing", "lira", "--radius", "2"],
+    ["--obs", "privileged", "--image-size", "32", "--chunk", "8"],
+    ["--key-share", "0.5", "--key-frames", "2", "--key-events", "both"],
+]
+
+
+@pytest.mark.parametrize("extra,needle", TRAIN_REFUSED)
+def test_train_refuses_a_flag_its_mode_would_ignore(tmp_path, capsys, extra, needle):
+    import train
+    assert train.main(extra + ["--out", str(tmp_path / "o"), "--cache", str(tmp_path / "c")]
+                      if "--eval-only" not in extra else extra + ["--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err and "would be ignored" in err, err
+    assert not (tmp_path / "o").exists() and not (tmp_path / "c").exists()
+
+
+@pytest.mark.parametrize("argv", TRAIN_READ)
+def test_train_accepts_combinations_whose_every_flag_is_read(argv):
+    import train
+    args = train.build_parser().parse_args(argv)
+    train.refuse_ignored(args, train.mode_rules(args))
+
+
+@pytest.mark.parametrize("extra,needle", [
+    (["--configs", "diagonal"], "diagonal"),
+    (["--routing", "lira"], "--routing"),
+    (["--seed", "1"], "--seed"),
+    (["--study-seeds", "0"], "--study-seeds"),
+    (["--report-only", "--threads", "1"], "--threads"),
+    (["--profile", "--seeds", "1"], "--seeds"),
+    (["--profile", "--eval-episodes", "3"], "--eval-episodes"),
+    (["--profile-steps", "3"], "--profile-steps"),
+    (["--write-cli", "x.md", "--steps", "3"], "--steps"),
+    (["--obs", "privileged"], "--obs"),
+    (["--seeds", "-1"], "seed"),
+    (["--levels", "6"], "levels"),
+])
+def test_study_refuses_bad_or_ignored_flags_before_any_work(tmp_path, capsys, extra, needle):
+    import study
+    assert study.main(extra + ["--out", str(tmp_path / "o"), "--cache", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err, err
+    assert not (tmp_path / "o").exists() and not (tmp_path / "c").exists()
+
+
+def test_help_gives_every_flag_a_description_and_the_default_that_applies():
+    import study
+    import train
+    for parser, layers in ((train.build_parser(), 4), (study.build_parser(), 8)):
+        groups = [g.title for g in parser._action_groups if g._group_actions]
+        assert groups[1] in ("common flags", "study"), groups
+        for a in parser._actions:
+            assert a.help and "\n" not in a.help, a.option_strings
+            takes_value = a.nargs != 0 and not isinstance(a, argparse.BooleanOptionalAction)
+            assert "default" in a.help or not takes_value or a.dest == "help", a.option_strings
+        (flag,) = [a for a in parser._actions if a.dest == "layers"]
+        assert flag.help.endswith(f"(default {layers})"), flag.help
+    common = [a.dest for a in train.build_parser()._action_groups[2]._group_actions]
+    assert common == list(train.COMMON), common
+
+
+def test_cli_reference_is_current():
+    """docs/cli.md is what `python study.py --write-cli docs/cli.md` writes today."""
+    import study
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "docs", "cli.md")
+    with open(path) as f:
+        assert f.read() == study.cli_markdown(), f"regenerate it: {study.WRITE_CLI}"
+
+
+COMMAND = re.compile(r"python (train|study|sim)\.py\b([^`#|&>;\n]*)")
+
+
+def documented_commands():
+    """(file:line, script, argv) of every python train.py / study.py / sim.py in README.md and
+    docs/*.md; a command stops at a backtick, #, |, &&, > or ;, and '...' and --help are left
+    out (--help parses by definition, and would exit)."""
+    root = os.path.dirname(os.path.abspath(__file__))
+    paths = [os.path.join(root, "README.md")] + sorted(
+        os.path.join(root, "docs", n) for n in os.listdir(os.path.join(root, "docs"))
+        if n.endswith(".md"))
+    for path in paths:
+        with open(path) as f:
+            for k, line in enumerate(f, 1):
+                for m in COMMAND.finditer(line):
+                    yield (f"{os.path.relpath(path, root)}:{k}", m.group(1),
+                           [t for t in m.group(2).split() if t not in ("...", "--help")])
+
+
+DOCUMENTED = list(documented_commands())
+
+
+@pytest.mark.parametrize("where,script,argv", DOCUMENTED, ids=[w for w, _, _ in DOCUMENTED])
+def test_every_documented_command_parses(where, script, argv):
+    """Each command the docs give parses with its script's own parser and passes the same
+    combination rules as its main: a renamed or ignored flag fails here, naming the line."""
+    import study
+    import train
+    module = {"train": train, "study": study, "sim": sim}[script]
+    parser = module.build_parser()
+    parser.exit = lambda status=0, message=None: pytest.fail(f"{where}: {message}")
+    args = parser.parse_args(argv)
+    if script != "sim":
+        try:
+            train.refuse_ignored(args, module.mode_rules(args))
+        except ValueError as e:
+            pytest.fail(f"{where}: python {script}.py {' '.join(argv)}: {e}")

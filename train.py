@@ -1,28 +1,19 @@
 """train.py: scripted demos -> a trained LIRA policy -> its closed-loop success rate, in one run.
 
     python train.py --tiny                      # demos, training, evaluation (a laptop CPU)
-    python train.py --tiny --compare            # one-to-one (VLA-Adapter) vs LIRA, same demos/seeds
+    python train.py --tiny --compare            # one-to-one (VLA-Adapter) vs LIRA, same demos
+    python train.py --tiny --resume             # continue runs/tiny/checkpoint.pt
     python train.py --eval-only runs/tiny/checkpoint.pt --perturb all --levels 1 3 5
     torchrun --nproc_per_node 2 train.py --tiny # DistributedDataParallel (gloo on CPU, nccl on GPU)
+    python train.py --help                      # every flag, grouped, with the default that applies
 
-Phases (each prints a progress line every few seconds):
- 1. demos: sim.collect_demos on seeds seed*100000 + j, cached under .cache/demos by a key of
-    everything that determines them (including the source of sim.py, so a stale cache is
-    never used);
- 2. training: AdamW, linear warm-up then cosine decay, Eq. 3 on normalised action chunks;
-    a quarter of each batch comes from the episodes' openings, where only the instruction names
-    the cube (key frames, ChunkDataset.sample);
- 3. evaluation: closed loop on seeds eval_seed.. (disjoint from every training seed): predict
-    H = chunk actions, execute the first n_action_steps, re-plan. Success with a Wilson 95% CI,
-    the furthest stage each failure reached, the attention probe and the grounding probe (where
-    the aux head puts the named cube on each episode's first frame).
-Artifacts in --out: checkpoint.pt (weights, both configs, normalisation statistics, optimizer,
-step and RNG state), metrics.json, loss.csv, loss.png, rollout.gif.
-
-Flags come from the LiraConfig (model) and TrainConfig (training) dataclass fields.
-Diagnostics of the learning problem ("the ladder"): --obs privileged replaces the images by the
-true cube and plate positions (an MLP, same objective and chunk execution); --target red
-fixes the named cube (vision without language).
+In the order it runs: TrainConfig; 1. demos, cached by a hash of all that decides them;
+2. the dataset, frames and their H-action chunks; 3. training: train_step (the step that the
+loop runs and `python study.py --profile` times) and train (the loop); 4. closed-loop evaluation
+on seeds that no training run uses, its probes, the perturbation suite; 5. the run, then the
+command line: flags come from the config fields, and a flag that the mode would not read is
+refused (mode_rules). study.py (the routing study, its statistics and figures, the profiler)
+imports this file; this file never imports it.
 """
 
 from __future__ import annotations
@@ -30,15 +21,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import glob
 import hashlib
 import json
 import math
 import os
 import platform
 import sys
-import tempfile
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 import torch
@@ -52,102 +43,87 @@ from lira import LiraConfig, LiraPolicy
 MAX_SEED = (2**31 - 1) // 100_000 - 1  # the largest --seed whose demo seeds fit in int32
 
 
+def _opt(default, help: str, group: str = "training", low=None):
+    """A TrainConfig field: its --help line, its flag group and its smallest allowed value."""
+    return field(default=default, metadata={"help": help, "group": group, "low": low})
+
+
 @dataclass
 class TrainConfig:
+    """Demos, training, evaluation. Class defaults are the tiny preset (TrainConfig.tiny())."""
     # --- seeds and data ---------------------------------------------------------------------
-    seed: int = 0  # seeds torch, the batch sampler and the demo seeds (seed*100000 + j)
-    demos: int = 500  # scripted-expert episodes
-    demo_noise: float = 0.3  # std of noise on executed actions (labels stay clean): DART
-    workers: int = 2  # processes collecting demos
-    cache: str = ".cache/demos"  # demo cache directory
-    # --- optimisation -------------------------------------------------------------------
-    steps: int = 3500
-    batch_size: int = 32
-    lr: float = 2e-3
-    weight_decay: float = 0.01
-    warmup: int = 200  # linear warm-up steps, then cosine decay to lr/10
-    grad_clip: float = 1.0
-    ema: float = 0.0  # decay of a weight average to save and evaluate instead (0 = off)
-    augment: int = 0  # random shift of each training image by up to this many pixels (0 = off)
-    key_share: float = 0.25  # share of each batch drawn from key frames (ChunkDataset.sample)
-    key_frames: int = 4  # frames per decision: an episode's first ones, those before a grip change
-    key_events: str = "start"  # key frames: "start" (openings only) or "both" (and grip changes)
-    ckpt_every: int = 500  # steps between checkpoints (and at the end)
-    # --- evaluation ---------------------------------------------------------------------
-    eval_episodes: int = 100
-    eval_seed: int = 10_000_000  # first evaluation seed; never a training seed
-    n_action_steps: int = 4  # actions executed from each predicted chunk before re-planning
-    eval_batch: int = 25  # environments stepped in lockstep (one batched forward)
-    suite_episodes: int = 0  # episodes per perturbation cell and for grounding (0 = eval_episodes)
-    eval_steps: int = 0  # step limit of an evaluation episode (0 = sim.SimConfig.max_steps)
-    # --- diagnostics (the ladder) ---------------------------------------------------------
-    obs: str = "pixels"  # "pixels" (LIRA) or "privileged" (true positions, an MLP)
-    target: str = ""  # "" = language picks the cube; a colour fixes it (no language needed)
-    # --- run ------------------------------------------------------------------------------
-    device: str = "auto"  # auto: cuda, then mps, then cpu
-    out: str = "runs/tiny"
-    threads: int = 0  # torch threads (0 = torch's default)
-    log_every: float = 5.0  # seconds between progress lines
+    seed: int = _opt(0, "seeds torch, the sampler and the demos (seed*100000 + j)", "common", 0)
+    demos: int = _opt(500, "scripted-expert episodes to train on", "common", 1)
+    demo_noise: float = _opt(0.3, "std of the noise on executed demo actions (DART)", low=0)
+    workers: int = _opt(2, "processes collecting demos", low=0)
+    cache: str = _opt(".cache/demos", "demo cache directory")
+    # --- optimisation -----------------------------------------------------------------------
+    steps: int = _opt(3500, "training steps", "common", 1)
+    batch_size: int = _opt(32, "frames per training batch", low=1)
+    lr: float = _opt(2e-3, "peak AdamW learning rate")
+    weight_decay: float = _opt(0.01, "AdamW weight decay of the matrices", low=0)
+    warmup: int = _opt(200, "linear warm-up steps, then cosine decay to lr/10", low=0)
+    grad_clip: float = _opt(1.0, "gradient-norm clip (0 = off)", low=0)
+    ema: float = _opt(0.0, "decay of a weight average to save and evaluate instead (0 = off)")
+    augment: int = _opt(0, "random shift of training images by up to this many pixels", low=0)
+    key_share: float = _opt(0.25, "share of each batch drawn from key frames (0 = uniform)")
+    key_frames: int = _opt(4, "frames per key decision (an opening, a grip change)", low=1)
+    key_events: str = _opt("start", "key frames: start (episode openings) or both (and grips)")
+    ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
+    # --- evaluation ---------------------------------------------------------------------------
+    eval_episodes: int = _opt(100, "closed-loop evaluation episodes", "evaluation", 1)
+    eval_seed: int = _opt(10_000_000, "first evaluation seed; never a training seed", "evaluation")
+    n_action_steps: int = _opt(4, "actions executed from each predicted chunk", "evaluation", 1)
+    eval_batch: int = _opt(25, "environments stepped in lockstep", "evaluation", 1)
+    suite_episodes: int = _opt(0, "episodes per suite cell (0 = eval_episodes)", "evaluation", 0)
+    eval_steps: int = _opt(0, "step limit of an episode (0 = sim's max_steps)", "evaluation", 0)
+    # --- diagnostics (the ladder) -------------------------------------------------------------
+    obs: str = _opt("pixels", "pixels (LIRA) or privileged (an MLP on true positions)", "diagnostics")
+    target: str = _opt("", "a colour fixing the named cube ('' = the words pick it)", "diagnostics")
+    # --- where it runs ------------------------------------------------------------------------
+    device: str = _opt("auto", "auto (cuda, mps, cpu), cpu, cuda, cuda:K or mps", "common")
+    out: str = _opt("runs/tiny", "directory of the run's artifacts", "common")
+    threads: int = _opt(0, "torch threads (0 = torch's default)", "common", 0)
+    log_every: float = _opt(5.0, "seconds between progress lines")
 
     def __post_init__(self):
-        for name in ("seed", "demos", "workers", "steps", "batch_size", "warmup", "ckpt_every",
-                     "eval_episodes", "eval_seed", "n_action_steps", "eval_batch", "threads",
-                     "suite_episodes", "eval_steps", "augment", "key_frames"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise ValueError(f"{name}={v!r}: expected an integer")
-        for name in ("demo_noise", "lr", "weight_decay", "grad_clip", "ema", "log_every",
-                     "key_share"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"{name}={v!r}: expected a finite number")
-        if self.obs not in ("pixels", "privileged"):
-            raise ValueError(f"obs={self.obs!r}: expected 'pixels' or 'privileged'")
-        if self.target and self.target not in sim.COLORS:
-            raise ValueError(f"target={self.target!r}: expected '' or one of {sim.COLORS}")
-        for name in ("demos", "steps", "batch_size", "eval_batch", "n_action_steps", "ckpt_every",
-                     "eval_episodes"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)}: expected a positive integer")
-        for name in ("workers", "warmup", "threads", "suite_episodes", "eval_steps", "augment"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name}={getattr(self, name)}: expected an integer >= 0")
-        for name in ("demo_noise", "weight_decay", "grad_clip"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name}={getattr(self, name)}: expected a number >= 0 (0 = off)")
+        for f in fields(self):
+            v, low = getattr(self, f.name), f.metadata["low"]
+            if f.type == "int" and (isinstance(v, bool) or not isinstance(v, int)):
+                raise ValueError(f"{f.name}={v!r}: expected an integer")
+            if f.type == "float" and (isinstance(v, bool) or not isinstance(v, (int, float))
+                                      or not math.isfinite(v)):
+                raise ValueError(f"{f.name}={v!r}: expected a finite number")
+            if low is not None and v < low:
+                raise ValueError(f"{f.name}={v}: expected a number >= {low}")
+        for name, v, ok in (("obs", self.obs, ("pixels", "privileged")),
+                            ("target", self.target, ("", *sim.COLORS)),
+                            ("key_events", self.key_events, ("start", "both"))):
+            if v not in ok:
+                raise ValueError(f"{name}={v!r}: expected one of {list(ok)}")
         if self.lr <= 0 or self.log_every <= 0:
             raise ValueError(f"lr={self.lr}, log_every={self.log_every}: expected numbers > 0")
-        if not 0 <= self.key_share <= 1:
-            raise ValueError(f"key_share={self.key_share}: expected a share in [0, 1] (0 = "
-                             f"uniform over all frames)")
-        if self.key_frames < 1:
-            raise ValueError(f"key_frames={self.key_frames}: expected a positive integer")
-        if self.key_events not in ("start", "both"):
-            raise ValueError(f"key_events={self.key_events!r}: expected 'start' (episode openings) "
-                             f"or 'both' (and the frames before each gripper change)")
-        if not 0 <= self.ema < 1:
-            raise ValueError(f"ema={self.ema}: expected a decay in [0, 1) (0 = no averaging)")
-        if self.demos > 100_000:
-            raise ValueError(f"demos={self.demos}: expected at most 100000 (seed*100000 + j)")
-        # every seed is a numpy / MuJoCo seed and a JSON number: keep them in int32
-        if not 0 <= self.seed <= MAX_SEED:
-            raise ValueError(f"seed={self.seed}: expected 0 <= seed <= {MAX_SEED} (demo seeds "
-                             f"seed*100000 + j must fit in 32 bits)")
+        if not 0 <= self.key_share <= 1 or not 0 <= self.ema < 1:
+            raise ValueError(f"key_share={self.key_share}, ema={self.ema}: expected a share in "
+                             f"[0, 1] (0 = uniform) and a decay in [0, 1) (0 = no averaging)")
+        if self.demos > 100_000 or self.seed > MAX_SEED:  # demo seeds are int32 for MuJoCo
+            raise ValueError(f"demos={self.demos}, seed={self.seed}: expected at most 100000 "
+                             f"demos and seed <= {MAX_SEED} (demo seeds seed*100000 + j)")
         if not 0 <= self.eval_seed <= 2**31 - 1 - self.eval_episodes:
             raise ValueError(f"eval_seed={self.eval_seed}: expected 0 <= eval_seed <= "
                              f"{2**31 - 1 - self.eval_episodes}")
-        train = range(self.seed * 100_000, self.seed * 100_000 + self.demos)
-        evals = range(self.eval_seed, self.eval_seed + self.eval_episodes)
+        train, evals = self.demo_seeds, range(self.eval_seed, self.eval_seed + self.eval_episodes)
         if max(train.start, evals.start) < min(train.stop, evals.stop):
             raise ValueError(f"evaluation seeds {evals.start}..{evals.stop - 1} overlap the "
                              f"training seeds {train.start}..{train.stop - 1}: change --eval-seed")
 
     @classmethod
-    def tiny(cls, **overrides):
+    def tiny(cls, **overrides) -> "TrainConfig":
+        """What `python train.py --tiny` runs: 500 demos, 3500 steps, 100 evaluation episodes."""
         return cls(**overrides)
 
     @property
-    def demo_seeds(self):
+    def demo_seeds(self) -> range:
         return range(self.seed * 100_000, self.seed * 100_000 + self.demos)
 
 
@@ -164,14 +140,11 @@ class Progress:
         self.t0 = self.last = time.perf_counter()
 
     def __call__(self, done: int, total: int = None, extra: str = ""):
-        total = total or self.total
-        now = time.perf_counter()
-        if now - self.last < self.every and done < total:
-            return
-        self.last = now
-        rate = done / max(now - self.t0, 1e-9)
-        eta = (total - done) / rate if rate > 0 else float("nan")
-        log(f"[{self.phase}] {done}/{total} {extra} elapsed {now - self.t0:.0f}s ETA {eta:.0f}s")
+        total, now = total or self.total, time.perf_counter()
+        if now - self.last >= self.every or done >= total:
+            self.last, rate = now, done / max(now - self.t0, 1e-9)
+            eta = (total - done) / rate if rate > 0 else float("nan")
+            log(f"[{self.phase}] {done}/{total} {extra} elapsed {now - self.t0:.0f}s ETA {eta:.0f}s")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -188,16 +161,13 @@ def demo_cache_path(sim_cfg: sim.SimConfig, tcfg: TrainConfig) -> str:
     key = json.dumps({"sim": asdict(sim_cfg), "seeds": [tcfg.demo_seeds.start, tcfg.demos],
                       "noise": tcfg.demo_noise, "target": tcfg.target, "source": source},
                      sort_keys=True)
-    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
-    return os.path.join(tcfg.cache, f"demos-{digest}.npz")
+    return os.path.join(tcfg.cache, f"demos-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz")
 
 
 def load_or_collect_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig, rank: int = 0) -> dict:
-    """Episodes flattened into arrays, plus 'starts'/'lengths'/'instructions'."""
+    """Episodes flattened into arrays, plus 'lengths'/'instructions'/'cache'."""
     path = demo_cache_path(sim_cfg, tcfg)
-    lock = None
-    if rank == 0 and not os.path.exists(path):
-        lock = claim_collection(path)
+    lock = claim_collection(path) if rank == 0 and not os.path.exists(path) else None
     if lock is not None:
         try:
             collect_into_cache(sim_cfg, tcfg, path)
@@ -213,33 +183,26 @@ def load_or_collect_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig, rank: int =
         log(f"[demos] {e}: deleting it and collecting the demos again")
         os.remove(path)
         return load_or_collect_demos(sim_cfg, tcfg, rank)
-    demos = successful_only(demos)
-    demos["cache"] = path
-    return demos
+    return {**successful_only(demos), "cache": path}
 
 
 class DamagedCache(ValueError):
-    pass
+    """A demo cache that cannot be read: it is deleted and collected again."""
 
 
 def read_demo_cache(path: str) -> dict:
     """The arrays of a demo cache, or DamagedCache naming the file (truncated, not a zip,
     missing arrays, or arrays of inconsistent lengths)."""
-    need = set(DEMO_KEYS) | {"lengths", "success", "instructions", "seeds"}
     try:
         with np.load(path) as data:
-            missing = need - set(data.files)
-            if missing:
-                raise DamagedCache(f"demo cache {path} is damaged (missing {sorted(missing)})")
             demos = {k: data[k] for k in data.files}
-    except DamagedCache:
-        raise
-    except Exception as e:  # BadZipFile, EOFError, ValueError, OSError, zlib.error, ...
+        n, frames = len(demos["lengths"]), int(demos["lengths"].sum())  # KeyError: one is missing
+        if any(len(demos[k]) != (frames if k in DEMO_KEYS else n) for k in (*DEMO_KEYS, "success",
+                                                                          "instructions", "seeds")):
+            raise ValueError("array lengths disagree")
+    except Exception as e:  # BadZipFile, EOFError, KeyError, ValueError, OSError, zlib.error, ...
         raise DamagedCache(f"demo cache {path} is damaged ({type(e).__name__}: "
                            f"{str(e).splitlines()[0] if str(e) else 'unreadable'})") from None
-    frames = int(demos["lengths"].sum())
-    if any(len(demos[k]) != frames for k in DEMO_KEYS) or len(demos["success"]) != len(demos["lengths"]):
-        raise DamagedCache(f"demo cache {path} is damaged (array lengths disagree)")
     return demos
 
 
@@ -255,10 +218,8 @@ def try_lock(lock: str):
                     pid = int(f.read() or 0)
                 os.kill(pid, 0)  # raises if that process is gone
             except (ProcessLookupError, ValueError, FileNotFoundError):
-                try:
+                with contextlib.suppress(FileNotFoundError):
                     os.remove(lock)  # stale: its holder died
-                except FileNotFoundError:
-                    pass
                 continue
             except PermissionError:
                 pass  # alive, another user's
@@ -269,24 +230,21 @@ def try_lock(lock: str):
 
 
 def claim_collection(path: str):
-    """A lock file (path.lock holding our pid) so that runs side by side collect the same demos
-    once: returns the lock when this process should collect, or None once another process has
-    written the cache. A lock whose process is gone is taken over."""
-    lock = path + ".lock"
+    """The lock path.lock when this process should collect the demos, or None once another
+    process has written them: runs side by side collect the same demos once."""
+    lock, said = path + ".lock", False
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    said = False
     while not os.path.exists(path):
         pid = try_lock(lock)
-        if pid is not None:
-            if not said:
-                log(f"[demos] process {pid} is collecting these demos ({path}); waiting for it")
-                said = True
-            time.sleep(2.0)
-            continue
-        if os.path.exists(path):  # finished between our check and the claim
-            os.remove(lock)
+        if pid is None:
+            if not os.path.exists(path):
+                return lock
+            os.remove(lock)  # finished between our check and the claim
             return None
-        return lock
+        if not said:
+            log(f"[demos] process {pid} is collecting these demos ({path}); waiting for it")
+            said = True
+        time.sleep(2.0)
     return None
 
 
@@ -298,9 +256,8 @@ def collect_into_cache(sim_cfg: sim.SimConfig, tcfg: TrainConfig, path: str):
                                  progress=progress, options=options)
     flat = {k: np.concatenate([e[k] for e in episodes]) for k in DEMO_KEYS}
     flat["lengths"] = np.array([len(e["actions"]) for e in episodes])
-    flat["success"] = np.array([e["success"] for e in episodes])
-    flat["instructions"] = np.array([e["instruction"] for e in episodes])
-    flat["seeds"] = np.array([e["seed"] for e in episodes])
+    for key, name in (("success", "success"), ("instructions", "instruction"), ("seeds", "seed")):
+        flat[key] = np.array([e[name] for e in episodes])
     tmp = path + f".{os.getpid()}.tmp.npz"
     try:
         np.savez(tmp, **flat)
@@ -315,11 +272,13 @@ def successful_only(demos: dict) -> dict:
     ok = demos["success"].astype(bool)
     if ok.all():
         return demos
-    frame_ok = np.repeat(ok, demos["lengths"])
-    out = {k: demos[k][frame_ok] for k in DEMO_KEYS}
-    out.update({k: demos[k][ok] for k in ("lengths", "success", "instructions", "seeds")})
-    return out
+    frame_ok = np.repeat(ok, demos["lengths"])  # (frames,)
+    return {k: demos[k][frame_ok if k in DEMO_KEYS else ok] for k in demos}
 
+
+# ---------------------------------------------------------------------------------------------
+# 2. The dataset: frames and their action chunks
+# ---------------------------------------------------------------------------------------------
 
 class ChunkDataset:
     """Frames of all episodes; a sample is a frame plus the H actions from it (padded by
@@ -358,10 +317,10 @@ class ChunkDataset:
         frames, except that a share tcfg.key_share of the batch is drawn uniformly from the key
         frames (key_frame_index; our choice, not in the paper); with tcfg.key_events = "start",
         from the openings only (an episode, then one of its first key_frames frames: what commit
-        3bb8cfd's --start-share drew). Why: uniform sampling gives the
-        frames where the instruction decides the target ~4/43 of a batch, and a policy can fit
-        the rest without reading the words (the hand's path gives the cube away); it then
-        picks a cube at chance. The release is as rare (README, Results)."""
+        3bb8cfd's --start-share drew). Why: uniform sampling gives the frames where the
+        instruction decides the target ~4/43 of a batch, and a policy can fit the rest without
+        reading the words (the hand's path gives the cube away); it then picks a cube at
+        chance. The release is as rare."""
         idx = torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()
         n_key = int(round(tcfg.key_share * tcfg.batch_size))
         if n_key and tcfg.key_events == "start":
@@ -376,7 +335,7 @@ class ChunkDataset:
         return idx  # (B,)
 
     def batch(self, idx: np.ndarray) -> dict:
-        d = self.d
+        d = self.d  # frames of all episodes, concatenated
         return {
             "agentview": torch.from_numpy(d["agentview"][idx]),  # (B, S, S, 3) uint8
             "wrist": torch.from_numpy(d["wrist"][idx]),
@@ -400,8 +359,7 @@ def random_shift(batch: dict, pad: int, generator: torch.Generator) -> dict:
         padded = nn.functional.pad(img.permute(0, 3, 1, 2).float(), (pad,) * 4, mode="replicate")
         padded = padded.permute(0, 2, 3, 1).to(img.dtype)  # (B, S+2p, S+2p, 3)
         dy, dx = torch.randint(2 * pad + 1, (2, B, 1), generator=generator)  # (B, 1) each
-        rows = dy + torch.arange(S)  # (B, S)
-        cols = dx + torch.arange(S)  # (B, S)
+        rows, cols = dy + torch.arange(S), dx + torch.arange(S)  # (B, S) each
         out[cam] = padded[torch.arange(B)[:, None, None], rows[:, :, None], cols[:, None, :]]
     return out
 
@@ -419,13 +377,9 @@ def aux_targets(demos: dict):
     return aux.astype(np.float32), scene.astype(np.float32)
 
 
-# ---------------------------------------------------------------------------------------------
-# The ladder's first rung: a policy on privileged state (no images)
-# ---------------------------------------------------------------------------------------------
-
 class PrivilegedPolicy(nn.Module):
-    """MLP on [true target cube and plate positions; proprio] -> (B, H, A), same Eq. 3 loss.
-    A diagnostic: if it fails, the action interface or the evaluation loop is broken."""
+    """The ladder's first rung: an MLP on [true target cube and plate positions; proprio] ->
+    (B, H, A), same Eq. 3 loss. If it fails, the action interface or the evaluation is broken."""
 
     def __init__(self, cfg: LiraConfig, hidden: int = 256):
         super().__init__()
@@ -464,17 +418,20 @@ def build_policy(cfg: LiraConfig, tcfg: TrainConfig):
 def load_policy(path: str, cfg: LiraConfig = None):
     """(policy, payload) from a checkpoint of either policy class."""
     payload = lira.read_checkpoint(path)
-    if payload.get("policy") == "privileged":
-        saved = LiraConfig(**payload["config"])
-        policy = PrivilegedPolicy(saved)
-        policy.load_state_dict(payload["state_dict"], strict=True)
-        return policy, payload
-    return LiraPolicy.load(path, cfg)
+    if payload.get("policy") != "privileged":
+        return LiraPolicy.load(path, cfg)
+    policy = PrivilegedPolicy(LiraConfig(**payload["config"]))
+    policy.load_state_dict(payload["state_dict"], strict=True)
+    return policy, payload
 
 
 # ---------------------------------------------------------------------------------------------
-# 2. Training
+# 3. Training
 # ---------------------------------------------------------------------------------------------
+
+class TrainingFailed(RuntimeError):
+    """A run that started correctly but cannot go on (a non-finite loss): exit code 1."""
+
 
 def lr_at(step: int, tcfg: TrainConfig) -> float:
     """Linear warm-up, then cosine decay from lr to lr/10."""
@@ -484,23 +441,53 @@ def lr_at(step: int, tcfg: TrainConfig) -> float:
     return tcfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
 
 
-def to_device(batch: dict, device) -> dict:
+def next_batch(data: ChunkDataset, tcfg: TrainConfig, sampler: torch.Generator, device) -> dict:
+    """One training batch on device: frames drawn from sampler, then (with --augment) shifts
+    drawn from the same sampler, so that a resumed run continues the same stream."""
+    batch = data.batch(data.sample(tcfg, sampler))
+    if tcfg.augment:
+        batch = random_shift(batch, tcfg.augment, sampler)
     return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v
             for k, v in batch.items()}
+
+
+def make_optimizer(policy: nn.Module, tcfg: TrainConfig, device) -> torch.optim.AdamW:
+    """AdamW; weight decay on the parameters of 2+ dims only (not on biases, norms, gates)."""
+    decay = [p for p in policy.parameters() if p.dim() >= 2]
+    no_decay = [p for p in policy.parameters() if p.dim() < 2]
+    fused = device.type in ("cpu", "cuda")  # one kernel for all parameters (same results to 1e-5)
+    return torch.optim.AdamW([{"params": decay, "weight_decay": tcfg.weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=tcfg.lr, fused=fused)
+
+
+def train_step(model: nn.Module, opt, ema: WeightAverage, batch: dict, lr: float,
+               tcfg: TrainConfig, timer=lambda name: contextlib.nullcontext()) -> dict:
+    """One optimisation step, the one the loop runs and study.py --profile times: forward (Eq. 3
+    plus the aux terms), a check that the loss is finite, backward, gradient clipping, AdamW at
+    learning rate lr, the weight average. model: the policy or its DDP wrapper. timer(name):
+    a context manager around "backward" and "optimizer". Returns forward's info."""
+    for group in opt.param_groups:
+        group["lr"] = lr
+    loss, info = model(batch)
+    if not math.isfinite(info["loss"]):
+        raise TrainingFailed(f"the loss is {info['loss']} (action L1 {info['action_l1']}, "
+                             f"aux L1 {info.get('aux_l1', '-')})")
+    with timer("backward"):
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+    with timer("optimizer"):
+        if tcfg.grad_clip > 0:
+            nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
+        opt.step()
+        ema.update(model)
+    return info
 
 
 def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device, out: str,
           resume: dict = None, rank: int = 0, world: int = 1):
     """Trains in place; returns the loss history [(step, loss, action_l1, aux_l1, lr)]."""
-    model = policy
-    if world > 1:
-        model = nn.parallel.DistributedDataParallel(policy)
-    decay = [p for n, p in policy.named_parameters() if p.dim() >= 2]
-    no_decay = [p for n, p in policy.named_parameters() if p.dim() < 2]
-    fused = device.type in ("cpu", "cuda")  # one kernel for all parameters (same results to 1e-5)
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": tcfg.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=tcfg.lr, fused=fused)
-    ema = WeightAverage(policy, tcfg.ema)
+    model = nn.parallel.DistributedDataParallel(policy) if world > 1 else policy
+    opt, ema = make_optimizer(policy, tcfg, device), WeightAverage(policy, tcfg.ema)
     sampler = torch.Generator().manual_seed(tcfg.seed * 1000 + rank)
     start, history = 0, []
     if resume is not None:
@@ -508,46 +495,30 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
         ema.load_state_dict(resume["state_dict"])
         ema.updates = int(resume["ema_updates"])
         opt.load_state_dict(resume["optimizer"])
-        sampler.set_state(resume["sampler_state"][rank] if world > 1 else resume["sampler_state"][0])
+        sampler.set_state(resume["sampler_state"][rank if world > 1 else 0])
         torch.set_rng_state(resume["torch_rng"])
         history = [(int(h[0]), *h[1:]) for h in resume["history"].tolist()]
         start = int(resume["step"])
         log(f"[train] resumed from step {start}")
     progress = Progress("train", tcfg.steps, tcfg.log_every)
-    t_last, s_last = time.perf_counter(), start
     last_saved = start  # the step of the checkpoint on disk (0: none yet)
     policy.train()
     for step in range(start, tcfg.steps):
         lr = lr_at(step, tcfg)
-        for group in opt.param_groups:
-            group["lr"] = lr
-        idx = data.sample(tcfg, sampler)  # (B,)
-        batch = data.batch(idx)
-        if tcfg.augment:
-            batch = random_shift(batch, tcfg.augment, sampler)
-        loss, info = model(to_device(batch, device))
-        if not math.isfinite(info["loss"]):
+        try:
+            info = train_step(model, opt, ema, next_batch(data, tcfg, sampler, device), lr, tcfg)
+        except TrainingFailed as e:
             kept = (f"the last good checkpoint (step {last_saved}) is kept in {out}"
                     if last_saved else "no checkpoint was written")
-            raise TrainingFailed(f"step {step + 1}: the loss is {info['loss']} (action L1 "
-                                 f"{info['action_l1']}, aux L1 {info.get('aux_l1', '-')}); "
-                                 f"stopped, {kept}. Lower --lr or check the flags")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if tcfg.grad_clip > 0:
-            nn.utils.clip_grad_norm_(policy.parameters(), tcfg.grad_clip)
-        opt.step()
-        ema.update(policy)
-        history.append((step + 1, info["loss"], info["action_l1"], info.get("aux_l1", float("nan")),
-                        lr))
+            raise TrainingFailed(f"step {step + 1}: {e}; stopped, {kept}. Lower --lr or check "
+                                 f"the flags") from None
         done = step + 1
+        history.append((done, info["loss"], info["action_l1"], info.get("aux_l1", float("nan")),
+                        lr))
         if time.perf_counter() - progress.last >= tcfg.log_every or done == tcfg.steps:
-            now = time.perf_counter()
-            ms = (now - t_last) / max(1, done - s_last) * 1e3
-            t_last, s_last = now, done
-            recent = np.mean([h[1] for h in history[-50:]])
-            progress(done - start, tcfg.steps - start,
-                     f"step {done}/{tcfg.steps} loss {recent:.4f} lr {lr:.2e} {ms:.0f} ms/step")
+            ms = 1e3 * (time.perf_counter() - progress.t0) / (done - start)  # since the (re)start
+            progress(done - start, tcfg.steps - start, f"step {done}/{tcfg.steps} loss "
+                     f"{np.mean([h[1] for h in history[-50:]]):.4f} lr {lr:.2e} {ms:.0f} ms/step")
         if done % tcfg.ckpt_every == 0 or done == tcfg.steps:
             states = [sampler.get_state()]
             if world > 1:  # every rank's sampler, so that a resumed torchrun continues each stream
@@ -561,12 +532,10 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
 
 
 class WeightAverage:
-    """An exponential moving average of the parameters (buffers are copied as they are).
-
-    Success that arrives late in a cosine schedule is the classic sign of a noisy last iterate;
-    the average is what train.py saves as the policy's weights and evaluates. The effective
-    decay ramps up as min(decay, (1 + n) / (10 + n)) after n updates, so that the early average
-    forgets the initialisation; decay 0 keeps the last iterate."""
+    """An exponential moving average of the parameters (buffers are copied as they are): what
+    train.py saves as the policy's weights and evaluates, against the noisy last iterate of a
+    cosine schedule. The decay ramps up as min(decay, (1 + n) / (10 + n)) after n updates, so
+    that the early average forgets the initialisation; decay 0 keeps the last iterate."""
 
     def __init__(self, policy: nn.Module, decay: float):
         self.decay, self.updates = decay, 0
@@ -581,9 +550,7 @@ class WeightAverage:
 
     def state_dict(self, policy: nn.Module) -> dict:
         """The policy's state_dict with the averaged parameters in place of its own."""
-        state = dict(policy.state_dict())
-        state.update({n: a.clone() for n, a in zip(self.names, self.avg)})
-        return state
+        return {**policy.state_dict(), **{n: a.clone() for n, a in zip(self.names, self.avg)}}
 
     def load_state_dict(self, state: dict):
         for n, a in zip(self.names, self.avg):
@@ -609,7 +576,7 @@ def save_checkpoint(policy, ema, tcfg, opt, states, step, history, out):
 
 
 # ---------------------------------------------------------------------------------------------
-# 3. Closed-loop evaluation
+# 4. Closed-loop evaluation
 # ---------------------------------------------------------------------------------------------
 
 def wilson(k: int, n: int, z: float = 1.96):
@@ -623,13 +590,11 @@ def wilson(k: int, n: int, z: float = 1.96):
 
 
 def obs_batch(observations: list, infos: list, device) -> dict:
-    return {
-        "agentview": torch.from_numpy(np.stack([o["agentview"] for o in observations])).to(device),
-        "wrist": torch.from_numpy(np.stack([o["wrist"] for o in observations])).to(device),
-        "proprio": torch.from_numpy(np.stack([o["proprio"] for o in observations])).to(device),
-        "instruction": [o["instruction"] for o in observations],
-        "privileged": torch.from_numpy(np.stack([i["privileged"] for i in infos])).to(device),
-    }
+    """Observations of several environments as one batch, with the true positions (infos)."""
+    rows = [{**o, "privileged": i["privileged"]} for o, i in zip(observations, infos)]
+    batch = {k: torch.from_numpy(np.stack([r[k] for r in rows])).to(device)
+             for k in ("agentview", "wrist", "proprio", "privileged")}
+    return {**batch, "instruction": [o["instruction"] for o in observations]}
 
 
 def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options_for=None,
@@ -721,12 +686,10 @@ class AttentionProbe:
 
 
 def grounding_probe(policy: LiraPolicy, envs: list, seeds: list, device) -> dict:
-    """The grounding diagnostic: on the first frame of each held-out episode (the hand far from
-    every cube, before the policy has acted), where aux_head puts the named cube, per layer read
-    (LiraConfig.aux_layers). Returns {"frames", "layers": [{"median_cm", "wrong_cube"}]}:
-    the median distance from the true named cube (cm) and the share of episodes whose estimate
-    is nearer another cube. A run whose features picked the wrong cube shows it here; one whose
-    features are right but whose actions are not does not."""
+    """The grounding diagnostic: on the first frame of each held-out episode (before the policy
+    acts), where aux_head puts the named cube, per layer read (LiraConfig.aux_layers):
+    {"frames", "layers": [{"median_cm" from the true cube, "wrong_cube": share nearer another
+    cube}]}. Features that picked the wrong cube show here; right features, wrong actions not."""
     errors, wrong = [], []
     for w0 in range(0, len(seeds), len(envs)):
         obs, infos, cubes = [], [], []
@@ -765,661 +728,29 @@ def format_attention(att: dict) -> str:
 def grounding_options(seed, env):
     """The language-grounding control: same scene, the instruction names another cube."""
     _, info = env.reset(seed=int(seed))
-    other = sim.COLORS[(sim.COLORS.index(info["target"]) + 1) % len(sim.COLORS)]
-    return {"target": other}
+    return {"target": sim.COLORS[(sim.COLORS.index(info["target"]) + 1) % len(sim.COLORS)]}
 
 
 def evaluate_perturbations(policy, envs, seeds, tcfg, device, categories, levels) -> dict:
+    """{category: {level: evaluate's result}}; the grounding control has one level, "-"."""
     table = {}
     for cat in categories:
-        if cat == "grounding":
-            r = evaluate(policy, envs, seeds, tcfg, device, grounding_options, phase="grounding")
-            table["grounding"] = {"-": strip(r)}
-            continue
-        table[cat] = {}
-        for level in levels:
-            r = evaluate(policy, envs, seeds, tcfg, device,
-                         lambda s, e, c=cat, lv=level: {"perturbation": (c, lv)},
-                         phase=f"{cat} L{level}")
-            table[cat][str(level)] = strip(r)
+        for level in ["-"] if cat == "grounding" else levels:
+            options = grounding_options if cat == "grounding" else (
+                lambda s, e, c=cat, lv=level: {"perturbation": (c, lv)})
+            r = evaluate(policy, envs, seeds, tcfg, device, options,
+                         phase=cat if level == "-" else f"{cat} L{level}")
+            table.setdefault(cat, {})[str(level)] = {k: v for k, v in r.items() if k != "clips"}
     return table
-
-
-def strip(result: dict) -> dict:
-    return {k: v for k, v in result.items() if k != "clips"}
 
 
 def format_perturbations(table: dict, levels) -> str:
     lines = [f"{'category':<12}" + "".join(f"{'L' + str(l):>16}" for l in levels)]
     for cat, row in table.items():
-        cells = []
-        for l in levels if cat != "grounding" else ["-"]:
-            r = row[str(l)]
-            lo, hi = r["ci95"]
-            cells.append(f"{100 * r['success_rate']:5.1f} [{100 * lo:3.0f},{100 * hi:3.0f}]")
+        cells = [f"{100 * r['success_rate']:5.1f} [{100 * r['ci95'][0]:3.0f},"
+                 f"{100 * r['ci95'][1]:3.0f}]" for r in row.values()]
         lines.append(f"{cat:<12}" + "".join(f"{c:>16}" for c in cells))
     return "\n".join(lines)
-
-
-# ---------------------------------------------------------------------------------------------
-# The routing study (python train.py --study): configurations x seeds, resumable
-# ---------------------------------------------------------------------------------------------
-
-def study_configs(M: int) -> dict:
-    """name -> LiraConfig overrides. Every one keeps queries = M, except the budget control."""
-    return {
-        "one-to-one": {"routing": "one-to-one"},
-        "two-layer": {"routing": "two-layer"},
-        "lira": {"routing": "lira", "radius": 1},
-        "four-layer": {"routing": "four-layer"},
-        "global": {"routing": "global"},
-        "last-layer": {"routing": "last-layer"},
-        # the paper's query-budget control: as many query keys as an interior LIRA block (3M)
-        "last-layer-3M": {"routing": "last-layer", "queries": 3 * M},
-    }
-
-
-CORE = ("one-to-one", "lira")  # the configurations that get every --study-seeds seed
-SMOKE = {"image_size": 32, "width": 32, "heads": 2, "mlp_hidden": 64, "decoder_width": 32,
-         "decoder_heads": 2, "decoder_mlp_hidden": 64, "keypoints": 4, "demos": 3, "steps": 6,
-         "batch_size": 4, "eval_episodes": 2, "suite_episodes": 1, "eval_batch": 2,
-         "workers": 1, "ckpt_every": 3, "warmup": 2, "log_every": 100.0, "eval_steps": 12}
-
-
-def study_plan(names, seeds, other_seeds) -> list:
-    """[(name, seed)] in the order they run: the core pair on the first three seeds, then every
-    other configuration seed by seed, then the core pair's remaining seeds. A cut-off study has
-    the most useful comparisons first."""
-    first = [s for s in seeds if s in other_seeds] or list(seeds[:3])
-    plan = [(n, s) for s in first for n in names if n in CORE]
-    plan += [(n, s) for s in other_seeds for n in names if n not in CORE]
-    plan += [(n, s) for s in seeds for n in names if n in CORE and (n, s) not in plan]
-    return plan
-
-
-def cli_flags(cfg: LiraConfig, tcfg: TrainConfig) -> list:
-    """The flags that turn the tiny presets into (cfg, tcfg): what a run's command needs."""
-    flags = []
-    for obj, base in ((cfg, LiraConfig.tiny()), (tcfg, TrainConfig.tiny())):
-        for f in fields(obj):
-            v, b = getattr(obj, f.name), getattr(base, f.name)
-            if v == b:
-                continue
-            flag = "--" + f.name.replace("_", "-")
-            if isinstance(b, bool):
-                flags.append(flag if v else "--no-" + f.name.replace("_", "-"))
-            elif isinstance(b, tuple):
-                flags += [flag, *map(str, v)]
-            else:
-                flags += [flag, str(v)]
-    return flags
-
-
-def run_command(cfg, tcfg, levels) -> str:
-    return " ".join(["python train.py --tiny", *cli_flags(cfg, tcfg), "--perturb all",
-                     "--levels", *map(str, levels)])
-
-
-def study_record(name: str, cfg: LiraConfig, tcfg: TrainConfig, levels, metrics: dict) -> dict:
-    """One run of docs/study.json: settings, the exact command, successes, attention, gates."""
-    def counts(r):
-        return {"successes": int(r["n_success"]), "episodes": int(r["n_episodes"])}
-
-    def outcomes(r):  # per episode, in evaluation-seed order: pairs runs by episode seed
-        return "".join("1" if e["success"] else "0" for e in r["episodes"])
-    pert = metrics["perturbation"]
-    att = metrics.get("attention", {"frames": 0, "pfb": []})
-    return {
-        "config": name, "routing": cfg.routing, "radius": cfg.radius, "queries": cfg.queries,
-        "layers": cfg.layers, "seed": tcfg.seed, "command": run_command(cfg, tcfg, levels),
-        "nominal": counts(metrics), "nominal_outcomes": outcomes(metrics),
-        "perturbed": {c: {lv: counts(r) for lv, r in row.items()} for c, row in pert.items()
-                      if c != "grounding"},
-        "perturbed_outcomes": {c: {lv: outcomes(r) for lv, r in row.items()}
-                               for c, row in pert.items() if c != "grounding"},
-        "grounding": counts(pert["grounding"]["-"]) if "grounding" in pert else None,
-        "attention_frames": att["frames"],
-        "attention_mass": [{"layers": m["layers"], "proprio": m["proprio"]} for m in att["pfb"]],
-        "gate": [m["gate"] for m in att["pfb"]],
-        "eval_seed": tcfg.eval_seed, "train_s": metrics["phases"].get("train_s"),
-    }
-
-
-def study_manifest(cfg, tcfg, args) -> dict:
-    """What every run of a study shares; a study folder made with other settings is refused."""
-    shared = {k: v for k, v in asdict(tcfg).items()
-              if k not in ("out", "seed", "workers", "threads", "device", "log_every", "cache")}
-    if not tcfg.key_share:  # uniform sampling, as before these settings existed: left out,
-        del shared["key_share"], shared["key_frames"], shared["key_events"]  # older studies match
-    model = {k: v for k, v in asdict(cfg).items() if k not in ("routing", "radius", "queries")}
-    return json.loads(json.dumps({"model": model, "train": shared, "levels": list(args.levels)}))
-
-
-def run_study(cfg: LiraConfig, tcfg: TrainConfig, args) -> int:
-    names = args.study_configs or list(study_configs(cfg.queries))
-    unknown = [n for n in names if n not in study_configs(cfg.queries)]
-    if unknown:
-        raise ValueError(f"--study-configs {' '.join(unknown)}: unknown; expected some of "
-                         f"{' '.join(study_configs(cfg.queries))}")
-    seeds, other_seeds = list(args.study_seeds), list(args.study_other_seeds)
-    for s in seeds + other_seeds:
-        replace(tcfg, seed=s)  # validates every seed before any work
-    plan = study_plan(names, seeds, other_seeds)
-    root = tcfg.out
-    os.makedirs(root, exist_ok=True)
-    manifest = study_manifest(cfg, tcfg, args)
-    path = os.path.join(root, "study-manifest.json")
-    if os.path.exists(path):
-        with open(path) as f:
-            old = json.load(f)
-        if old != manifest:
-            diff = sorted(k for part in ("model", "train") for k in manifest[part]
-                          if old.get(part, {}).get(k) != manifest[part][k])
-            diff += ["levels"] if old.get("levels") != manifest["levels"] else []
-            raise ValueError(f"{root} holds a study made with other settings ({', '.join(diff)}); "
-                             f"use another --out or the same flags")
-    else:
-        write_json(manifest, path)
-    report_dir = args.report or root
-    # runs recorded in the report (e.g. docs/study.json, committed by an earlier session) count
-    # as finished too, so a study can go on across machines from its committed report
-    reported = {(r["config"], r["seed"]): r for r in read_study_report(report_dir, manifest)}
-    log(f"[study] {len(plan)} runs in {root}: " + ", ".join(f"{n}/{s}" for n, s in plan))
-    records, t0, ran = [], time.perf_counter(), 0
-    for k, (name, seed) in enumerate(plan):
-        c = replace(cfg, **study_configs(cfg.queries)[name])
-        t = replace(tcfg, seed=seed, out=os.path.join(root, f"{name}-seed{seed}"))
-        record_path = os.path.join(t.out, "study-record.json")
-        if os.path.exists(record_path) or (name, seed) in reported:
-            if os.path.exists(record_path):
-                with open(record_path) as f:
-                    records.append(json.load(f))
-            else:
-                records.append(reported[(name, seed)])
-            log(f"[study] {k + 1}/{len(plan)} {name} seed {seed}: done earlier, skipped")
-            continue
-        if args.report_only:
-            continue
-        os.makedirs(t.out, exist_ok=True)
-        lock = os.path.join(t.out, "study-run.lock")  # two studies side by side: one per run
-        holder = try_lock(lock)
-        if holder is not None:
-            log(f"[study] {k + 1}/{len(plan)} {name} seed {seed}: process {holder} is running "
-                f"it; skipped (its report has it when it ends)")
-            continue
-        try:
-            if os.path.exists(record_path):  # finished by another process since the check
-                with open(record_path) as f:
-                    records.append(json.load(f))
-                continue
-            record = study_run(name, c, t, args, k, len(plan))
-        finally:
-            os.remove(lock)
-        records.append(record)
-        write_study_report(records, report_dir, manifest)
-        ran += 1
-        per_run = (time.perf_counter() - t0) / ran
-        left = len(plan) - k - 1
-        log(f"[study] {k + 1}/{len(plan)} {name} seed {seed}: nominal "
-            f"{record['nominal']['successes']}/{record['nominal']['episodes']}, elapsed "
-            f"{time.perf_counter() - t0:.0f}s, ETA {left * per_run:.0f}s")
-    report = write_study_report(records, report_dir, manifest)
-    log("\n" + report)
-    return 0
-
-
-def study_run(name: str, c: LiraConfig, t: TrainConfig, args, k: int, n: int) -> dict:
-    """Run k of n: trains (or resumes its checkpoint), evaluates, writes study-record.json."""
-    resume = "" if os.path.exists(os.path.join(t.out, "checkpoint.pt")) else None
-    run_args = argparse.Namespace(**{**vars(args), "resume": resume, "perturb": "all"})
-    log(f"\n[study] {k + 1}/{n} {name} seed {t.seed}" +
-        (" (resuming its checkpoint)" if resume is not None else ""))
-    t_run = time.perf_counter()
-    metrics = run_one(c, t, run_args)
-    record = study_record(name, c, t, args.levels, metrics)
-    write_json(record, os.path.join(t.out, "study-record.json"))
-    log(f"[study] {k + 1}/{n} {name} seed {t.seed}: run {time.perf_counter() - t_run:.0f}s")
-    return record
-
-
-# Statistics ----------------------------------------------------------------------------------
-
-def suite_outcomes(record: dict) -> str:
-    """Every perturbation cell's episodes in one fixed order (category, level, episode)."""
-    return "".join(record["perturbed_outcomes"][c][lv]
-                   for c in sorted(record["perturbed_outcomes"])
-                   for lv in sorted(record["perturbed_outcomes"][c], key=int))
-
-
-def paired_bootstrap(a: dict, b: dict, n_boot: int = 2000, seed: int = 0):
-    """95% interval of mean(b) - mean(a), resampling training seeds, then episodes within each
-    seed with the same indices for a and b (paired by episode seed).
-
-    a, b: {training seed: 0/1 array over the same episodes}; only seeds in both count.
-    Returns (difference, low, high, number of paired seeds)."""
-    common = sorted(set(a) & set(b))
-    if not common:
-        return (float("nan"),) * 3 + (0,)
-    diffs = [np.asarray(b[s], float) - np.asarray(a[s], float) for s in common]
-    if any(len(d) != len(diffs[0]) or len(d) == 0 for d in diffs):
-        raise ValueError("paired_bootstrap: every seed needs the same, non-empty episode list")
-    d = np.stack(diffs)  # (seeds, episodes)
-    rng = np.random.default_rng(seed)
-    S, E = d.shape
-    pick_s = rng.integers(S, size=(n_boot, S))  # (n_boot, S)
-    pick_e = rng.integers(E, size=(n_boot, S, E))  # (n_boot, S, E)
-    boots = d[pick_s[..., None], pick_e].mean(axis=(1, 2))  # (n_boot,)
-    lo, hi = np.percentile(boots, [2.5, 97.5])
-    return float(d.mean()), float(lo), float(hi), S
-
-
-def study_stats(records: list, names: list) -> dict:
-    by = {n: [r for r in records if r["config"] == n] for n in names}
-    base = {r["seed"]: np.array([int(c) for c in r["nominal_outcomes"]]) for r in by.get("one-to-one", [])}
-    base_suite = {r["seed"]: np.array([int(c) for c in suite_outcomes(r)])
-                  for r in by.get("one-to-one", [])}
-    stats = {}
-    for n, runs in by.items():
-        if not runs:
-            continue
-        k = sum(r["nominal"]["successes"] for r in runs)
-        e = sum(r["nominal"]["episodes"] for r in runs)
-        suite = [suite_outcomes(r) for r in runs]
-        ks, es = sum(x.count("1") for x in suite), sum(len(x) for x in suite)
-        cats = {}
-        for r in runs:
-            for c, row_c in r["perturbed"].items():
-                for lv, x in row_c.items():
-                    got = cats.setdefault(c, [0, 0])
-                    got[0], got[1] = got[0] + x["successes"], got[1] + x["episodes"]
-        grounding = [sum(r["grounding"][f] for r in runs if r.get("grounding"))
-                     for f in ("successes", "episodes")]
-        row = {"seeds": [r["seed"] for r in runs], "nominal": [k, e, *wilson(k, e)],
-               "per_category": cats, "grounding": grounding,
-               "nominal_per_seed": [r["nominal"]["successes"] / r["nominal"]["episodes"] for r in runs],
-               "suite": [ks, es, *wilson(ks, es)] if es else None,
-               "suite_per_seed": [x.count("1") / len(x) for x in suite if x]}
-        if n != "one-to-one" and base:
-            nom = {r["seed"]: np.array([int(c) for c in r["nominal_outcomes"]]) for r in runs}
-            sui = {r["seed"]: np.array([int(c) for c in suite_outcomes(r)]) for r in runs}
-            row["diff_nominal"] = paired_bootstrap(base, nom)
-            row["diff_suite"] = paired_bootstrap(base_suite, sui) if es else None
-        stats[n] = row
-    return stats
-
-
-# The report: docs/study.json, docs/study.png, one attention heatmap per configuration ---------
-
-def read_study_report(report_dir: str, manifest: dict) -> list:
-    """The runs of report_dir/study.json, if it was made with the same settings (else refused)."""
-    path = os.path.join(report_dir, "study.json")
-    if not os.path.exists(path):
-        return []
-    try:
-        with open(path) as f:
-            report = json.load(f)
-    except (OSError, ValueError) as e:
-        raise ValueError(f"{path}: not a study report ({type(e).__name__}); move it away") from None
-    if report.get("manifest") != manifest:
-        raise ValueError(f"{path} holds a study made with other settings; use another --report "
-                         f"or the same flags")
-    return report["runs"]
-
-
-def write_study_report(records: list, report_dir: str, manifest: dict) -> str:
-    """study.json (every run so far: this process's and those already in the report, so that
-    studies run side by side into one report do not erase each other), study.md, study.png and
-    an attention heatmap per configuration."""
-    os.makedirs(report_dir, exist_ok=True)
-    runs = {(r["config"], r["seed"]): r for r in read_study_report(report_dir, manifest)}
-    runs.update({(r["config"], r["seed"]): r for r in records})
-    order = list(study_configs(1))
-    records = sorted(runs.values(), key=lambda r: (order.index(r["config"]), r["seed"]))
-    names = [n for n in order if any(r["config"] == n for r in records)]
-    stats = study_stats(records, names)
-    by_distance = attention_by_distance(records)
-    write_json({"manifest": manifest, "runs": records, "stats": stats,
-                "attention_by_distance": by_distance, "versions": versions()},
-               os.path.join(report_dir, "study.json"))
-    draw_study_png(stats, os.path.join(report_dir, "study.png"))
-    for n in names:
-        runs_n = [r for r in records if r["config"] == n and r["attention_mass"]]
-        if runs_n:
-            draw_attention_heatmap(n, runs_n, os.path.join(report_dir, f"attention-{n}.png"))
-    text = "\n\n".join([format_study(stats), format_beside_paper(stats),
-                        format_attention_by_distance(by_distance)])
-    with open(os.path.join(report_dir, "study.md"), "w") as f:
-        f.write(text + "\n")
-    return text
-
-
-def format_study(stats: dict) -> str:
-    def pct(x):
-        return f"{100 * x:.1f}"
-
-    def diff(d):
-        if not d or d[3] == 0:
-            return "-"
-        verdict = "" if d[1] > 0 or d[2] < 0 else ", covers 0"
-        return (f"{100 * d[0]:+.1f} [{100 * d[1]:+.1f}, {100 * d[2]:+.1f}] "
-                f"({d[3]} paired seed{'s' if d[3] > 1 else ''}{verdict})")
-    lines = ["| configuration | seeds | nominal (pooled, Wilson 95%) | per seed | vs one-to-one "
-             "(paired, bootstrap 95%) | suite average | per seed | vs one-to-one |",
-             "|---|---|---|---|---|---|---|---|"]
-    for n, r in stats.items():
-        k, e, lo, hi = r["nominal"]
-        nom = f"{k}/{e} = {pct(k / e)} [{pct(lo)}, {pct(hi)}]"
-        if r["suite"]:
-            ks, es, slo, shi = r["suite"]
-            sui = f"{pct(ks / es)} [{pct(slo)}, {pct(shi)}] (n={es})"
-        else:
-            sui = "-"
-        lines.append(f"| {n} | {len(r['seeds'])} | {nom} | "
-                     f"{' / '.join(pct(x) for x in r['nominal_per_seed'])} | "
-                     f"{diff(r.get('diff_nominal'))} | {sui} | "
-                     f"{' / '.join(pct(x) for x in r['suite_per_seed'])} | "
-                     f"{diff(r.get('diff_suite'))} |")
-    cats = sorted({c for r in stats.values() for c in r["per_category"]}, key=sim.CATEGORIES.index)
-    if cats:
-        lines += ["", "| configuration | " + " | ".join(cats) + " | grounding control |",
-                  "|---|" + "---|" * (len(cats) + 1)]
-        for n, r in stats.items():
-            pc = r["per_category"]
-            g = r["grounding"]
-            lines.append(f"| {n} | " + " | ".join(
-                f"{pct(pc[c][0] / pc[c][1])}" if c in pc and pc[c][1] else "-" for c in cats) +
-                f" | {pct(g[0] / g[1]) if g[1] else '-'} |")
-    return "\n".join(lines)
-
-
-def attention_by_distance(records: list) -> dict:
-    """Where each configuration's routed branch looks, relative to the PFB: the branch's
-    attention share on the matched layer (l = i), on layers at |l - i| = 1, on layers farther
-    away, and on E^p, averaged over PFBs and then over seeds. The four sum to 1 per PFB. It says
-    whether a wide window (e.g. global) still attends locally."""
-    out = {}
-    for r in records:
-        if not r["attention_mass"]:
-            continue
-        per_pfb = []
-        for i, m in enumerate(r["attention_mass"]):
-            near = [0.0, 0.0, 0.0]  # matched, distance 1, distance >= 2
-            for l, share in m["layers"].items():
-                near[min(abs(int(l) - i), 2)] += share
-            per_pfb.append(near + [m["proprio"]])
-        out.setdefault(r["config"], []).append(np.mean(per_pfb, axis=0))  # (4,)
-    return {n: [float(x) for x in np.mean(v, axis=0)] + [len(v)] for n, v in out.items()}
-
-
-def format_attention_by_distance(rows: dict) -> str:
-    """attention_by_distance's rows as a markdown table."""
-    lines = ["| configuration | matched layer (l = i) | distance 1 (l = i +- 1) | distance >= 2 | E^p "
-             "| seeds |",
-             "|---|---|---|---|---|---|"]
-    lines += [f"| {n} | {a:.2f} | {b:.2f} | {c:.2f} | {p:.2f} | {k} |"
-              for n, (a, b, c, p, k) in rows.items()]
-    return "\n".join(lines)
-
-
-# The paper's LIBERO-Long success (%) that the study's configurations are set beside.
-PAPER_WINDOW = {"one-to-one": 95.4, "two-layer": 96.2, "lira": 97.6, "four-layer": 96.4,
-                "global": 93.7}  # Table tab:window_width (one-to-one = "matched layer")
-PAPER_BUDGET = {"last-layer": "90.2 (64 queries = M)",  # Table tab:query_budget
-                "last-layer-3M": "91.2 / 92.8 (128 / 256 queries; 3M = 192 not run)",
-                "lira": "97.6 (64 queries)"}
-
-
-def format_beside_paper(stats: dict) -> str:
-    """The window-width and query-budget tables: the paper's figure, then this study's pooled
-    nominal and suite-average success (%) with the number of seeds; '-' where a configuration
-    has no run yet."""
-    def here(n, key):
-        r = stats.get(n)
-        if not r or not r.get(key):
-            return "-"
-        k, e = r[key][0], r[key][1]
-        return f"{100 * k / e:.1f} ({len(r['seeds'])})"
-    blocks = []
-    for title, paper in (("window width", PAPER_WINDOW), ("query budget", PAPER_BUDGET)):
-        names = list(paper)
-        blocks.append("\n".join([
-            f"| {title} | " + " | ".join(names) + " |",
-            "|---|" + "---|" * len(names),
-            "| paper, LIBERO-Long | " + " | ".join(str(paper[n]) for n in names) + " |",
-            "| here, nominal (seeds) | " + " | ".join(here(n, "nominal") for n in names) + " |",
-            "| here, suite average (seeds) | " + " | ".join(here(n, "suite") for n in names) + " |"]))
-    return "\n\n".join(blocks)
-
-
-def draw_study_png(stats: dict, path: str):
-    """Success per configuration with Wilson intervals: nominal (dark) and suite average."""
-    from PIL import Image, ImageDraw
-    W, H, pad, top = 120 + 110 * max(1, len(stats)), 360, 50, 30
-    img = Image.new("RGB", (W, H), "white")
-    draw = ImageDraw.Draw(img)
-    y0, y1 = H - pad, top + 10
-
-    def y(v):
-        return y0 - (y0 - y1) * v
-    for v in (0, 0.25, 0.5, 0.75, 1.0):
-        draw.line([(pad, y(v)), (W - 10, y(v))], fill=(225, 225, 225))
-        draw.text((8, y(v) - 6), f"{int(100 * v)}%", fill="black")
-    draw.text((pad, 8), "success: nominal (dark) and suite average (light), Wilson 95%",
-              fill="black")
-    for j, (n, r) in enumerate(stats.items()):
-        x = pad + 20 + 110 * j
-        for off, key, colour in ((0, "nominal", (40, 70, 160)), (36, "suite", (150, 180, 230))):
-            if not r.get(key):
-                continue
-            k, e, lo, hi = r[key]
-            draw.rectangle([x + off, y(k / e), x + off + 30, y0], fill=colour)
-            draw.line([(x + off + 15, y(lo)), (x + off + 15, y(hi))], fill="black", width=2)
-        draw.text((x, y0 + 6), n, fill="black")
-        draw.text((x, y0 + 20), f"{len(r['seeds'])} seeds", fill=(90, 90, 90))
-    img.save(path)
-
-
-def draw_attention_heatmap(name: str, runs: list, path: str):
-    """PFB (rows) x source layer (columns) share of the routed branch, mean over seeds; the last
-    columns are E^p's share and tanh(g)."""
-    from PIL import Image, ImageDraw
-    L = runs[0]["layers"]
-    share = np.zeros((L, L))
-    proprio, gate = np.zeros(L), np.zeros(L)
-    for r in runs:
-        for i, m in enumerate(r["attention_mass"]):
-            for l, v in m["layers"].items():
-                share[i, int(l)] += v / len(runs)
-            proprio[i] += m["proprio"] / len(runs)
-            gate[i] += r["gate"][i] / len(runs)
-    cell, left, top = 44, 60, 50
-    img = Image.new("RGB", (left + cell * (L + 2) + 20, top + cell * L + 40), "white")
-    draw = ImageDraw.Draw(img)
-    draw.text((8, 8), f"{name}: routed attention share, PFB (row) x source layer (col); "
-                      f"{len(runs)} seed(s)", fill="black")
-    for l in range(L):
-        draw.text((left + cell * l + 14, top - 14), f"L{l}", fill="black")
-    draw.text((left + cell * L + 10, top - 14), "E^p", fill="black")
-    draw.text((left + cell * (L + 1) + 4, top - 14), "tanh g", fill="black")
-    for i in range(L):
-        draw.text((8, top + cell * i + 16), f"PFB {i}", fill="black")
-        for l, v in enumerate(list(share[i]) + [proprio[i]]):
-            shade = int(255 * (1 - min(1.0, v)))
-            box = [left + cell * l, top + cell * i, left + cell * (l + 1) - 2, top + cell * (i + 1) - 2]
-            draw.rectangle(box, fill=(shade, shade, 255))
-            draw.text((box[0] + 6, box[1] + 16), f"{v:.2f}", fill="black" if v < 0.6 else "white")
-        draw.text((left + cell * (L + 1) + 6, top + cell * i + 16), f"{gate[i]:+.2f}", fill="black")
-    img.save(path)
-
-
-# ---------------------------------------------------------------------------------------------
-# python train.py --profile: where the time goes (a benchmark, not a test)
-# ---------------------------------------------------------------------------------------------
-
-class Stopwatch:
-    """Accumulates seconds per named phase; `with sw("vlm"): ...` or as module hooks."""
-
-    def __init__(self):
-        self.total, self._t0 = {}, {}
-
-    @contextlib.contextmanager
-    def __call__(self, name):
-        self.start(name)
-        try:
-            yield
-        finally:
-            self.stop(name)
-
-    def start(self, name):
-        self._t0[name] = time.perf_counter()
-
-    def stop(self, name):
-        self.total[name] = self.total.get(name, 0.0) + time.perf_counter() - self._t0.pop(name)
-
-    def hook(self, module: nn.Module, name: str):
-        """Times every forward of module under name (CPU: kernels are synchronous)."""
-        module.register_forward_pre_hook(lambda *a: self.start(name))
-        module.register_forward_hook(lambda *a: self.stop(name))
-
-
-def profile_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig, n: int) -> dict:
-    """Seconds per frame of demo collection, split into physics, render, expert, and the
-    transfer from the workers plus the save and reload of the cache."""
-    env = sim.PickPlaceEnv(sim_cfg)
-    sw, frames = Stopwatch(), 0
-    render = env._render
-
-    def timed_render(camera):
-        with sw("render"):
-            return render(camera)
-    env._render = timed_render  # profiling only: time the renders inside env.step
-    rng = np.random.default_rng(0)
-    for seed in tcfg.demo_seeds[:n]:
-        with sw("reset"):
-            env.reset(seed=int(seed))
-        done = False
-        while not done:
-            with sw("expert"):
-                a = sim.expert_action(env)
-            a[:3] = np.clip(a[:3] + rng.normal(0, tcfg.demo_noise, 3), -1, 1)
-            with sw("step"):
-                _, _, term, trunc, _ = env.step(a)
-            frames, done = frames + 1, term or trunc
-    env.close()
-    out = {"physics": sw.total["step"] - sw.total.get("render", 0.0),
-           "render": sw.total.get("render", 0.0), "expert": sw.total["expert"],
-           "reset": sw.total["reset"]}
-    t0 = time.perf_counter()
-    episodes = sim.collect_demos(n, tcfg.demo_seeds.start, cfg=sim_cfg, noise=tcfg.demo_noise,
-                                 workers=tcfg.workers)
-    wall = time.perf_counter() - t0
-    flat = {k: np.concatenate([e[k] for e in episodes]) for k in DEMO_KEYS}
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        np.savez(os.path.join(tmp, "d.npz"), **flat)
-        with np.load(os.path.join(tmp, "d.npz")) as data:
-            _ = {k: data[k] for k in data.files}
-        out["save+reload"] = time.perf_counter() - t0
-    out["workers_wall"] = wall
-    return {"per_frame_ms": {k: 1e3 * v / frames for k, v in out.items()}, "frames": frames,
-            "episodes": n}
-
-
-def profile_training(cfg: LiraConfig, tcfg: TrainConfig, data: "ChunkDataset", steps: int,
-                     device, split: bool = True) -> dict:
-    """Milliseconds per training step, split into data, vision, VLM, decoder, heads+loss,
-    backward and optimizer (medians would hide the data stalls, so these are means). With
-    split=False the same loop runs without the per-module timers (a bare loop)."""
-    torch.manual_seed(tcfg.seed)
-    policy = build_policy(cfg, tcfg).to(device)
-    policy.set_normalization(data.d["actions"], data.d["proprio"], data.aux, data.scene)
-    sw = Stopwatch()
-    if isinstance(policy, LiraPolicy) and split:
-        for cam in policy.vlm.cameras:
-            sw.hook(cam, "vision")
-        sw.hook(policy.vlm, "vlm+vision")
-        sw.hook(policy.decoder, "decoder")
-    if split:
-        sw.hook(policy, "forward")
-    opt = torch.optim.AdamW(policy.parameters(), lr=tcfg.lr, fused=device.type in ("cpu", "cuda"))
-    ema = WeightAverage(policy, tcfg.ema)
-    gen = torch.Generator().manual_seed(0)
-    warm = 5
-    for step in range(steps + warm):
-        if step == warm:
-            sw.total.clear()
-            t_start = time.perf_counter()
-        with sw("data"):
-            idx = data.sample(tcfg, gen)  # (B,)
-            batch = data.batch(idx)
-            if tcfg.augment:
-                batch = random_shift(batch, tcfg.augment, gen)
-            batch = to_device(batch, device)
-        loss, _ = policy(batch)
-        with sw("backward"):
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-        with sw("optimizer"):
-            if tcfg.grad_clip > 0:
-                nn.utils.clip_grad_norm_(policy.parameters(), tcfg.grad_clip)
-            opt.step()
-            ema.update(policy)
-    wall = time.perf_counter() - t_start
-    if not split:
-        return {"ms_per_step": 1e3 * wall / steps}
-    t = {k: 1e3 * v / steps for k, v in sw.total.items()}
-    split = {"data": t["data"]}
-    if "vlm+vision" in t:
-        split.update({"vision": t["vision"], "vlm": t["vlm+vision"] - t["vision"],
-                      "decoder": t["decoder"],
-                      "heads+loss": t["forward"] - t["vlm+vision"] - t["decoder"]})
-    else:
-        split["forward"] = t["forward"]
-    split.update({"backward": t["backward"], "optimizer": t["optimizer"]})
-    split["other"] = 1e3 * wall / steps - sum(split.values())
-    return {"ms_per_step": 1e3 * wall / steps, "split_ms": split, "steps": steps,
-            "batch_size": tcfg.batch_size, "threads": torch.get_num_threads()}
-
-
-def run_profile(cfg: LiraConfig, tcfg: TrainConfig, args) -> int:
-    device = pick_device(tcfg.device)
-    n = min(tcfg.demos, args.profile_demos)
-    log(f"[profile] demo collection: {n} episodes in process (timed per part), then again with "
-        f"{tcfg.workers} workers")
-    demo = profile_demos(sim_config(cfg), tcfg, n)
-    for k, v in demo["per_frame_ms"].items():
-        log(f"  {k:<14} {v:7.3f} ms/frame")
-    small = replace(tcfg, demos=n, cache=os.path.join(tcfg.out, "profile-cache"))
-    demos = load_or_collect_demos(sim_config(cfg), small)
-    data = ChunkDataset(demos, cfg)
-    log(f"[profile] training step: {args.profile_steps} steps at batch {tcfg.batch_size}, "
-        f"{torch.get_num_threads()} threads, {device}")
-    prof = profile_training(cfg, tcfg, data, args.profile_steps, device)
-    for k, v in prof["split_ms"].items():
-        log(f"  {k:<14} {v:7.2f} ms")
-    log(f"  {'total':<14} {prof['ms_per_step']:7.2f} ms/step")
-    prof["bare_loop_ms_per_step"] = profile_training(cfg, tcfg, data, args.profile_steps, device,
-                                                     split=False)["ms_per_step"]
-    log(f"  {'bare loop':<14} {prof['bare_loop_ms_per_step']:7.2f} ms/step (the same loop without "
-        f"the timers)")
-    # the same steps through train() itself (logging, checkpoint, history), back to back
-    with tempfile.TemporaryDirectory() as tmp:
-        torch.manual_seed(tcfg.seed)
-        policy = build_policy(cfg, tcfg).to(device)
-        policy.set_normalization(data.d["actions"], data.d["proprio"], data.aux, data.scene)
-        short = replace(tcfg, steps=args.profile_steps, warmup=1, ckpt_every=args.profile_steps,
-                        log_every=1e9)
-        t0 = time.perf_counter()
-        train(policy, data, cfg, short, device, tmp)
-        prof["train_loop_ms_per_step"] = 1e3 * (time.perf_counter() - t0) / args.profile_steps
-    log(f"  {'train() itself':<14} {prof['train_loop_ms_per_step']:7.2f} ms/step (the same number "
-        f"of steps, its first steps and one checkpoint included)")
-    os.makedirs(tcfg.out, exist_ok=True)
-    write_json({"demos": demo, "train_step": prof, "config": asdict(cfg),
-                "train_config": asdict(tcfg), "versions": versions()},
-               os.path.join(tcfg.out, "profile.json"))
-    log(f"[profile] wrote {os.path.join(tcfg.out, 'profile.json')}")
-    return 0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1427,19 +758,16 @@ def run_profile(cfg: LiraConfig, tcfg: TrainConfig, args) -> int:
 # ---------------------------------------------------------------------------------------------
 
 def write_loss_curve(history, out: str):
+    """loss.csv (every step) and loss.png (log10 of the loss, smoothed)."""
     with open(os.path.join(out, "loss.csv"), "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["step", "loss", "action_l1", "aux_l1", "lr"])
-        w.writerows(history)
+        csv.writer(f).writerows([("step", "loss", "action_l1", "aux_l1", "lr"), *history])
     from PIL import Image, ImageDraw
     W, H, pad = 640, 320, 40
     img = Image.new("RGB", (W, H), "white")
     draw = ImageDraw.Draw(img)
-    steps = np.array([h[0] for h in history])
-    loss = np.log10(np.maximum([h[1] for h in history], 1e-6))
+    steps, loss = np.array([h[0] for h in history]), np.log10(np.maximum([h[1] for h in history], 1e-6))
     k = max(1, len(loss) // 200)  # smooth over windows for a readable curve
-    loss_s = np.convolve(loss, np.ones(k) / k, mode="valid")
-    steps_s = steps[k - 1:]
+    loss_s, steps_s = np.convolve(loss, np.ones(k) / k, mode="valid"), steps[k - 1:]
     lo, hi = loss_s.min(), loss_s.max() + 1e-9
     pts = [(pad + (W - 2 * pad) * (s - steps_s[0]) / max(1, steps_s[-1] - steps_s[0]),
             H - pad - (H - 2 * pad) * (v - lo) / (hi - lo)) for s, v in zip(steps_s, loss_s)]
@@ -1447,8 +775,7 @@ def write_loss_curve(history, out: str):
     if len(pts) > 1:
         draw.line(pts, fill=(200, 30, 30), width=2)
     draw.text((pad, 10), f"training loss (log10, smoothed over {k}); steps {int(steps[0])}-"
-                         f"{int(steps[-1])}", fill="black")
-    draw.text((pad, H - pad + 8), f"log10 loss from {lo:.2f} to {hi:.2f}", fill="black")
+                         f"{int(steps[-1])}; from {lo:.2f} to {hi:.2f}", fill="black")
     img.save(os.path.join(out, "loss.png"))
 
 
@@ -1488,139 +815,65 @@ def write_json(obj, path):
 
 
 # ---------------------------------------------------------------------------------------------
-# The command line
+# 5. The run: demos -> training -> evaluation, artifacts in --out
 # ---------------------------------------------------------------------------------------------
 
-def field_comments(cls) -> dict:
-    """{field: its trailing comment} read from the dataclass source: the help text of each flag."""
-    import inspect
-    import re
-    found = re.findall(r"^\s+(\w+): [^=]+=.*?#\s*(.*)$", inspect.getsource(cls), re.M)
-    return dict(found)
+@dataclass
+class RunOptions:
+    """What a run does besides its two configs: the mode flags, parsed once in main."""
+    eval_only: str = ""  # a checkpoint to evaluate with its own model ("" = train one)
+    resume: str | None = None  # None = a fresh run, "" = OUT/checkpoint.pt, else that checkpoint
+    compare: bool = False  # train one-to-one and lira on the same demos, into OUT/ROUTING
+    perturb: str = ""  # "" = nominal only; one of sim.CATEGORIES, "grounding" or "all"
+    levels: tuple = (1, 3, 5)  # the perturbation levels evaluated
 
-
-def add_dataclass_flags(parser, cls, title):
-    """One flag per dataclass field (underscores -> dashes); unset flags keep the preset's value."""
-    group = parser.add_argument_group(title)
-    comments = field_comments(cls)
-    for f in fields(cls):
-        flag = "--" + f.name.replace("_", "-")
-        default, doc = f.default, comments.get(f.name, "")
-        helptext = f"{doc} (class default {default!r})" if doc else f"(class default {default!r})"
-        helptext = helptext.replace("%", "%%")
-        if isinstance(default, bool):
-            group.add_argument(flag, action=argparse.BooleanOptionalAction, default=None,
-                               help=helptext)
-        elif isinstance(default, tuple):
-            group.add_argument(flag, type=int, nargs="*", default=None, metavar="N", help=helptext)
-        else:
-            group.add_argument(flag, type=type(default), default=None, help=helptext,
-                               metavar=type(default).__name__.upper())
-
-
-def build_parser():
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--tiny", action="store_true", help="the tiny preset (the default)")
-    p.add_argument("--paper", action="store_true",
-                   help="the paper-sized model: A=7 (LIBERO), so it needs --action-dim 4 for "
-                        "sim.py, and a GPU")
-    p.add_argument("--resume", nargs="?", const="", default=None, metavar="CHECKPOINT",
-                   help="continue training from CHECKPOINT (default OUT/checkpoint.pt)")
-    p.add_argument("--eval-only", default=None, metavar="CHECKPOINT",
-                   help="skip demos and training; evaluate CHECKPOINT")
-    p.add_argument("--perturb", default=None, metavar="CATEGORY|all",
-                   help=f"also evaluate under perturbations: one of {sim.CATEGORIES}, "
-                        f"'grounding', or 'all'")
-    p.add_argument("--levels", type=int, nargs="+", default=None,
-                   help="perturbation levels (default 1 3 5; with --study 1 2 3 4 5)")
-    p.add_argument("--profile", action="store_true",
-                   help="time demo collection and one training step per part (a benchmark)")
-    p.add_argument("--profile-steps", type=int, default=50, metavar="N",
-                   help="training steps timed by --profile")
-    p.add_argument("--profile-demos", type=int, default=20, metavar="N",
-                   help="episodes timed by --profile")
-    p.add_argument("--study", action="store_true",
-                   help="the routing study: --study-configs x seeds, each run in OUT/NAME-seedK "
-                        "with the whole perturbation suite; finished runs are skipped on restart")
-    p.add_argument("--study-configs", nargs="+", default=None, metavar="NAME",
-                   help="configurations (default all): one-to-one two-layer lira four-layer "
-                        "global last-layer last-layer-3M")
-    p.add_argument("--study-seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], metavar="K",
-                   help="seeds of one-to-one and lira")
-    p.add_argument("--study-other-seeds", type=int, nargs="+", default=[0, 1, 2], metavar="K",
-                   help="seeds of the other configurations")
-    p.add_argument("--report", default=None, metavar="DIR",
-                   help="where --study writes study.json, study.png, study.md and the heatmaps "
-                        "(default OUT)")
-    p.add_argument("--report-only", action="store_true",
-                   help="with --study: rewrite the report from the finished runs; run nothing")
-    p.add_argument("--smoke", action="store_true",
-                   help="tiny sizes, steps and episode counts (for tests); explicit flags win")
-    p.add_argument("--compare", action="store_true",
-                   help="train one-to-one and LIRA on the same demos; evaluate on the same seeds")
-    add_dataclass_flags(p, LiraConfig, "model (LiraConfig)")
-    add_dataclass_flags(p, TrainConfig, "training (TrainConfig)")
-    return p
-
-
-def configs_from_args(args):
-    def overrides(cls):
-        return {f.name: getattr(args, f.name) for f in fields(cls)
-                if getattr(args, f.name, None) is not None}
-    model_kw, train_kw = overrides(LiraConfig), overrides(TrainConfig)
-    cfg = LiraConfig.paper_sized(**model_kw) if args.paper else LiraConfig.tiny(**model_kw)
-    tcfg = TrainConfig.tiny(**train_kw)
-    return cfg, tcfg
+    def __post_init__(self):
+        self.levels, valid = tuple(self.levels), (*sim.CATEGORIES, "grounding", "all")
+        if self.perturb and self.perturb not in valid:
+            raise ValueError(f"--perturb {self.perturb!r}: expected one of {list(valid)}")
+        if not self.levels or any(not 1 <= lv <= 5 for lv in self.levels):
+            raise ValueError(f"--levels {list(self.levels)}: expected levels between 1 and 5")
 
 
 def pick_device(name: str):
-    if name == "auto":
-        if torch.cuda.is_available():
-            return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-        if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available():
-            return torch.device("mps")
-        return torch.device("cpu")
-    return torch.device(name)
+    if name != "auto":
+        return torch.device(name)
+    if torch.cuda.is_available():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    mps = getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()
+    return torch.device("mps" if mps else "cpu")
 
 
-def make_envs(cfg: LiraConfig, tcfg: TrainConfig) -> list:
-    sim_cfg = sim_config(cfg)
-    if tcfg.eval_steps:
-        sim_cfg = replace(sim_cfg, max_steps=tcfg.eval_steps)
-    return [sim.PickPlaceEnv(sim_cfg) for _ in range(min(tcfg.eval_batch, max(1, tcfg.eval_episodes)))]
+def sim_config(cfg: LiraConfig, tcfg: TrainConfig = None) -> sim.SimConfig:
+    """The scene at the model's image size; with tcfg, with its evaluation step limit."""
+    sim_cfg = sim.SimConfig(image_size=cfg.image_size)
+    return replace(sim_cfg, max_steps=tcfg.eval_steps) if tcfg and tcfg.eval_steps else sim_cfg
 
 
-def sim_config(cfg: LiraConfig) -> sim.SimConfig:
-    return sim.SimConfig(image_size=cfg.image_size)
+def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig):
+    """(policy, payload) of a run to continue; refused unless it holds a training state and was
+    started with this model and with the flags that decide its demos."""
+    policy, payload = load_policy(path, cfg)
+    if "optimizer" not in payload or "train_state_dict" not in payload:
+        raise ValueError(f"{path}: holds weights but no training state to resume from")
+    differ = [f"--{k.replace('_', '-')} {show(v)}" for k, v in payload["train_config"].items()
+              if k in ("seed", "demos", "demo_noise", "target", "obs") and getattr(tcfg, k) != v]
+    if differ:
+        raise ValueError(f"{path} was trained with {' '.join(differ)}: resume it with those")
+    return policy, payload
 
 
-def check_sim_shapes(cfg: LiraConfig):
-    if cfg.action_dim != sim.ACTION_DIM or cfg.proprio_dim != sim.PROPRIO_DIM:
-        raise ValueError(f"the model has action_dim={cfg.action_dim}, proprio_dim="
-                         f"{cfg.proprio_dim}; sim.py needs {sim.ACTION_DIM} and {sim.PROPRIO_DIM}")
-
-
-def run_one(cfg: LiraConfig, tcfg: TrainConfig, args, demos=None, rank=0, world=1,
+def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions, demos=None, rank=0, world=1,
             demos_s=0.0) -> dict:
-    """Demos (unless given, with the seconds they took) -> training -> evaluation, artifacts in
-    tcfg.out. Returns metrics."""
+    """Demos (unless given, with the seconds they took) -> training (continued with
+    opts.resume) -> evaluation, artifacts in tcfg.out. Returns metrics."""
     os.makedirs(tcfg.out, exist_ok=True)
-    device = pick_device(tcfg.device)
-    phases = {}
-    resume = None
-    ckpt_path = os.path.join(tcfg.out, "checkpoint.pt")
-    if args.resume is not None:
-        path = args.resume or ckpt_path
-        policy, resume = load_policy(path, cfg)
-        if "optimizer" not in resume or "train_state_dict" not in resume:
-            raise ValueError(f"{path}: holds weights but no training state to resume from")
-        tcfg = replace(tcfg, **{k: v for k, v in resume["train_config"].items()
-                                if k in ("seed", "demos", "demo_noise", "target", "obs")})
-    t0 = time.perf_counter()
-    if demos is None:
-        demos = load_or_collect_demos(sim_config(cfg), tcfg, rank)
-    phases["demos_s"] = time.perf_counter() - t0 + demos_s
+    device, resume, t0 = pick_device(tcfg.device), None, time.perf_counter()
+    if opts.resume is not None:
+        policy, resume = load_resume(opts.resume or os.path.join(tcfg.out, "checkpoint.pt"),
+                                     cfg, tcfg)
+    demos = demos or load_or_collect_demos(sim_config(cfg), tcfg, rank)
+    phases = {"demos_s": time.perf_counter() - t0 + demos_s}
     log(f"[demos] {len(demos['lengths'])} successful episodes of {tcfg.demos}, "
         f"{int(demos['lengths'].sum())} frames, mean length {demos['lengths'].mean():.1f}, "
         f"cache {demos['cache']}, {phases['demos_s']:.1f}s")
@@ -1632,38 +885,40 @@ def run_one(cfg: LiraConfig, tcfg: TrainConfig, args, demos=None, rank=0, world=
     n_params = lira.count_parameters(policy)
     log(f"[model] {type(policy).__name__} routing={cfg.routing} r={cfg.radius} "
         f"parameters {n_params:,} device {device}")
-    data = ChunkDataset(demos, cfg)
     t0 = time.perf_counter()
-    history = train(policy, data, cfg, tcfg, device, tcfg.out, resume, rank, world)
+    history = train(policy, ChunkDataset(demos, cfg), cfg, tcfg, device, tcfg.out, resume, rank,
+                    world)
     phases["train_s"] = time.perf_counter() - t0
-    routing = routing_label(cfg, "lira" if tcfg.obs == "pixels" else "privileged")
-    metrics = {"routing": routing, "radius": cfg.radius, "parameters": n_params,
-               "train_steps": tcfg.steps, "config": asdict(cfg), "train_config": asdict(tcfg),
-               "versions": versions(), "demo_cache": demos["cache"]}
+    metrics = {"routing": cfg.routing if tcfg.obs == "pixels" else PRIVILEGED, "radius": cfg.radius,
+               "parameters": n_params, "train_steps": tcfg.steps, "config": asdict(cfg),
+               "train_config": asdict(tcfg), "versions": versions(), "demo_cache": demos["cache"]}
     if world > 1:  # both ranks must hold the same weights after DDP training
-        digest = hashlib.sha256(b"".join(p.detach().cpu().numpy().tobytes()
-                                         for p in policy.parameters())).hexdigest()
         digests = [None] * world
-        torch.distributed.all_gather_object(digests, digest)
+        torch.distributed.all_gather_object(digests, hashlib.sha256(b"".join(
+            p.detach().cpu().numpy().tobytes() for p in policy.parameters())).hexdigest())
         metrics["ddp"] = {"world_size": world, "weight_sha256": digests}
     if rank == 0:
         write_loss_curve(history, tcfg.out)
-        metrics.update(evaluate_and_report(policy, cfg, tcfg, args, device, phases))
+        metrics.update(evaluate_and_report(policy, cfg, tcfg, opts, device, phases))
         write_json(metrics, os.path.join(tcfg.out, "metrics.json"))
     return metrics
 
 
-def evaluate_and_report(policy, cfg, tcfg, args, device, phases) -> dict:
-    envs = make_envs(cfg, tcfg)
+PRIVILEGED = "privileged MLP (no routing)"  # the routing a privileged run reports
+
+
+def evaluate_and_report(policy, cfg, tcfg, opts: RunOptions, device, phases: dict) -> dict:
+    """The nominal evaluation, its probes and (with opts.perturb) the suite; writes the gif."""
+    envs = [sim.PickPlaceEnv(sim_config(cfg, tcfg))
+            for _ in range(min(tcfg.eval_batch, tcfg.eval_episodes))]
     seeds = list(range(tcfg.eval_seed, tcfg.eval_seed + tcfg.eval_episodes))
     options_for = (lambda s, e: {"target": tcfg.target}) if tcfg.target else None
     t0 = time.perf_counter()
     probe = AttentionProbe(policy) if isinstance(policy, LiraPolicy) else None
-    result = evaluate(policy, envs, seeds, tcfg, device, options_for, record=True)
+    out = evaluate(policy, envs, seeds, tcfg, device, options_for, record=True)
     phases["eval_s"] = time.perf_counter() - t0
-    write_gif(result.pop("clips"), tcfg.out)
-    out = dict(result)
-    fails = ", ".join(f"{st} {k}" for st, k in result["failures_by_stage"].items())
+    write_gif(out.pop("clips"), tcfg.out)
+    fails = ", ".join(f"{st} {k}" for st, k in out["failures_by_stage"].items())
     log(f"[eval] failures by the furthest stage reached (and where the hand ended): {fails}")
     if probe is not None:  # measured on the nominal held-out frames the policy re-planned on
         out["attention"] = probe.close()
@@ -1671,202 +926,270 @@ def evaluate_and_report(policy, cfg, tcfg, args, device, phases) -> dict:
     if isinstance(policy, LiraPolicy) and policy.aux_head is not None:
         out["grounding_probe"] = grounding_probe(policy, envs, seeds, device)
         log(format_grounding(out["grounding_probe"]))
-    if args.perturb:
-        cats = list(sim.CATEGORIES) + ["grounding"] if args.perturb == "all" else [args.perturb]
-        suite_seeds = seeds[:tcfg.suite_episodes or len(seeds)]
+    if opts.perturb:
+        cats = [*sim.CATEGORIES, "grounding"] if opts.perturb == "all" else [opts.perturb]
         t0 = time.perf_counter()
-        out["perturbation"] = evaluate_perturbations(policy, envs, suite_seeds, tcfg, device,
-                                                     cats, args.levels)
+        out["perturbation"] = evaluate_perturbations(
+            policy, envs, seeds[:tcfg.suite_episodes or len(seeds)], tcfg, device, cats,
+            opts.levels)
         phases["perturb_s"] = time.perf_counter() - t0
-        log("\n" + format_perturbations(out["perturbation"], args.levels))
+        log("\n" + format_perturbations(out["perturbation"], opts.levels))
     for env in envs:
         env.close()
-    out["phases"] = phases
-    return out
+    return {**out, "phases": phases}
 
 
-def routing_label(cfg: LiraConfig, policy_kind: str) -> str:
-    return cfg.routing if policy_kind != "privileged" else "privileged MLP (no routing)"
+def summary(m: dict) -> str:
+    (lo, hi), ph = m["ci95"], m["phases"]
+    return (f"{m['routing']:<11} r={m['radius'] if m['routing'] == 'lira' else '-'}  params "
+            f"{m['parameters']:>9,}  steps {m['train_steps']:>6}  demos "
+            f"{ph.get('demos_s', 0):6.1f}s  train {ph.get('train_s', 0):6.1f}s  eval "
+            f"{ph.get('eval_s', 0):6.1f}s  success {m['n_success']}/{m['n_episodes']} = "
+            f"{100 * m['success_rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]  mean length "
+            f"{m['mean_length']:.1f}")
 
 
-def summary(metrics: dict) -> str:
-    lo, hi = metrics["ci95"]
-    ph = metrics["phases"]
-    radius = metrics["radius"] if metrics["routing"] == "lira" else "-"
-    return (f"{metrics['routing']:<11} r={radius}  params {metrics['parameters']:>9,}  "
-            f"steps {metrics['train_steps']:>6}  demos {ph.get('demos_s', 0):6.1f}s  "
-            f"train {ph.get('train_s', 0):6.1f}s  eval {ph.get('eval_s', 0):6.1f}s  success "
-            f"{metrics['n_success']}/{metrics['n_episodes']} = {100 * metrics['success_rate']:.1f}% "
-            f"[{100 * lo:.1f}, {100 * hi:.1f}]  mean length {metrics['mean_length']:.1f}")
-
-
-class TrainingFailed(RuntimeError):
-    """A run that started correctly but cannot go on (a non-finite loss): exit code 1."""
-
-
-def main(argv=None) -> int:
-    """Exit codes: 0 done; 1 the run failed (e.g. a non-finite loss); 2 bad input, refused
-    before any expensive work; 130 interrupted (Ctrl-C), finished work kept."""
-    args = build_parser().parse_args(argv)
-    try:
-        return _main(args)
-    except (ValueError, FileNotFoundError, NotADirectoryError, FileExistsError) as e:
-        print(f"train.py: error: {e}", file=sys.stderr)
-        return 2
-    except TrainingFailed as e:
-        print(f"train.py: failed: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print(f"\ntrain.py: interrupted; {interrupted_state(args)}", file=sys.stderr)
-        return 130
-
-
-def interrupted_state(args) -> str:
-    """What an interrupted run left behind, said truthfully."""
-    out = getattr(args, "out", None) or TrainConfig.out
-    if args.eval_only:
-        return "nothing was written (evaluation only); run the command again"
-    if getattr(args, "study", False):
-        return f"finished runs are kept under {out}; the same command resumes the study"
-    found = [os.path.join(root, "checkpoint.pt") for root, _, files in os.walk(out)
-             if "checkpoint.pt" in files] if os.path.isdir(out) else []
-    if not found:
-        return "no checkpoint had been written yet; run the command again"
-    return (f"the last complete checkpoint is intact ({', '.join(sorted(found))}); add --resume "
-            f"to continue from it")
-
-
-def check_output_dir(path: str, what: str):
-    """Refuse, before any work, a directory that cannot be created or written."""
-    probe = os.path.abspath(path)
-    while not os.path.exists(probe):
-        probe = os.path.dirname(probe)
-    if not os.path.isdir(probe):
-        raise NotADirectoryError(f"{what} {path}: {probe} is a file, expected a directory")
-    if not os.access(probe, os.W_OK):
-        raise ValueError(f"{what} {path}: {probe} is not writable")
-
-
-def check_device(name: str):
-    """--device: auto, cpu, cuda[:k] or mps, and available on this machine."""
-    if name == "auto":
-        return
-    try:
-        dev = torch.device(name)
-    except RuntimeError:
-        raise ValueError(f"device={name!r}: expected auto, cpu, cuda, cuda:K or mps") from None
-    if dev.type == "cuda" and (not torch.cuda.is_available() or
-                               (dev.index or 0) >= torch.cuda.device_count()):
-        raise ValueError(f"device={name!r}: no such CUDA device here "
-                         f"({torch.cuda.device_count()} found); use --device cpu or auto")
-    if dev.type == "mps" and not (getattr(torch.backends, "mps", None)
-                                  and torch.backends.mps.is_available()):
-        raise ValueError(f"device={name!r}: MPS is not available here; use --device cpu or auto")
-    if dev.type not in ("cpu", "cuda", "mps"):
-        raise ValueError(f"device={name!r}: expected auto, cpu, cuda, cuda:K or mps")
-
-
-def model_flags_given(args) -> list:
-    return ["--" + f.name.replace("_", "-") for f in fields(LiraConfig)
-            if getattr(args, f.name, None) is not None] + (["--paper"] if args.paper else [])
-
-
-def _main(args) -> int:
-    if args.smoke:
-        for k, v in SMOKE.items():
-            if getattr(args, k, None) is None:
-                setattr(args, k, v)
-    if args.study:
-        if args.layers is None:
-            args.layers = 8  # r = 1 then covers 3 of 8 layers: "local" means something
-        if args.levels is None:
-            args.levels = [1, 2, 3, 4, 5]
-        if args.suite_episodes is None:
-            args.suite_episodes = 20
-        if args.out is None:
-            args.out = "runs/study"
-        clash = [f for f in ("--routing", "--radius", "--seed", "--eval-only", "--compare",
-                             "--resume", "--perturb")
-                 if getattr(args, f[2:].replace("-", "_")) not in (None, False)]
-        if clash:
-            raise ValueError(f"--study chooses {', '.join(clash)} itself; drop them")
-    if args.levels is None:
-        args.levels = [1, 3, 5]
-    if args.eval_only and not os.path.isfile(args.eval_only):
-        raise FileNotFoundError(f"--eval-only {args.eval_only}: no such checkpoint file")
-    if args.eval_only and model_flags_given(args):
-        raise ValueError(f"--eval-only takes the model from its checkpoint; drop "
-                         f"{' '.join(model_flags_given(args))}")
-    cfg, tcfg = configs_from_args(args)
-    check_device(tcfg.device)
-    check_output_dir(tcfg.out, "--out")
-    check_output_dir(tcfg.cache, "--cache")
-    if tcfg.n_action_steps > cfg.chunk:
-        raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the chunk "
-                         f"length H = {cfg.chunk}")
-    if args.profile_steps < 1 or args.profile_demos < 1:
-        raise ValueError(f"--profile-steps {args.profile_steps} --profile-demos "
-                         f"{args.profile_demos}: expected positive integers")
-    valid = set(sim.CATEGORIES) | {"grounding", "all"}
-    if args.perturb is not None and args.perturb not in valid:
-        raise ValueError(f"--perturb {args.perturb!r}: expected one of {sorted(valid)}")
-    if any(not 1 <= lv <= 5 for lv in args.levels):
-        raise ValueError(f"--levels {args.levels}: expected levels between 1 and 5")
-    check_sim_shapes(cfg)
+def run(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> int:
+    """The mode opts chooses: evaluation only; a comparison (one-to-one, then lira, on demos
+    collected once; --resume continues each routing's own checkpoint); or one run. Under
+    torchrun each process is one rank of a DDP run: rank 0 evaluates while the others wait."""
+    t_start = time.perf_counter()
     if tcfg.threads:
         torch.set_num_threads(tcfg.threads)
-    t_start = time.perf_counter()
-    if args.profile:
-        return run_profile(cfg, tcfg, args)
-    if args.study:
-        return run_study(cfg, tcfg, args)
-    if args.eval_only:
-        policy, payload = load_policy(args.eval_only)
-        cfg = policy.cfg
-        device = pick_device(tcfg.device)
-        policy.to(device)
+    if opts.eval_only:
+        policy, payload = load_policy(opts.eval_only)
+        if tcfg.n_action_steps > policy.cfg.chunk:
+            raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the "
+                             f"checkpoint's chunk length H = {policy.cfg.chunk}")
         os.makedirs(tcfg.out, exist_ok=True)
-        metrics = {"routing": routing_label(cfg, payload.get("policy", "lira")),
-                   "radius": cfg.radius, "parameters": lira.count_parameters(policy),
-                   "train_steps": int(payload.get("step", 0)), "checkpoint": args.eval_only,
-                   "versions": versions()}
-        metrics.update(evaluate_and_report(policy, cfg, tcfg, args, device, {}))
-        write_json(metrics, os.path.join(tcfg.out, "metrics.json"))
-        log("\n" + summary(metrics))
+        device = pick_device(tcfg.device)
+        m = {"routing": PRIVILEGED if payload.get("policy") == "privileged" else policy.cfg.routing,
+             "radius": policy.cfg.radius, "parameters": lira.count_parameters(policy),
+             "train_steps": int(payload.get("step", 0)), "checkpoint": opts.eval_only,
+             "versions": versions()}
+        m.update(evaluate_and_report(policy.to(device), policy.cfg, tcfg, opts, device, {}))
+        write_json(m, os.path.join(tcfg.out, "metrics.json"))
+        log("\n" + summary(m))
         return 0
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
+    world, rank = int(os.environ.get("WORLD_SIZE", "1")), int(os.environ.get("RANK", "0"))
     if world > 1:
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        torch.distributed.init_process_group(backend=backend)
+        torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     try:
-        if args.compare:
-            t0 = time.perf_counter()
-            demos = load_or_collect_demos(sim_config(cfg), tcfg, rank)
-            demos_s = time.perf_counter() - t0  # collected once, shared by both runs
-            rows = []
-            for routing in ("one-to-one", "lira"):
-                c = replace(cfg, routing=routing)
-                t = replace(tcfg, out=os.path.join(tcfg.out, routing))
-                log(f"\n===== {routing} =====")
-                rows.append(run_one(c, t, args, demos, rank, world, demos_s))
-            if rank == 0:
-                log("\n===== compare (same demos, same evaluation seeds) =====")
-                for m in rows:
-                    log(summary(m))
+        runs = [(cfg, tcfg, opts)]
+        if opts.compare:
+            runs = [(replace(cfg, routing=r), replace(tcfg, out=os.path.join(tcfg.out, r)), opts)
+                    for r in ("one-to-one", "lira")]
+            runs = [(c, t, o if os.path.exists(os.path.join(t.out, "checkpoint.pt"))
+                     else replace(o, resume=None)) for c, t, o in runs]
+            for c, t, o in runs:  # a checkpoint the flags do not match: refused before any demo
+                if o.resume is not None:
+                    load_resume(os.path.join(t.out, "checkpoint.pt"), c, t)
+        t0 = time.perf_counter()
+        demos = load_or_collect_demos(sim_config(cfg), tcfg, rank) if opts.compare else None
+        demos_s, rows = time.perf_counter() - t0, []  # compare: one set of demos for both
+        for c, t, o in runs:
+            if opts.compare:
+                log(f"\n===== {c.routing} =====")
+            rows.append(run_one(c, t, o, demos, rank, world, demos_s))
+        if rank == 0:
+            log(f"\n===== {'compare (same demos, same evaluation seeds)' if opts.compare else 'summary'}"
+                f" (total {time.perf_counter() - t_start:.0f}s) =====")
+            for m in rows:
+                log(summary(m))
+            if opts.compare:
                 write_json([{k: v for k, v in m.items() if k != "episodes"} for m in rows],
                            os.path.join(tcfg.out, "compare.json"))
-        else:
-            m = run_one(cfg, tcfg, args, None, rank, world)
-            if rank == 0:
-                log(f"\n===== summary (total {time.perf_counter() - t_start:.0f}s) =====")
-                log(summary(m))
         if world > 1:  # the other ranks wait for rank 0's evaluation, then all leave together
             torch.distributed.barrier()
     finally:
         if world > 1:
             torch.distributed.destroy_process_group()
     return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# The command line: flags from the config fields, and a table of what each mode reads
+# ---------------------------------------------------------------------------------------------
+
+def show(value) -> str:
+    """A value as a command line spells it."""
+    if isinstance(value, tuple):
+        return " ".join(map(str, value)) or "none"
+    return "''" if value == "" else str(value)
+
+
+MODE_FLAGS = {  # train.py's flags that are not config fields: they choose the mode
+    "tiny": dict(action="store_true", help="the tiny preset, LiraConfig.tiny() and "
+                 "TrainConfig.tiny(); it applies without the flag too"),
+    "compare": dict(action="store_true", help="train one-to-one (VLA-Adapter) and lira on the "
+                    "same demos into OUT/ROUTING and evaluate both on the same seeds"),
+    "eval_only": dict(metavar="CHECKPOINT", help="evaluate CHECKPOINT with its own model, "
+                      "without demos or training (default: train)"),
+    "perturb": dict(metavar="CATEGORY", help=f"also run the perturbation suite: "
+                    f"{', '.join(sim.CATEGORIES)}, grounding or all (default: none)"),
+    "levels": dict(type=int, nargs="+", metavar="K", help="the suite's levels, from 1 to 5 "
+                   f"(default {show(RunOptions.levels)})"),
+    "resume": dict(nargs="?", const="", metavar="CHECKPOINT", help="continue training from "
+                   "CHECKPOINT (default OUT/checkpoint.pt), given the flags that started it"),
+}
+COMMON = ("tiny", "seed", "routing", "radius", "layers", "steps", "demos", "out", "compare",
+          "eval_only", "perturb", "levels", "resume", "threads", "device")  # a learner's flags
+GROUP_TITLES = {"common": "common flags", "model": "model (LiraConfig)",
+                "training": "training (TrainConfig)", "evaluation": "evaluation (TrainConfig)",
+                "diagnostics": "diagnostics, the ladder (TrainConfig)"}
+EVAL_ONLY_READS = {f.name for f in fields(TrainConfig) if f.metadata["group"] == "evaluation"} | {
+    "eval_only", "tiny", "perturb", "levels", "target", "out", "device", "threads", "log_every"}
+MLP_IGNORES = {f.name for f in fields(LiraConfig)} - {"image_size", "chunk", "action_dim",
+                                                      "proprio_dim"}
+
+
+def mode_rules(a) -> list:
+    """train.py's table: [(a combination of flags, the flags it does not read, why)]."""
+    return [(a.eval_only, set(vars(a)) - EVAL_ONLY_READS,
+             "--eval-only takes the model and its training from the checkpoint"),
+            (not a.perturb, {"levels", "suite_episodes"}, "they shape the suite of --perturb"),
+            (a.compare, {"routing"}, "--compare trains both one-to-one and lira"),
+            (a.compare and a.resume, {"resume"}, "--compare resumes each routing from "
+             "OUT/ROUTING/checkpoint.pt: give --resume no path"),
+            (a.routing not in (None, "lira"), {"radius"}, "only --routing lira reads r (Eq. 1)"),
+            (a.obs == "privileged", MLP_IGNORES | {"compare", "augment"},
+             "--obs privileged trains an MLP on the true positions (no images, no routing)"),
+            (a.key_share == 0, {"key_frames", "key_events"}, "--key-share 0 draws no key frames")]
+
+
+def refuse_ignored(args, rules: list):
+    """ValueError naming the flags given that the first rule which holds says are not read."""
+    given = {k for k, v in vars(args).items() if v is not None and v is not False}
+    for holds, unread, why in rules:
+        if holds and given & set(unread):
+            flags = " ".join("--" + k.replace("_", "-") for k in sorted(given & set(unread)))
+            raise ValueError(f"{flags} would be ignored: {why}")
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit 2)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def add_flags(parser, explicit: list, mode_flags: dict, presets: tuple, skip=()):
+    """One flag per field of the preset dataclasses (underscores -> dashes): help from the
+    field's metadata, the default shown its value in the preset that applies; an unset flag
+    parses to None (configs_from_args keeps the preset's value). The groups of `explicit`
+    [(group, names)] come first, then each field's metadata group ("model" for LiraConfig)."""
+    values = {f.name: (f, getattr(p, f.name)) for p in presets for f in fields(p)}
+    placed = [(g, n) for g, names in explicit for n in names]
+    placed += [(f.metadata.get("group", "model"), n) for n, (f, _) in values.items()
+               if n not in skip and n not in {n for _, n in placed}]
+    groups = {}
+    for g, name in placed:
+        group = groups.setdefault(g, parser.add_argument_group(GROUP_TITLES.get(g, g)))
+        flag = "--" + name.replace("_", "-")
+        if name in mode_flags:
+            group.add_argument(flag, dest=name, **mode_flags[name])
+            continue
+        f, value = values[name]
+        text = f"{f.metadata['help']} (default {show(value)})".replace("%", "%%")
+        if isinstance(value, bool):
+            group.add_argument(flag, action=argparse.BooleanOptionalAction, help=text)
+        elif isinstance(value, tuple):
+            group.add_argument(flag, type=int, nargs="*", metavar="N", help=text)
+        else:
+            group.add_argument(flag, type=type(value), metavar=type(value).__name__.upper(),
+                               help=text)
+
+
+def build_parser() -> Parser:
+    p = Parser(prog="train.py", description="\n\n".join(__doc__.split("\n\n")[:2]),
+               formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
+    add_flags(p, [("common", COMMON)], MODE_FLAGS, (LiraConfig.tiny(), TrainConfig.tiny()))
+    return p
+
+
+def configs_from_args(args, presets: tuple = None):
+    """(LiraConfig, TrainConfig): the presets (default the tiny ones) with the flags given."""
+    return tuple(replace(p, **{f.name: getattr(args, f.name) for f in fields(p)
+                               if getattr(args, f.name, None) is not None})
+                 for p in presets or (LiraConfig.tiny(), TrainConfig.tiny()))
+
+
+def check_machine(tcfg: TrainConfig, cache: bool = True):
+    """Refuse, before any work, a device this machine lacks and an --out (and with cache a
+    --cache) that cannot be created or written."""
+    cuda = [f"cuda:{k}" for k in range(torch.cuda.device_count())] if torch.cuda.is_available() else []
+    mps = getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()
+    here = ["auto", "cpu", *(["cuda", *cuda] if cuda else []), *(["mps"] if mps else [])]
+    if tcfg.device not in here:
+        raise ValueError(f"device={tcfg.device!r}: expected one of {', '.join(here)} here")
+    for flag, path in [("--out", tcfg.out)] + [("--cache", tcfg.cache)] * cache:
+        probe = os.path.abspath(path)
+        while not os.path.exists(probe):
+            probe = os.path.dirname(probe)
+        if not os.path.isdir(probe):
+            raise NotADirectoryError(f"{flag} {path}: {probe} is a file, expected a directory")
+        if not os.access(probe, os.W_OK):
+            raise ValueError(f"{flag} {path}: {probe} is not writable")
+
+
+def parse(args):
+    """(cfg, tcfg, opts) from the parsed flags, or ValueError (exit 2) saying what to change."""
+    refuse_ignored(args, mode_rules(args))
+    if args.eval_only and not os.path.isfile(args.eval_only):
+        raise FileNotFoundError(f"--eval-only {args.eval_only}: no such checkpoint file")
+    opts = RunOptions(args.eval_only or "", args.resume, args.compare, args.perturb or "",
+                      args.levels or RunOptions.levels)
+    cfg, tcfg = configs_from_args(args)
+    check_machine(tcfg, cache=not opts.eval_only)
+    if not opts.eval_only:  # an evaluation takes its model from the checkpoint
+        check_run(cfg, tcfg)
+    return cfg, tcfg, opts
+
+
+def check_run(cfg: LiraConfig, tcfg: TrainConfig):
+    """What a training run needs of the two configs together and of sim.py."""
+    if tcfg.n_action_steps > cfg.chunk:
+        raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the chunk "
+                         f"length H = {cfg.chunk}")
+    if (cfg.action_dim, cfg.proprio_dim) != (sim.ACTION_DIM, sim.PROPRIO_DIM):
+        raise ValueError(f"action_dim={cfg.action_dim}, proprio_dim={cfg.proprio_dim}: "
+                         f"sim.py needs {sim.ACTION_DIM} and {sim.PROPRIO_DIM}")
+
+
+def exit_code(prog: str, work, interrupted) -> int:
+    """work()'s exit code: 0 done; 1 the run failed (a non-finite loss); 2 bad input, refused
+    before any expensive work; 130 interrupted (Ctrl-C), finished work kept, and
+    interrupted() says what is left."""
+    try:
+        return work()
+    except (ValueError, FileNotFoundError, NotADirectoryError, FileExistsError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except TrainingFailed as e:
+        print(f"{prog}: failed: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"\n{prog}: interrupted; {interrupted()}", file=sys.stderr)
+        return 130
+
+
+def interrupted_state(out: str, eval_only: bool) -> str:
+    """What an interrupted run left behind, said truthfully."""
+    found = sorted(glob.glob(os.path.join(glob.escape(out), "**", "checkpoint.pt"), recursive=True))
+    if eval_only:
+        return "nothing was written (evaluation only); run the command again"
+    if not found:
+        return "no checkpoint had been written yet; run the command again"
+    return f"the last complete checkpoint is intact ({', '.join(found)}); add --resume to continue"
+
+
+def main(argv=None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # --help (0), or a flag argparse refused (2, said in one line)
+        return e.code
+    return exit_code("train.py", lambda: run(*parse(args)), lambda: interrupted_state(
+        args.out or TrainConfig.tiny().out, bool(args.eval_only)))
 
 
 if __name__ == "__main__":

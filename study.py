@@ -1,0 +1,782 @@
+"""study.py: the routing study (configurations x seeds, each run the whole perturbation suite),
+its statistics, report and figures; the profiler; the flag reference docs/cli.md.
+
+    python study.py --demos 1000 --steps 6000 --key-share 0 --aux-layers last --report docs
+    python study.py --demos 1000 --steps 6000 --key-share 0 --aux-layers last --report docs --report-only
+    python study.py --configs lira one-to-one --seeds 0 1 --other-seeds 0   # a part of it
+    python study.py --profile                   # where the time of demos and a training step goes
+    python study.py --write-cli docs/cli.md     # every flag of train.py and study.py
+    python study.py --help
+
+Each run is one `python train.py ...` job (train.run_one), in OUT/NAME-seedK, recorded with the
+command that reproduces it; finished runs (there, or in the report's study.json) are skipped on
+restart, and two studies may run side by side into one folder and one report. The report
+(study.json, study.md, study.png, one attention heatmap per configuration) pools each
+configuration over seeds (Wilson 95%) and compares it with one-to-one by a paired bootstrap
+over training seeds and episodes. --profile times demo collection and train.train_step, the
+step the training loop runs, split per part. The flags are train.py's config flags (the study's
+presets: L = 8, --suite-episodes 20) plus the study's own; study.py imports train.py, never the
+reverse.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, fields, replace
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+import sim
+import train
+from lira import LiraConfig, LiraPolicy
+from train import RunOptions, TrainConfig, log, try_lock, versions, wilson, write_json
+
+
+# ---------------------------------------------------------------------------------------------
+# The routing study: configurations x seeds, resumable
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class StudyOptions:
+    """Which runs a study holds and where its report goes (the study flags, parsed in main)."""
+    configs: tuple = ()  # configuration names (study_configs); () = all
+    seeds: tuple = (0, 1, 2, 3, 4)  # training seeds of the core pair (one-to-one, lira)
+    other_seeds: tuple = (0, 1, 2)  # training seeds of the other configurations
+    report: str = ""  # directory of study.json, study.md and the figures ("" = --out)
+    report_only: bool = False  # rewrite the report from the finished runs; run nothing
+    levels: tuple = (1, 2, 3, 4, 5)  # perturbation levels of every run
+
+
+def study_configs(M: int) -> dict:
+    """name -> LiraConfig overrides. Every one keeps queries = M, except the budget control."""
+    return {
+        "one-to-one": {"routing": "one-to-one"},
+        "two-layer": {"routing": "two-layer"},
+        "lira": {"routing": "lira", "radius": 1},
+        "four-layer": {"routing": "four-layer"},
+        "global": {"routing": "global"},
+        "last-layer": {"routing": "last-layer"},
+        # the paper's query-budget control: as many query keys as an interior LIRA block (3M)
+        "last-layer-3M": {"routing": "last-layer", "queries": 3 * M},
+    }
+
+
+CORE = ("one-to-one", "lira")  # the configurations that get every --seeds seed
+
+
+def study_plan(names, seeds, other_seeds) -> list:
+    """[(name, seed)] in the order they run: the core pair on the first three seeds, then every
+    other configuration seed by seed, then the core pair's remaining seeds. A cut-off study has
+    the most useful comparisons first."""
+    first = [s for s in seeds if s in other_seeds] or list(seeds[:3])
+    plan = [(n, s) for s in first for n in names if n in CORE]
+    plan += [(n, s) for s in other_seeds for n in names if n not in CORE]
+    plan += [(n, s) for s in seeds for n in names if n in CORE and (n, s) not in plan]
+    return plan
+
+
+def cli_flags(cfg: LiraConfig, tcfg: TrainConfig) -> list:
+    """The flags that turn the tiny presets into (cfg, tcfg): what a run's command needs."""
+    flags = []
+    for obj, base in ((cfg, LiraConfig.tiny()), (tcfg, TrainConfig.tiny())):
+        for f in fields(obj):
+            v, b = getattr(obj, f.name), getattr(base, f.name)
+            if v == b:
+                continue
+            flag = "--" + f.name.replace("_", "-")
+            if isinstance(b, bool):
+                flags.append(flag if v else "--no-" + f.name.replace("_", "-"))
+            elif isinstance(b, tuple):
+                flags += [flag, *map(str, v)]
+            else:
+                flags += [flag, str(v)]
+    return flags
+
+
+def run_command(cfg, tcfg, levels) -> str:
+    return " ".join(["python train.py --tiny", *cli_flags(cfg, tcfg), "--perturb all",
+                     "--levels", *map(str, levels)])
+
+
+def study_record(name: str, cfg: LiraConfig, tcfg: TrainConfig, levels, metrics: dict) -> dict:
+    """One run of docs/study.json: settings, the exact command, successes, attention, gates."""
+    def counts(r):
+        return {"successes": int(r["n_success"]), "episodes": int(r["n_episodes"])}
+
+    def outcomes(r):  # per episode, in evaluation-seed order: pairs runs by episode seed
+        return "".join("1" if e["success"] else "0" for e in r["episodes"])
+    pert = metrics["perturbation"]
+    att = metrics.get("attention", {"frames": 0, "pfb": []})
+    return {
+        "config": name, "routing": cfg.routing, "radius": cfg.radius, "queries": cfg.queries,
+        "layers": cfg.layers, "seed": tcfg.seed, "command": run_command(cfg, tcfg, levels),
+        "nominal": counts(metrics), "nominal_outcomes": outcomes(metrics),
+        "perturbed": {c: {lv: counts(r) for lv, r in row.items()} for c, row in pert.items()
+                      if c != "grounding"},
+        "perturbed_outcomes": {c: {lv: outcomes(r) for lv, r in row.items()}
+                               for c, row in pert.items() if c != "grounding"},
+        "grounding": counts(pert["grounding"]["-"]) if "grounding" in pert else None,
+        "attention_frames": att["frames"],
+        "attention_mass": [{"layers": m["layers"], "proprio": m["proprio"]} for m in att["pfb"]],
+        "gate": [m["gate"] for m in att["pfb"]],
+        "eval_seed": tcfg.eval_seed, "train_s": metrics["phases"].get("train_s"),
+    }
+
+
+def study_manifest(cfg: LiraConfig, tcfg: TrainConfig, levels) -> dict:
+    """What every run of a study shares; a study folder made with other settings is refused."""
+    shared = {k: v for k, v in asdict(tcfg).items()
+              if k not in ("out", "seed", "workers", "threads", "device", "log_every", "cache")}
+    if not tcfg.key_share:  # uniform sampling, as before these settings existed: left out,
+        del shared["key_share"], shared["key_frames"], shared["key_events"]  # older studies match
+    model = {k: v for k, v in asdict(cfg).items() if k not in ("routing", "radius", "queries")}
+    return json.loads(json.dumps({"model": model, "train": shared, "levels": list(levels)}))
+
+
+def run_study(cfg: LiraConfig, tcfg: TrainConfig, opts: StudyOptions) -> int:
+    """Runs the plan (runs finished here or recorded in the report are skipped), writing the
+    report after each run; with opts.report_only, only the report."""
+    names = opts.configs or list(study_configs(cfg.queries))
+    seeds, other_seeds = list(opts.seeds), list(opts.other_seeds)
+    plan = study_plan(names, seeds, other_seeds)
+    root = tcfg.out
+    os.makedirs(root, exist_ok=True)
+    manifest = study_manifest(cfg, tcfg, opts.levels)
+    path = os.path.join(root, "study-manifest.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            old = json.load(f)
+        if old != manifest:
+            diff = sorted(k for part in ("model", "train") for k in manifest[part]
+                          if old.get(part, {}).get(k) != manifest[part][k])
+            diff += ["levels"] if old.get("levels") != manifest["levels"] else []
+            raise ValueError(f"{root} holds a study made with other settings ({', '.join(diff)}); "
+                             f"use another --out or the same flags")
+    else:
+        write_json(manifest, path)
+    report_dir = opts.report or root
+    # runs recorded in the report (e.g. docs/study.json, committed by an earlier session) count
+    # as finished too, so a study can go on across machines from its committed report
+    reported = {(r["config"], r["seed"]): r for r in read_study_report(report_dir, manifest)}
+    log(f"[study] {len(plan)} runs in {root}: " + ", ".join(f"{n}/{s}" for n, s in plan))
+    records, t0, ran = [], time.perf_counter(), 0
+    for k, (name, seed) in enumerate(plan):
+        c = replace(cfg, **study_configs(cfg.queries)[name])
+        t = replace(tcfg, seed=seed, out=os.path.join(root, f"{name}-seed{seed}"))
+        record_path = os.path.join(t.out, "study-record.json")
+        if os.path.exists(record_path) or (name, seed) in reported:
+            if os.path.exists(record_path):
+                with open(record_path) as f:
+                    records.append(json.load(f))
+            else:
+                records.append(reported[(name, seed)])
+            log(f"[study] {k + 1}/{len(plan)} {name} seed {seed}: done earlier, skipped")
+            continue
+        if opts.report_only:
+            continue
+        os.makedirs(t.out, exist_ok=True)
+        lock = os.path.join(t.out, "study-run.lock")  # two studies side by side: one per run
+        holder = try_lock(lock)
+        if holder is not None:
+            log(f"[study] {k + 1}/{len(plan)} {name} seed {seed}: process {holder} is running "
+                f"it; skipped (its report has it when it ends)")
+            continue
+        try:
+            if os.path.exists(record_path):  # finished by another process since the check
+                with open(record_path) as f:
+                    records.append(json.load(f))
+                continue
+            record = study_run(name, c, t, opts.levels, k, len(plan))
+        finally:
+            os.remove(lock)
+        records.append(record)
+        write_study_report(records, report_dir, manifest)
+        ran += 1
+        per_run = (time.perf_counter() - t0) / ran
+        left = len(plan) - k - 1
+        log(f"[study] {k + 1}/{len(plan)} {name} seed {seed}: nominal "
+            f"{record['nominal']['successes']}/{record['nominal']['episodes']}, elapsed "
+            f"{time.perf_counter() - t0:.0f}s, ETA {left * per_run:.0f}s")
+    report = write_study_report(records, report_dir, manifest)
+    log("\n" + report)
+    return 0
+
+
+def study_run(name: str, c: LiraConfig, t: TrainConfig, levels, k: int, n: int) -> dict:
+    """Run k of n: trains (or resumes its checkpoint), evaluates, writes study-record.json."""
+    resume = "" if os.path.exists(os.path.join(t.out, "checkpoint.pt")) else None
+    log(f"\n[study] {k + 1}/{n} {name} seed {t.seed}" +
+        (" (resuming its checkpoint)" if resume is not None else ""))
+    t_run = time.perf_counter()
+    metrics = train.run_one(c, t, RunOptions(resume=resume, perturb="all", levels=levels))
+    record = study_record(name, c, t, levels, metrics)
+    write_json(record, os.path.join(t.out, "study-record.json"))
+    log(f"[study] {k + 1}/{n} {name} seed {t.seed}: run {time.perf_counter() - t_run:.0f}s")
+    return record
+
+
+# Statistics ----------------------------------------------------------------------------------
+
+def suite_outcomes(record: dict) -> str:
+    """Every perturbation cell's episodes in one fixed order (category, level, episode)."""
+    return "".join(record["perturbed_outcomes"][c][lv]
+                   for c in sorted(record["perturbed_outcomes"])
+                   for lv in sorted(record["perturbed_outcomes"][c], key=int))
+
+
+def paired_bootstrap(a: dict, b: dict, n_boot: int = 2000, seed: int = 0):
+    """95% interval of mean(b) - mean(a), resampling training seeds, then episodes within each
+    seed with the same indices for a and b (paired by episode seed).
+
+    a, b: {training seed: 0/1 array over the same episodes}; only seeds in both count.
+    Returns (difference, low, high, number of paired seeds)."""
+    common = sorted(set(a) & set(b))
+    if not common:
+        return (float("nan"),) * 3 + (0,)
+    diffs = [np.asarray(b[s], float) - np.asarray(a[s], float) for s in common]
+    if any(len(d) != len(diffs[0]) or len(d) == 0 for d in diffs):
+        raise ValueError("paired_bootstrap: every seed needs the same, non-empty episode list")
+    d = np.stack(diffs)  # (seeds, episodes)
+    rng = np.random.default_rng(seed)
+    S, E = d.shape
+    pick_s = rng.integers(S, size=(n_boot, S))  # (n_boot, S)
+    pick_e = rng.integers(E, size=(n_boot, S, E))  # (n_boot, S, E)
+    boots = d[pick_s[..., None], pick_e].mean(axis=(1, 2))  # (n_boot,)
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return float(d.mean()), float(lo), float(hi), S
+
+
+def study_stats(records: list, names: list) -> dict:
+    by = {n: [r for r in records if r["config"] == n] for n in names}
+    base = {r["seed"]: np.array([int(c) for c in r["nominal_outcomes"]]) for r in by.get("one-to-one", [])}
+    base_suite = {r["seed"]: np.array([int(c) for c in suite_outcomes(r)])
+                  for r in by.get("one-to-one", [])}
+    stats = {}
+    for n, runs in by.items():
+        if not runs:
+            continue
+        k = sum(r["nominal"]["successes"] for r in runs)
+        e = sum(r["nominal"]["episodes"] for r in runs)
+        suite = [suite_outcomes(r) for r in runs]
+        ks, es = sum(x.count("1") for x in suite), sum(len(x) for x in suite)
+        cats = {}
+        for r in runs:
+            for c, row_c in r["perturbed"].items():
+                for lv, x in row_c.items():
+                    got = cats.setdefault(c, [0, 0])
+                    got[0], got[1] = got[0] + x["successes"], got[1] + x["episodes"]
+        grounding = [sum(r["grounding"][f] for r in runs if r.get("grounding"))
+                     for f in ("successes", "episodes")]
+        row = {"seeds": [r["seed"] for r in runs], "nominal": [k, e, *wilson(k, e)],
+               "per_category": cats, "grounding": grounding,
+               "nominal_per_seed": [r["nominal"]["successes"] / r["nominal"]["episodes"] for r in runs],
+               "suite": [ks, es, *wilson(ks, es)] if es else None,
+               "suite_per_seed": [x.count("1") / len(x) for x in suite if x]}
+        if n != "one-to-one" and base:
+            nom = {r["seed"]: np.array([int(c) for c in r["nominal_outcomes"]]) for r in runs}
+            sui = {r["seed"]: np.array([int(c) for c in suite_outcomes(r)]) for r in runs}
+            row["diff_nominal"] = paired_bootstrap(base, nom)
+            row["diff_suite"] = paired_bootstrap(base_suite, sui) if es else None
+        stats[n] = row
+    return stats
+
+
+# The report: docs/study.json, docs/study.png, one attention heatmap per configuration ---------
+
+def read_study_report(report_dir: str, manifest: dict) -> list:
+    """The runs of report_dir/study.json, if it was made with the same settings (else refused)."""
+    path = os.path.join(report_dir, "study.json")
+    if not os.path.exists(path):
+        return []
+    try:
+        with open(path) as f:
+            report = json.load(f)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a study report ({type(e).__name__}); move it away") from None
+    if report.get("manifest") != manifest:
+        raise ValueError(f"{path} holds a study made with other settings; use another --report "
+                         f"or the same flags")
+    return report["runs"]
+
+
+def write_study_report(records: list, report_dir: str, manifest: dict) -> str:
+    """study.json (every run so far: this process's and those already in the report, so that
+    studies run side by side into one report do not erase each other), study.md, study.png and
+    an attention heatmap per configuration."""
+    os.makedirs(report_dir, exist_ok=True)
+    runs = {(r["config"], r["seed"]): r for r in read_study_report(report_dir, manifest)}
+    runs.update({(r["config"], r["seed"]): r for r in records})
+    order = list(study_configs(1))
+    records = sorted(runs.values(), key=lambda r: (order.index(r["config"]), r["seed"]))
+    names = [n for n in order if any(r["config"] == n for r in records)]
+    stats = study_stats(records, names)
+    by_distance = attention_by_distance(records)
+    write_json({"manifest": manifest, "runs": records, "stats": stats,
+                "attention_by_distance": by_distance, "versions": versions()},
+               os.path.join(report_dir, "study.json"))
+    draw_study_png(stats, os.path.join(report_dir, "study.png"))
+    for n in names:
+        runs_n = [r for r in records if r["config"] == n and r["attention_mass"]]
+        if runs_n:
+            draw_attention_heatmap(n, runs_n, os.path.join(report_dir, f"attention-{n}.png"))
+    text = "\n\n".join([format_study(stats), format_beside_paper(stats),
+                        format_attention_by_distance(by_distance)])
+    with open(os.path.join(report_dir, "study.md"), "w") as f:
+        f.write(text + "\n")
+    return text
+
+
+def format_study(stats: dict) -> str:
+    def pct(x):
+        return f"{100 * x:.1f}"
+
+    def diff(d):
+        if not d or d[3] == 0:
+            return "-"
+        verdict = "" if d[1] > 0 or d[2] < 0 else ", covers 0"
+        return (f"{100 * d[0]:+.1f} [{100 * d[1]:+.1f}, {100 * d[2]:+.1f}] "
+                f"({d[3]} paired seed{'s' if d[3] > 1 else ''}{verdict})")
+    lines = ["| configuration | seeds | nominal (pooled, Wilson 95%) | per seed | vs one-to-one "
+             "(paired, bootstrap 95%) | suite average | per seed | vs one-to-one |",
+             "|---|---|---|---|---|---|---|---|"]
+    for n, r in stats.items():
+        k, e, lo, hi = r["nominal"]
+        nom = f"{k}/{e} = {pct(k / e)} [{pct(lo)}, {pct(hi)}]"
+        if r["suite"]:
+            ks, es, slo, shi = r["suite"]
+            sui = f"{pct(ks / es)} [{pct(slo)}, {pct(shi)}] (n={es})"
+        else:
+            sui = "-"
+        lines.append(f"| {n} | {len(r['seeds'])} | {nom} | "
+                     f"{' / '.join(pct(x) for x in r['nominal_per_seed'])} | "
+                     f"{diff(r.get('diff_nominal'))} | {sui} | "
+                     f"{' / '.join(pct(x) for x in r['suite_per_seed'])} | "
+                     f"{diff(r.get('diff_suite'))} |")
+    cats = sorted({c for r in stats.values() for c in r["per_category"]}, key=sim.CATEGORIES.index)
+    if cats:
+        lines += ["", "| configuration | " + " | ".join(cats) + " | grounding control |",
+                  "|---|" + "---|" * (len(cats) + 1)]
+        for n, r in stats.items():
+            pc = r["per_category"]
+            g = r["grounding"]
+            lines.append(f"| {n} | " + " | ".join(
+                f"{pct(pc[c][0] / pc[c][1])}" if c in pc and pc[c][1] else "-" for c in cats) +
+                f" | {pct(g[0] / g[1]) if g[1] else '-'} |")
+    return "\n".join(lines)
+
+
+def attention_by_distance(records: list) -> dict:
+    """Where each configuration's routed branch looks, relative to the PFB: the branch's
+    attention share on the matched layer (l = i), on layers at |l - i| = 1, on layers farther
+    away, and on E^p, averaged over PFBs and then over seeds. The four sum to 1 per PFB. It says
+    whether a wide window (e.g. global) still attends locally."""
+    out = {}
+    for r in records:
+        if not r["attention_mass"]:
+            continue
+        per_pfb = []
+        for i, m in enumerate(r["attention_mass"]):
+            near = [0.0, 0.0, 0.0]  # matched, distance 1, distance >= 2
+            for l, share in m["layers"].items():
+                near[min(abs(int(l) - i), 2)] += share
+            per_pfb.append(near + [m["proprio"]])
+        out.setdefault(r["config"], []).append(np.mean(per_pfb, axis=0))  # (4,)
+    return {n: [float(x) for x in np.mean(v, axis=0)] + [len(v)] for n, v in out.items()}
+
+
+def format_attention_by_distance(rows: dict) -> str:
+    """attention_by_distance's rows as a markdown table."""
+    lines = ["| configuration | matched layer (l = i) | distance 1 (l = i +- 1) | distance >= 2 | E^p "
+             "| seeds |",
+             "|---|---|---|---|---|---|"]
+    lines += [f"| {n} | {a:.2f} | {b:.2f} | {c:.2f} | {p:.2f} | {k} |"
+              for n, (a, b, c, p, k) in rows.items()]
+    return "\n".join(lines)
+
+
+# The paper's LIBERO-Long success (%) that the study's configurations are set beside.
+PAPER_WINDOW = {"one-to-one": 95.4, "two-layer": 96.2, "lira": 97.6, "four-layer": 96.4,
+                "global": 93.7}  # Table tab:window_width (one-to-one = "matched layer")
+PAPER_BUDGET = {"last-layer": "90.2 (64 queries = M)",  # Table tab:query_budget
+                "last-layer-3M": "91.2 / 92.8 (128 / 256 queries; 3M = 192 not run)",
+                "lira": "97.6 (64 queries)"}
+
+
+def format_beside_paper(stats: dict) -> str:
+    """The window-width and query-budget tables: the paper's figure, then this study's pooled
+    nominal and suite-average success (%) with the number of seeds; '-' where a configuration
+    has no run yet."""
+    def here(n, key):
+        r = stats.get(n)
+        if not r or not r.get(key):
+            return "-"
+        k, e = r[key][0], r[key][1]
+        return f"{100 * k / e:.1f} ({len(r['seeds'])})"
+    blocks = []
+    for title, paper in (("window width", PAPER_WINDOW), ("query budget", PAPER_BUDGET)):
+        names = list(paper)
+        blocks.append("\n".join([
+            f"| {title} | " + " | ".join(names) + " |",
+            "|---|" + "---|" * len(names),
+            "| paper, LIBERO-Long | " + " | ".join(str(paper[n]) for n in names) + " |",
+            "| here, nominal (seeds) | " + " | ".join(here(n, "nominal") for n in names) + " |",
+            "| here, suite average (seeds) | " + " | ".join(here(n, "suite") for n in names) + " |"]))
+    return "\n\n".join(blocks)
+
+
+def draw_study_png(stats: dict, path: str):
+    """Success per configuration with Wilson intervals: nominal (dark) and suite average."""
+    from PIL import Image, ImageDraw
+    W, H, pad, top = 120 + 110 * max(1, len(stats)), 360, 50, 30
+    img = Image.new("RGB", (W, H), "white")
+    draw = ImageDraw.Draw(img)
+    y0, y1 = H - pad, top + 10
+
+    def y(v):
+        return y0 - (y0 - y1) * v
+    for v in (0, 0.25, 0.5, 0.75, 1.0):
+        draw.line([(pad, y(v)), (W - 10, y(v))], fill=(225, 225, 225))
+        draw.text((8, y(v) - 6), f"{int(100 * v)}%", fill="black")
+    draw.text((pad, 8), "success: nominal (dark) and suite average (light), Wilson 95%",
+              fill="black")
+    for j, (n, r) in enumerate(stats.items()):
+        x = pad + 20 + 110 * j
+        for off, key, colour in ((0, "nominal", (40, 70, 160)), (36, "suite", (150, 180, 230))):
+            if not r.get(key):
+                continue
+            k, e, lo, hi = r[key]
+            draw.rectangle([x + off, y(k / e), x + off + 30, y0], fill=colour)
+            draw.line([(x + off + 15, y(lo)), (x + off + 15, y(hi))], fill="black", width=2)
+        draw.text((x, y0 + 6), n, fill="black")
+        draw.text((x, y0 + 20), f"{len(r['seeds'])} seeds", fill=(90, 90, 90))
+    img.save(path)
+
+
+def draw_attention_heatmap(name: str, runs: list, path: str):
+    """PFB (rows) x source layer (columns) share of the routed branch, mean over seeds; the last
+    columns are E^p's share and tanh(g)."""
+    from PIL import Image, ImageDraw
+    L = runs[0]["layers"]
+    share = np.zeros((L, L))
+    proprio, gate = np.zeros(L), np.zeros(L)
+    for r in runs:
+        for i, m in enumerate(r["attention_mass"]):
+            for l, v in m["layers"].items():
+                share[i, int(l)] += v / len(runs)
+            proprio[i] += m["proprio"] / len(runs)
+            gate[i] += r["gate"][i] / len(runs)
+    cell, left, top = 44, 60, 50
+    img = Image.new("RGB", (left + cell * (L + 2) + 20, top + cell * L + 40), "white")
+    draw = ImageDraw.Draw(img)
+    draw.text((8, 8), f"{name}: routed attention share, PFB (row) x source layer (col); "
+                      f"{len(runs)} seed(s)", fill="black")
+    for l in range(L):
+        draw.text((left + cell * l + 14, top - 14), f"L{l}", fill="black")
+    draw.text((left + cell * L + 10, top - 14), "E^p", fill="black")
+    draw.text((left + cell * (L + 1) + 4, top - 14), "tanh g", fill="black")
+    for i in range(L):
+        draw.text((8, top + cell * i + 16), f"PFB {i}", fill="black")
+        for l, v in enumerate(list(share[i]) + [proprio[i]]):
+            shade = int(255 * (1 - min(1.0, v)))
+            box = [left + cell * l, top + cell * i, left + cell * (l + 1) - 2, top + cell * (i + 1) - 2]
+            draw.rectangle(box, fill=(shade, shade, 255))
+            draw.text((box[0] + 6, box[1] + 16), f"{v:.2f}", fill="black" if v < 0.6 else "white")
+        draw.text((left + cell * (L + 1) + 6, top + cell * i + 16), f"{gate[i]:+.2f}", fill="black")
+    img.save(path)
+
+
+# ---------------------------------------------------------------------------------------------
+# python study.py --profile: where the time goes (a benchmark, not a test)
+# ---------------------------------------------------------------------------------------------
+
+class Stopwatch:
+    """Accumulates seconds per named phase; `with sw("vlm"): ...` or as module hooks."""
+
+    def __init__(self):
+        self.total, self._t0 = {}, {}
+
+    @contextlib.contextmanager
+    def __call__(self, name):
+        self.start(name)
+        try:
+            yield
+        finally:
+            self.stop(name)
+
+    def start(self, name):
+        self._t0[name] = time.perf_counter()
+
+    def stop(self, name):
+        self.total[name] = self.total.get(name, 0.0) + time.perf_counter() - self._t0.pop(name)
+
+    def hook(self, module: nn.Module, name: str):
+        """Times every forward of module under name (CPU: kernels are synchronous)."""
+        module.register_forward_pre_hook(lambda *a: self.start(name))
+        module.register_forward_hook(lambda *a: self.stop(name))
+
+
+def profile_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig, n: int) -> dict:
+    """Seconds per frame of demo collection, split into physics, render, expert, and the
+    transfer from the workers plus the save and reload of the cache."""
+    env = sim.PickPlaceEnv(sim_cfg)
+    sw, frames = Stopwatch(), 0
+    render = env._render
+
+    def timed_render(camera):
+        with sw("render"):
+            return render(camera)
+    env._render = timed_render  # profiling only: time the renders inside env.step
+    rng = np.random.default_rng(0)
+    for seed in tcfg.demo_seeds[:n]:
+        with sw("reset"):
+            env.reset(seed=int(seed))
+        done = False
+        while not done:
+            with sw("expert"):
+                a = sim.expert_action(env)
+            a[:3] = np.clip(a[:3] + rng.normal(0, tcfg.demo_noise, 3), -1, 1)
+            with sw("step"):
+                _, _, term, trunc, _ = env.step(a)
+            frames, done = frames + 1, term or trunc
+    env.close()
+    out = {"physics": sw.total["step"] - sw.total.get("render", 0.0),
+           "render": sw.total.get("render", 0.0), "expert": sw.total["expert"],
+           "reset": sw.total["reset"]}
+    t0 = time.perf_counter()
+    episodes = sim.collect_demos(n, tcfg.demo_seeds.start, cfg=sim_cfg, noise=tcfg.demo_noise,
+                                 workers=tcfg.workers)
+    wall = time.perf_counter() - t0
+    flat = {k: np.concatenate([e[k] for e in episodes]) for k in train.DEMO_KEYS}
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        np.savez(os.path.join(tmp, "d.npz"), **flat)
+        with np.load(os.path.join(tmp, "d.npz")) as data:
+            _ = {k: data[k] for k in data.files}
+        out["save+reload"] = time.perf_counter() - t0
+    out["workers_wall"] = wall
+    return {"per_frame_ms": {k: 1e3 * v / frames for k, v in out.items()}, "frames": frames,
+            "episodes": n}
+
+
+def profile_training(cfg: LiraConfig, tcfg: TrainConfig, data: train.ChunkDataset, steps: int,
+                     device) -> dict:
+    """Milliseconds per training step, split into data, vision, VLM, decoder, heads+loss,
+    backward and optimizer (means: medians would hide the data stalls). The step timed is
+    train.train_step, the loop's own, with the loop's optimiser (train.make_optimizer)."""
+    torch.manual_seed(tcfg.seed)
+    policy = train.build_policy(cfg, tcfg).to(device)
+    policy.set_normalization(data.d["actions"], data.d["proprio"], data.aux, data.scene)
+    sw = Stopwatch()
+    if isinstance(policy, LiraPolicy):
+        for cam in policy.vlm.cameras:
+            sw.hook(cam, "vision")
+        sw.hook(policy.vlm, "vlm+vision")
+        sw.hook(policy.decoder, "decoder")
+    sw.hook(policy, "forward")
+    opt, ema = train.make_optimizer(policy, tcfg, device), train.WeightAverage(policy, tcfg.ema)
+    sampler, warm = torch.Generator().manual_seed(0), 5
+    for step in range(steps + warm):
+        if step == warm:  # the first steps allocate and warm caches: not timed
+            sw.total.clear()
+            t_start = time.perf_counter()
+        with sw("data"):
+            batch = train.next_batch(data, tcfg, sampler, device)
+        train.train_step(policy, opt, ema, batch, tcfg.lr, tcfg, timer=sw)
+    wall = 1e3 * (time.perf_counter() - t_start) / steps
+    t = {k: 1e3 * v / steps for k, v in sw.total.items()}
+    split = {"data": t["data"]}
+    if "vlm+vision" in t:
+        split.update({"vision": t["vision"], "vlm": t["vlm+vision"] - t["vision"],
+                      "decoder": t["decoder"],
+                      "heads+loss": t["forward"] - t["vlm+vision"] - t["decoder"]})
+    else:
+        split["forward"] = t["forward"]
+    split.update({"backward": t["backward"], "optimizer": t["optimizer"]})
+    split["other"] = wall - sum(split.values())
+    return {"ms_per_step": wall, "split_ms": split, "steps": steps,
+            "batch_size": tcfg.batch_size, "threads": torch.get_num_threads()}
+
+
+def run_profile(cfg: LiraConfig, tcfg: TrainConfig, steps: int, n_demos: int) -> int:
+    """Demo collection per part, the training step per part, then the same number of steps
+    through train.train itself (its logging, history and one checkpoint); profile.json."""
+    device = train.pick_device(tcfg.device)
+    n = min(tcfg.demos, n_demos)
+    log(f"[profile] demo collection: {n} episodes in process (timed per part), then again with "
+        f"{tcfg.workers} workers")
+    demo = profile_demos(train.sim_config(cfg), tcfg, n)
+    for k, v in demo["per_frame_ms"].items():
+        log(f"  {k:<14} {v:7.3f} ms/frame")
+    data = train.ChunkDataset(train.load_or_collect_demos(train.sim_config(cfg),
+                                                          replace(tcfg, demos=n)), cfg)
+    log(f"[profile] training step: {steps} steps at batch {tcfg.batch_size}, "
+        f"{torch.get_num_threads()} threads, {device}")
+    prof = profile_training(cfg, tcfg, data, steps, device)
+    for k, v in prof["split_ms"].items():
+        log(f"  {k:<14} {v:7.2f} ms")
+    log(f"  {'total':<14} {prof['ms_per_step']:7.2f} ms/step")
+    with tempfile.TemporaryDirectory() as tmp:
+        torch.manual_seed(tcfg.seed)
+        policy = train.build_policy(cfg, tcfg).to(device)
+        policy.set_normalization(data.d["actions"], data.d["proprio"], data.aux, data.scene)
+        short = replace(tcfg, steps=steps, warmup=1, ckpt_every=steps, log_every=1e9)
+        t0 = time.perf_counter()
+        train.train(policy, data, cfg, short, device, tmp)
+        prof["train_loop_ms_per_step"] = 1e3 * (time.perf_counter() - t0) / steps
+    log(f"  {'train() itself':<14} {prof['train_loop_ms_per_step']:7.2f} ms/step (the same number "
+        f"of steps, its first steps and one checkpoint included)")
+    os.makedirs(tcfg.out, exist_ok=True)
+    write_json({"demos": demo, "train_step": prof, "config": asdict(cfg),
+                "train_config": asdict(tcfg), "versions": versions()},
+               os.path.join(tcfg.out, "profile.json"))
+    log(f"[profile] wrote {os.path.join(tcfg.out, 'profile.json')}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# The command line, and docs/cli.md
+# ---------------------------------------------------------------------------------------------
+
+WRITE_CLI = "python study.py --write-cli docs/cli.md"
+STUDY_FLAGS = {  # study.py's flags that are not config fields
+    "configs": dict(nargs="+", metavar="NAME", help=f"configurations to run: "
+                    f"{' '.join(study_configs(1))} (default all)"),
+    "seeds": dict(type=int, nargs="+", metavar="K", help="training seeds of one-to-one and lira "
+                  f"(default {train.show(StudyOptions.seeds)})"),
+    "other_seeds": dict(type=int, nargs="+", metavar="K", help="training seeds of the other "
+                        f"configurations (default {train.show(StudyOptions.other_seeds)})"),
+    "report": dict(metavar="DIR", help="where study.json, study.md, study.png and the heatmaps go "
+                   "(default OUT)"),
+    "report_only": dict(action="store_true", help="rewrite the report from the finished runs "
+                        "and the report's study.json; run nothing"),
+    "smoke": dict(action="store_true", help="tiny sizes, steps and episode counts, for tests; "
+                  "explicit flags win"),
+    "levels": dict(type=int, nargs="+", metavar="K", help="perturbation levels of every run "
+                   f"(default {train.show(StudyOptions.levels)})"),
+    "profile": dict(action="store_true", help="time demo collection and the training step per "
+                    "part instead (profile.json in OUT)"),
+    "profile_steps": dict(type=int, metavar="N", help="training steps that --profile times "
+                          "(default 50)"),
+    "profile_demos": dict(type=int, metavar="N", help="episodes that --profile times "
+                          "(default 20)"),
+    "write_cli": dict(metavar="PATH", help="write the flag reference of train.py and study.py "
+                      "to PATH (docs/cli.md) and exit (default: run the study)"),
+}
+GROUPS = [("study", ("configs", "seeds", "other_seeds", "levels", "report", "report_only",
+                     "smoke")),
+          ("common", ("layers", "steps", "demos", "out", "threads", "device")),
+          ("profiler and docs", ("profile", "profile_steps", "profile_demos", "write_cli"))]
+SKIP = ("routing", "radius", "seed")  # the study sets them per run
+SMOKE = {"image_size": 32, "width": 32, "heads": 2, "mlp_hidden": 64, "decoder_width": 32,
+         "decoder_heads": 2, "decoder_mlp_hidden": 64, "keypoints": 4, "demos": 3, "steps": 6,
+         "batch_size": 4, "eval_episodes": 2, "suite_episodes": 1, "eval_batch": 2,
+         "workers": 1, "ckpt_every": 3, "warmup": 2, "log_every": 100.0, "eval_steps": 12}
+
+
+def presets(smoke: bool = False) -> tuple:
+    """The study's (LiraConfig, TrainConfig) before flags: the tiny presets with L = 8 (r = 1
+    then covers 3 of 8 layers: "local" means something), 20 episodes per suite cell, OUT
+    runs/study; with smoke, SMOKE's sizes on top."""
+    cfg = LiraConfig.tiny(layers=8)
+    tcfg = TrainConfig.tiny(out="runs/study", suite_episodes=20)
+    if not smoke:
+        return cfg, tcfg
+    return tuple(replace(p, **{f.name: SMOKE[f.name] for f in fields(p) if f.name in SMOKE})
+                 for p in (cfg, tcfg))
+
+
+def build_parser() -> train.Parser:
+    p = train.Parser(prog="study.py", description="\n\n".join(__doc__.split("\n\n")[:2]),
+                     formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
+    train.add_flags(p, GROUPS, STUDY_FLAGS, presets(), skip=SKIP)
+    return p
+
+
+def mode_rules(a) -> list:
+    """study.py's table: [(a combination of flags, the flags it does not read, why)]."""
+    study = {"configs", "seeds", "other_seeds", "levels", "report", "report_only"}
+    evaluation = {f.name for f in fields(TrainConfig) if f.metadata["group"] == "evaluation"}
+    return [(a.write_cli, set(vars(a)) - {"write_cli"}, "--write-cli only writes the reference"),
+            (a.profile, study | evaluation | {"steps", "warmup", "ckpt_every", "log_every"},
+             "--profile times demos and training steps and runs no study"),
+            (not a.profile, {"profile_steps", "profile_demos"}, "they size --profile"),
+            (a.report_only, {"threads", "device", "workers", "cache", "log_every"},
+             "--report-only rewrites the report and runs nothing"),
+            (a.obs == "privileged", {"obs"}, "the study compares routings; the MLP has none"),
+            (a.key_share == 0, {"key_frames", "key_events"}, "--key-share 0 draws no key frames")]
+
+
+def cli_markdown() -> str:
+    """docs/cli.md: every flag of train.py and study.py, group by group, with its help and the
+    default that applies, as --help prints them."""
+    lines = ["# Command-line flags", "", f"Generated by `{WRITE_CLI}` from the parsers of "
+             "train.py and study.py (test_cli_reference_is_current checks it); do not edit it "
+             "by hand. The help of a config flag is its field's metadata in lira.LiraConfig or "
+             "train.TrainConfig."]
+    for parser in (train.build_parser(), build_parser()):
+        lines += ["", f"## python {parser.prog}", "", "```", parser.description, "```"]
+        formatter = parser._get_formatter()
+        for group in parser._action_groups:
+            actions = [a for a in group._group_actions if a.dest != "help"]
+            if actions:
+                lines += ["", f"### {group.title}", "", "| flag | what it does |", "|---|---|"]
+                lines += [f"| `{formatter._format_action_invocation(a)}` | "
+                          f"{a.help.replace('%%', '%').replace('|', '/')} |" for a in actions]
+    return "\n".join(lines) + "\n"
+
+
+def parse(args):
+    """(cfg, tcfg, StudyOptions) from the parsed flags, or ValueError naming what to change."""
+    cfg, tcfg = train.configs_from_args(args, presets(args.smoke))
+    names = list(study_configs(cfg.queries))
+    unknown = [n for n in args.configs or () if n not in names]
+    if unknown:
+        raise ValueError(f"--configs {' '.join(unknown)}: unknown; expected some of "
+                         f"{' '.join(names)}")
+    opts = StudyOptions(tuple(args.configs or ()), tuple(args.seeds or StudyOptions.seeds),
+                        tuple(args.other_seeds or StudyOptions.other_seeds), args.report or "",
+                        args.report_only, RunOptions(levels=args.levels or StudyOptions.levels).levels)
+    for s in opts.seeds + opts.other_seeds:
+        replace(tcfg, seed=s)  # validates every seed before any work
+    if (args.profile_steps or 1) < 1 or (args.profile_demos or 1) < 1:
+        raise ValueError(f"--profile-steps {args.profile_steps} --profile-demos "
+                         f"{args.profile_demos}: expected positive integers")
+    train.check_machine(tcfg, cache=not args.report_only)
+    train.check_run(cfg, tcfg)
+    return cfg, tcfg, opts
+
+
+def main(argv=None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # --help (0), or a flag argparse refused (2, said in one line)
+        return e.code
+
+    def work():
+        train.refuse_ignored(args, mode_rules(args))
+        if args.write_cli:
+            with open(args.write_cli, "w") as f:
+                f.write(cli_markdown())
+            log(f"[docs] wrote {args.write_cli}")
+            return 0
+        cfg, tcfg, opts = parse(args)
+        if tcfg.threads:
+            torch.set_num_threads(tcfg.threads)
+        if args.profile:
+            return run_profile(cfg, tcfg, args.profile_steps or 50, args.profile_demos or 20)
+        return run_study(cfg, tcfg, opts)
+    out = args.out or presets()[1].out
+    return train.exit_code("study.py", work, lambda: f"finished runs are kept under {out}; the "
+                           f"same command resumes the study")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
