@@ -2,7 +2,7 @@
 its statistics, report and figures; the profiler; the flag reference docs/cli.md.
 
     python study.py --demos 1000 --steps 6000 --key-share 0 --aux-layers last --report docs
-    python study.py --demos 1000 --steps 6000 --key-share 0 --aux-layers last --report docs --report-only
+    python study.py ... --report-only           # the same flags: the report again, from its runs
     python study.py --configs lira one-to-one --seeds 0 1 --other-seeds 0   # a part of it
     python study.py --profile                   # where the time of demos and a training step goes
     python study.py --write-cli docs/cli.md     # every flag of train.py and study.py
@@ -741,9 +741,10 @@ def parse(args):
     if unknown:
         raise ValueError(f"--configs {' '.join(unknown)}: unknown; expected some of "
                          f"{' '.join(names)}")
+    levels = RunOptions(levels=args.levels or StudyOptions.levels).levels  # checks them
     opts = StudyOptions(tuple(args.configs or ()), tuple(args.seeds or StudyOptions.seeds),
                         tuple(args.other_seeds or StudyOptions.other_seeds), args.report or "",
-                        args.report_only, RunOptions(levels=args.levels or StudyOptions.levels).levels)
+                        args.report_only, levels)
     for s in opts.seeds + opts.other_seeds:
         replace(tcfg, seed=s)  # validates every seed before any work
     if (args.profile_steps or 1) < 1 or (args.profile_demos or 1) < 1:

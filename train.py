@@ -78,7 +78,8 @@ class TrainConfig:
     suite_episodes: int = _opt(0, "episodes per suite cell (0 = eval_episodes)", "evaluation", 0)
     eval_steps: int = _opt(0, "step limit of an episode (0 = sim's max_steps)", "evaluation", 0)
     # --- diagnostics (the ladder) -------------------------------------------------------------
-    obs: str = _opt("pixels", "pixels (LIRA) or privileged (an MLP on true positions)", "diagnostics")
+    obs: str = _opt("pixels", "pixels (LIRA) or privileged (an MLP on true positions)",
+                    "diagnostics")
     target: str = _opt("", "a colour fixing the named cube ('' = the words pick it)", "diagnostics")
     # --- where it runs ------------------------------------------------------------------------
     device: str = _opt("auto", "auto (cuda, mps, cpu), cpu, cuda, cuda:K or mps", "common")
@@ -141,10 +142,11 @@ class Progress:
 
     def __call__(self, done: int, total: int = None, extra: str = ""):
         total, now = total or self.total, time.perf_counter()
-        if now - self.last >= self.every or done >= total:
-            self.last, rate = now, done / max(now - self.t0, 1e-9)
-            eta = (total - done) / rate if rate > 0 else float("nan")
-            log(f"[{self.phase}] {done}/{total} {extra} elapsed {now - self.t0:.0f}s ETA {eta:.0f}s")
+        if now - self.last < self.every and done < total:
+            return
+        self.last, rate = now, done / max(now - self.t0, 1e-9)
+        eta = (total - done) / rate if rate > 0 else float("nan")
+        log(f"[{self.phase}] {done}/{total} {extra} elapsed {now - self.t0:.0f}s ETA {eta:.0f}s")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -765,7 +767,8 @@ def write_loss_curve(history, out: str):
     W, H, pad = 640, 320, 40
     img = Image.new("RGB", (W, H), "white")
     draw = ImageDraw.Draw(img)
-    steps, loss = np.array([h[0] for h in history]), np.log10(np.maximum([h[1] for h in history], 1e-6))
+    steps = np.array([h[0] for h in history])
+    loss = np.log10(np.maximum([h[1] for h in history], 1e-6))
     k = max(1, len(loss) // 200)  # smooth over windows for a readable curve
     loss_s, steps_s = np.convolve(loss, np.ones(k) / k, mode="valid"), steps[k - 1:]
     lo, hi = loss_s.min(), loss_s.max() + 1e-9
@@ -863,6 +866,9 @@ def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig):
     return policy, payload
 
 
+PRIVILEGED = "privileged MLP (no routing)"  # the routing a privileged run reports
+
+
 def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions, demos=None, rank=0, world=1,
             demos_s=0.0) -> dict:
     """Demos (unless given, with the seconds they took) -> training (continued with
@@ -902,9 +908,6 @@ def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions, demos=None, ra
         metrics.update(evaluate_and_report(policy, cfg, tcfg, opts, device, phases))
         write_json(metrics, os.path.join(tcfg.out, "metrics.json"))
     return metrics
-
-
-PRIVILEGED = "privileged MLP (no routing)"  # the routing a privileged run reports
 
 
 def evaluate_and_report(policy, cfg, tcfg, opts: RunOptions, device, phases: dict) -> dict:
@@ -992,8 +995,8 @@ def run(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> int:
                 log(f"\n===== {c.routing} =====")
             rows.append(run_one(c, t, o, demos, rank, world, demos_s))
         if rank == 0:
-            log(f"\n===== {'compare (same demos, same evaluation seeds)' if opts.compare else 'summary'}"
-                f" (total {time.perf_counter() - t_start:.0f}s) =====")
+            title = "compare (same demos, same evaluation seeds)" if opts.compare else "summary"
+            log(f"\n===== {title} (total {time.perf_counter() - t_start:.0f}s) =====")
             for m in rows:
                 log(summary(m))
             if opts.compare:
@@ -1117,7 +1120,7 @@ def configs_from_args(args, presets: tuple = None):
 def check_machine(tcfg: TrainConfig, cache: bool = True):
     """Refuse, before any work, a device this machine lacks and an --out (and with cache a
     --cache) that cannot be created or written."""
-    cuda = [f"cuda:{k}" for k in range(torch.cuda.device_count())] if torch.cuda.is_available() else []
+    cuda = [f"cuda:{k}" for k in range(torch.cuda.device_count())]
     mps = getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()
     here = ["auto", "cpu", *(["cuda", *cuda] if cuda else []), *(["mps"] if mps else [])]
     if tcfg.device not in here:
