@@ -1,7 +1,7 @@
 """LIRA: Local cross-layer Information Routing for vision-language-Action decoding.
 
 A reference implementation of the LIRA paper ("LIRA: Local Cross-Layer Information Routing for
-Vision-Language-Action Decoding"), one file, read top to bottom next to the paper, in its order:
+Vision-Language-Action Decoding"), read top to bottom next to the paper, in its order:
 
     configuration                       LiraConfig (tiny and paper_sized presets), TOPOLOGIES
     Sec. 3.1  depth-aligned interface   VLMLayer, VisionEncoder, LiraQuery, TinyVLM,
@@ -11,7 +11,7 @@ Vision-Language-Action Decoding"), one file, read top to bottom next to the pape
     Sec. 3.3  action prediction         the output head (in ActionDecoder), l1_chunk_loss (Eq. 3)
     the policy                          LiraPolicy: normalisation, forward -> (loss, info),
                                         predict_chunk
-    infrastructure                      tokenize, checkpoints, parameter_table, python lira.py
+    infrastructure                      tokenize, parameter_table, python lira.py
 
 Symbols (used in every shape comment):
     B  batch                     L  VLM layers (= number of PFBs)
@@ -22,29 +22,25 @@ Symbols (used in every shape comment):
     R  LIRA Query features R^(l): (B, M, D), stacked over layers (B, L, M, D)
 
 Index convention: the paper indexes layers 1..L; the code indexes PFBs and VLM layers 0..L-1, so
-PFB i (0-based) is matched to VLM layer i, i.e. to HF ``hidden_states[i + 1]`` (index 0 is the
-embedding output).
+PFB i is matched to VLM layer i, i.e. to HF ``hidden_states[i + 1]`` (0 is the embedding output).
 
 Training: with aux_dim = scene_dim = 0 (the paper_sized preset) the loss is Eq. 3 alone. The
 tiny preset, whose small VLM is trained from scratch with the decoder, adds two auxiliary L1
 terms that the paper does not have (LiraPolicy.forward; docs/recipe.md says why).
 
-Shape trace of the paper-sized preset (LiraConfig.paper_sized(): D=896, L=24, M=64, H=8, A=7,
-d=512; N = 2 cameras x 16^2 patches + 32 words = 544; test_paper_sized_preset_shapes checks it):
-
+Shape trace of LiraConfig.paper_sized() (D=896, L=24, M=64, H=8, A=7, d=512, N = 2 cameras x
+16^2 patches + 32 words = 544; test_paper_sized_preset_shapes checks it):
     VLM input              (B, 544 + 64, 896): the task tokens, then the M LIRA Query tokens
     hidden states          25 x (B, 608, 896): the embeddings, then one per VLM layer
     split_features         T^(l) (B, 544, 896) per layer; R stacked (B, 24, 64, 896)
     PFB i, Action Queries  X (B, 8, 512) attend to 8 self keys, W*64 routed query keys R~^(i)
-                           + 1 proprio key E^p, and 544 task keys T^(i):
-                             PFB 0   layers [0, 1]      128 + 1
-                             PFB 5   layers [4, 5, 6]   192 + 1
-                             PFB 23  layers [22, 23]    128 + 1
+                           + 1 proprio key E^p (PFB 0: layers [0, 1], 128 + 1; PFB 5: [4, 5, 6],
+                           192 + 1; PFB 23: [22, 23], 128 + 1), and 544 task keys T^(i)
     output head            (B, 8, 512) -> (B, 8, 7)
 
-``route_window``, ``gather_queries`` and ``l1_chunk_loss`` depend on torch alone: paste them
-into another codebase. Nothing runs on import; ``python lira.py`` prints, per preset, routing
-tables, the share E^p gets of the routed softmax, parameter counts and a decoder benchmark.
+route_window, gather_queries and l1_chunk_loss depend on torch alone: paste them into another
+codebase. Nothing runs on import; python lira.py prints routing tables, E^p's share of the
+routed softmax, parameter counts and a decoder benchmark, per preset.
 """
 
 from __future__ import annotations
