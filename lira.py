@@ -45,11 +45,8 @@ routed softmax, parameter counts and a decoder benchmark, per preset.
 
 from __future__ import annotations
 
-import contextlib
 import math
-import os
 import re
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field, fields
 from typing import Sequence
@@ -779,39 +776,8 @@ class LiraPolicy(nn.Module):
         _, aux_input, _ = self._chunk(obs)
         return self.aux_head(aux_input) * self.aux_std + self.aux_mean  # (B, layers read, aux_dim)
 
-    # Checkpoints ------------------------------------------------------------------------------
-    def save(self, path: str, extra: dict = None):
-        """Weights + config (+ extra, e.g. optimizer state), written to a temp file then renamed."""
-        save_atomic({"format": CHECKPOINT_FORMAT, "config": asdict(self.cfg),
-                     "state_dict": self.state_dict(), **(extra or {})}, path)
-
-    @classmethod
-    def load(cls, path: str, cfg: LiraConfig = None, map_location="cpu"):
-        """(policy, payload) from a checkpoint; with cfg given, refuse one of another config."""
-        payload = read_checkpoint(path, map_location)
-        saved = config_from_checkpoint(payload, path)
-        if cfg is not None:
-            diff = [f"{f.name}: checkpoint {getattr(saved, f.name)!r}, expected "
-                    f"{getattr(cfg, f.name)!r}" for f in fields(LiraConfig)
-                    if getattr(saved, f.name) != getattr(cfg, f.name)]
-            if diff:
-                raise ValueError(f"{path}: checkpoint config does not match: " + "; ".join(diff))
-        policy = cls(saved)
-        try:
-            policy.load_state_dict(payload["state_dict"], strict=True)
-        except (RuntimeError, KeyError, TypeError) as e:  # another version of this file wrote it
-            first = (str(e).strip().splitlines() or ["no state_dict"])[-1].strip()
-            raise ValueError(f"{path}: weights do not fit this LiraPolicy ({first})") from None
-        bad = [k for k, v in policy.state_dict().items() if v.is_floating_point()
-               and not bool(torch.isfinite(v).all())]
-        if bad:
-            raise ValueError(f"{path}: non-finite weights in {bad[0]} (and {len(bad) - 1} more): "
-                             f"the checkpoint is damaged")
-        return policy, payload
-
-
 # ---------------------------------------------------------------------------------------------
-# Infrastructure: tokenizer, checkpoints, and python lira.py
+# Infrastructure: tokenizer, parameter counts, and python lira.py
 # ---------------------------------------------------------------------------------------------
 
 # A small fixed word-level vocabulary (lower case). Words outside it map to <unk>.
@@ -835,72 +801,6 @@ def tokenize(texts: Sequence[str], max_words: int) -> torch.Tensor:
         words = re.findall(r"[a-z]+", text.lower())[:max_words]
         out[b, :len(words)] = torch.tensor([VOCAB_INDEX.get(w, 1) for w in words], dtype=torch.long)
     return out
-
-
-CHECKPOINT_FORMAT = "lira-policy-v1"
-
-
-def save_atomic(payload: dict, path: str):
-    """torch.save to a temp file beside path, then rename: a crash loses nothing. Temp files
-    are ``<name>.<pid>.<random>.tmp``; leftovers of this name whose process is gone are removed,
-    never those of a live process (another run saving into the same folder)."""
-    directory, name = os.path.split(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    for stale in os.listdir(directory):
-        parts = stale[len(name) + 1:].split(".")
-        if stale.startswith(name + ".") and stale.endswith(".tmp") and parts[0].isdigit() \
-                and not _pid_alive(int(parts[0])):
-            with contextlib.suppress(OSError):
-                os.remove(os.path.join(directory, stale))
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f"{name}.{os.getpid()}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-    except OSError as e:
-        raise OSError(e.errno, f"cannot write {path} ({e.strerror}); the file there before, "
-                               f"if any, is intact") from None
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError, ValueError):
-        return pid > 0
-    return True
-
-
-def read_checkpoint(path: str, map_location="cpu") -> dict:
-    """torch.load(weights_only=True) with one-line errors for a missing or foreign file."""
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such checkpoint file")
-    try:
-        payload = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:
-        raise ValueError(f"{path}: not a lira checkpoint ({type(e).__name__})") from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a lira checkpoint (expected format {CHECKPOINT_FORMAT!r})")
-    return payload
-
-
-def config_from_checkpoint(payload: dict, path: str) -> LiraConfig:
-    """The LiraConfig a checkpoint was written with, or a one-line error naming what is wrong."""
-    saved = payload.get("config")
-    if not isinstance(saved, dict):
-        raise ValueError(f"{path}: the checkpoint has no model config: it is damaged")
-    unknown = sorted(set(saved) - {f.name for f in fields(LiraConfig)})
-    if unknown:
-        raise ValueError(f"{path}: the checkpoint's config has unknown keys {unknown}: written "
-                         f"by another version of lira.py")
-    try:
-        return LiraConfig(**saved)
-    except (ValueError, TypeError) as e:
-        raise ValueError(f"{path}: the checkpoint's config is invalid ({e})") from None
 
 
 def count_parameters(module: nn.Module) -> int:

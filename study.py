@@ -136,7 +136,7 @@ def study_manifest(cfg: LiraConfig, tcfg: TrainConfig, levels) -> dict:
     shared = {k: v for k, v in asdict(tcfg).items()
               if k not in ("out", "seed", "workers", "threads", "device", "log_every", "cache")}
     if not tcfg.key_share:  # uniform sampling, as before these settings existed: left out,
-        del shared["key_share"], shared["key_frames"], shared["key_events"]  # older studies match
+        del shared["key_share"], shared["key_frames"]  # older studies match
     model = {k: v for k, v in asdict(cfg).items() if k not in ("routing", "radius", "queries")}
     return json.loads(json.dumps({"model": model, "train": shared, "levels": list(levels)}))
 
@@ -581,7 +581,7 @@ def profile_training(cfg: LiraConfig, tcfg: TrainConfig, data: train.ChunkDatase
         sw.hook(policy.vlm, "vlm+vision")
         sw.hook(policy.decoder, "decoder")
     sw.hook(policy, "forward")
-    opt, ema = train.make_optimizer(policy, tcfg, device), train.WeightAverage(policy, tcfg.ema)
+    opt = train.make_optimizer(policy, tcfg, device)
     sampler, warm = torch.Generator().manual_seed(0), 5
     for step in range(steps + warm):
         if step == warm:  # the first steps allocate and warm caches: not timed
@@ -589,7 +589,7 @@ def profile_training(cfg: LiraConfig, tcfg: TrainConfig, data: train.ChunkDatase
             t_start = time.perf_counter()
         with sw("data"):
             batch = train.next_batch(data, tcfg, sampler, device)
-        train.train_step(policy, opt, ema, batch, tcfg.lr, tcfg, timer=sw)
+        train.train_step(policy, opt, batch, tcfg.lr, tcfg, timer=sw)
     wall = 1e3 * (time.perf_counter() - t_start) / steps
     t = {k: 1e3 * v / steps for k, v in sw.total.items()}
     split = {"data": t["data"]}
@@ -710,8 +710,7 @@ def mode_rules(a) -> list:
             (not a.profile, {"profile_steps", "profile_demos"}, "they size --profile"),
             (a.report_only, {"threads", "device", "workers", "cache", "log_every"},
              "--report-only rewrites the report and runs nothing"),
-            (a.obs == "privileged", {"obs"}, "the study compares routings; the MLP has none"),
-            (a.key_share == 0, {"key_frames", "key_events"}, "--key-share 0 draws no key frames")]
+            (a.key_share == 0, {"key_frames"}, "--key-share 0 draws no key frames")]
 
 
 def cli_markdown() -> str:

@@ -4,7 +4,6 @@
     python train.py --tiny --compare            # one-to-one (VLA-Adapter) vs LIRA, same demos
     python train.py --tiny --resume             # continue runs/tiny/checkpoint.pt
     python train.py --eval-only runs/tiny/checkpoint.pt --perturb all --levels 1 3 5
-    torchrun --nproc_per_node 2 train.py --tiny # DistributedDataParallel (gloo on CPU, nccl on GPU)
     python train.py --help                      # every flag, grouped, with the default that applies
 
 In the order it runs: TrainConfig; 1. demos, cached by a hash of all that decides them;
@@ -21,13 +20,16 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import errno
 import glob
 import hashlib
 import json
 import math
 import os
 import platform
+import signal
 import sys
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
 
@@ -43,9 +45,10 @@ from lira import LiraConfig, LiraPolicy
 MAX_SEED = (2**31 - 1) // 100_000 - 1  # the largest --seed whose demo seeds fit in int32
 
 
-def _opt(default, help: str, group: str = "training", low=None):
-    """A TrainConfig field: its --help line, its flag group and its smallest allowed value."""
-    return field(default=default, metadata={"help": help, "group": group, "low": low})
+def _opt(default, help: str, group: str = "training", low=None, high=None):
+    """A TrainConfig field: its --help line, its flag group and its allowed range."""
+    return field(default=default, metadata={"help": help, "group": group, "low": low,
+                                            "high": high})
 
 
 @dataclass
@@ -54,7 +57,8 @@ class TrainConfig:
     # --- seeds and data ---------------------------------------------------------------------
     seed: int = _opt(0, "seeds torch, the sampler and the demos (seed*100000 + j)", "common", 0)
     demos: int = _opt(500, "scripted-expert episodes to train on", "common", 1)
-    demo_noise: float = _opt(0.3, "std of the noise on executed demo actions (DART)", low=0)
+    demo_noise: float = _opt(0.3, "std of the noise on executed demo actions (DART)", low=0,
+                             high=1.0)
     workers: int = _opt(2, "processes collecting demos", low=0)
     cache: str = _opt(".cache/demos", "demo cache directory")
     # --- optimisation -----------------------------------------------------------------------
@@ -64,11 +68,8 @@ class TrainConfig:
     weight_decay: float = _opt(0.01, "AdamW weight decay of the matrices", low=0)
     warmup: int = _opt(200, "linear warm-up steps, then cosine decay to lr/10", low=0)
     grad_clip: float = _opt(1.0, "gradient-norm clip (0 = off)", low=0)
-    ema: float = _opt(0.0, "decay of a weight average to save and evaluate instead (0 = off)")
-    augment: int = _opt(0, "random shift of training images by up to this many pixels", low=0)
     key_share: float = _opt(0.25, "share of each batch drawn from key frames (0 = uniform)")
     key_frames: int = _opt(4, "frames per key decision (an opening, a grip change)", low=1)
-    key_events: str = _opt("start", "key frames: start (episode openings) or both (and grips)")
     ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
     # --- evaluation ---------------------------------------------------------------------------
     eval_episodes: int = _opt(100, "closed-loop evaluation episodes", "evaluation", 1)
@@ -77,14 +78,11 @@ class TrainConfig:
     eval_batch: int = _opt(25, "environments stepped in lockstep", "evaluation", 1)
     suite_episodes: int = _opt(0, "episodes per suite cell (0 = eval_episodes)", "evaluation", 0)
     eval_steps: int = _opt(0, "step limit of an episode (0 = sim's max_steps)", "evaluation", 0)
-    # --- diagnostics (the ladder) -------------------------------------------------------------
-    obs: str = _opt("pixels", "pixels (LIRA) or privileged (an MLP on true positions)",
-                    "diagnostics")
-    target: str = _opt("", "a colour fixing the named cube ('' = the words pick it)", "diagnostics")
     # --- where it runs ------------------------------------------------------------------------
     device: str = _opt("auto", "auto (cuda, mps, cpu), cpu, cuda, cuda:K or mps", "common")
     out: str = _opt("runs/tiny", "directory of the run's artifacts", "common")
-    threads: int = _opt(0, "torch threads (0 = torch's default)", "common", 0)
+    threads: int = _opt(0, "torch threads (0 = torch's default)", "common", 0,
+                        lambda: os.cpu_count() or 1)
     log_every: float = _opt(5.0, "seconds between progress lines")
 
     def __post_init__(self):
@@ -95,18 +93,14 @@ class TrainConfig:
             if f.type == "float" and (isinstance(v, bool) or not isinstance(v, (int, float))
                                       or not math.isfinite(v)):
                 raise ValueError(f"{f.name}={v!r}: expected a finite number")
-            if low is not None and v < low:
-                raise ValueError(f"{f.name}={v}: expected a number >= {low}")
-        for name, v, ok in (("obs", self.obs, ("pixels", "privileged")),
-                            ("target", self.target, ("", *sim.COLORS)),
-                            ("key_events", self.key_events, ("start", "both"))):
-            if v not in ok:
-                raise ValueError(f"{name}={v!r}: expected one of {list(ok)}")
+            high = f.metadata["high"]() if callable(f.metadata["high"]) else f.metadata["high"]
+            if (low is not None and v < low) or (high is not None and v > high):
+                raise ValueError(f"{f.name}={v}: expected a number in [{low}, {high}]"
+                                 if high is not None else f"{f.name}={v}: expected >= {low}")
         if self.lr <= 0 or self.log_every <= 0:
             raise ValueError(f"lr={self.lr}, log_every={self.log_every}: expected numbers > 0")
-        if not 0 <= self.key_share <= 1 or not 0 <= self.ema < 1:
-            raise ValueError(f"key_share={self.key_share}, ema={self.ema}: expected a share in "
-                             f"[0, 1] (0 = uniform) and a decay in [0, 1) (0 = no averaging)")
+        if not 0 <= self.key_share <= 1:
+            raise ValueError(f"key_share={self.key_share}: expected a share in [0, 1] (0 = uniform)")
         if self.demos > 100_000 or self.seed > MAX_SEED:  # demo seeds are int32 for MuJoCo
             raise ValueError(f"demos={self.demos}, seed={self.seed}: expected at most 100000 "
                              f"demos and seed <= {MAX_SEED} (demo seeds seed*100000 + j)")
@@ -129,8 +123,7 @@ class TrainConfig:
 
 
 def log(msg: str):
-    if int(os.environ.get("RANK", "0")) == 0:
-        print(msg, flush=True)
+    print(msg, flush=True)
 
 
 class Progress:
@@ -161,30 +154,26 @@ def demo_cache_path(sim_cfg: sim.SimConfig, tcfg: TrainConfig) -> str:
     with open(sim.__file__, "rb") as f:
         source = hashlib.sha256(f.read()).hexdigest()
     key = json.dumps({"sim": asdict(sim_cfg), "seeds": [tcfg.demo_seeds.start, tcfg.demos],
-                      "noise": tcfg.demo_noise, "target": tcfg.target, "source": source},
+                      "noise": tcfg.demo_noise, "source": source},
                      sort_keys=True)
     return os.path.join(tcfg.cache, f"demos-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz")
 
 
-def load_or_collect_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig, rank: int = 0) -> dict:
+def load_or_collect_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig) -> dict:
     """Episodes flattened into arrays, plus 'lengths'/'instructions'/'cache'."""
     path = demo_cache_path(sim_cfg, tcfg)
-    lock = claim_collection(path) if rank == 0 and not os.path.exists(path) else None
+    lock = claim_collection(path) if not os.path.exists(path) else None
     if lock is not None:
         try:
             collect_into_cache(sim_cfg, tcfg, path)
         finally:
             os.remove(lock)
-    if torch.distributed.is_initialized():
-        torch.distributed.barrier()
     try:
         demos = read_demo_cache(path)
     except DamagedCache as e:
-        if rank != 0 or torch.distributed.is_initialized():
-            raise ValueError(f"{e}; delete it and run again") from None
         log(f"[demos] {e}: deleting it and collecting the demos again")
         os.remove(path)
-        return load_or_collect_demos(sim_cfg, tcfg, rank)
+        return load_or_collect_demos(sim_cfg, tcfg)
     return {**successful_only(demos), "cache": path}
 
 
@@ -208,27 +197,61 @@ def read_demo_cache(path: str) -> dict:
     return demos
 
 
+def process_token(pid: int = None) -> str:
+    """'pid:start': one process, across PID reuse (its start time from /proc; '?' without)."""
+    pid = os.getpid() if pid is None else pid
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f"{pid}:{f.read().rsplit(')', 1)[1].split()[19]}"  # field 22, starttime
+    except (OSError, IndexError):
+        return f"{pid}:{'?' if not os.path.isdir('/proc') else ''}"
+
+
+def holder_alive(token: str) -> bool:
+    """Whether the process a lock names still runs and is the one that wrote it (a reused PID
+    or a lock without our token is stale)."""
+    pid, _, start = token.strip().partition(":")
+    if not pid.isdigit() or not _pid_alive(int(pid)):
+        return False
+    return start == "?" or (start != "" and process_token(int(pid)) == token.strip())
+
+
 def try_lock(lock: str):
-    """Create `lock` holding our pid. Returns None if we hold it now, else the pid of the live
-    process that does. A lock whose process is gone is taken over."""
+    """Create `lock` holding our process token. Returns None if we hold it now, else the PID of
+    the live process that does; a stale lock (holder_alive) is taken over."""
     while True:
         try:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
         except FileExistsError:
             try:
                 with open(lock) as f:
-                    pid = int(f.read() or 0)
-                os.kill(pid, 0)  # raises if that process is gone
-            except (ProcessLookupError, ValueError, FileNotFoundError):
-                with contextlib.suppress(FileNotFoundError):
-                    os.remove(lock)  # stale: its holder died
+                    token = f.read()
+            except FileNotFoundError:
                 continue
-            except PermissionError:
-                pass  # alive, another user's
-            return pid
-        os.write(fd, str(os.getpid()).encode())
+            if holder_alive(token):
+                return int(token.partition(":")[0])
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(lock)
+            continue
+        os.write(fd, process_token().encode())
         os.close(fd)
         return None
+
+
+@contextlib.contextmanager
+def claim_folder(path: str):
+    """Hold path/.lock while a run writes into path: a second run into it is refused."""
+    os.makedirs(path, exist_ok=True)
+    lock = os.path.join(path, ".lock")
+    pid = try_lock(lock)
+    if pid is not None:
+        raise ValueError(f"--out {path} is in use by another lira run (process {pid}): wait for "
+                         f"it to finish or choose another --out")
+    try:
+        yield
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(lock)
 
 
 def claim_collection(path: str):
@@ -252,10 +275,9 @@ def claim_collection(path: str):
 
 def collect_into_cache(sim_cfg: sim.SimConfig, tcfg: TrainConfig, path: str):
     progress = Progress("demos", tcfg.demos, tcfg.log_every)
-    options = {"target": tcfg.target} if tcfg.target else None
     episodes = sim.collect_demos(tcfg.demos, tcfg.demo_seeds.start, cfg=sim_cfg,
                                  noise=tcfg.demo_noise, workers=tcfg.workers,
-                                 progress=progress, options=options)
+                                 progress=progress)
     flat = {k: np.concatenate([e[k] for e in episodes]) for k in DEMO_KEYS}
     flat["lengths"] = np.array([len(e["actions"]) for e in episodes])
     for key, name in (("success", "success"), ("instructions", "instruction"), ("seeds", "seed")):
@@ -264,6 +286,9 @@ def collect_into_cache(sim_cfg: sim.SimConfig, tcfg: TrainConfig, path: str):
     try:
         np.savez(tmp, **flat)
         os.replace(tmp, path)
+    except OSError as e:
+        raise OSError(e.errno, f"cannot write the demo cache {path} ({e.strerror}); nothing was "
+                               f"cached") from None
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
@@ -295,45 +320,23 @@ class ChunkDataset:
         self.chunk_idx = np.minimum(frame[:, None] + np.arange(cfg.chunk), ends[:, None] - 1)
         self.episode = np.repeat(np.arange(len(lengths)), lengths)  # (frames,)
         self.starts, self.lengths = starts, lengths  # (episodes,) each
-        self._key_index = {}  # key_frames -> key_frame_index(key_frames)
         self.words = lira.tokenize([str(s) for s in demos["instructions"]], cfg.max_words)
         self.n = int(lengths.sum())
         self.aux, self.scene = aux_targets(demos)  # (frames, 12), (frames, 24)
 
-    def key_frame_index(self, k: int) -> np.ndarray:
-        """The key frames (sorted frame indices): where the expert takes a decision that the
-        frames after it give away. In each episode, its first k frames (which cube: only the
-        words tell, since the hand then heads for that cube) and the k frames up to each change
-        of the gripper label (when to close and when to open: rare frames, one event each)."""
-        grip = np.sign(self.d["actions"][:, -1])  # (frames,) the gripper label's sign
-        change = np.flatnonzero(grip[1:] != grip[:-1]) + 1  # first frame of each new label
-        change = change[self.starts[self.episode[change]] != change]  # not across episodes
-        first = self.starts[self.episode[change]]  # (changes,) clipped at the episode's start
-        last = self.starts + self.lengths - 1  # (episodes,)
-        openings = np.minimum(self.starts[:, None] + np.arange(k), last[:, None])  # (episodes, k)
-        before = np.maximum(change[:, None] - np.arange(k), first[:, None])  # (changes, k)
-        return np.unique(np.concatenate([openings.ravel(), before.ravel()]))
-
     def sample(self, tcfg: TrainConfig, generator: torch.Generator) -> np.ndarray:
         """Frame indices of one training batch (B,), drawn from `generator`: uniform over all
-        frames, except that a share tcfg.key_share of the batch is drawn uniformly from the key
-        frames (key_frame_index; our choice, not in the paper); with tcfg.key_events = "start",
-        from the openings only (an episode, then one of its first key_frames frames: what commit
-        3bb8cfd's --start-share drew). Why: uniform sampling gives the frames where the
-        instruction decides the target ~4/43 of a batch, and a policy can fit the rest without
-        reading the words (the hand's path gives the cube away); it then picks a cube at
-        chance. The release is as rare."""
+        frames, except that a share tcfg.key_share of the batch is drawn from the episodes'
+        openings (an episode, then one of its first key_frames frames; our choice, not in the
+        paper). Why: the scripted expert heads for the named cube from its first step, so after
+        a few frames the hand's path gives the cube away; only the openings need the words, and
+        uniform batches give them ~4/43 of the samples (docs/recipe.md)."""
         idx = torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()
         n_key = int(round(tcfg.key_share * tcfg.batch_size))
-        if n_key and tcfg.key_events == "start":
+        if n_key:
             ep = torch.randint(len(self.starts), (n_key,), generator=generator).numpy()
             offset = torch.randint(tcfg.key_frames, (n_key,), generator=generator).numpy()
             idx[:n_key] = self.starts[ep] + np.minimum(offset, self.lengths[ep] - 1)
-        elif n_key:
-            if tcfg.key_frames not in self._key_index:  # computed once per k
-                self._key_index[tcfg.key_frames] = self.key_frame_index(tcfg.key_frames)
-            key = self._key_index[tcfg.key_frames]
-            idx[:n_key] = key[torch.randint(len(key), (n_key,), generator=generator).numpy()]
         return idx  # (B,)
 
     def batch(self, idx: np.ndarray) -> dict:
@@ -344,26 +347,9 @@ class ChunkDataset:
             "words": self.words[self.episode[idx]],  # (B, max_words)
             "proprio": torch.from_numpy(d["proprio"][idx]),  # (B, P)
             "actions": torch.from_numpy(d["actions"][self.chunk_idx[idx]]),  # (B, H, A)
-            "privileged": torch.from_numpy(d["privileged"][idx]),  # (B, 6)
             "aux_target": torch.from_numpy(self.aux[idx]),  # (B, 12)
             "scene_target": torch.from_numpy(self.scene[idx]),  # (B, 24)
         }
-
-
-def random_shift(batch: dict, pad: int, generator: torch.Generator) -> dict:
-    """Image augmentation (DrQ's random shift; not in the paper): pad each camera image by
-    `pad` pixels (edge replicated) and crop it back at an offset drawn per sample and camera
-    from `generator`, so a resumed run draws the same shifts. Other keys pass through."""
-    out = dict(batch)
-    for cam in ("agentview", "wrist"):
-        img = batch[cam]  # (B, S, S, 3) uint8
-        B, S = img.shape[0], img.shape[1]
-        padded = nn.functional.pad(img.permute(0, 3, 1, 2).float(), (pad,) * 4, mode="replicate")
-        padded = padded.permute(0, 2, 3, 1).to(img.dtype)  # (B, S+2p, S+2p, 3)
-        dy, dx = torch.randint(2 * pad + 1, (2, B, 1), generator=generator)  # (B, 1) each
-        rows, cols = dy + torch.arange(S), dx + torch.arange(S)  # (B, S) each
-        out[cam] = padded[torch.arange(B)[:, None, None], rows[:, :, None], cols[:, None, :]]
-    return out
 
 
 def aux_targets(demos: dict):
@@ -379,51 +365,104 @@ def aux_targets(demos: dict):
     return aux.astype(np.float32), scene.astype(np.float32)
 
 
-class PrivilegedPolicy(nn.Module):
-    """The ladder's first rung: an MLP on [true target cube and plate positions; proprio] ->
-    (B, H, A), same Eq. 3 loss. If it fails, the action interface or the evaluation is broken."""
-
-    def __init__(self, cfg: LiraConfig, hidden: int = 256):
-        super().__init__()
-        self.cfg = cfg
-        self.net = nn.Sequential(nn.Linear(6 + cfg.proprio_dim, hidden), nn.GELU(),
-                                 nn.Linear(hidden, hidden), nn.GELU(),
-                                 nn.Linear(hidden, cfg.chunk * cfg.action_dim))
-        for name, dim in (("action", cfg.action_dim), ("proprio", cfg.proprio_dim), ("aux", 6)):
-            self.register_buffer(f"{name}_mean", torch.zeros(dim))
-            self.register_buffer(f"{name}_std", torch.ones(dim))
-
-    def set_normalization(self, actions, proprio, aux_target, scene_target=None):
-        LiraPolicy.set_normalization(self, actions, proprio, None)
-        x = torch.as_tensor(aux_target[:, :6], dtype=torch.float32)  # target cube, plate
-        self.aux_mean[:], self.aux_std[:] = x.mean(0), x.std(0).clamp(min=1e-2)
-
-    def _chunk(self, batch):
-        x = torch.cat([(batch["privileged"] - self.aux_mean) / self.aux_std,
-                       (batch["proprio"] - self.proprio_mean) / self.proprio_std], dim=-1)
-        return self.net(x).view(-1, self.cfg.chunk, self.cfg.action_dim)  # (B, H, A)
-
-    def forward(self, batch):
-        target = (batch["actions"] - self.action_mean) / self.action_std
-        loss = lira.l1_chunk_loss(self._chunk(batch), target)
-        return loss, {"loss": loss.item(), "action_l1": loss.item()}
-
-    @torch.no_grad()
-    def predict_chunk(self, obs):
-        return self._chunk(obs) * self.action_std + self.action_mean
+CHECKPOINT_FORMAT = "lira-policy-v1"
 
 
-def build_policy(cfg: LiraConfig, tcfg: TrainConfig):
-    return PrivilegedPolicy(cfg) if tcfg.obs == "privileged" else LiraPolicy(cfg)
+def save_atomic(payload: dict, path: str):
+    """torch.save to a temp file beside path, then rename: a crash loses nothing. Temp files
+    are ``<name>.<pid>.<random>.tmp``; leftovers of this name whose process is gone are removed,
+    never those of a live process (another run saving into the same folder)."""
+    directory, name = os.path.split(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    for stale in os.listdir(directory):
+        parts = stale[len(name) + 1:].split(".")
+        if stale.startswith(name + ".") and stale.endswith(".tmp") and parts[0].isdigit() \
+                and not _pid_alive(int(parts[0])):
+            with contextlib.suppress(OSError):
+                os.remove(os.path.join(directory, stale))
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f"{name}.{os.getpid()}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    except OSError as e:
+        raise OSError(e.errno, f"cannot write {path} ({e.strerror}); the file there before, "
+                               f"if any, is intact") from None
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return pid > 0
+    return True
+
+
+def read_checkpoint(path: str, map_location="cpu") -> dict:
+    """torch.load(weights_only=True) with one-line errors for a missing or foreign file."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such checkpoint file")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:
+        raise ValueError(f"{path}: not a lira checkpoint ({type(e).__name__})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a lira checkpoint (expected format {CHECKPOINT_FORMAT!r})")
+    return payload
+
+
+def config_from_checkpoint(payload: dict, path: str) -> LiraConfig:
+    """The LiraConfig a checkpoint was written with, or a one-line error naming what is wrong."""
+    saved = payload.get("config")
+    if not isinstance(saved, dict):
+        raise ValueError(f"{path}: the checkpoint has no model config: it is damaged")
+    unknown = sorted(set(saved) - {f.name for f in fields(LiraConfig)})
+    if unknown:
+        raise ValueError(f"{path}: the checkpoint's config has unknown keys {unknown}: written "
+                         f"by another version of lira.py")
+    try:
+        return LiraConfig(**saved)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{path}: the checkpoint's config is invalid ({e})") from None
+
 
 
 def load_policy(path: str, cfg: LiraConfig = None):
-    """(policy, payload) from a checkpoint of either policy class."""
-    payload = lira.read_checkpoint(path)
-    if payload.get("policy") != "privileged":
-        return LiraPolicy.load(path, cfg)
-    policy = PrivilegedPolicy(LiraConfig(**payload["config"]))
-    policy.load_state_dict(payload["state_dict"], strict=True)
+    """(policy, payload) from a checkpoint; with cfg given, refuse one of another config.
+    Every way a file can fail (missing, foreign, damaged, another version's) is one line."""
+    payload = read_checkpoint(path)
+    saved = payload.get("config")
+    if not isinstance(saved, dict) or not isinstance(payload.get("state_dict"), dict):
+        raise ValueError(f"{path}: the checkpoint has no model config or weights: it is damaged")
+    unknown = sorted(set(saved) - {f.name for f in fields(LiraConfig)})
+    if unknown:
+        raise ValueError(f"{path}: the checkpoint's config has unknown keys {unknown}: written "
+                         f"by another version of lira.py")
+    try:
+        saved = LiraConfig(**saved)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{path}: the checkpoint's config is invalid ({e})") from None
+    diff = [f"{f.name}: checkpoint {show(getattr(saved, f.name))}, expected "
+            f"{show(getattr(cfg, f.name))}" for f in fields(LiraConfig)
+            if cfg is not None and getattr(saved, f.name) != getattr(cfg, f.name)]
+    if diff:
+        raise ValueError(f"{path}: checkpoint config does not match: " + "; ".join(diff))
+    policy = LiraPolicy(saved)
+    try:
+        policy.load_state_dict(payload["state_dict"], strict=True)
+    except (RuntimeError, TypeError) as e:  # another version of lira.py wrote it
+        first = (str(e).strip().splitlines() or ["?"])[-1].strip()
+        raise ValueError(f"{path}: weights do not fit this LiraPolicy ({first})") from None
+    bad = [k for k, v in policy.state_dict().items()
+           if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise ValueError(f"{path}: non-finite weights in {bad[0]} and {len(bad) - 1} more "
+                         f"tensors: the checkpoint is damaged")
     return policy, payload
 
 
@@ -444,11 +483,8 @@ def lr_at(step: int, tcfg: TrainConfig) -> float:
 
 
 def next_batch(data: ChunkDataset, tcfg: TrainConfig, sampler: torch.Generator, device) -> dict:
-    """One training batch on device: frames drawn from sampler, then (with --augment) shifts
-    drawn from the same sampler, so that a resumed run continues the same stream."""
+    """One training batch on device, its frames drawn from sampler."""
     batch = data.batch(data.sample(tcfg, sampler))
-    if tcfg.augment:
-        batch = random_shift(batch, tcfg.augment, sampler)
     return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v
             for k, v in batch.items()}
 
@@ -462,12 +498,12 @@ def make_optimizer(policy: nn.Module, tcfg: TrainConfig, device) -> torch.optim.
                               {"params": no_decay, "weight_decay": 0.0}], lr=tcfg.lr, fused=fused)
 
 
-def train_step(model: nn.Module, opt, ema: WeightAverage, batch: dict, lr: float,
+def train_step(model: nn.Module, opt, batch: dict, lr: float,
                tcfg: TrainConfig, timer=lambda name: contextlib.nullcontext()) -> dict:
     """One optimisation step, the one the loop runs and study.py --profile times: forward (Eq. 3
     plus the aux terms), a check that the loss is finite, backward, gradient clipping, AdamW at
-    learning rate lr, the weight average. model: the policy or its DDP wrapper. timer(name):
-    a context manager around "backward" and "optimizer". Returns forward's info."""
+    learning rate lr. timer(name): a context manager around "backward" and "optimizer".
+    Returns forward's info."""
     for group in opt.param_groups:
         group["lr"] = lr
     loss, info = model(batch)
@@ -481,23 +517,18 @@ def train_step(model: nn.Module, opt, ema: WeightAverage, batch: dict, lr: float
         if tcfg.grad_clip > 0:
             nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
         opt.step()
-        ema.update(model)
     return info
 
 
 def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device, out: str,
-          resume: dict = None, rank: int = 0, world: int = 1):
+          resume: dict = None):
     """Trains in place; returns the loss history [(step, loss, action_l1, aux_l1, lr)]."""
-    model = nn.parallel.DistributedDataParallel(policy) if world > 1 else policy
-    opt, ema = make_optimizer(policy, tcfg, device), WeightAverage(policy, tcfg.ema)
-    sampler = torch.Generator().manual_seed(tcfg.seed * 1000 + rank)
+    opt = make_optimizer(policy, tcfg, device)
+    sampler = torch.Generator().manual_seed(tcfg.seed * 1000)
     start, history = 0, []
     if resume is not None:
-        policy.load_state_dict(resume["train_state_dict"])
-        ema.load_state_dict(resume["state_dict"])
-        ema.updates = int(resume["ema_updates"])
         opt.load_state_dict(resume["optimizer"])
-        sampler.set_state(resume["sampler_state"][rank if world > 1 else 0])
+        sampler.set_state(resume["sampler_state"])
         torch.set_rng_state(resume["torch_rng"])
         history = [(int(h[0]), *h[1:]) for h in resume["history"].tolist()]
         start = int(resume["step"])
@@ -508,7 +539,7 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
     for step in range(start, tcfg.steps):
         lr = lr_at(step, tcfg)
         try:
-            info = train_step(model, opt, ema, next_batch(data, tcfg, sampler, device), lr, tcfg)
+            info = train_step(policy, opt, next_batch(data, tcfg, sampler, device), lr, tcfg)
         except TrainingFailed as e:
             kept = (f"the last good checkpoint (step {last_saved}) is kept in {out}"
                     if last_saved else "no checkpoint was written")
@@ -522,59 +553,20 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
             progress(done - start, tcfg.steps - start, f"step {done}/{tcfg.steps} loss "
                      f"{np.mean([h[1] for h in history[-50:]]):.4f} lr {lr:.2e} {ms:.0f} ms/step")
         if done % tcfg.ckpt_every == 0 or done == tcfg.steps:
-            states = [sampler.get_state()]
-            if world > 1:  # every rank's sampler, so that a resumed torchrun continues each stream
-                states = [None] * world
-                torch.distributed.all_gather_object(states, sampler.get_state())
-            if rank == 0:
-                save_checkpoint(policy, ema, tcfg, opt, states, done, history, out)
+            save_checkpoint(policy, tcfg, opt, sampler, done, history, out)
             last_saved = done
-    ema.copy_to(policy)  # what is evaluated (and saved as "state_dict") is the average
     return history
 
 
-class WeightAverage:
-    """An exponential moving average of the parameters (buffers are copied as they are): what
-    train.py saves as the policy's weights and evaluates, against the noisy last iterate of a
-    cosine schedule. The decay ramps up as min(decay, (1 + n) / (10 + n)) after n updates, so
-    that the early average forgets the initialisation; decay 0 keeps the last iterate."""
-
-    def __init__(self, policy: nn.Module, decay: float):
-        self.decay, self.updates = decay, 0
-        self.names = [n for n, _ in policy.named_parameters()]
-        self.avg = [p.detach().clone() for p in policy.parameters()]
-
-    @torch.no_grad()
-    def update(self, policy: nn.Module):
-        self.updates += 1
-        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
-        torch._foreach_lerp_(self.avg, [p.detach() for p in policy.parameters()], 1.0 - d)
-
-    def state_dict(self, policy: nn.Module) -> dict:
-        """The policy's state_dict with the averaged parameters in place of its own."""
-        return {**policy.state_dict(), **{n: a.clone() for n, a in zip(self.names, self.avg)}}
-
-    def load_state_dict(self, state: dict):
-        for n, a in zip(self.names, self.avg):
-            a.copy_(state[n])
-
-    @torch.no_grad()
-    def copy_to(self, policy: nn.Module):
-        for p, a in zip(policy.parameters(), self.avg):
-            p.copy_(a)
-
-
-def save_checkpoint(policy, ema, tcfg, opt, states, step, history, out):
-    """"state_dict" holds the averaged weights (what --eval-only loads); "train_state_dict" the
-    last iterate, which --resume continues."""
-    lira.save_atomic({"format": lira.CHECKPOINT_FORMAT, "config": asdict(policy.cfg),
-                      **({"policy": "privileged"} if isinstance(policy, PrivilegedPolicy) else {}),
-                      "state_dict": ema.state_dict(policy), "train_state_dict": policy.state_dict(),
-                      "ema_updates": ema.updates, "train_config": asdict(tcfg),
-                      "optimizer": opt.state_dict(), "step": step, "sampler_state": states,
-                      "torch_rng": torch.get_rng_state(),
-                      "history": torch.tensor(history, dtype=torch.float64)},
-                     os.path.join(out, "checkpoint.pt"))
+def save_checkpoint(policy, tcfg, opt, sampler, step, history, out):
+    """OUT/checkpoint.pt: the weights and config (what --eval-only loads), and the training
+    state that --resume continues (optimizer, sampler and torch RNG, step, loss history)."""
+    save_atomic({"format": CHECKPOINT_FORMAT, "config": asdict(policy.cfg),
+                 "state_dict": policy.state_dict(), "train_config": asdict(tcfg),
+                 "optimizer": opt.state_dict(), "step": step, "sampler_state": sampler.get_state(),
+                 "torch_rng": torch.get_rng_state(),
+                 "history": torch.tensor(history, dtype=torch.float64)},
+                os.path.join(out, "checkpoint.pt"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -591,11 +583,10 @@ def wilson(k: int, n: int, z: float = 1.96):
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def obs_batch(observations: list, infos: list, device) -> dict:
-    """Observations of several environments as one batch, with the true positions (infos)."""
-    rows = [{**o, "privileged": i["privileged"]} for o, i in zip(observations, infos)]
-    batch = {k: torch.from_numpy(np.stack([r[k] for r in rows])).to(device)
-             for k in ("agentview", "wrist", "proprio", "privileged")}
+def obs_batch(observations: list, device) -> dict:
+    """Observations of several environments as one batch."""
+    batch = {k: torch.from_numpy(np.stack([o[k] for o in observations])).to(device)
+             for k in ("agentview", "wrist", "proprio")}
     return {**batch, "instruction": [o["instruction"] for o in observations]}
 
 
@@ -618,8 +609,7 @@ def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options
             live = [j for j, d in enumerate(done) if d is None]
             need = [j for j in live if not queues[j]]
             if need:
-                chunk = policy.predict_chunk(obs_batch([obs[j] for j in need],
-                                                       [infos[j] for j in need], device))
+                chunk = policy.predict_chunk(obs_batch([obs[j] for j in need], device))
                 chunk = chunk[:, :tcfg.n_action_steps].cpu().numpy()
                 for j, actions in zip(need, chunk):
                     queues[j] = list(actions)
@@ -698,7 +688,7 @@ def grounding_probe(policy: LiraPolicy, envs: list, seeds: list, device) -> dict
         for env, seed in zip(envs, seeds[w0:w0 + len(envs)]):
             o, info = env.reset(seed=int(seed))
             obs.append(o), infos.append(info), cubes.append(env.cube_positions())
-        est = policy.predict_aux(obs_batch(obs, infos, device))[..., :3].cpu().numpy()
+        est = policy.predict_aux(obs_batch(obs, device))[..., :3].cpu().numpy()
         for j, info in enumerate(infos):  # est[j]: (layers read, 3), the named cube per layer
             true = np.asarray(info["privileged"][:3])
             errors.append(np.linalg.norm(est[j] - true, axis=-1))
@@ -838,6 +828,12 @@ class RunOptions:
             raise ValueError(f"--levels {list(self.levels)}: expected levels between 1 and 5")
 
 
+def eval_folder(tcfg: TrainConfig) -> str:
+    """Where --eval-only writes: beside a training run's files, never over them, in a folder
+    named by what decides the episodes (OUT/eval-seedS-nE)."""
+    return os.path.join(tcfg.out, f"eval-seed{tcfg.eval_seed}-n{tcfg.eval_episodes}")
+
+
 def pick_device(name: str):
     if name != "auto":
         return torch.device(name)
@@ -857,56 +853,54 @@ def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig):
     """(policy, payload) of a run to continue; refused unless it holds a training state and was
     started with this model and with the flags that decide its demos."""
     policy, payload = load_policy(path, cfg)
-    if "optimizer" not in payload or "train_state_dict" not in payload:
+    if not {"optimizer", "train_config", "sampler_state", "history", "step"} <= set(payload):
         raise ValueError(f"{path}: holds weights but no training state to resume from")
+    if tcfg.steps <= int(payload["step"]):
+        raise ValueError(f"--steps {tcfg.steps}: {path} has trained {int(payload['step'])} steps "
+                         f"already; give more to continue it")
     differ = [f"--{k.replace('_', '-')} {show(v)}" for k, v in payload["train_config"].items()
-              if k in ("seed", "demos", "demo_noise", "target", "obs") and getattr(tcfg, k) != v]
+              if k in ("seed", "demos", "demo_noise") and getattr(tcfg, k) != v]
     if differ:
         raise ValueError(f"{path} was trained with {' '.join(differ)}: resume it with those")
     return policy, payload
 
 
-PRIVILEGED = "privileged MLP (no routing)"  # the routing a privileged run reports
-
-
-def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions, demos=None, rank=0, world=1,
+def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions, demos=None,
             demos_s=0.0) -> dict:
     """Demos (unless given, with the seconds they took) -> training (continued with
-    opts.resume) -> evaluation, artifacts in tcfg.out. Returns metrics."""
-    os.makedirs(tcfg.out, exist_ok=True)
+    opts.resume) -> evaluation, artifacts in tcfg.out, which no other run may use meanwhile.
+    Returns metrics."""
+    with claim_folder(tcfg.out):
+        return _run_one(cfg, tcfg, opts, demos, demos_s)
+
+
+def _run_one(cfg, tcfg, opts, demos, demos_s) -> dict:
     device, resume, t0 = pick_device(tcfg.device), None, time.perf_counter()
     if opts.resume is not None:
         policy, resume = load_resume(opts.resume or os.path.join(tcfg.out, "checkpoint.pt"),
                                      cfg, tcfg)
-    demos = demos or load_or_collect_demos(sim_config(cfg), tcfg, rank)
+    demos = demos or load_or_collect_demos(sim_config(cfg), tcfg)
     phases = {"demos_s": time.perf_counter() - t0 + demos_s}
     log(f"[demos] {len(demos['lengths'])} successful episodes of {tcfg.demos}, "
         f"{int(demos['lengths'].sum())} frames, mean length {demos['lengths'].mean():.1f}, "
         f"cache {demos['cache']}, {phases['demos_s']:.1f}s")
     torch.manual_seed(tcfg.seed)
     if resume is None:
-        policy = build_policy(cfg, tcfg)
+        policy = LiraPolicy(cfg)
         policy.set_normalization(demos["actions"], demos["proprio"], *aux_targets(demos))
     policy.to(device)
     n_params = lira.count_parameters(policy)
     log(f"[model] {type(policy).__name__} routing={cfg.routing} r={cfg.radius} "
         f"parameters {n_params:,} device {device}")
     t0 = time.perf_counter()
-    history = train(policy, ChunkDataset(demos, cfg), cfg, tcfg, device, tcfg.out, resume, rank,
-                    world)
+    history = train(policy, ChunkDataset(demos, cfg), cfg, tcfg, device, tcfg.out, resume)
     phases["train_s"] = time.perf_counter() - t0
-    metrics = {"routing": cfg.routing if tcfg.obs == "pixels" else PRIVILEGED, "radius": cfg.radius,
+    metrics = {"routing": cfg.routing, "radius": cfg.radius,
                "parameters": n_params, "train_steps": tcfg.steps, "config": asdict(cfg),
                "train_config": asdict(tcfg), "versions": versions(), "demo_cache": demos["cache"]}
-    if world > 1:  # both ranks must hold the same weights after DDP training
-        digests = [None] * world
-        torch.distributed.all_gather_object(digests, hashlib.sha256(b"".join(
-            p.detach().cpu().numpy().tobytes() for p in policy.parameters())).hexdigest())
-        metrics["ddp"] = {"world_size": world, "weight_sha256": digests}
-    if rank == 0:
-        write_loss_curve(history, tcfg.out)
-        metrics.update(evaluate_and_report(policy, cfg, tcfg, opts, device, phases))
-        write_json(metrics, os.path.join(tcfg.out, "metrics.json"))
+    write_loss_curve(history, tcfg.out)
+    metrics.update(evaluate_and_report(policy, cfg, tcfg, opts, device, phases))
+    write_json(metrics, os.path.join(tcfg.out, "metrics.json"))
     return metrics
 
 
@@ -915,18 +909,16 @@ def evaluate_and_report(policy, cfg, tcfg, opts: RunOptions, device, phases: dic
     envs = [sim.PickPlaceEnv(sim_config(cfg, tcfg))
             for _ in range(min(tcfg.eval_batch, tcfg.eval_episodes))]
     seeds = list(range(tcfg.eval_seed, tcfg.eval_seed + tcfg.eval_episodes))
-    options_for = (lambda s, e: {"target": tcfg.target}) if tcfg.target else None
     t0 = time.perf_counter()
-    probe = AttentionProbe(policy) if isinstance(policy, LiraPolicy) else None
-    out = evaluate(policy, envs, seeds, tcfg, device, options_for, record=True)
+    probe = AttentionProbe(policy)
+    out = evaluate(policy, envs, seeds, tcfg, device, record=True)
     phases["eval_s"] = time.perf_counter() - t0
     write_gif(out.pop("clips"), tcfg.out)
     fails = ", ".join(f"{st} {k}" for st, k in out["failures_by_stage"].items())
     log(f"[eval] failures by the furthest stage reached (and where the hand ended): {fails}")
-    if probe is not None:  # measured on the nominal held-out frames the policy re-planned on
-        out["attention"] = probe.close()
-        log(format_attention(out["attention"]))
-    if isinstance(policy, LiraPolicy) and policy.aux_head is not None:
+    out["attention"] = probe.close()  # on the nominal held-out frames the policy re-planned on
+    log(format_attention(out["attention"]))
+    if policy.aux_head is not None:
         out["grounding_probe"] = grounding_probe(policy, envs, seeds, device)
         log(format_grounding(out["grounding_probe"]))
     if opts.perturb:
@@ -954,8 +946,7 @@ def summary(m: dict) -> str:
 
 def run(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> int:
     """The mode opts chooses: evaluation only; a comparison (one-to-one, then lira, on demos
-    collected once; --resume continues each routing's own checkpoint); or one run. Under
-    torchrun each process is one rank of a DDP run: rank 0 evaluates while the others wait."""
+    collected once; --resume continues each routing's own checkpoint); or one run."""
     t_start = time.perf_counter()
     if tcfg.threads:
         torch.set_num_threads(tcfg.threads)
@@ -964,49 +955,44 @@ def run(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> int:
         if tcfg.n_action_steps > policy.cfg.chunk:
             raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the "
                              f"checkpoint's chunk length H = {policy.cfg.chunk}")
-        os.makedirs(tcfg.out, exist_ok=True)
+        tcfg = replace(tcfg, out=eval_folder(tcfg))
         device = pick_device(tcfg.device)
-        m = {"routing": PRIVILEGED if payload.get("policy") == "privileged" else policy.cfg.routing,
-             "radius": policy.cfg.radius, "parameters": lira.count_parameters(policy),
-             "train_steps": int(payload.get("step", 0)), "checkpoint": opts.eval_only,
-             "versions": versions()}
-        m.update(evaluate_and_report(policy.to(device), policy.cfg, tcfg, opts, device, {}))
-        write_json(m, os.path.join(tcfg.out, "metrics.json"))
-        log("\n" + summary(m))
+        m = {"routing": policy.cfg.routing, "radius": policy.cfg.radius,
+             "parameters": lira.count_parameters(policy), "train_steps": int(payload.get("step", 0)),
+             "checkpoint": opts.eval_only, "versions": versions()}
+        with claim_folder(tcfg.out):
+            m.update(evaluate_and_report(policy.to(device), policy.cfg, tcfg, opts, device, {}))
+            write_json(m, os.path.join(tcfg.out, "metrics.json"))
+        log("\n" + summary(m) + f"\n[eval] results in {tcfg.out}")
         return 0
-    world, rank = int(os.environ.get("WORLD_SIZE", "1")), int(os.environ.get("RANK", "0"))
-    if world > 1:
-        torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    try:
-        runs = [(cfg, tcfg, opts)]
+    runs = [(cfg, tcfg, opts)]
+    if opts.compare:
+        runs = [(replace(cfg, routing=r), replace(tcfg, out=os.path.join(tcfg.out, r)), opts)
+                for r in ("one-to-one", "lira")]
+        runs = [(c, t, o if os.path.exists(os.path.join(t.out, "checkpoint.pt"))
+                 else replace(o, resume=None)) for c, t, o in runs]
+        for c, t, o in runs:  # a checkpoint the flags do not match: refused before any demo
+            if o.resume is not None:
+                load_resume(os.path.join(t.out, "checkpoint.pt"), c, t)
+    with claim_folder(tcfg.out) if opts.compare else contextlib.nullcontext():
+        return _run_all(cfg, tcfg, opts, runs, t_start)
+
+
+def _run_all(cfg, tcfg, opts, runs, t_start) -> int:
+    t0 = time.perf_counter()
+    demos = load_or_collect_demos(sim_config(cfg), tcfg) if opts.compare else None
+    demos_s, rows = time.perf_counter() - t0, []  # compare: one set of demos for both
+    for c, t, o in runs:
         if opts.compare:
-            runs = [(replace(cfg, routing=r), replace(tcfg, out=os.path.join(tcfg.out, r)), opts)
-                    for r in ("one-to-one", "lira")]
-            runs = [(c, t, o if os.path.exists(os.path.join(t.out, "checkpoint.pt"))
-                     else replace(o, resume=None)) for c, t, o in runs]
-            for c, t, o in runs:  # a checkpoint the flags do not match: refused before any demo
-                if o.resume is not None:
-                    load_resume(os.path.join(t.out, "checkpoint.pt"), c, t)
-        t0 = time.perf_counter()
-        demos = load_or_collect_demos(sim_config(cfg), tcfg, rank) if opts.compare else None
-        demos_s, rows = time.perf_counter() - t0, []  # compare: one set of demos for both
-        for c, t, o in runs:
-            if opts.compare:
-                log(f"\n===== {c.routing} =====")
-            rows.append(run_one(c, t, o, demos, rank, world, demos_s))
-        if rank == 0:
-            title = "compare (same demos, same evaluation seeds)" if opts.compare else "summary"
-            log(f"\n===== {title} (total {time.perf_counter() - t_start:.0f}s) =====")
-            for m in rows:
-                log(summary(m))
-            if opts.compare:
-                write_json([{k: v for k, v in m.items() if k != "episodes"} for m in rows],
-                           os.path.join(tcfg.out, "compare.json"))
-        if world > 1:  # the other ranks wait for rank 0's evaluation, then all leave together
-            torch.distributed.barrier()
-    finally:
-        if world > 1:
-            torch.distributed.destroy_process_group()
+            log(f"\n===== {c.routing} =====")
+        rows.append(run_one(c, t, o, demos, demos_s))
+    title = "compare (same demos, same evaluation seeds)" if opts.compare else "summary"
+    log(f"\n===== {title} (total {time.perf_counter() - t_start:.0f}s) =====")
+    for m in rows:
+        log(summary(m))
+    if opts.compare:
+        write_json([{k: v for k, v in m.items() if k != "episodes"} for m in rows],
+                   os.path.join(tcfg.out, "compare.json"))
     return 0
 
 
@@ -1038,12 +1024,9 @@ MODE_FLAGS = {  # train.py's flags that are not config fields: they choose the m
 COMMON = ("tiny", "seed", "routing", "radius", "layers", "steps", "demos", "out", "compare",
           "eval_only", "perturb", "levels", "resume", "threads", "device")  # a learner's flags
 GROUP_TITLES = {"common": "common flags", "model": "model (LiraConfig)",
-                "training": "training (TrainConfig)", "evaluation": "evaluation (TrainConfig)",
-                "diagnostics": "diagnostics, the ladder (TrainConfig)"}
+                "training": "training (TrainConfig)", "evaluation": "evaluation (TrainConfig)"}
 EVAL_ONLY_READS = {f.name for f in fields(TrainConfig) if f.metadata["group"] == "evaluation"} | {
-    "eval_only", "tiny", "perturb", "levels", "target", "out", "device", "threads", "log_every"}
-MLP_IGNORES = {f.name for f in fields(LiraConfig)} - {"image_size", "chunk", "action_dim",
-                                                      "proprio_dim"}
+    "eval_only", "tiny", "perturb", "levels", "out", "device", "threads", "log_every"}
 
 
 def mode_rules(a) -> list:
@@ -1055,9 +1038,7 @@ def mode_rules(a) -> list:
             (a.compare and a.resume, {"resume"}, "--compare resumes each routing from "
              "OUT/ROUTING/checkpoint.pt: give --resume no path"),
             (a.routing not in (None, "lira"), {"radius"}, "only --routing lira reads r (Eq. 1)"),
-            (a.obs == "privileged", MLP_IGNORES | {"compare", "augment"},
-             "--obs privileged trains an MLP on the true positions (no images, no routing)"),
-            (a.key_share == 0, {"key_frames", "key_events"}, "--key-share 0 draws no key frames")]
+            (a.key_share == 0, {"key_frames"}, "--key-share 0 draws no key frames")]
 
 
 def refuse_ignored(args, rules: list):
@@ -1154,15 +1135,27 @@ def check_run(cfg: LiraConfig, tcfg: TrainConfig):
     if tcfg.n_action_steps > cfg.chunk:
         raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the chunk "
                          f"length H = {cfg.chunk}")
+    if cfg.max_words < sim.MAX_INSTRUCTION_WORDS:
+        raise ValueError(f"max_words={cfg.max_words}: expected at least "
+                         f"{sim.MAX_INSTRUCTION_WORDS}, sim's longest instruction, or words are cut")
     if (cfg.action_dim, cfg.proprio_dim) != (sim.ACTION_DIM, sim.PROPRIO_DIM):
         raise ValueError(f"action_dim={cfg.action_dim}, proprio_dim={cfg.proprio_dim}: "
                          f"sim.py needs {sim.ACTION_DIM} and {sim.PROPRIO_DIM}")
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (a scheduler, `timeout`, `kill`): handled as Ctrl-C is, with exit code 143."""
+
+
+def _terminate(signum, frame):
+    raise Terminated()
+
+
 def exit_code(prog: str, work, interrupted) -> int:
-    """work()'s exit code: 0 done; 1 the run failed (a non-finite loss); 2 bad input, refused
-    before any expensive work; 130 interrupted (Ctrl-C), finished work kept, and
-    interrupted() says what is left."""
+    """work()'s exit code: 0 done; 1 the run failed (a non-finite loss, a write that failed);
+    2 bad input, refused before any expensive work; 130 Ctrl-C and 143 SIGTERM, finished work
+    kept, and interrupted() says what is left. Every failure is one line on stderr."""
+    previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         return work()
     except (ValueError, FileNotFoundError, NotADirectoryError, FileExistsError) as e:
@@ -1171,16 +1164,25 @@ def exit_code(prog: str, work, interrupted) -> int:
     except TrainingFailed as e:
         print(f"{prog}: failed: {e}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print(f"\n{prog}: interrupted; {interrupted()}", file=sys.stderr)
-        return 130
+    except OSError as e:  # a full disk, a folder removed mid-run, ...
+        full = "; the disk is full: free some space" if e.errno == errno.ENOSPC else ""
+        what = e.strerror if e.errno else str(e)
+        where = f" ({e.filename})" if e.filename else ""
+        print(f"{prog}: failed: {what}{where}{full}; {interrupted()}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt as e:
+        word, code = ("terminated", 143) if isinstance(e, Terminated) else ("interrupted", 130)
+        print(f"\n{prog}: {word}; {interrupted()}", file=sys.stderr)
+        return code
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def interrupted_state(out: str, eval_only: bool) -> str:
     """What an interrupted run left behind, said truthfully."""
     found = sorted(glob.glob(os.path.join(glob.escape(out), "**", "checkpoint.pt"), recursive=True))
     if eval_only:
-        return "nothing was written (evaluation only); run the command again"
+        return "no results were written (metrics.json comes last); run the command again"
     if not found:
         return "no checkpoint had been written yet; run the command again"
     return f"the last complete checkpoint is intact ({', '.join(found)}); add --resume to continue"
