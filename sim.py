@@ -44,7 +44,10 @@ if sys.platform.startswith("linux") and "DISPLAY" not in os.environ and "MUJOCO_
     os.environ["MUJOCO_GL"] = "egl"
 
 import argparse
+import contextlib
 import dataclasses
+import hashlib
+import json
 import multiprocessing
 import re
 import signal
@@ -855,6 +858,58 @@ def expert_action(env) -> np.ndarray:
     return np.array([*delta, 1.0 if close else -1.0], dtype=np.float32)
 
 
+def rollout(envs, seeds, act, n_action_steps, options_for=None, record=False, progress=None):
+    """Closed-loop episodes of any policy, one per seed, len(envs) at a time in lockstep.
+
+    act(observations) -> actions (n, >= n_action_steps, ACTION_DIM): a chunk per observation;
+    its first n_action_steps are executed, then the policy is asked again (one batched call
+    for every environment that needs a plan). options_for(seed, env) -> reset options or None.
+    Returns {"success_rate", "n_success", "n_episodes", "mean_length", "failures_by_stage",
+    "episodes": one dict per seed, "clips": with record, the frames of a success and a
+    failure}; progress(done, successes) after each wave.
+    """
+    results, clips = [], {}
+    for w0 in range(0, len(seeds), len(envs)):
+        wave = [int(s) for s in seeds[w0:w0 + len(envs)]]
+        resets = [env.reset(seed=s, options=options_for(s, env) if options_for else None)
+                  for env, s in zip(envs, wave)]
+        obs, infos = [o for o, _ in resets], [i for _, i in resets]
+        n = len(wave)
+        queues, frames, done, steps, best = [[] for _ in range(n)], [[] for _ in range(n)], \
+            [None] * n, [0] * n, [0] * n
+        while any(d is None for d in done):
+            live = [j for j in range(n) if done[j] is None]
+            need = [j for j in live if not queues[j]]
+            if need:
+                for j, chunk in zip(need, act([obs[j] for j in need])):
+                    queues[j] = list(chunk[:n_action_steps])
+            for j in live:
+                if record:
+                    frames[j].append(np.concatenate([obs[j]["agentview"], obs[j]["wrist"]], 1))
+                obs[j], _, terminated, truncated, infos[j] = envs[j].step(queues[j].pop(0))
+                steps[j] += 1
+                best[j] = max(best[j], STAGES.index(infos[j]["stage"]))
+                if terminated or truncated:
+                    done[j] = bool(infos[j]["is_success"])
+                    cubes, hand = envs[j].cube_positions(), envs[j].ee_pos()
+                    infos[j]["nearest"] = min(cubes, key=lambda c: np.linalg.norm(cubes[c] - hand))
+        for j, seed in enumerate(wave):
+            results.append({"seed": seed, "success": done[j], "steps": steps[j],
+                            "instruction": obs[j]["instruction"], "target": infos[j]["target"],
+                            "best_stage": STAGES[best[j]], "final_stage": infos[j]["stage"],
+                            "nearest_cube_at_end": infos[j]["nearest"]})
+            if record and ("success" if done[j] else "failure") not in clips:
+                clips["success" if done[j] else "failure"] = (frames[j], obs[j]["instruction"])
+        if progress is not None:
+            progress(len(results), sum(r["success"] for r in results))
+    k, failed = sum(r["success"] for r in results), [r for r in results if not r["success"]]
+    stages = {st: sum(r["best_stage"] == st for r in failed) for st in STAGES[:-1]}
+    stages["hand_at_another_cube"] = sum(r["nearest_cube_at_end"] != r["target"] for r in failed)
+    return {"success_rate": k / max(len(results), 1), "n_episodes": len(results), "n_success": k,
+            "mean_length": float(np.mean([r["steps"] for r in results])) if results else 0.0,
+            "failures_by_stage": stages, "episodes": results, "clips": clips}
+
+
 def _ignore_sigint():
     """Pool workers leave Ctrl-C to the parent, which terminates them; a worker killed by it
     would lose its task, and the pool would wait for that task forever."""
@@ -937,6 +992,151 @@ def collect_demos(n, seed, cfg=SimConfig(), noise=0.0, workers=1, progress=None,
         pool.close()
         pool.join()
     return episodes
+
+
+# ---------------------------------------------------------------------------------------------
+# Demos on disk: a cache named by everything that decides the demos, shared by runs side by side
+# ---------------------------------------------------------------------------------------------
+DEMO_KEYS = ("agentview", "wrist", "proprio", "actions", "privileged", "cubes")  # one row a frame
+
+
+class DamagedCache(ValueError):
+    """A demo cache that cannot be read: it is deleted and collected again."""
+
+
+def demo_cache_path(cache_dir, cfg, seed, n, noise):
+    """A cache file named by a hash of everything that determines the demos, this file's
+    source included (so a changed sim.py never reads stale demos)."""
+    with open(__file__, "rb") as f:
+        source = hashlib.sha256(f.read()).hexdigest()
+    key = json.dumps({"sim": dataclasses.asdict(cfg), "seeds": [seed, n], "noise": noise,
+                      "source": source}, sort_keys=True)
+    return os.path.join(cache_dir, f"demos-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz")
+
+
+def cached_demos(n, seed, cfg, noise, workers, cache_dir, progress=None, log=print):
+    """collect_demos(n, seed, cfg, noise, workers) flattened into frames (DEMO_KEYS, then per
+    episode "lengths", "success", "instructions", "seeds"; failed episodes dropped) and its
+    "cache" path. Read from the cache, or collected once under a lock while other processes
+    wait; a damaged cache is deleted and collected again."""
+    path = demo_cache_path(cache_dir, cfg, seed, n, noise)
+    lock = claim_collection(path, log) if not os.path.exists(path) else None
+    if lock is not None:
+        try:
+            episodes = collect_demos(n, seed, cfg, noise, workers, progress)
+            flat = {k: np.concatenate([e[k] for e in episodes]) for k in DEMO_KEYS}
+            flat["lengths"] = np.array([len(e["actions"]) for e in episodes])
+            for key, name in (("success", "success"), ("instructions", "instruction"),
+                              ("seeds", "seed")):
+                flat[key] = np.array([e[name] for e in episodes])
+            _save_npz(flat, path)
+        finally:
+            os.remove(lock)
+    try:
+        demos = read_demo_cache(path)
+    except DamagedCache as e:
+        log(f"[demos] {e}: deleting it and collecting the demos again")
+        os.remove(path)
+        return cached_demos(n, seed, cfg, noise, workers, cache_dir, progress, log)
+    ok = demos["success"].astype(bool)  # the (rare) failed episodes would teach the failure
+    frame_ok = np.repeat(ok, demos["lengths"])  # (frames,)
+    return {**{k: v[frame_ok if k in DEMO_KEYS else ok] for k, v in demos.items()}, "cache": path}
+
+
+def _save_npz(arrays, path):
+    tmp = path + f".{os.getpid()}.tmp.npz"
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except OSError as e:
+        raise OSError(e.errno, f"cannot write the demo cache {path} ({e.strerror}); nothing was "
+                               f"cached") from None
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def read_demo_cache(path):
+    """The arrays of a demo cache, or DamagedCache naming the file (truncated, not a zip,
+    missing arrays, or arrays of inconsistent lengths)."""
+    try:
+        with np.load(path) as data:
+            demos = {k: data[k] for k in data.files}
+        n, frames = len(demos["lengths"]), int(demos["lengths"].sum())  # KeyError: one is missing
+        if any(len(demos[k]) != (frames if k in DEMO_KEYS else n)
+               for k in (*DEMO_KEYS, "success", "instructions", "seeds")):
+            raise ValueError("array lengths disagree")
+    except Exception as e:  # BadZipFile, EOFError, KeyError, ValueError, OSError, zlib.error, ...
+        raise DamagedCache(f"demo cache {path} is damaged ({type(e).__name__}: "
+                           f"{str(e).splitlines()[0] if str(e) else 'unreadable'})") from None
+    return demos
+
+
+def pid_alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return pid > 0
+    return True
+
+
+def process_token(pid=None):
+    """'pid:start': one process, across PID reuse (its start time from /proc; '?' without)."""
+    pid = os.getpid() if pid is None else pid
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f"{pid}:{f.read().rsplit(')', 1)[1].split()[19]}"  # field 22, starttime
+    except (OSError, IndexError):
+        return f"{pid}:{'?' if not os.path.isdir('/proc') else ''}"
+
+
+def holder_alive(token):
+    """Whether the process a lock names still runs and is the one that wrote it (a reused PID,
+    or a lock in another format, is stale)."""
+    pid, _, start = token.strip().partition(":")
+    if not pid.isdigit() or not pid_alive(int(pid)):
+        return False
+    return start == "?" or (start != "" and process_token(int(pid)) == token.strip())
+
+
+def try_lock(lock):
+    """Create the file `lock` holding our process token: None if we hold it now, else the PID
+    of the live process that does. A stale lock (holder_alive) is taken over. The demo cache
+    uses it, and train.py for its run folders."""
+    while True:
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            with contextlib.suppress(FileNotFoundError), open(lock) as f:
+                token = f.read()
+                if holder_alive(token):
+                    return int(token.partition(":")[0])
+                os.remove(lock)
+            continue
+        os.write(fd, process_token().encode())
+        os.close(fd)
+        return None
+
+
+def claim_collection(path, log=print):
+    """The lock path.lock when this process should collect the demos, or None once another
+    process has written them."""
+    lock, said = path + ".lock", False
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    while not os.path.exists(path):
+        pid = try_lock(lock)
+        if pid is None:
+            if not os.path.exists(path):
+                return lock
+            os.remove(lock)  # finished between our check and the claim
+            return None
+        if not said:
+            log(f"[demos] process {pid} is collecting these demos ({path}); waiting for it")
+            said = True
+        time.sleep(2.0)
+    return None
 
 
 # ---------------------------------------------------------------------------------------------

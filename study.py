@@ -554,7 +554,7 @@ def profile_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig, n: int) -> dict:
     episodes = sim.collect_demos(n, tcfg.demo_seeds.start, cfg=sim_cfg, noise=tcfg.demo_noise,
                                  workers=tcfg.workers)
     wall = time.perf_counter() - t0
-    flat = {k: np.concatenate([e[k] for e in episodes]) for k in train.DEMO_KEYS}
+    flat = {k: np.concatenate([e[k] for e in episodes]) for k in sim.DEMO_KEYS}
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         np.savez(os.path.join(tmp, "d.npz"), **flat)
@@ -572,7 +572,7 @@ def profile_training(cfg: LiraConfig, tcfg: TrainConfig, data: train.ChunkDatase
     backward and optimizer (means: medians would hide the data stalls). The step timed is
     train.train_step, the loop's own, with the loop's optimiser (train.make_optimizer)."""
     torch.manual_seed(tcfg.seed)
-    policy = train.build_policy(cfg, tcfg).to(device)
+    policy = LiraPolicy(cfg).to(device)
     policy.set_normalization(data.d["actions"], data.d["proprio"], data.aux, data.scene)
     sw = Stopwatch()
     if isinstance(policy, LiraPolicy):
@@ -625,7 +625,7 @@ def run_profile(cfg: LiraConfig, tcfg: TrainConfig, steps: int, n_demos: int) ->
     log(f"  {'total':<14} {prof['ms_per_step']:7.2f} ms/step")
     with tempfile.TemporaryDirectory() as tmp:
         torch.manual_seed(tcfg.seed)
-        policy = train.build_policy(cfg, tcfg).to(device)
+        policy = LiraPolicy(cfg).to(device)
         policy.set_normalization(data.d["actions"], data.d["proprio"], data.aux, data.scene)
         short = replace(tcfg, steps=steps, warmup=1, ckpt_every=steps, log_every=1e9)
         t0 = time.perf_counter()

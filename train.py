@@ -22,7 +22,6 @@ import contextlib
 import csv
 import errno
 import glob
-import hashlib
 import json
 import math
 import os
@@ -40,6 +39,7 @@ import torch.nn as nn
 import lira
 import sim
 from lira import LiraConfig, LiraPolicy
+from sim import DEMO_KEYS, DamagedCache, pid_alive, read_demo_cache, try_lock  # noqa: F401
 
 
 MAX_SEED = (2**31 - 1) // 100_000 - 1  # the largest --seed whose demo seeds fit in int32
@@ -146,96 +146,12 @@ class Progress:
 # 1. Demos
 # ---------------------------------------------------------------------------------------------
 
-DEMO_KEYS = ("agentview", "wrist", "proprio", "actions", "privileged", "cubes")
-
-
-def demo_cache_path(sim_cfg: sim.SimConfig, tcfg: TrainConfig) -> str:
-    """A cache file named by a hash of everything that determines the demos."""
-    with open(sim.__file__, "rb") as f:
-        source = hashlib.sha256(f.read()).hexdigest()
-    key = json.dumps({"sim": asdict(sim_cfg), "seeds": [tcfg.demo_seeds.start, tcfg.demos],
-                      "noise": tcfg.demo_noise, "source": source},
-                     sort_keys=True)
-    return os.path.join(tcfg.cache, f"demos-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz")
-
-
 def load_or_collect_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig) -> dict:
-    """Episodes flattened into arrays, plus 'lengths'/'instructions'/'cache'."""
-    path = demo_cache_path(sim_cfg, tcfg)
-    lock = claim_collection(path) if not os.path.exists(path) else None
-    if lock is not None:
-        try:
-            collect_into_cache(sim_cfg, tcfg, path)
-        finally:
-            os.remove(lock)
-    try:
-        demos = read_demo_cache(path)
-    except DamagedCache as e:
-        log(f"[demos] {e}: deleting it and collecting the demos again")
-        os.remove(path)
-        return load_or_collect_demos(sim_cfg, tcfg)
-    return {**successful_only(demos), "cache": path}
-
-
-class DamagedCache(ValueError):
-    """A demo cache that cannot be read: it is deleted and collected again."""
-
-
-def read_demo_cache(path: str) -> dict:
-    """The arrays of a demo cache, or DamagedCache naming the file (truncated, not a zip,
-    missing arrays, or arrays of inconsistent lengths)."""
-    try:
-        with np.load(path) as data:
-            demos = {k: data[k] for k in data.files}
-        n, frames = len(demos["lengths"]), int(demos["lengths"].sum())  # KeyError: one is missing
-        if any(len(demos[k]) != (frames if k in DEMO_KEYS else n) for k in (*DEMO_KEYS, "success",
-                                                                          "instructions", "seeds")):
-            raise ValueError("array lengths disagree")
-    except Exception as e:  # BadZipFile, EOFError, KeyError, ValueError, OSError, zlib.error, ...
-        raise DamagedCache(f"demo cache {path} is damaged ({type(e).__name__}: "
-                           f"{str(e).splitlines()[0] if str(e) else 'unreadable'})") from None
-    return demos
-
-
-def process_token(pid: int = None) -> str:
-    """'pid:start': one process, across PID reuse (its start time from /proc; '?' without)."""
-    pid = os.getpid() if pid is None else pid
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f"{pid}:{f.read().rsplit(')', 1)[1].split()[19]}"  # field 22, starttime
-    except (OSError, IndexError):
-        return f"{pid}:{'?' if not os.path.isdir('/proc') else ''}"
-
-
-def holder_alive(token: str) -> bool:
-    """Whether the process a lock names still runs and is the one that wrote it (a reused PID
-    or a lock without our token is stale)."""
-    pid, _, start = token.strip().partition(":")
-    if not pid.isdigit() or not _pid_alive(int(pid)):
-        return False
-    return start == "?" or (start != "" and process_token(int(pid)) == token.strip())
-
-
-def try_lock(lock: str):
-    """Create `lock` holding our process token. Returns None if we hold it now, else the PID of
-    the live process that does; a stale lock (holder_alive) is taken over."""
-    while True:
-        try:
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            try:
-                with open(lock) as f:
-                    token = f.read()
-            except FileNotFoundError:
-                continue
-            if holder_alive(token):
-                return int(token.partition(":")[0])
-            with contextlib.suppress(FileNotFoundError):
-                os.remove(lock)
-            continue
-        os.write(fd, process_token().encode())
-        os.close(fd)
-        return None
+    """sim.cached_demos of this run's demo seeds (seed*100000 + j), with progress lines: the
+    episodes flattened into frames, collected once and shared by runs side by side."""
+    return sim.cached_demos(tcfg.demos, tcfg.demo_seeds.start, sim_cfg, tcfg.demo_noise,
+                            tcfg.workers, tcfg.cache, Progress("demos", tcfg.demos,
+                                                               tcfg.log_every), log)
 
 
 @contextlib.contextmanager
@@ -243,8 +159,7 @@ def claim_folder(path: str):
     """Hold path/.lock while a run writes into path: a second run into it is refused."""
     os.makedirs(path, exist_ok=True)
     lock = os.path.join(path, ".lock")
-    pid = try_lock(lock)
-    if pid is not None:
+    if (pid := try_lock(lock)) is not None:
         raise ValueError(f"--out {path} is in use by another lira run (process {pid}): wait for "
                          f"it to finish or choose another --out")
     try:
@@ -252,55 +167,6 @@ def claim_folder(path: str):
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.remove(lock)
-
-
-def claim_collection(path: str):
-    """The lock path.lock when this process should collect the demos, or None once another
-    process has written them: runs side by side collect the same demos once."""
-    lock, said = path + ".lock", False
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    while not os.path.exists(path):
-        pid = try_lock(lock)
-        if pid is None:
-            if not os.path.exists(path):
-                return lock
-            os.remove(lock)  # finished between our check and the claim
-            return None
-        if not said:
-            log(f"[demos] process {pid} is collecting these demos ({path}); waiting for it")
-            said = True
-        time.sleep(2.0)
-    return None
-
-
-def collect_into_cache(sim_cfg: sim.SimConfig, tcfg: TrainConfig, path: str):
-    progress = Progress("demos", tcfg.demos, tcfg.log_every)
-    episodes = sim.collect_demos(tcfg.demos, tcfg.demo_seeds.start, cfg=sim_cfg,
-                                 noise=tcfg.demo_noise, workers=tcfg.workers,
-                                 progress=progress)
-    flat = {k: np.concatenate([e[k] for e in episodes]) for k in DEMO_KEYS}
-    flat["lengths"] = np.array([len(e["actions"]) for e in episodes])
-    for key, name in (("success", "success"), ("instructions", "instruction"), ("seeds", "seed")):
-        flat[key] = np.array([e[name] for e in episodes])
-    tmp = path + f".{os.getpid()}.tmp.npz"
-    try:
-        np.savez(tmp, **flat)
-        os.replace(tmp, path)
-    except OSError as e:
-        raise OSError(e.errno, f"cannot write the demo cache {path} ({e.strerror}); nothing was "
-                               f"cached") from None
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
-def successful_only(demos: dict) -> dict:
-    """Drop the (rare) episodes the noisy expert failed: they would teach the failure."""
-    ok = demos["success"].astype(bool)
-    if ok.all():
-        return demos
-    frame_ok = np.repeat(ok, demos["lengths"])  # (frames,)
-    return {k: demos[k][frame_ok if k in DEMO_KEYS else ok] for k in demos}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -377,7 +243,7 @@ def save_atomic(payload: dict, path: str):
     for stale in os.listdir(directory):
         parts = stale[len(name) + 1:].split(".")
         if stale.startswith(name + ".") and stale.endswith(".tmp") and parts[0].isdigit() \
-                and not _pid_alive(int(parts[0])):
+                and not pid_alive(int(parts[0])):
             with contextlib.suppress(OSError):
                 os.remove(os.path.join(directory, stale))
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=f"{name}.{os.getpid()}.", suffix=".tmp")
@@ -393,16 +259,6 @@ def save_atomic(payload: dict, path: str):
             os.remove(tmp)
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError, ValueError):
-        return pid > 0
-    return True
-
-
 def read_checkpoint(path: str, map_location="cpu") -> dict:
     """torch.load(weights_only=True) with one-line errors for a missing or foreign file."""
     if not os.path.isfile(path):
@@ -414,22 +270,6 @@ def read_checkpoint(path: str, map_location="cpu") -> dict:
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a lira checkpoint (expected format {CHECKPOINT_FORMAT!r})")
     return payload
-
-
-def config_from_checkpoint(payload: dict, path: str) -> LiraConfig:
-    """The LiraConfig a checkpoint was written with, or a one-line error naming what is wrong."""
-    saved = payload.get("config")
-    if not isinstance(saved, dict):
-        raise ValueError(f"{path}: the checkpoint has no model config: it is damaged")
-    unknown = sorted(set(saved) - {f.name for f in fields(LiraConfig)})
-    if unknown:
-        raise ValueError(f"{path}: the checkpoint's config has unknown keys {unknown}: written "
-                         f"by another version of lira.py")
-    try:
-        return LiraConfig(**saved)
-    except (ValueError, TypeError) as e:
-        raise ValueError(f"{path}: the checkpoint's config is invalid ({e})") from None
-
 
 
 def load_policy(path: str, cfg: LiraConfig = None):
@@ -592,53 +432,16 @@ def obs_batch(observations: list, device) -> dict:
 
 def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options_for=None,
              record: bool = False, phase: str = "eval") -> dict:
-    """Roll out one episode per seed, len(envs) at a time in lockstep, re-planning every
-    n_action_steps with one batched forward. options_for(seed, env) -> reset options or None.
-    Returns per-episode results and totals; with record, frames of a success and a failure."""
+    """sim.rollout with the policy (a batched forward on every re-plan), and a Wilson interval."""
     policy.eval()
-    results, clips = [], {}
+
+    def act(observations):  # (n, H, A) raw actions, one chunk per observation
+        return policy.predict_chunk(obs_batch(observations, device)).cpu().numpy()
+
     progress = Progress(phase, len(seeds), tcfg.log_every)
-    for w0 in range(0, len(seeds), len(envs)):
-        wave = seeds[w0:w0 + len(envs)]
-        obs, infos, queues, frames, done = [], [], [], [], []
-        for env, seed in zip(envs, wave):
-            o, info = env.reset(seed=int(seed), options=options_for(seed, env) if options_for else None)
-            obs.append(o), infos.append(info), queues.append([]), frames.append([]), done.append(None)
-        steps, best, nearest = [0] * len(wave), [0] * len(wave), [None] * len(wave)
-        while any(d is None for d in done):
-            live = [j for j, d in enumerate(done) if d is None]
-            need = [j for j in live if not queues[j]]
-            if need:
-                chunk = policy.predict_chunk(obs_batch([obs[j] for j in need], device))
-                chunk = chunk[:, :tcfg.n_action_steps].cpu().numpy()
-                for j, actions in zip(need, chunk):
-                    queues[j] = list(actions)
-            for j in live:
-                if record:
-                    frames[j].append(np.concatenate([obs[j]["agentview"], obs[j]["wrist"]], 1))
-                obs[j], _, terminated, truncated, infos[j] = envs[j].step(queues[j].pop(0))
-                steps[j] += 1
-                best[j] = max(best[j], sim.STAGES.index(infos[j]["stage"]))
-                if terminated or truncated:
-                    done[j] = bool(infos[j]["is_success"])
-                    cubes, hand = envs[j].cube_positions(), envs[j].ee_pos()
-                    nearest[j] = min(cubes, key=lambda c: np.linalg.norm(cubes[c] - hand))
-        for j, seed in enumerate(wave):
-            results.append({"seed": int(seed), "success": done[j], "steps": steps[j],
-                            "instruction": obs[j]["instruction"], "target": infos[j]["target"],
-                            "best_stage": sim.STAGES[best[j]], "final_stage": infos[j]["stage"],
-                            "nearest_cube_at_end": nearest[j]})
-            key = "success" if done[j] else "failure"
-            if record and key not in clips:
-                clips[key] = (frames[j], obs[j]["instruction"])
-        progress(len(results), extra=f"success {sum(r['success'] for r in results)}/{len(results)}")
-    k, n = sum(r["success"] for r in results), len(results)
-    failed = [r for r in results if not r["success"]]
-    stages = {st: sum(r["best_stage"] == st for r in failed) for st in sim.STAGES[:-1]}
-    stages["hand_at_another_cube"] = sum(r["nearest_cube_at_end"] != r["target"] for r in failed)
-    return {"success_rate": k / max(n, 1), "n_episodes": n, "n_success": k, "ci95": wilson(k, n),
-            "mean_length": float(np.mean([r["steps"] for r in results])) if results else 0.0,
-            "failures_by_stage": stages, "episodes": results, "clips": clips}
+    out = sim.rollout(envs, seeds, act, tcfg.n_action_steps, options_for, record,
+                      lambda done, k: progress(done, extra=f"success {k}/{done}"))
+    return {**out, "ci95": wilson(out["n_success"], out["n_episodes"])}
 
 
 class AttentionProbe:
@@ -750,26 +553,9 @@ def format_perturbations(table: dict, levels) -> str:
 # ---------------------------------------------------------------------------------------------
 
 def write_loss_curve(history, out: str):
-    """loss.csv (every step) and loss.png (log10 of the loss, smoothed)."""
+    """loss.csv: every step's loss, its action and auxiliary L1 terms, and learning rate."""
     with open(os.path.join(out, "loss.csv"), "w", newline="") as f:
         csv.writer(f).writerows([("step", "loss", "action_l1", "aux_l1", "lr"), *history])
-    from PIL import Image, ImageDraw
-    W, H, pad = 640, 320, 40
-    img = Image.new("RGB", (W, H), "white")
-    draw = ImageDraw.Draw(img)
-    steps = np.array([h[0] for h in history])
-    loss = np.log10(np.maximum([h[1] for h in history], 1e-6))
-    k = max(1, len(loss) // 200)  # smooth over windows for a readable curve
-    loss_s, steps_s = np.convolve(loss, np.ones(k) / k, mode="valid"), steps[k - 1:]
-    lo, hi = loss_s.min(), loss_s.max() + 1e-9
-    pts = [(pad + (W - 2 * pad) * (s - steps_s[0]) / max(1, steps_s[-1] - steps_s[0]),
-            H - pad - (H - 2 * pad) * (v - lo) / (hi - lo)) for s, v in zip(steps_s, loss_s)]
-    draw.rectangle([pad, pad, W - pad, H - pad], outline="black")
-    if len(pts) > 1:
-        draw.line(pts, fill=(200, 30, 30), width=2)
-    draw.text((pad, 10), f"training loss (log10, smoothed over {k}); steps {int(steps[0])}-"
-                         f"{int(steps[-1])}; from {lo:.2f} to {hi:.2f}", fill="black")
-    img.save(os.path.join(out, "loss.png"))
 
 
 def write_gif(clips: dict, out: str, scale: int = 3):
