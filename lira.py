@@ -2,16 +2,11 @@
 
 A reference implementation of the LIRA paper ("LIRA: Local Cross-Layer Information Routing for
 Vision-Language-Action Decoding"), read top to bottom next to the paper, in its order:
-
-    configuration                       LiraConfig (tiny and paper_sized presets), TOPOLOGIES
-    Sec. 3.1  depth-aligned interface   VLMLayer, VisionEncoder, LiraQuery, TinyVLM,
-                                        split_features; gather_queries (for HF VLMs)
-    Sec. 3.2  local cross-layer routing route_window (Eq. 1), pfb_window, routing_table;
-                                        BridgeAttention, ParallelFusionBlock (Eq. 2), ActionDecoder
-    Sec. 3.3  action prediction         the output head (in ActionDecoder), l1_chunk_loss (Eq. 3)
-    the policy                          LiraPolicy: normalisation, forward -> (loss, info),
-                                        predict_chunk
-    infrastructure                      tokenize, parameter_table, python lira.py
+configuration (LiraConfig, TOPOLOGIES); Sec. 3.1, the depth-aligned interface (TinyVLM,
+LiraQuery, split_features; gather_queries for HF VLMs); Sec. 3.2, local cross-layer routing
+(route_window: Eq. 1; BridgeAttention, ParallelFusionBlock: Eq. 2; ActionDecoder); Sec. 3.3,
+action prediction (the output head; l1_chunk_loss: Eq. 3); the policy (LiraPolicy); then
+tokenize, parameter_table and python lira.py.
 
 Symbols (used in every shape comment):
     B  batch                     L  VLM layers (= number of PFBs)
@@ -24,9 +19,8 @@ Symbols (used in every shape comment):
 Index convention: the paper indexes layers 1..L; the code indexes PFBs and VLM layers 0..L-1, so
 PFB i is matched to VLM layer i, i.e. to HF ``hidden_states[i + 1]`` (0 is the embedding output).
 
-Training: with aux_dim = scene_dim = 0 (the paper_sized preset) the loss is Eq. 3 alone. The
-tiny preset, whose small VLM is trained from scratch with the decoder, adds two auxiliary L1
-terms that the paper does not have (LiraPolicy.forward; docs/recipe.md says why).
+Training: Eq. 3 alone with aux_dim = scene_dim = 0 (paper_sized); the tiny preset, its VLM trained
+from scratch, adds two auxiliary L1 terms the paper does not have (docs/recipe.md says why).
 
 Shape trace of LiraConfig.paper_sized() (D=896, L=24, M=64, H=8, A=7, d=512, N = 2 cameras x
 16^2 patches + 32 words = 544; test_paper_sized_preset_shapes checks it):
@@ -38,9 +32,8 @@ Shape trace of LiraConfig.paper_sized() (D=896, L=24, M=64, H=8, A=7, d=512, N =
                            192 + 1; PFB 23: [22, 23], 128 + 1), and 544 task keys T^(i)
     output head            (B, 8, 512) -> (B, 8, 7)
 
-route_window, gather_queries and l1_chunk_loss depend on torch alone: paste them into another
-codebase. Nothing runs on import; python lira.py prints routing tables, E^p's share of the
-routed softmax, parameter counts and a decoder benchmark, per preset.
+route_window, gather_queries and l1_chunk_loss depend on torch alone: paste them elsewhere.
+Nothing runs on import; python lira.py prints routing tables, E^p shares, parameters, timings.
 """
 
 from __future__ import annotations
@@ -60,11 +53,9 @@ import torch.nn.functional as F
 # Configuration
 # ---------------------------------------------------------------------------------------------
 
-# Routing topologies as data: the paper's window-width ablation (Table 7: matched layer only,
-# two-, three-, four-layer, global) and its query-budget control ("last-layer LIRA Query").
-# Each entry is (layers before, layers after) the matched layer; None means cfg.radius on both
-# sides. Even widths cannot be centred: the extra layer goes to the deeper side (our choice),
-# and every window is clipped to [0, L-1], as Eq. 1 clips LIRA's.
+# Routing topologies as data: the window widths of Table 7 and the query-budget control of
+# Table 5, each (layers before, layers after) the matched layer (None: cfg.radius both sides).
+# Even widths put the extra layer on the deeper side (our choice); all are clipped as Eq. 1.
 TOPOLOGIES = {
     "one-to-one": (0, 0),  # VLA-Adapter: the matched layer only
     "lira": None,  # Eq. 1: {l : |l - i| <= r}, r = cfg.radius
@@ -109,7 +100,7 @@ class LiraConfig:
     decoder_heads: int = _opt(4, "decoder attention heads")
     decoder_mlp_hidden: int = _opt(128, "decoder FFN hidden width")
     # --- routing (Sec. 3.2) ------------------------------------------------------------------
-    routing: str = _opt("lira", "which VLM layers' queries each PFB reads: " + ", ".join(TOPOLOGIES))
+    routing: str = _opt("lira", "the layers each PFB reads: " + ", ".join(TOPOLOGIES))
     radius: int = _opt(1, "r of Eq. 1 (routing lira only)")
     bridge: str = _opt("separate", "Bridge Attention: separate softmaxes or one joint softmax")
     condition: str = _opt("both", "what a PFB reads: both, task (T, E^p) or query ([R~; E^p])")
@@ -120,7 +111,11 @@ class LiraConfig:
     aux_layers: str = _opt("each", "aux_head reads each layer's queries (one probe each) or last")
 
     def __post_init__(self):
-        self.stem_channels = _int_tuple(self.stem_channels, "stem_channels")
+        c = self.stem_channels
+        if isinstance(c, (str, bytes)) or not hasattr(c, "__iter__") or any(
+                isinstance(k, bool) or not isinstance(k, int) or k < 1 for k in c):
+            raise ValueError(f"stem_channels={c!r}: expected positive integers, e.g. (16, 32)")
+        self.stem_channels = tuple(c)
         for f in fields(self):
             v = getattr(self, f.name)
             if f.type == "int" and (isinstance(v, bool) or not isinstance(v, int)):
@@ -132,25 +127,24 @@ class LiraConfig:
                               ("condition", CONDITIONS), ("aux_layers", AUX_READS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: expected one of {list(allowed)}")
-        if self.n_cameras != 2:
-            raise ValueError(f"n_cameras={self.n_cameras}: expected 2 (sim.py renders agentview "
-                             f"and wrist)")
-        if isinstance(self.aux_weight, bool) or not isinstance(self.aux_weight, (int, float)) \
-                or not math.isfinite(self.aux_weight) or self.aux_weight < 0:
-            raise ValueError(f"aux_weight={self.aux_weight!r}: expected a finite number >= 0")
-        if self.image_size % self.patch_size:
-            raise ValueError(f"image_size={self.image_size} is not a multiple of "
-                             f"patch_size={self.patch_size}: change one of them")
-        if self.patch_size % 2 ** len(self.stem_channels):
-            raise ValueError(f"patch_size={self.patch_size} must be a multiple of the stem's "
-                             f"downsampling 2^{len(self.stem_channels)}")
-        if self.width % self.heads or self.decoder_width % self.decoder_heads:
-            raise ValueError("width must be divisible by heads and decoder_width by decoder_heads")
-        if self.scene_dim and not self.keypoints:
-            raise ValueError("scene_dim > 0 reads the keypoints: set keypoints > 0 or scene_dim=0")
-        if (self.film or self.keypoints) and not self.stem_channels:
-            raise ValueError("film and keypoints act on conv-stem features: set stem_channels "
-                             "or film=False, keypoints=0")
+        w = self.aux_weight
+        for bad, message in (
+                (self.n_cameras != 2, f"n_cameras={self.n_cameras}: expected 2 (sim.py renders "
+                                      f"agentview and wrist)"),
+                (isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w)
+                 or w < 0, f"aux_weight={w!r}: expected a finite number >= 0"),
+                (self.image_size % self.patch_size, f"image_size={self.image_size} is not a "
+                 f"multiple of patch_size={self.patch_size}: change one of them"),
+                (self.patch_size % 2 ** len(self.stem_channels), f"patch_size={self.patch_size}"
+                 f" must be a multiple of the stem's downsampling 2^{len(self.stem_channels)}"),
+                (self.width % self.heads or self.decoder_width % self.decoder_heads,
+                 "width must be divisible by heads and decoder_width by decoder_heads"),
+                (self.scene_dim and not self.keypoints, "scene_dim > 0 reads the keypoints: set "
+                 "keypoints > 0 or scene_dim=0"),
+                ((self.film or self.keypoints) and not self.stem_channels, "film and keypoints "
+                 "act on conv-stem features: set stem_channels or film=False, keypoints=0")):
+            if bad:
+                raise ValueError(message)
 
     @classmethod
     def tiny(cls, **overrides) -> "LiraConfig":
@@ -161,14 +155,11 @@ class LiraConfig:
     def paper_sized(cls, **overrides) -> "LiraConfig":
         """The paper's sizes on this file's architecture, for shapes and parameter counts.
 
-        From the paper (Sec. 4.1): M=64, r=1, two cameras, one PFB per layer of Qwen2.5-0.5B,
-        whose config.json gives D=896, L=24, 14 heads, MLP 4864 (its SwiGLU and 2 KV heads are
-        not reproduced). From VLA-Adapter's code: H=8, A=7, P=8 (LIBERO), 224 px images in
-        14 px patches, 8 decoder heads. Our choice: d=512, FFN 2048, 32 words, no aux heads.
-        It keeps this file's decoder choices (separate softmaxes, words in T, distinct X^(0),
-        LayerNorm on the conditioning, z-scored actions), so it is not VLA-Adapter's decoder:
-        docs/vla-adapter.md lists every difference.
-        """
+        The paper (Sec. 4.1): M=64, r=1, two cameras, a PFB per layer of Qwen2.5-0.5B (D=896,
+        L=24, 14 heads, MLP 4864; its SwiGLU and 2 KV heads are not reproduced). VLA-Adapter's
+        code: H=8, A=7, P=8 (LIBERO), 224 px in 14 px patches, 8 decoder heads. Ours: d=512, FFN
+        2048, 32 words. It keeps this file's decoder choices, so it is not VLA-Adapter's
+        decoder: docs/vla-adapter.md lists every difference."""
         sizes = dict(image_size=224, patch_size=14, stem_channels=(), keypoints=0, film=False,
                      words_first=False, max_words=32, width=896, layers=24, heads=14,
                      mlp_hidden=4864, queries=64, chunk=8, action_dim=7, proprio_dim=8,
@@ -189,13 +180,6 @@ class LiraConfig:
         return len(VOCAB)
 
 
-def _int_tuple(value, name) -> tuple:
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__") or any(
-            isinstance(c, bool) or not isinstance(c, int) or c < 1 for c in value):
-        raise ValueError(f"{name}={value!r}: expected a tuple of positive integers, e.g. (16, 32)")
-    return tuple(value)
-
-
 # ---------------------------------------------------------------------------------------------
 # Sec. 3.1: the VLM, its LIRA Query tokens, and the features T^(l), R^(l)
 # ---------------------------------------------------------------------------------------------
@@ -205,8 +189,7 @@ def _int_tuple(value, name) -> tuple:
 # policy. Its building blocks come first; `attention` also serves Bridge Attention (Sec. 3.2).
 
 def attention(q, k, v, mask=None):
-    """Scaled dot-product attention, batch-first. q (B, h, Sq, hs), k/v (B, h, Sk, hs);
-    mask: bool, broadcastable to (B, h, Sq, Sk), True = may attend."""
+    """Batch-first attention: q (B, h, Sq, hs), k/v (B, h, Sk, hs), bool mask (True: attend)."""
     return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
 
 
@@ -259,14 +242,10 @@ def images_to_float(images: torch.Tensor) -> torch.Tensor:
 
 
 class VisionEncoder(nn.Module):
-    """One camera -> task tokens: patch tokens, then spatial-softmax keypoint tokens.
-
-    A small conv stem (its first layer modulated by the instruction with FiLM when cfg.film)
-    feeds a patchify conv. Keypoints, the expected (x, y) of K softmax maps, locate small
-    objects to sub-patch precision. With stem_channels=() and keypoints=0 this is a plain ViT
-    patch embedding. forward(img (B, 3, px, px), text_summary (B, D)) -> tokens
-    (B, grid^2 + K, D) and keypoints (B, K, 2) in [-1, 1] (None without keypoints).
-    """
+    """One camera -> task tokens: a conv stem (FiLM-modulated by the instruction), patch tokens,
+    then K spatial-softmax keypoint tokens (the expected (x, y) of K maps: sub-patch positions
+    of small objects). stem_channels=() and keypoints=0 give a plain ViT patch embedding.
+    forward(img (B, 3, px, px), text_summary (B, D)) -> (B, grid^2 + K, D), keypoints (B, K, 2)."""
 
     def __init__(self, cfg: LiraConfig):
         super().__init__()
@@ -297,9 +276,8 @@ class VisionEncoder(nn.Module):
         B, _, h, w = x.shape
         logits = self.keypoints(x).flatten(2) * self.kp_log_temp.exp()  # (B, K, h*w)
         heat = logits.softmax(dim=-1)
-        ys = torch.linspace(-1, 1, h, device=x.device)
-        xs = torch.linspace(-1, 1, w, device=x.device)
-        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+        grid_y, grid_x = torch.meshgrid(torch.linspace(-1, 1, h, device=x.device),
+                                        torch.linspace(-1, 1, w, device=x.device), indexing="ij")
         coords = torch.stack([grid_x.flatten(), grid_y.flatten()], dim=-1)  # (h*w, 2)
         kp = heat @ coords  # (B, K, 2): expected image coordinates
         return torch.cat([tokens, self.kp_proj(kp) + self.kp_embed], dim=1), kp  # (B, grid^2+K, D)
@@ -319,14 +297,11 @@ class LiraQuery(nn.Module):
 class TinyVLM(nn.Module):
     """Prismatic-style stand-in: [camera tokens; word tokens; LIRA Query tokens] -> L layers.
 
-    Attention is causal with padded words masked, as in the decoder-only Qwen2.5 it stands for,
-    so the LIRA Queries, last, see everything. cfg.words_first puts the words first, [words;
-    cameras; queries], so that camera tokens can attend to them (our choice for a VLM trained
-    from scratch); T^(l) stays depth-aligned either way. There is no final norm, so all L+1
-    states are alike. forward -> (hidden, task_valid, keypoints): hidden is the HF-style tuple
-    of L+1 states (B, N+M, D), index 0 = embeddings; task_valid (B, N) is False at padded
-    words; keypoints is one (B, K, 2) tensor (or None) per camera.
-    """
+    Causal attention with padded words masked, as in the Qwen2.5 it stands for: the queries,
+    last, see everything. cfg.words_first puts the words first, so camera tokens can attend to
+    them (our choice for a VLM trained from scratch). No final norm: all L+1 states are alike.
+    forward -> (hidden: L+1 states (B, N+M, D), index 0 = embeddings, as HF returns them;
+    task_valid (B, N), False at padded words; keypoints, per camera)."""
 
     def __init__(self, cfg: LiraConfig):
         super().__init__()
@@ -346,13 +321,10 @@ class TinyVLM(nn.Module):
         image_tokens = [c for c, _ in cams]
         image_valid = torch.ones(B, sum(c.shape[1] for c in image_tokens), dtype=torch.bool,
                                  device=words.device)  # (B, cams*(grid^2+K))
-        if self.cfg.words_first:
-            tokens = [w + self.word_pos, *image_tokens, self.query(B)]
-            task_valid = torch.cat([word_valid, image_valid], dim=1)  # (B, N)
-        else:
-            tokens = [*image_tokens, w + self.word_pos, self.query(B)]
-            task_valid = torch.cat([image_valid, word_valid], dim=1)  # (B, N)
-        x = torch.cat(tokens, dim=1)  # (B, S = N+M, D)
+        parts = [(w + self.word_pos, word_valid), (torch.cat(image_tokens, 1), image_valid)]
+        parts = parts if self.cfg.words_first else parts[::-1]  # words first, or cameras first
+        task_valid = torch.cat([v for _, v in parts], dim=1)  # (B, N)
+        x = torch.cat([t for t, _ in parts] + [self.query(B)], dim=1)  # (B, S = N+M, D)
         S = x.shape[1]
         queries_valid = torch.ones(B, self.cfg.queries, dtype=torch.bool, device=x.device)
         valid = torch.cat([task_valid, queries_valid], dim=1)  # (B, S)
@@ -381,13 +353,11 @@ def split_features(hidden_state: torch.Tensor, M: int):
 def gather_queries(hidden_states, query_mask: torch.Tensor) -> torch.Tensor:
     """HF hidden states -> the LIRA Query features R (B, L, M, D) that route_window takes.
 
-    hidden_states: the L+1 tensors (B, S, D) of an HF ``output_hidden_states=True`` call; index 0,
-        the embedding output, is dropped, so R[:, l] is VLM layer l (0-based).
-    query_mask: bool (B, S), True at each sample's M query positions (the same M in every
-        sample), e.g. ``input_ids == query_token_id``. Queries keep their order.
-    Select by mask, not ``h[:, -M:]``: right padding or a stop token after the queries shifts
-    them. Caveat: Qwen2 and Llama return hidden_states[-1] after the final norm, unlike the
-    others; VLA-Adapter's code uses it as returned.
+    hidden_states: the L+1 tensors (B, S, D) of ``output_hidden_states=True``; index 0 (the
+        embeddings) is dropped, so R[:, l] is VLM layer l (0-based).
+    query_mask: bool (B, S), True at each sample's M query positions (the same M in each).
+    Select by mask, not ``h[:, -M:]``: right padding or a stop token shifts the queries. Qwen2
+    and Llama return hidden_states[-1] after the final norm; VLA-Adapter uses it as returned.
     """
     hs = tuple(hidden_states)[1:]  # drop the embedding output
     if not hs or any(h.dim() != 3 or h.shape != hs[0].shape for h in hs):
@@ -476,9 +446,8 @@ def routing_table(cfg: LiraConfig) -> list:
 
 
 def proprio_share(cfg: LiraConfig) -> list:
-    """Per PFB, the share E^p gets of the routed softmax over [R~^(i); E^p] (separate form) under
-    uniform attention: 1 / (W*M + 1). A wider window dilutes E^p: at the paper size 1/65 one-to-
-    one, 1/193 for an interior LIRA block, 1/1537 global."""
+    """Per PFB, E^p's share of the routed softmax [R~^(i); E^p] under uniform attention, 1/(W*M+1):
+    a wider window dilutes it (paper size: 1/65 one-to-one, 1/193 LIRA inside, 1/1537 global)."""
     return [1.0 / (n_query + 1) for _, _, n_query, _ in routing_table(cfg)]
 
 
@@ -558,13 +527,10 @@ def attention_weights(q, k, mask=None):
 
 
 def attention_mass(weights: torch.Tensor, layers: Sequence[int], M: int) -> dict:
-    """Where a PFB's routed-branch attention goes, per source layer.
-
-    weights: (B, heads, H, W*M+1) over the keys [R~; E^p] of one PFB, R~ holding the M queries
-    of each of the W = len(layers) layers in that order, E^p last. Returns {"layers": {l: share},
-    "proprio": share, "total": share}: means over batch, heads and Action Queries of the weight
-    summed over each layer's M keys.
-    """
+    """Where a PFB's routed-branch attention goes. weights (B, heads, H, W*M+1) over its keys
+    [R~; E^p]: the M queries of each of the W = len(layers) layers in that order, E^p last.
+    Returns {"layers": {l: share}, "proprio": share, "total": share}, means over batch, heads
+    and Action Queries of the weight summed over each layer's M keys."""
     W = len(layers)
     if weights.dim() != 4 or weights.shape[-1] != W * M + 1:
         raise ValueError(f"weights: expected (B, heads, H, {W}*{M}+1), got {tuple(weights.shape)}")
@@ -660,23 +626,21 @@ class LayerwiseLinear(nn.Module):
 class LiraPolicy(nn.Module):
     """TinyVLM + ActionDecoder, with normalisation statistics stored as buffers.
 
-    batch / obs keys: "agentview", "wrist" uint8 (B, px, px, 3); "proprio" float (B, P); "words"
-    int64 (B, max_words) from tokenize (or "instruction": a list of str). Training batches add
-    "actions" (B, H, A) in raw units and, for the auxiliary heads, "aux_target" (B, aux_dim)
-    and "scene_target" (B, scene_dim). Actions and proprio are z-scored per dimension with the
-    training data's statistics (our choice; VLA-Adapter maps each dimension's q01 and q99 to
-    -1 and 1), and Eq. 3 is applied to z-scored actions.
-    """
+    batch keys: "agentview", "wrist" uint8 (B, px, px, 3); "proprio" (B, P); "words" (B,
+    max_words) from tokenize, or "instruction" (B str); for training "actions" (B, H, A) raw,
+    "aux_target", "scene_target". Actions and proprio are z-scored with the training data's
+    statistics and Eq. 3 is applied to z-scored actions (our choice; VLA-Adapter maps each
+    dimension's q01 and q99 to -1 and 1)."""
 
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.cfg = cfg
         self.vlm = TinyVLM(cfg)
         self.decoder = ActionDecoder(cfg)
-        # Auxiliary heads (training signal only, never used to act; docs/recipe.md). aux_head
-        # regresses the named cube and the plate from each layer's pooled queries, one probe
-        # per layer ("each": every layer is supervised alike, whatever the routing) or from
-        # R^(L) alone ("last"). scene_head regresses every object from the keypoints.
+        # Auxiliary heads, a training signal only (docs/recipe.md): aux_head regresses the named
+        # cube and plate from each layer's pooled queries ("each": a probe per layer, so every
+        # layer is supervised alike whatever the routing) or R^(L) ("last"); scene_head every
+        # object from the keypoints.
         if not cfg.aux_dim:
             self.aux_head = None
         elif cfg.aux_layers == "each":
@@ -706,19 +670,15 @@ class LiraPolicy(nn.Module):
     def set_normalization(self, actions, proprio, aux_target=None, scene_target=None):
         """Fit mean/std from training data: actions (..., A), proprio (..., P) and the auxiliary
         targets. std is clamped at 1e-2, so a constant dimension does not blow up."""
-        def stats(x, dim):
-            x = torch.as_tensor(x, dtype=torch.float32).reshape(-1, dim)
-            return x.mean(0), x.std(0).clamp(min=1e-2)
-        self.action_mean[:], self.action_std[:] = stats(actions, self.cfg.action_dim)
-        self.proprio_mean[:], self.proprio_std[:] = stats(proprio, self.cfg.proprio_dim)
-        if aux_target is not None and self.cfg.aux_dim:
-            self.aux_mean[:], self.aux_std[:] = stats(aux_target, self.cfg.aux_dim)
-        if scene_target is not None and self.cfg.scene_dim:
-            self.scene_mean[:], self.scene_std[:] = stats(scene_target, self.cfg.scene_dim)
+        for name, x in (("action", actions), ("proprio", proprio), ("aux", aux_target),
+                        ("scene", scene_target)):
+            mean, std = getattr(self, f"{name}_mean"), getattr(self, f"{name}_std")
+            if x is not None and mean.numel():
+                x = torch.as_tensor(x, dtype=torch.float32).reshape(-1, mean.numel())  # (n, dim)
+                mean[:], std[:] = x.mean(0), x.std(0).clamp(min=1e-2)
 
     def features(self, batch):
-        """Run the VLM: per-layer T^(l) (L tensors (B, N, D)), R (B, L, M, D), the task-token
-        mask (B, N) and the per-camera keypoints."""
+        """The VLM's T^(l) (L tensors (B, N, D)), R (B, L, M, D), task mask (B, N), keypoints."""
         words = batch["words"] if "words" in batch else tokenize(batch["instruction"],
                                                                   self.cfg.max_words)
         words = words.to(self.action_mean.device)
@@ -769,12 +729,12 @@ class LiraPolicy(nn.Module):
 
     @torch.no_grad()
     def predict_aux(self, obs) -> torch.Tensor:
-        """aux_head's estimates in raw units (B, layers read, aux_dim): what each read layer's
-        queries locate (train.grounding_probe)."""
+        """aux_head's estimates in raw units (B, layers read, aux_dim) (train.grounding_probe)."""
         if self.aux_head is None:
             raise ValueError("predict_aux: this policy has no aux_head (aux_dim=0)")
         _, aux_input, _ = self._chunk(obs)
         return self.aux_head(aux_input) * self.aux_std + self.aux_mean  # (B, layers read, aux_dim)
+
 
 # ---------------------------------------------------------------------------------------------
 # Infrastructure: tokenizer, parameter counts, and python lira.py
@@ -830,11 +790,10 @@ def benchmark_decoder(cfg: LiraConfig, batch: int, repeats: int, seed: int = 0) 
               torch.randn(batch, cfg.proprio_dim), torch.ones(batch, cfg.n_task, dtype=torch.bool))
     times = []
     with torch.inference_mode():
-        dec(*inputs)  # warm-up
-        for _ in range(repeats):
+        for k in range(repeats + 1):  # the first call warms up, untimed
             t0 = time.perf_counter()
             dec(*inputs)
-            times.append(time.perf_counter() - t0)
+            times += [time.perf_counter() - t0] * (k > 0)
     return sorted(times)[len(times) // 2]
 
 
@@ -865,7 +824,7 @@ def _report(name: str, cfg: LiraConfig, batch: int, repeats: int):
     t = [benchmark_decoder(c, batch, repeats) for c in (base, cfg)]
     print(f"\n  decoder forward, batch {batch}, median of {repeats} (threads="
           f"{torch.get_num_threads()}):\n    one-to-one {t[0] * 1e3:9.2f} ms   lira "
-          f"{t[1] * 1e3:9.2f} ms   ratio {t[1] / t[0]:.3f}   key-count ratio {keys[1] / keys[0]:.3f}")
+          f"{t[1] * 1e3:9.2f} ms   ratio {t[1] / t[0]:.3f}   key ratio {keys[1] / keys[0]:.3f}")
 
 
 def main(argv=None):
@@ -873,18 +832,18 @@ def main(argv=None):
     p = argparse.ArgumentParser(description="LIRA routing tables, E^p shares, parameter counts "
                                             "and decoder timing, per preset")
     p.add_argument("--preset", choices=["tiny", "paper_sized", "both"], default="both",
-                   help="which preset to report (default both)")
+                   help="the preset to report (default both)")
     p.add_argument("--repeats", type=int, default=21,
                    help="timed decoder forwards (default 21; the paper-sized preset a quarter)")
     p.add_argument("--batch", type=int, default=None,
-                   help="batch of the timed forward (default: 32 tiny, its training batch; 8 paper)")
+                   help="batch of the timed forward (default 32 tiny, 8 paper_sized)")
     args = p.parse_args(argv)
     if args.repeats < 1 or (args.batch is not None and args.batch < 1):
         p.error(f"--repeats {args.repeats} --batch {args.batch}: expected positive integers")
-    if args.preset in ("tiny", "both"):
-        _report("tiny", LiraConfig.tiny(), args.batch or 32, args.repeats)
-    if args.preset in ("paper_sized", "both"):
-        _report("paper_sized", LiraConfig.paper_sized(), args.batch or 8, max(3, args.repeats // 4))
+    for name, cfg, batch, repeats in (("tiny", LiraConfig.tiny(), 32, args.repeats), (
+            "paper_sized", LiraConfig.paper_sized(), 8, max(3, args.repeats // 4))):
+        if args.preset in (name, "both"):
+            _report(name, cfg, args.batch or batch, repeats)
 
 
 if __name__ == "__main__":
