@@ -6,10 +6,11 @@
     python train.py --eval-only runs/tiny/checkpoint.pt --perturb all --levels 1 3 5
     python train.py --help                      # every flag, grouped, with the default that applies
 
-In the order it runs: TrainConfig; 1. demos, cached by a hash of all that decides them;
-2. the dataset, frames and their H-action chunks; 3. training: train_step (the step that the
-loop runs and `python study.py --profile` times) and train (the loop); 4. closed-loop evaluation
-on seeds that no training run uses, its probes, the perturbation suite; 5. the run, then the
+In the order it runs: TrainConfig; 1. demos (sim.cached_demos: collected once, cached by a hash
+of all that decides them); 2. the dataset, frames and their H-action chunks; 3. training:
+train_step (the step the loop runs and `python study.py --profile` times), train (the loop),
+checkpoints; 4. closed-loop evaluation (sim.rollout) on seeds no training run uses, its probes,
+the perturbation suite; 5. the run (one per --out at a time), then the
 command line: flags come from the config fields, and a flag that the mode would not read is
 refused (mode_rules). study.py (the routing study, its statistics and figures, the profiler)
 imports this file; this file never imports it.
@@ -68,8 +69,8 @@ class TrainConfig:
     weight_decay: float = _opt(0.01, "AdamW weight decay of the matrices", low=0)
     warmup: int = _opt(200, "linear warm-up steps, then cosine decay to lr/10", low=0)
     grad_clip: float = _opt(1.0, "gradient-norm clip (0 = off)", low=0)
-    key_share: float = _opt(0.25, "share of each batch drawn from key frames (0 = uniform)")
-    key_frames: int = _opt(4, "frames per key decision (an opening, a grip change)", low=1)
+    key_share: float = _opt(0.25, "share of each batch from the episodes' openings (0 = uniform)")
+    key_frames: int = _opt(4, "opening frames per episode that key frames come from", low=1)
     ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
     # --- evaluation ---------------------------------------------------------------------------
     eval_episodes: int = _opt(100, "closed-loop evaluation episodes", "evaluation", 1)
@@ -100,7 +101,7 @@ class TrainConfig:
         if self.lr <= 0 or self.log_every <= 0:
             raise ValueError(f"lr={self.lr}, log_every={self.log_every}: expected numbers > 0")
         if not 0 <= self.key_share <= 1:
-            raise ValueError(f"key_share={self.key_share}: expected a share in [0, 1] (0 = uniform)")
+            raise ValueError(f"key_share={self.key_share}: expected a share in [0, 1]")
         if self.demos > 100_000 or self.seed > MAX_SEED:  # demo seeds are int32 for MuJoCo
             raise ValueError(f"demos={self.demos}, seed={self.seed}: expected at most 100000 "
                              f"demos and seed <= {MAX_SEED} (demo seeds seed*100000 + j)")
@@ -744,8 +745,8 @@ def run(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> int:
         tcfg = replace(tcfg, out=eval_folder(tcfg))
         device = pick_device(tcfg.device)
         m = {"routing": policy.cfg.routing, "radius": policy.cfg.radius,
-             "parameters": lira.count_parameters(policy), "train_steps": int(payload.get("step", 0)),
-             "checkpoint": opts.eval_only, "versions": versions()}
+             "checkpoint": opts.eval_only, "parameters": lira.count_parameters(policy),
+             "versions": versions(), "train_steps": int(payload.get("step", 0))}
         with claim_folder(tcfg.out):
             m.update(evaluate_and_report(policy.to(device), policy.cfg, tcfg, opts, device, {}))
             write_json(m, os.path.join(tcfg.out, "metrics.json"))
@@ -923,7 +924,7 @@ def check_run(cfg: LiraConfig, tcfg: TrainConfig):
                          f"length H = {cfg.chunk}")
     if cfg.max_words < sim.MAX_INSTRUCTION_WORDS:
         raise ValueError(f"max_words={cfg.max_words}: expected at least "
-                         f"{sim.MAX_INSTRUCTION_WORDS}, sim's longest instruction, or words are cut")
+                         f"{sim.MAX_INSTRUCTION_WORDS} (sim's longest instruction)")
     if (cfg.action_dim, cfg.proprio_dim) != (sim.ACTION_DIM, sim.PROPRIO_DIM):
         raise ValueError(f"action_dim={cfg.action_dim}, proprio_dim={cfg.proprio_dim}: "
                          f"sim.py needs {sim.ACTION_DIM} and {sim.PROPRIO_DIM}")
