@@ -51,6 +51,7 @@ import json
 import multiprocessing
 import re
 import signal
+import tempfile
 import time
 from dataclasses import dataclass
 
@@ -1029,7 +1030,7 @@ def cached_demos(n, seed, cfg, noise, workers, cache_dir, progress=None, log=pri
             for key, name in (("success", "success"), ("instructions", "instruction"),
                               ("seeds", "seed")):
                 flat[key] = np.array([e[name] for e in episodes])
-            _save_npz(flat, path)
+            write_atomic(path, lambda tmp: _savez(tmp, flat), "the demo cache")
         finally:
             os.remove(lock)
     try:
@@ -1043,17 +1044,34 @@ def cached_demos(n, seed, cfg, noise, workers, cache_dir, progress=None, log=pri
     return {**{k: v[frame_ok if k in DEMO_KEYS else ok] for k, v in demos.items()}, "cache": path}
 
 
-def _save_npz(arrays, path):
-    tmp = path + f".{os.getpid()}.tmp.npz"
+def write_atomic(path, write, what="file"):
+    """write(tmp) into a temp file beside path, then rename: a crash or a full disk loses
+    nothing (the file there before, if any, is intact). Temp files are <name>.<pid>.<random>.tmp;
+    a killed process's leftovers are removed, never a live one's."""
+    directory, name = os.path.split(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    for stale in os.listdir(directory):
+        pid = stale[len(name) + 1:].split(".")[0]
+        if stale.startswith(name + ".") and stale.endswith(".tmp") and pid.isdigit() \
+                and not pid_alive(int(pid)):
+            with contextlib.suppress(OSError):
+                os.remove(os.path.join(directory, stale))
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f"{name}.{os.getpid()}.", suffix=".tmp")
+    os.close(fd)
     try:
-        np.savez(tmp, **arrays)
+        write(tmp)
         os.replace(tmp, path)
     except OSError as e:
-        raise OSError(e.errno, f"cannot write the demo cache {path} ({e.strerror}); nothing was "
-                               f"cached") from None
+        raise OSError(e.errno, f"cannot write {what} {path} ({e.strerror}); the file there "
+                               f"before, if any, is intact") from None
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def _savez(path, arrays):
+    with open(path, "wb") as f:  # a file object: np.savez would add ".npz" to a name
+        np.savez(f, **arrays)
 
 
 def read_demo_cache(path):

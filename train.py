@@ -29,7 +29,6 @@ import os
 import platform
 import signal
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
 
@@ -40,7 +39,7 @@ import torch.nn as nn
 import lira
 import sim
 from lira import LiraConfig, LiraPolicy
-from sim import DEMO_KEYS, DamagedCache, pid_alive, read_demo_cache, try_lock  # noqa: F401
+from sim import DEMO_KEYS, DamagedCache, read_demo_cache, try_lock  # noqa: F401
 
 
 MAX_SEED = (2**31 - 1) // 100_000 - 1  # the largest --seed whose demo seeds fit in int32
@@ -236,28 +235,8 @@ CHECKPOINT_FORMAT = "lira-policy-v1"
 
 
 def save_atomic(payload: dict, path: str):
-    """torch.save to a temp file beside path, then rename: a crash loses nothing. Temp files
-    are ``<name>.<pid>.<random>.tmp``; leftovers of this name whose process is gone are removed,
-    never those of a live process (another run saving into the same folder)."""
-    directory, name = os.path.split(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    for stale in os.listdir(directory):
-        parts = stale[len(name) + 1:].split(".")
-        if stale.startswith(name + ".") and stale.endswith(".tmp") and parts[0].isdigit() \
-                and not pid_alive(int(parts[0])):
-            with contextlib.suppress(OSError):
-                os.remove(os.path.join(directory, stale))
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f"{name}.{os.getpid()}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-    except OSError as e:
-        raise OSError(e.errno, f"cannot write {path} ({e.strerror}); the file there before, "
-                               f"if any, is intact") from None
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    """torch.save through sim.write_atomic: a temp file, then a rename (a crash loses nothing)."""
+    sim.write_atomic(path, lambda tmp: torch.save(payload, tmp), "the checkpoint")
 
 
 def read_checkpoint(path: str, map_location="cpu") -> dict:
