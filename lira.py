@@ -155,8 +155,8 @@ class LiraConfig:
     def paper_sized(cls, **overrides) -> "LiraConfig":
         """The paper's sizes on this file's architecture, for shapes and parameter counts.
 
-        The paper (Sec. 4.1): M=64, r=1, two cameras, a PFB per layer of Qwen2.5-0.5B (D=896,
-        L=24, 14 heads, MLP 4864; its SwiGLU and 2 KV heads are not reproduced). VLA-Adapter's
+        The paper (Sec. 4.1): M=64, r=1, two cameras, a PFB per VLM layer. Qwen2.5-0.5B's config:
+        D=896, L=24, 14 heads, MLP 4864 (its SwiGLU and 2 KV heads not reproduced). VLA-Adapter's
         code: H=8, A=7, P=8 (LIBERO), 224 px in 14 px patches, 8 decoder heads. Ours: d=512, FFN
         2048, 32 words. It keeps this file's decoder choices, so it is not VLA-Adapter's
         decoder: docs/vla-adapter.md lists every difference."""
@@ -295,7 +295,7 @@ class LiraQuery(nn.Module):
 
 
 class TinyVLM(nn.Module):
-    """Prismatic-style stand-in: [camera tokens; word tokens; LIRA Query tokens] -> L layers.
+    """Prismatic-style stand-in: [word; camera; LIRA Query tokens] -> L layers (tiny default).
 
     Causal attention with padded words masked, as in the Qwen2.5 it stands for: the queries,
     last, see everything. cfg.words_first puts the words first, so camera tokens can attend to

@@ -1215,7 +1215,7 @@ def _scalar_fields():
 
 def build_parser():
     """python sim.py's flags: the report's own, then SimConfig's scalar fields (e.g. --image_size 96)."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=50, help="expert episodes per condition (default 50)")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
     parser.add_argument("--out", default="runs/sim", help="where the pictures go (default runs/sim)")

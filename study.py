@@ -135,8 +135,8 @@ def study_manifest(cfg: LiraConfig, tcfg: TrainConfig, levels) -> dict:
     """What every run of a study shares; a study folder made with other settings is refused."""
     shared = {k: v for k, v in asdict(tcfg).items()
               if k not in ("out", "seed", "workers", "threads", "device", "log_every", "cache")}
-    if not tcfg.key_share:  # uniform sampling, as before these settings existed: left out,
-        del shared["key_share"], shared["key_frames"]  # older studies match
+    if not tcfg.key_share:  # uniform batches: the key-frame settings are not read, not recorded
+        del shared["key_share"], shared["key_frames"]
     model = {k: v for k, v in asdict(cfg).items() if k not in ("routing", "radius", "queries")}
     return json.loads(json.dumps({"model": model, "train": shared, "levels": list(levels)}))
 
