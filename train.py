@@ -567,10 +567,13 @@ def versions() -> dict:
 
 
 def write_json(obj, path):
-    tmp = f"{path}.{os.getpid()}.tmp"  # per process: two studies side by side share a report
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, allow_nan=False)  # NaN is not JSON: fail loudly
-    os.replace(tmp, path)
+    """JSON through sim.write_atomic (NaN is not JSON: it fails loudly, before any write)."""
+    text = json.dumps(obj, indent=1, allow_nan=False)
+
+    def write(tmp):
+        with open(tmp, "w") as f:
+            f.write(text)
+    sim.write_atomic(path, write, "the results")
 
 
 # ---------------------------------------------------------------------------------------------
