@@ -1,14 +1,23 @@
-"""Tests for lira.py (model), sim.py (task), train.py (the loop) and study.py (the study, the
-profiler, the flag reference). Run: python -m pytest -q"""
+"""Tests for lira.py (the model), sim.py (the task), train.py (the loop) and study.py (the study,
+the profiler, the flag reference), in that order, each file's tests in the order of its code.
+Run: python -m pytest -q"""
 
 import argparse
+import contextlib
 import csv
+import dataclasses
+import errno
 import inspect
 import json
 import os
+import queue
 import re
+import shutil
+import signal
 import subprocess
 import sys
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -16,169 +25,32 @@ import torch
 
 import lira
 import sim
+import study
+import train
 from lira import LiraConfig, LiraPolicy, l1_chunk_loss, route_window
 
+ROOT = os.path.dirname(os.path.abspath(__file__))
 
-def window_layers(i, r, L):
-    """The layers route_window picks: each 'feature' is its own layer index."""
-    return route_window(torch.arange(L).view(1, L, 1, 1), i, r).flatten().tolist()
+# ---------------------------------------------------------------------------------------------
+# Shared helpers: the small model, a fake batch, processes that are signalled or gone
+# ---------------------------------------------------------------------------------------------
 
 # The models here are tiny: one thread is faster for them than two, and immune to the spin-wait
 # slowdown of two threads on a busy 2-core machine. Subprocess tests set their own.
 torch.set_num_threads(1)
 
-
-# ---------------------------------------------------------------------------------------------
-# Eq. 1: the window
-# ---------------------------------------------------------------------------------------------
-
-def brute_window(i, r, L):
-    return [l for l in range(L) if abs(l - i) <= r]
-
-
-@pytest.mark.parametrize("L", range(1, 9))
-@pytest.mark.parametrize("r", range(0, 5))
-def test_window_matches_brute_force(L, r):
-    for i in range(L):
-        got = window_layers(i, r, L)
-        assert got == brute_window(i, r, L), (i, r, L, got)
-
-
-def test_window_sizes():
-    L = 8
-    assert [len(window_layers(i, 1, L)) for i in range(L)] == [2, 3, 3, 3, 3, 3, 3, 2]
-    assert all(window_layers(i, 0, L) == [i] for i in range(L))
-    for r in (L - 1, L, L + 3):
-        assert all(window_layers(i, r, L) == list(range(L)) for i in range(L))
-
-
-def test_off_centre_windows_are_clipped_not_shifted():
-    assert [window_layers(i, (0, 1), 4) for i in range(4)] == [[0, 1], [1, 2], [2, 3], [3]]
-    assert [window_layers(i, (1, 2), 4) for i in range(4)] == [
-        [0, 1, 2], [0, 1, 2, 3], [1, 2, 3], [2, 3]]
+# The small model of the tests that train or evaluate: a quarter of the tiny preset's pixels,
+# half its widths, 4 keypoints. Written once; SMALL_FLAGS spells it for train.py.
+SMALL = dict(image_size=32, width=32, heads=2, mlp_hidden=64, decoder_width=32, decoder_heads=2,
+             decoder_mlp_hidden=64, keypoints=4)
 
 
 def make_cfg(**kw):
     return LiraConfig.tiny(**kw)
 
 
-@pytest.mark.parametrize("routing,expect", [
-    ("one-to-one", [1, 1, 1, 1]),
-    ("lira", [2, 3, 3, 2]),
-    ("two-layer", [2, 2, 2, 1]),
-    ("four-layer", [3, 4, 3, 2]),
-    ("global", [4, 4, 4, 4]),
-    ("last-layer", [1, 1, 1, 1]),
-])
-def test_token_counts_per_topology(routing, expect):
-    cfg = make_cfg(routing=routing)
-    M = cfg.queries
-    rows = lira.routing_table(cfg)
-    assert [nq for _, _, nq, _ in rows] == [w * M for w in expect], rows
-    # keys a PFB attends: H self + routed queries + 1 proprio + N task tokens
-    assert [k for *_, k in rows] == [cfg.chunk + w * M + 1 + cfg.n_task for w in expect]
-
-
-def test_decoder_receives_routed_tokens():
-    """What a PFB actually gets: 3M query tokens plus the proprio token inside, 2M at the ends."""
-    cfg = make_cfg()
-    policy = LiraPolicy(cfg)
-    seen = []
-    for block in policy.decoder.blocks:
-        block.bridge.kv_query.register_forward_hook(lambda m, inp, out: seen.append(inp[0].shape[1]))
-    policy.predict_chunk(fake_batch(cfg, 2))
-    M = cfg.queries
-    assert seen == [2 * M + 1, 3 * M + 1, 3 * M + 1, 2 * M + 1], seen
-
-
-# ---------------------------------------------------------------------------------------------
-# route_window
-# ---------------------------------------------------------------------------------------------
-
-def test_route_window_view_and_sequence_form():
-    B, L, M, D = 2, 5, 3, 4
-    x = torch.randn(B, L, M, D)
-    for i in range(L):
-        for r in range(0, 4):
-            out = route_window(x, i, r)
-            w = brute_window(i, r, L)
-            assert out.shape == (B, len(w) * M, D)
-            assert out.untyped_storage().data_ptr() == x.untyped_storage().data_ptr()
-            assert torch.equal(out, route_window([x[:, l] for l in range(L)], i, r))
-            ref = torch.cat([x[:, l] for l in w], dim=1)  # ascending layer order
-            assert torch.equal(out, ref)
-    # a view: writing through it changes the input
-    out = route_window(x, 2, 1)
-    out[0, 0, 0] = 123.0
-    assert x[0, 1, 0, 0] == 123.0
-
-
-@pytest.mark.parametrize("args,needle", [
-    ((torch.randn(2, 3, 4, 5), 0, -1), "r="),
-    ((torch.randn(2, 3, 4, 5), 3, 1), "i="),
-    ((torch.randn(2, 3, 4, 5), -1, 1), "i="),
-    ((torch.randn(3, 4, 5), 0, 1), "layers"),
-    (([torch.randn(2, 4, 5), torch.randn(2, 3, 5)], 0, 1), "shape"),
-    (([torch.randn(2, 4, 5, 1)], 0, 1), "layers"),
-    (([], 0, 1), "layers"),
-])
-def test_route_window_rejects_bad_arguments(args, needle):
-    with pytest.raises(ValueError, match=needle):
-        route_window(*args)
-
-
-def test_r0_is_vla_adapter_mapping():
-    """r = 0: PFB i is conditioned on hidden_states[i + 1] (HF convention, index 0 = embeddings)."""
-    cfg = make_cfg(routing="lira", radius=0)
-    policy = LiraPolicy(cfg).eval()
-    batch = fake_batch(cfg, 2)
-    words = lira.tokenize(batch["instruction"], cfg.max_words)
-    hidden, _, _ = policy.vlm([batch["agentview"], batch["wrist"]], words)
-    got = []
-    for block in policy.decoder.blocks:
-        block.bridge.kv_query.register_forward_hook(lambda m, inp, out: got.append(inp[0]))
-        block.bridge.kv_task.register_forward_hook(lambda m, inp, out: got.append(inp[0]))
-    policy.predict_chunk(batch)
-    M = cfg.queries
-    for i in range(cfg.layers):
-        cond, task = got[2 * i], got[2 * i + 1]
-        ln_q, ln_t = policy.decoder.blocks[i].bridge.ln_query, policy.decoder.blocks[i].bridge.ln_task
-        torch.testing.assert_close(cond[:, :M], ln_q(hidden[i + 1][:, -M:]))
-        torch.testing.assert_close(task, ln_t(hidden[i + 1][:, :-M]))
-
-
-# ---------------------------------------------------------------------------------------------
-# Parameter parity across topologies
-# ---------------------------------------------------------------------------------------------
-
-def test_parameter_parity_and_strict_load(tmp_path):
-    shapes = {}
-    for routing, radius in (("one-to-one", 1), ("lira", 1), ("lira", 2), ("global", 1),
-                            ("two-layer", 1), ("four-layer", 1)):
-        torch.manual_seed(0)
-        p = LiraPolicy(make_cfg(routing=routing, radius=radius))
-        shapes[(routing, radius)] = {k: tuple(v.shape) for k, v in p.state_dict().items()}
-    ref = shapes[("one-to-one", 1)]
-    for key, s in shapes.items():
-        assert s == ref, key
-    base = LiraPolicy(make_cfg(routing="one-to-one"))
-    target = LiraPolicy(make_cfg(routing="lira"))
-    target.load_state_dict(base.state_dict(), strict=True)
-    assert lira.count_parameters(base) == lira.count_parameters(target)
-
-
-# ---------------------------------------------------------------------------------------------
-# Eq. 3 and training
-# ---------------------------------------------------------------------------------------------
-
-def test_l1_chunk_loss_by_hand():
-    pred = torch.tensor([[[1.0, 2.0], [0.0, 0.0]], [[0.5, -0.5], [3.0, 1.0]]])  # (B=2, H=2, A=2)
-    target = torch.zeros(2, 2, 2)
-    # per step L1 norms: [3, 0], [1, 4]; mean over H then B: (1.5 + 2.5) / 2 = 2.0
-    assert l1_chunk_loss(pred, target).item() == pytest.approx(2.0)
-    assert torch.nn.functional.l1_loss(pred, target).item() == pytest.approx(2.0 / 2)
-    with pytest.raises(ValueError, match="pred"):
-        l1_chunk_loss(pred, target[:, :1])
+def small_cfg(**kw):
+    return LiraConfig.tiny(**{**SMALL, **kw})
 
 
 def fake_batch(cfg, B, seed=0):
@@ -196,109 +68,71 @@ def fake_batch(cfg, B, seed=0):
     }
 
 
-def test_gradients_reach_every_parameter():
-    cfg = make_cfg()
-    torch.manual_seed(0)
-    policy = LiraPolicy(cfg)
-    # The gate starts at 0 and FiLM at zero, which blocks the gradient of what lies behind them;
-    # open them so that every parameter's path is exercised.
-    with torch.no_grad():
-        for b in policy.decoder.blocks:
-            b.bridge.gate.fill_(0.5)
-        for cam in policy.vlm.cameras:
-            cam.film.weight.normal_(std=0.1)
-    loss, _ = policy(fake_batch(cfg, 4))
-    loss.backward()
-    missing = [n for n, p in policy.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
-    assert not missing, missing
+def dead_pid() -> int:
+    """The PID of a process that has exited and been reaped: no process holds it now."""
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
 
 
-def test_gate_gets_gradient_at_init():
-    cfg = make_cfg()
-    torch.manual_seed(0)
-    policy = LiraPolicy(cfg)
-    loss, _ = policy(fake_batch(cfg, 4))
-    loss.backward()
-    assert all(b.bridge.gate.grad.abs().item() > 0 for b in policy.decoder.blocks)
+def interrupt_when(cmd, marker, sig, meanwhile=None, timeout=90):
+    """Run cmd in a process group of its own; once a line of its stdout contains marker (or,
+    marker a function, marker(line) holds: the phase the signal is meant for has started, what
+    the test expects on disk is there), call meanwhile(proc) if given, then send sig to
+    the whole group, as a terminal's Ctrl-C or a scheduler's SIGTERM does. Returns (exit code,
+    stdout, stderr) once every process of the group is gone; fails if the marker never shows
+    or a process (a demo worker) outlives the one it belonged to."""
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    lines, err = queue.Queue(), []
+    readers = [threading.Thread(target=lambda: [*map(lines.put, proc.stdout), lines.put(None)]),
+               threading.Thread(target=lambda: err.extend(proc.stderr))]
+    for t in readers:
+        t.start()
+    out = []
+    try:
+        deadline = time.monotonic() + timeout
+        seen = marker if callable(marker) else lambda line: marker in line
+        while not out or not seen(out[-1]):
+            try:
+                line = lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                line = None
+            if line is None:
+                pytest.fail(f"{marker!r} never showed (exit {proc.poll()}): "
+                            f"{''.join(out)[-1500:]} {''.join(err)[-1500:]}")
+            out.append(line)
+        if meanwhile is not None:
+            meanwhile(proc)
+        os.killpg(proc.pid, sig)
+        proc.wait(timeout=60)
+        deadline = time.monotonic() + 10
+        while True:  # orphaned workers would keep the group alive
+            try:
+                os.killpg(proc.pid, 0)
+            except ProcessLookupError:
+                break
+            if time.monotonic() > deadline:
+                pytest.fail(f"a process of the group outlived {proc.pid} after {sig!r}")
+            time.sleep(0.05)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        for t in readers:
+            t.join(timeout=10)
+    while (line := lines.get(timeout=10)) is not None:
+        out.append(line)
+    return proc.returncode, "".join(out), "".join(err)
 
 
-def overfit(cfg, steps, seed=0):
-    torch.manual_seed(seed)
-    policy = LiraPolicy(cfg)
-    batch = fake_batch(cfg, 4)
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3, weight_decay=0.0)
-    losses = []
-    for _ in range(steps):
-        loss, info = policy(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(info["action_l1"])
-    return losses
+# =============================================================================================
+# lira.py
+# =============================================================================================
 
-
-def test_overfit_one_batch_and_determinism():
-    cfg = make_cfg(image_size=32, layers=2)  # small, so that it runs in seconds
-    losses = overfit(cfg, 200)
-    assert losses[-1] < losses[0] / 10, (losses[0], losses[-1])
-    again = overfit(cfg, 5)
-    assert again == losses[:5], (again, losses[:5])
-
-
-def test_action_queries_distinct_and_chunk_varies():
-    cfg = make_cfg()
-    torch.manual_seed(0)
-    policy = LiraPolicy(cfg)
-    q = policy.decoder.action_queries
-    assert all(not torch.equal(q[0], q[h]) for h in range(1, cfg.chunk))
-    out = policy.predict_chunk(fake_batch(cfg, 2))
-    assert out.shape == (2, cfg.chunk, cfg.action_dim)
-    assert (out[:, 0] - out[:, 1]).abs().max() > 0
-
-
-def test_unknown_word_does_not_crash():
-    ids = lira.tokenize(["Put the zorblax cube, please!", ""], 6)
-    assert ids.shape == (2, 6)
-    assert ids[0, 2].item() == 1  # <unk>
-    assert ids[1].tolist() == [0] * 6
-    cfg = make_cfg()
-    batch = fake_batch(cfg, 2)
-    batch["instruction"] = ["zorblax quux", ""]
-    assert torch.isfinite(LiraPolicy(cfg).predict_chunk(batch)).all()
-
-
-def test_save_load_round_trip(tmp_path):
-    cfg = make_cfg()
-    torch.manual_seed(0)
-    policy = LiraPolicy(cfg).eval()
-    policy.set_normalization(torch.randn(100, cfg.action_dim) * 3, torch.randn(100, cfg.proprio_dim))
-    path = tmp_path / "ckpt.pt"
-    policy.save(str(path))
-    loaded, _ = LiraPolicy.load(str(path), cfg)
-    batch = fake_batch(cfg, 3)
-    assert torch.equal(policy.predict_chunk(batch), loaded.eval().predict_chunk(batch))
-    for k, v in policy.state_dict().items():
-        assert torch.equal(v, loaded.state_dict()[k]), k
-    assert not list(tmp_path.glob("*.tmp"))
-
-
-def test_load_rejects_foreign_files(tmp_path):
-    cfg = make_cfg()
-    junk = tmp_path / "junk.pt"
-    junk.write_bytes(b"not a checkpoint")
-    with pytest.raises(ValueError, match="not a lira checkpoint"):
-        LiraPolicy.load(str(junk))
-    other = tmp_path / "other.pt"
-    torch.save({"weights": torch.zeros(2)}, other)
-    with pytest.raises(ValueError, match="not a lira checkpoint"):
-        LiraPolicy.load(str(other))
-    with pytest.raises(FileNotFoundError):
-        LiraPolicy.load(str(tmp_path / "missing.pt"))
-    good = tmp_path / "good.pt"
-    LiraPolicy(cfg).save(str(good))
-    with pytest.raises(ValueError, match="width"):
-        LiraPolicy.load(str(good), make_cfg(width=32))
-
+# ---------------------------------------------------------------------------------------------
+# Configuration and the presets
+# ---------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("kw,needle", [
     ({"routing": "diagonal"}, "routing"),
@@ -313,7 +147,7 @@ def test_config_validation(kw, needle):
         LiraConfig.tiny(**kw)
 
 
-def test_paper_preset_shapes():
+def test_paper_sized_preset_shapes():
     cfg = LiraConfig.paper_sized()
     assert (cfg.width, cfg.layers, cfg.queries, cfg.chunk, cfg.action_dim, cfg.proprio_dim) == (
         896, 24, 64, 8, 7, 8)
@@ -334,263 +168,41 @@ def test_paper_preset_shapes():
         ([0, 1], 8 + 128 + 1 + 544), ([4, 5, 6], 8 + 192 + 1 + 544), ([22, 23], 8 + 128 + 1 + 544)]
 
 
-def test_copyable_core_runs_with_torch_alone():
-    """route_window, gather_queries and l1_chunk_loss, pasted alone under `import torch`."""
-    namespace = {"torch": torch}
-    for fn in (route_window, lira.gather_queries, l1_chunk_loss):
-        exec(inspect.getsource(fn), namespace)
-    x = torch.randn(2, 5, 3, 4)
-    assert torch.equal(namespace["route_window"](x, 2, 1), route_window(x, 2, 1))
-    hidden, mask = tuple(torch.randn(2, 6, 4) for _ in range(3)), torch.zeros(2, 6, dtype=torch.bool)
-    mask[:, 1:3] = True
-    assert torch.equal(namespace["gather_queries"](hidden, mask), lira.gather_queries(hidden, mask))
-    a, b = torch.randn(2, 3, 4), torch.randn(2, 3, 4)
-    assert torch.equal(namespace["l1_chunk_loss"](a, b), l1_chunk_loss(a, b))
-    with pytest.raises(ValueError, match="i="):
-        namespace["route_window"](x, 1.0, 1)
-
-
 # ---------------------------------------------------------------------------------------------
-# Layer order, the last-layer topology, and E^p's share of the routed softmax
+# Sec. 3.1: the VLM, split_features, gather_queries (the HF recipe: select the query positions
+# by mask, not by h[:, -M:])
 # ---------------------------------------------------------------------------------------------
 
-def random_decoder_inputs(cfg, B=2, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    task = [torch.randn(B, cfg.n_task, cfg.width, generator=g) for _ in range(cfg.layers)]
-    query = torch.randn(B, cfg.layers, cfg.queries, cfg.width, generator=g)
-    proprio = torch.randn(B, cfg.proprio_dim, generator=g)
-    valid = torch.ones(B, cfg.n_task, dtype=torch.bool)
-    valid[0, -3:] = False  # padded words
-    return task, query, proprio, valid
-
-
-def open_gates(decoder, value=0.5):
-    with torch.no_grad():
-        for block in decoder.blocks:
-            block.bridge.gate.fill_(value)
-    return decoder
-
-
-@pytest.mark.parametrize("bridge", ["separate", "joint"])
-def test_routed_layer_order_does_not_matter(bridge, monkeypatch):
-    """Eq. 1's ascending order has no effect: the routed keys carry no position."""
-    cfg = make_cfg(bridge=bridge)
+@pytest.mark.parametrize("words_first", [False, True])
+def test_word_order_decides_whether_camera_tokens_see_the_instruction(words_first):
+    """Causal attention: camera tokens see the words only when the words come first; the
+    queries (last) see them either way; an empty instruction gives finite features."""
     torch.manual_seed(0)
-    dec = open_gates(lira.ActionDecoder(cfg).eval())
-    inputs = random_decoder_inputs(cfg)
+    cfg = small_cfg(film=False, words_first=words_first)
+    vlm = lira.TinyVLM(cfg).eval()
+    img = torch.randint(0, 255, (1, 32, 32, 3), dtype=torch.uint8)
+    a = lira.tokenize(["put the red cube on the plate"], cfg.max_words)
+    b = lira.tokenize(["put the blue cube on the plate"], cfg.max_words)
     with torch.no_grad():
-        ascending = dec(*inputs)
-    route_window, calls = lira.route_window, []
-
-    def descending(layers, i, r=1):  # the same window, its layers in descending order
-        out = route_window(layers, i, r)  # (B, W*M, D)
-        B, WM, D = out.shape
-        M = layers.shape[2]
-        flipped = out.view(B, WM // M, M, D).flip(1).reshape(B, WM, D)
-        calls.append(not torch.equal(flipped, out))
-        return flipped
-
-    monkeypatch.setattr(lira, "route_window", descending)
-    with torch.no_grad():
-        reversed_ = dec(*inputs)
-    assert len(calls) == cfg.layers and all(calls), calls  # every window was really reversed
-    diff = (ascending - reversed_).abs().max().item()
-    assert diff < 1e-5, diff
+        (ha, va, _), (hb, _, _) = vlm([img, img], a), vlm([img, img], b)
+        h0, _, _ = vlm([img, img], lira.tokenize([""], cfg.max_words))
+    n_cam = cfg.n_cameras * (cfg.grid ** 2 + cfg.keypoints)
+    cams = slice(cfg.max_words, cfg.n_task) if words_first else slice(0, n_cam)
+    moved = (ha[-1][:, cams] - hb[-1][:, cams]).abs().max().item()
+    assert (moved > 1e-4) == words_first, moved
+    assert (ha[-1][:, -cfg.queries:] - hb[-1][:, -cfg.queries:]).abs().max() > 1e-4
+    assert va.shape == (1, cfg.n_task) and int(va.sum()) == n_cam + 7
+    assert all(torch.isfinite(h).all() for h in h0)
 
 
-def test_last_layer_topology():
-    """Every PFB gets R^(L) (0-based layer L-1): M query tokens, the same parameters as lira."""
-    cfg = make_cfg(routing="last-layer")
-    L, M = cfg.layers, cfg.queries
-    assert [lira.routing_table(cfg)[i][1] for i in range(L)] == [[L - 1]] * L
-    assert [nq for _, _, nq, _ in lira.routing_table(cfg)] == [M] * L
-    dec = lira.ActionDecoder(cfg).eval()
-    seen = []
-    for block in dec.blocks:
-        block.bridge.ln_query.register_forward_hook(lambda m, inp, out: seen.append(inp[0]))
-    task, query, proprio, valid = random_decoder_inputs(cfg)
-    with torch.no_grad():
-        dec(task, query, proprio, valid)
-    assert [c.shape[1] for c in seen] == [M + 1] * L
-    assert all(torch.equal(c[:, :M], query[:, L - 1]) for c in seen)
-    shapes = {k: v.shape for k, v in LiraPolicy(cfg).state_dict().items()}
-    assert shapes == {k: v.shape for k, v in LiraPolicy(make_cfg()).state_dict().items()}
+def test_split_features_splits_off_the_last_M_and_refuses_M_outside_the_sequence():
+    h = torch.randn(2, 5, 3)  # (B, N+M, D): S = 5
+    task, queries = lira.split_features(h, 2)
+    assert torch.equal(task, h[:, :3]) and torch.equal(queries, h[:, 3:])
+    for M in (0, -1, 5, 6, True, 2.0):  # M = 0 would return no task tokens and every position
+        with pytest.raises(ValueError, match="M="):
+            lira.split_features(h, M)
 
-
-def test_proprio_share_paper_size():
-    """1/(W*M+1), the numbers python lira.py prints: 0.0154, 0.0052, 0.0007 at the paper size."""
-    share = {r: lira.proprio_share(LiraConfig.paper_sized(routing=r)) for r in lira.TOPOLOGIES}
-    assert [round(share[r][12], 4) for r in ("one-to-one", "lira", "global")] == [
-        0.0154, 0.0052, 0.0007], share
-    assert share["lira"][0] == share["lira"][23] == 1 / 129
-    assert share["last-layer"] == [1 / 65] * 24
-    assert lira.proprio_share(LiraConfig.paper_sized(condition="task")) == [1.0] * 24  # E^p alone
-
-
-def test_proprio_share_is_what_uniform_attention_gives():
-    """With all routed logits equal (q = 0), the separate form's routed softmax gives E^p
-    exactly proprio_share: the printed number describes the module, not just a formula."""
-    cfg = make_cfg()
-    bridge = lira.BridgeAttention(cfg)
-    with torch.no_grad():
-        bridge.q.weight.zero_()
-        bridge.q.bias.zero_()
-    bridge.record = True
-    W, M = 3, cfg.queries
-    x, task, cond = torch.randn(2, cfg.chunk, cfg.decoder_width), torch.randn(2, 5, cfg.width), \
-        torch.randn(2, W * M + 1, cfg.width)
-    bridge(x, task, cond, torch.ones(2, 5, dtype=torch.bool))
-    mass = lira.attention_mass(bridge.routed_weights, [0, 1, 2], M)
-    assert mass["proprio"] == pytest.approx(lira.proprio_share(cfg)[1]), mass
-    assert mass["proprio"] == pytest.approx(1 / (W * M + 1))
-
-
-# ---------------------------------------------------------------------------------------------
-# Bridge Attention: both forms against hand-written references, the gate, the conditions
-# ---------------------------------------------------------------------------------------------
-
-def bridge_inputs(cfg, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    B, N, C = 2, 6, 2 * cfg.queries + 1
-    x = torch.randn(B, cfg.chunk, cfg.decoder_width, generator=g)
-    task = torch.randn(B, N, cfg.width, generator=g)
-    cond = torch.randn(B, C, cfg.width, generator=g)
-    valid = torch.ones(B, N, dtype=torch.bool)
-    valid[0, -2:] = False  # two padded words in sample 0
-    valid[1, 0] = False
-    return x, task, cond, valid
-
-
-def bridge_reference(bridge, x, task, cond, valid, form):
-    """Bridge Attention written out: explicit projections, logits and softmaxes."""
-    B, H, d = x.shape
-    nh, hs = bridge.heads, d // bridge.heads
-
-    def linear(layer, t):
-        return t @ layer.weight.T + layer.bias
-
-    def heads(t):  # (B, S, d) -> (B, nh, S, hs)
-        return t.reshape(B, t.shape[1], nh, hs).permute(0, 2, 1, 3)
-
-    def softmax(z):
-        e = (z - z.max(-1, keepdim=True).values).exp()
-        return e / e.sum(-1, keepdim=True)
-
-    q = heads(linear(bridge.q, x))
-    k_s, v_s = (heads(t) for t in linear(bridge.kv_self, x).split(d, -1))
-    k_c, v_c = (heads(t) for t in linear(bridge.kv_query, bridge.ln_query(cond)).split(d, -1))
-    k_t, v_t = (heads(t) for t in linear(bridge.kv_task, bridge.ln_task(task)).split(d, -1))
-    g = torch.tanh(bridge.gate)
-    logits = lambda k: torch.einsum("bhqc,bhkc->bhqk", q, k) / hs ** 0.5  # noqa: E731
-    pad = ~valid[:, None, None, :]  # (B, 1, 1, N)
-    if form == "joint":
-        task_logits = (g * logits(k_t)).masked_fill(pad, float("-inf"))
-        w = softmax(torch.cat([logits(k_s), logits(k_c), task_logits], -1))
-        y = w @ torch.cat([v_s, v_c, v_t], 2)
-    else:
-        y = (softmax(logits(k_s)) @ v_s + softmax(logits(k_c)) @ v_c
-             + g * softmax(logits(k_t).masked_fill(pad, float("-inf"))) @ v_t)
-    return linear(bridge.proj, y.permute(0, 2, 1, 3).reshape(B, H, d))
-
-
-def test_bridge_forms_have_the_same_parameters():
-    sep, joint = LiraPolicy(make_cfg(bridge="separate")), LiraPolicy(make_cfg(bridge="joint"))
-    assert lira.count_parameters(sep) == lira.count_parameters(joint)
-    assert {k: v.shape for k, v in sep.state_dict().items()} == {
-        k: v.shape for k, v in joint.state_dict().items()}
-    joint.load_state_dict(sep.state_dict(), strict=True)
-
-
-@pytest.mark.parametrize("form", ["separate", "joint"])
-def test_bridge_matches_hand_written_reference(form):
-    """joint: one softmax over [X; R~; E^p; T] with the task logits times tanh(g);
-    separate: three softmaxes, tanh(g) times the task output. Padded task tokens masked."""
-    cfg = make_cfg(bridge=form)
-    torch.manual_seed(0)
-    bridge = lira.BridgeAttention(cfg)
-    with torch.no_grad():
-        bridge.gate.fill_(0.8)
-    inputs = bridge_inputs(cfg)
-    with torch.no_grad():
-        got, ref = bridge(*inputs), bridge_reference(bridge, *inputs, form)
-    other = bridge_reference(bridge, *inputs, "joint" if form == "separate" else "separate")
-    assert (got - other).abs().max() > 1e-3  # the two forms do differ: the test can fail
-    torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)
-
-
-def test_gate_at_init_separate_ignores_task_tokens_joint_does_not():
-    for form, ignores in (("separate", True), ("joint", False)):
-        torch.manual_seed(0)
-        bridge = lira.BridgeAttention(make_cfg(bridge=form))
-        assert bridge.gate.item() == 0.0
-        x, task, cond, valid = bridge_inputs(make_cfg())
-        other_task = task + torch.randn_like(task)
-        with torch.no_grad():
-            a, b = bridge(x, task, cond, valid), bridge(x, other_task, cond, valid)
-        assert torch.equal(a, b) == ignores, (form, (a - b).abs().max().item())
-
-
-@pytest.mark.parametrize("bridge", ["separate", "joint"])
-def test_condition_task_ignores_queries_and_query_ignores_task(bridge):
-    """The conditioning-source ablation (paper Fig. 3): condition="task" reads no R, "query"
-    reads no T; each still reads the other source."""
-    def shift(inputs, source):  # perturb the task features T or the query features R
-        task, query, proprio, valid = inputs  # (a constant shift would vanish in the LayerNorm)
-        g = torch.Generator().manual_seed(1)
-        if source == "T":
-            return [t + torch.randn(t.shape, generator=g) for t in task], query, proprio, valid
-        return task, query + torch.randn(query.shape, generator=g), proprio, valid
-
-    for condition, unused, used in (("task", "R", "T"), ("query", "T", "R")):
-        cfg = make_cfg(bridge=bridge, condition=condition)
-        torch.manual_seed(0)
-        dec = open_gates(lira.ActionDecoder(cfg).eval())
-        inputs = random_decoder_inputs(cfg)
-        with torch.no_grad():
-            base = dec(*inputs)
-            same, differs = dec(*shift(inputs, unused)), dec(*shift(inputs, used))
-        assert torch.equal(base, same), (condition, (base - same).abs().max().item())
-        assert (base - differs).abs().max() > 1e-4, condition
-
-
-def test_attention_mass_by_hand():
-    # (B=1, heads=1, H=2, W*M+1 = 2*2+1): keys [layer 3: 2 keys; layer 4: 2 keys; E^p]
-    w = torch.tensor([[[[0.1, 0.2, 0.3, 0.1, 0.3],
-                        [0.3, 0.0, 0.1, 0.4, 0.2]]]])
-    mass = lira.attention_mass(w, [3, 4], M=2)
-    # per-key means [0.2, 0.1, 0.2, 0.25, 0.25]: layer 3 = 0.3, layer 4 = 0.45, E^p = 0.25
-    assert mass["layers"] == pytest.approx({3: 0.3, 4: 0.45}), mass
-    assert mass["proprio"] == pytest.approx(0.25) and mass["total"] == pytest.approx(1.0), mass
-    half = lira.attention_mass(w / 2, [3, 4], M=2)  # a branch holding half of a joint softmax
-    assert half["layers"] == pytest.approx({3: 0.15, 4: 0.225}), half
-    assert half["proprio"] == pytest.approx(0.125) and half["total"] == pytest.approx(0.5), half
-    with pytest.raises(ValueError, match="weights"):
-        lira.attention_mass(w, [3, 4, 5], M=2)
-
-
-@pytest.mark.parametrize("form", ["separate", "joint"])
-def test_attention_mass_of_recorded_weights(form):
-    cfg = make_cfg(bridge=form)
-    torch.manual_seed(0)
-    bridge = lira.BridgeAttention(cfg)
-    bridge.record = True
-    x, task, cond, valid = bridge_inputs(cfg)  # cond: 2 layers' M queries + E^p
-    with torch.no_grad():
-        bridge(x, task, cond, valid)
-    assert bridge.routed_weights.shape == (2, cfg.decoder_heads, cfg.chunk, 2 * cfg.queries + 1)
-    mass = lira.attention_mass(bridge.routed_weights, [1, 2], cfg.queries)
-    shares = list(mass["layers"].values()) + [mass["proprio"]]
-    assert all(v >= 0 for v in shares), mass
-    assert sum(shares) == pytest.approx(mass["total"], abs=1e-9), mass
-    if form == "separate":
-        assert mass["total"] == pytest.approx(1.0), mass
-    else:  # the routed keys hold part of one softmax shared with X and T
-        assert 0 < mass["total"] < 1, mass
-
-
-# ---------------------------------------------------------------------------------------------
-# gather_queries: the HF recipe (select the query positions by mask, not by h[:, -M:])
-# ---------------------------------------------------------------------------------------------
 
 def test_gather_queries_on_a_right_padded_hf_batch():
     """HF-shaped tensors: L+1 hidden states, index 0 = embeddings. Sample 0 has 5 task tokens,
@@ -645,8 +257,644 @@ def test_gather_queries_agrees_with_split_features_on_tiny_vlm():
 
 
 # ---------------------------------------------------------------------------------------------
-# sim.py: the contract, determinism, an honest success check and the expert
+# Sec. 3.2, Eq. 1: route_window
 # ---------------------------------------------------------------------------------------------
+
+def brute_window(i, r, L):
+    return [l for l in range(L) if abs(l - i) <= r]
+
+
+def window_layers(i, r, L):
+    """The layers route_window picks: each 'feature' is its own layer index."""
+    return route_window(torch.arange(L).view(1, L, 1, 1), i, r).flatten().tolist()
+
+
+@pytest.mark.parametrize("L", range(1, 9))
+@pytest.mark.parametrize("r", range(0, 5))
+def test_route_window_matches_brute_force_oracle(L, r):
+    for i in range(L):
+        got = window_layers(i, r, L)
+        assert got == brute_window(i, r, L), (i, r, L, got)
+
+
+def test_window_sizes():
+    L = 8
+    assert [len(window_layers(i, 1, L)) for i in range(L)] == [2, 3, 3, 3, 3, 3, 3, 2]
+    assert all(window_layers(i, 0, L) == [i] for i in range(L))
+    for r in (L - 1, L, L + 3):
+        assert all(window_layers(i, r, L) == list(range(L)) for i in range(L))
+
+
+def test_off_centre_windows_are_clipped_not_shifted():
+    assert [window_layers(i, (0, 1), 4) for i in range(4)] == [[0, 1], [1, 2], [2, 3], [3]]
+    assert [window_layers(i, (1, 2), 4) for i in range(4)] == [
+        [0, 1, 2], [0, 1, 2, 3], [1, 2, 3], [2, 3]]
+
+
+def test_route_window_view_and_sequence_form():
+    B, L, M, D = 2, 5, 3, 4
+    x = torch.randn(B, L, M, D)
+    for i in range(L):
+        for r in range(0, 4):
+            out = route_window(x, i, r)
+            w = brute_window(i, r, L)
+            assert out.shape == (B, len(w) * M, D)
+            assert out.untyped_storage().data_ptr() == x.untyped_storage().data_ptr()
+            assert torch.equal(out, route_window([x[:, l] for l in range(L)], i, r))
+            ref = torch.cat([x[:, l] for l in w], dim=1)  # ascending layer order
+            assert torch.equal(out, ref)
+    # a view: writing through it changes the input
+    out = route_window(x, 2, 1)
+    out[0, 0, 0] = 123.0
+    assert x[0, 1, 0, 0] == 123.0
+
+
+@pytest.mark.parametrize("args,needle", [
+    ((torch.randn(2, 3, 4, 5), 0, -1), "r="),
+    ((torch.randn(2, 3, 4, 5), 3, 1), "i="),
+    ((torch.randn(2, 3, 4, 5), -1, 1), "i="),
+    ((torch.randn(3, 4, 5), 0, 1), "layers"),
+    (([torch.randn(2, 4, 5), torch.randn(2, 3, 5)], 0, 1), "shape"),
+    (([torch.randn(2, 4, 5, 1)], 0, 1), "layers"),
+    (([], 0, 1), "layers"),
+])
+def test_route_window_rejects_bad_arguments(args, needle):
+    with pytest.raises(ValueError, match=needle):
+        route_window(*args)
+
+
+# ---------------------------------------------------------------------------------------------
+# Sec. 3.2: routing_table, the topologies, E^p's share of the routed softmax
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("routing,expect", [
+    ("one-to-one", [1, 1, 1, 1]),
+    ("lira", [2, 3, 3, 2]),
+    ("two-layer", [2, 2, 2, 1]),
+    ("four-layer", [3, 4, 3, 2]),
+    ("global", [4, 4, 4, 4]),
+    ("last-layer", [1, 1, 1, 1]),
+])
+def test_token_counts_per_topology(routing, expect):
+    cfg = make_cfg(routing=routing)
+    M = cfg.queries
+    rows = lira.routing_table(cfg)
+    assert [nq for _, _, nq, _ in rows] == [w * M for w in expect], rows
+    # keys a PFB attends: H self + routed queries + 1 proprio + N task tokens
+    assert [k for *_, k in rows] == [cfg.chunk + w * M + 1 + cfg.n_task for w in expect]
+
+
+def test_last_layer_topology():
+    """Every PFB gets R^(L) (0-based layer L-1): M query tokens, the same parameters as lira."""
+    cfg = make_cfg(routing="last-layer")
+    L, M = cfg.layers, cfg.queries
+    assert [lira.routing_table(cfg)[i][1] for i in range(L)] == [[L - 1]] * L
+    assert [nq for _, _, nq, _ in lira.routing_table(cfg)] == [M] * L
+    dec = lira.ActionDecoder(cfg).eval()
+    seen = []
+    for block in dec.blocks:
+        block.bridge.ln_query.register_forward_hook(lambda m, inp, out: seen.append(inp[0]))
+    task, query, proprio, valid = random_decoder_inputs(cfg)
+    with torch.no_grad():
+        dec(task, query, proprio, valid)
+    assert [c.shape[1] for c in seen] == [M + 1] * L
+    assert all(torch.equal(c[:, :M], query[:, L - 1]) for c in seen)
+    shapes = {k: v.shape for k, v in LiraPolicy(cfg).state_dict().items()}
+    assert shapes == {k: v.shape for k, v in LiraPolicy(make_cfg()).state_dict().items()}
+
+
+def test_proprio_share_paper_size():
+    """1/(W*M+1), the numbers python lira.py prints: 0.0154, 0.0052, 0.0007 at the paper size."""
+    share = {r: lira.proprio_share(LiraConfig.paper_sized(routing=r)) for r in lira.TOPOLOGIES}
+    assert [round(share[r][12], 4) for r in ("one-to-one", "lira", "global")] == [
+        0.0154, 0.0052, 0.0007], share
+    assert share["lira"][0] == share["lira"][23] == 1 / 129
+    assert share["last-layer"] == [1 / 65] * 24
+    assert lira.proprio_share(LiraConfig.paper_sized(condition="task")) == [1.0] * 24  # E^p alone
+
+
+# ---------------------------------------------------------------------------------------------
+# Sec. 3.2: Bridge Attention against a hand-written reference, the gate, the recorded weights
+# ---------------------------------------------------------------------------------------------
+
+def bridge_inputs(cfg, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    B, N, C = 2, 6, 2 * cfg.queries + 1
+    x = torch.randn(B, cfg.chunk, cfg.decoder_width, generator=g)
+    task = torch.randn(B, N, cfg.width, generator=g)
+    cond = torch.randn(B, C, cfg.width, generator=g)
+    valid = torch.ones(B, N, dtype=torch.bool)
+    valid[0, -2:] = False  # two padded words in sample 0
+    valid[1, 0] = False
+    return x, task, cond, valid
+
+
+def bridge_reference(bridge, x, task, cond, valid, form):
+    """Bridge Attention written out: explicit projections, logits and softmaxes. Returns the
+    output (B, H, d) and the attention over the routed keys [R~; E^p] (B, heads, H, C)."""
+    B, H, d = x.shape
+    nh, hs = bridge.heads, d // bridge.heads
+
+    def linear(layer, t):
+        return t @ layer.weight.T + layer.bias
+
+    def heads(t):  # (B, S, d) -> (B, nh, S, hs)
+        return t.reshape(B, t.shape[1], nh, hs).permute(0, 2, 1, 3)
+
+    def softmax(z):
+        e = (z - z.max(-1, keepdim=True).values).exp()
+        return e / e.sum(-1, keepdim=True)
+
+    q = heads(linear(bridge.q, x))
+    k_s, v_s = (heads(t) for t in linear(bridge.kv_self, x).split(d, -1))
+    k_c, v_c = (heads(t) for t in linear(bridge.kv_query, bridge.ln_query(cond)).split(d, -1))
+    k_t, v_t = (heads(t) for t in linear(bridge.kv_task, bridge.ln_task(task)).split(d, -1))
+    g = torch.tanh(bridge.gate)
+    logits = lambda k: torch.einsum("bhqc,bhkc->bhqk", q, k) / hs ** 0.5  # noqa: E731
+    pad = ~valid[:, None, None, :]  # (B, 1, 1, N)
+    C = cond.shape[1]
+    if form == "joint":
+        task_logits = (g * logits(k_t)).masked_fill(pad, float("-inf"))
+        w = softmax(torch.cat([logits(k_s), logits(k_c), task_logits], -1))
+        y, routed = w @ torch.cat([v_s, v_c, v_t], 2), w[..., H:H + C]
+    else:
+        routed = softmax(logits(k_c))
+        y = (softmax(logits(k_s)) @ v_s + routed @ v_c
+             + g * softmax(logits(k_t).masked_fill(pad, float("-inf"))) @ v_t)
+    return linear(bridge.proj, y.permute(0, 2, 1, 3).reshape(B, H, d)), routed
+
+
+def test_bridge_forms_have_the_same_parameters():
+    sep, joint = LiraPolicy(make_cfg(bridge="separate")), LiraPolicy(make_cfg(bridge="joint"))
+    assert lira.count_parameters(sep) == lira.count_parameters(joint)
+    assert {k: v.shape for k, v in sep.state_dict().items()} == {
+        k: v.shape for k, v in joint.state_dict().items()}
+    joint.load_state_dict(sep.state_dict(), strict=True)
+
+
+@pytest.mark.parametrize("form", ["separate", "joint"])
+def test_bridge_matches_hand_written_reference(form):
+    """joint: one softmax over [X; R~; E^p; T] with the task logits times tanh(g);
+    separate: three softmaxes, tanh(g) times the task output. Padded task tokens masked."""
+    cfg = make_cfg(bridge=form)
+    torch.manual_seed(0)
+    bridge = lira.BridgeAttention(cfg)
+    with torch.no_grad():
+        bridge.gate.fill_(0.8)
+    inputs = bridge_inputs(cfg)
+    with torch.no_grad():
+        got, (ref, _) = bridge(*inputs), bridge_reference(bridge, *inputs, form)
+        other, _ = bridge_reference(bridge, *inputs, "joint" if form == "separate" else "separate")
+    assert (got - other).abs().max() > 1e-3  # the two forms do differ: the test can fail
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)
+
+
+def test_gate_at_init_separate_ignores_task_tokens_joint_does_not():
+    for form, ignores in (("separate", True), ("joint", False)):
+        torch.manual_seed(0)
+        bridge = lira.BridgeAttention(make_cfg(bridge=form))
+        assert bridge.gate.item() == 0.0
+        x, task, cond, valid = bridge_inputs(make_cfg())
+        other_task = task + torch.randn_like(task)
+        with torch.no_grad():
+            a, b = bridge(x, task, cond, valid), bridge(x, other_task, cond, valid)
+        assert torch.equal(a, b) == ignores, (form, (a - b).abs().max().item())
+
+
+def test_attention_mass_by_hand():
+    # (B=1, heads=1, H=2, W*M+1 = 2*2+1): keys [layer 3: 2 keys; layer 4: 2 keys; E^p]
+    w = torch.tensor([[[[0.1, 0.2, 0.3, 0.1, 0.3],
+                        [0.3, 0.0, 0.1, 0.4, 0.2]]]])
+    mass = lira.attention_mass(w, [3, 4], M=2)
+    # per-key means [0.2, 0.1, 0.2, 0.25, 0.25]: layer 3 = 0.3, layer 4 = 0.45, E^p = 0.25
+    assert mass["layers"] == pytest.approx({3: 0.3, 4: 0.45}), mass
+    assert mass["proprio"] == pytest.approx(0.25) and mass["total"] == pytest.approx(1.0), mass
+    half = lira.attention_mass(w / 2, [3, 4], M=2)  # a branch holding half of a joint softmax
+    assert half["layers"] == pytest.approx({3: 0.15, 4: 0.225}), half
+    assert half["proprio"] == pytest.approx(0.125) and half["total"] == pytest.approx(0.5), half
+    with pytest.raises(ValueError, match="weights"):
+        lira.attention_mass(w, [3, 4, 5], M=2)
+
+
+@pytest.mark.parametrize("form", ["separate", "joint"])
+def test_attention_mass_of_recorded_weights(form):
+    """record=True keeps the softmax over [R~; E^p] that the reference computes from the
+    block's own q and k (joint: that slice of the one softmax over [X; R~; E^p; T])."""
+    cfg = make_cfg(bridge=form)
+    torch.manual_seed(0)
+    bridge = lira.BridgeAttention(cfg)
+    with torch.no_grad():  # sharp, uneven logits, and the task keys open: far from uniform
+        for layer in (bridge.q, bridge.kv_self, bridge.kv_query, bridge.kv_task):
+            layer.weight.normal_(std=0.3)
+        bridge.gate.fill_(0.8)
+    bridge.record = True
+    inputs = bridge_inputs(cfg)  # cond: 2 layers' M queries + E^p
+    with torch.no_grad():
+        bridge(*inputs)
+        _, ref = bridge_reference(bridge, *inputs, form)
+    got = bridge.routed_weights
+    assert got.shape == ref.shape == (2, cfg.decoder_heads, cfg.chunk, 2 * cfg.queries + 1)
+    spread = (ref.max(-1).values / ref.min(-1).values).min().item()
+    assert spread > 2, spread  # not uniform: a wrong slice or key set would differ
+    torch.testing.assert_close(got, ref, atol=1e-6, rtol=1e-5)
+    mass = lira.attention_mass(got, [1, 2], cfg.queries)
+    total = ref.double().sum(-1).mean().item()  # 1 for the separate softmax, less for joint
+    assert mass["total"] == pytest.approx(total, abs=1e-6), (mass, total)
+    assert (total == pytest.approx(1.0)) == (form == "separate"), total
+
+
+def test_proprio_share_is_what_uniform_attention_gives():
+    """With all routed logits equal (q = 0), the separate form's routed softmax gives E^p
+    exactly proprio_share: the printed number describes the module, not just a formula."""
+    cfg = make_cfg()
+    bridge = lira.BridgeAttention(cfg)
+    with torch.no_grad():
+        bridge.q.weight.zero_()
+        bridge.q.bias.zero_()
+    bridge.record = True
+    W, M = 3, cfg.queries
+    x, task, cond = torch.randn(2, cfg.chunk, cfg.decoder_width), torch.randn(2, 5, cfg.width), \
+        torch.randn(2, W * M + 1, cfg.width)
+    bridge(x, task, cond, torch.ones(2, 5, dtype=torch.bool))
+    mass = lira.attention_mass(bridge.routed_weights, [0, 1, 2], M)
+    assert mass["proprio"] == pytest.approx(lira.proprio_share(cfg)[1]), mass
+    assert mass["proprio"] == pytest.approx(1 / (W * M + 1))
+
+
+# ---------------------------------------------------------------------------------------------
+# Sec. 3.2, Eq. 2: the Parallel Fusion Blocks and the decoder
+# ---------------------------------------------------------------------------------------------
+
+def random_decoder_inputs(cfg, B=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    task = [torch.randn(B, cfg.n_task, cfg.width, generator=g) for _ in range(cfg.layers)]
+    query = torch.randn(B, cfg.layers, cfg.queries, cfg.width, generator=g)
+    proprio = torch.randn(B, cfg.proprio_dim, generator=g)
+    valid = torch.ones(B, cfg.n_task, dtype=torch.bool)
+    valid[0, -3:] = False  # padded words
+    return task, query, proprio, valid
+
+
+def open_gates(decoder, value=0.5):
+    with torch.no_grad():
+        for block in decoder.blocks:
+            block.bridge.gate.fill_(value)
+    return decoder
+
+
+def test_decoder_receives_routed_tokens():
+    """What a PFB actually gets: 3M query tokens plus the proprio token inside, 2M at the ends."""
+    cfg = make_cfg()
+    policy = LiraPolicy(cfg)
+    seen = []
+    for block in policy.decoder.blocks:
+        block.bridge.kv_query.register_forward_hook(lambda m, inp, out: seen.append(inp[0].shape[1]))
+    policy.predict_chunk(fake_batch(cfg, 2))
+    M = cfg.queries
+    assert seen == [2 * M + 1, 3 * M + 1, 3 * M + 1, 2 * M + 1], seen
+
+
+def test_r0_is_vla_adapter_mapping():
+    """r = 0: PFB i is conditioned on hidden_states[i + 1] (HF convention, index 0 = embeddings)."""
+    cfg = make_cfg(routing="lira", radius=0)
+    policy = LiraPolicy(cfg).eval()
+    batch = fake_batch(cfg, 2)
+    words = lira.tokenize(batch["instruction"], cfg.max_words)
+    hidden, _, _ = policy.vlm([batch["agentview"], batch["wrist"]], words)
+    got = []
+    for block in policy.decoder.blocks:
+        block.bridge.kv_query.register_forward_hook(lambda m, inp, out: got.append(inp[0]))
+        block.bridge.kv_task.register_forward_hook(lambda m, inp, out: got.append(inp[0]))
+    policy.predict_chunk(batch)
+    M = cfg.queries
+    for i in range(cfg.layers):
+        cond, task = got[2 * i], got[2 * i + 1]
+        ln_q, ln_t = policy.decoder.blocks[i].bridge.ln_query, policy.decoder.blocks[i].bridge.ln_task
+        torch.testing.assert_close(cond[:, :M], ln_q(hidden[i + 1][:, -M:]))
+        torch.testing.assert_close(task, ln_t(hidden[i + 1][:, :-M]))
+
+
+@pytest.mark.parametrize("bridge", ["separate", "joint"])
+def test_routed_layer_order_does_not_matter(bridge, monkeypatch):
+    """Eq. 1's ascending order has no effect: the routed keys carry no position."""
+    cfg = make_cfg(bridge=bridge)
+    torch.manual_seed(0)
+    dec = open_gates(lira.ActionDecoder(cfg).eval())
+    inputs = random_decoder_inputs(cfg)
+    with torch.no_grad():
+        ascending = dec(*inputs)
+    route_window, calls = lira.route_window, []
+
+    def descending(layers, i, r=1):  # the same window, its layers in descending order
+        out = route_window(layers, i, r)  # (B, W*M, D)
+        B, WM, D = out.shape
+        M = layers.shape[2]
+        flipped = out.view(B, WM // M, M, D).flip(1).reshape(B, WM, D)
+        calls.append(not torch.equal(flipped, out))
+        return flipped
+
+    monkeypatch.setattr(lira, "route_window", descending)
+    with torch.no_grad():
+        reversed_ = dec(*inputs)
+    assert len(calls) == cfg.layers and all(calls), calls  # every window was really reversed
+    diff = (ascending - reversed_).abs().max().item()
+    assert diff < 1e-5, diff
+
+
+@pytest.mark.parametrize("bridge", ["separate", "joint"])
+def test_condition_task_ignores_queries_and_query_ignores_task(bridge):
+    """The conditioning-source ablation (paper Fig. 3): condition="task" reads no R, "query"
+    reads no T; each still reads the other source."""
+    def shift(inputs, source):  # perturb the task features T or the query features R
+        task, query, proprio, valid = inputs  # (a constant shift would vanish in the LayerNorm)
+        g = torch.Generator().manual_seed(1)
+        if source == "T":
+            return [t + torch.randn(t.shape, generator=g) for t in task], query, proprio, valid
+        return task, query + torch.randn(query.shape, generator=g), proprio, valid
+
+    for condition, unused, used in (("task", "R", "T"), ("query", "T", "R")):
+        cfg = make_cfg(bridge=bridge, condition=condition)
+        torch.manual_seed(0)
+        dec = open_gates(lira.ActionDecoder(cfg).eval())
+        inputs = random_decoder_inputs(cfg)
+        with torch.no_grad():
+            base = dec(*inputs)
+            same, differs = dec(*shift(inputs, unused)), dec(*shift(inputs, used))
+        assert torch.equal(base, same), (condition, (base - same).abs().max().item())
+        assert (base - differs).abs().max() > 1e-4, condition
+
+
+def test_action_queries_distinct_and_chunk_varies():
+    """X^(0) is all that tells the H chunk steps apart: its distinct rows give actions that
+    differ by far more than float noise, and rows made equal give equal actions."""
+    cfg = make_cfg()
+    torch.manual_seed(0)
+    policy = LiraPolicy(cfg).eval()
+    batch = fake_batch(cfg, 2)
+    out = policy.predict_chunk(batch)
+    assert out.shape == (2, cfg.chunk, cfg.action_dim)
+    gaps = [(out[:, 0] - out[:, h]).abs().max().item() for h in range(1, cfg.chunk)]
+    assert min(gaps) > 1e-2, gaps
+    with torch.no_grad():
+        policy.decoder.action_queries[1:] = policy.decoder.action_queries[0]
+    same = policy.predict_chunk(batch)
+    spread = (same - same[:, :1]).abs().max().item()
+    assert spread < 1e-5, spread
+
+
+# ---------------------------------------------------------------------------------------------
+# Sec. 3.3, Eq. 3: the L1 chunk loss, and the copyable core
+# ---------------------------------------------------------------------------------------------
+
+def test_l1_chunk_loss_oracle_sees_every_axis():
+    """Eq. 3 by hand on B=3, H=4, A=2, with signs mixed inside each action. d = pred - target:
+        b0: [1,-2] [0,3] [-1,1] [2,0]   per-step L1 3, 3, 2, 2  -> 10
+        b1: [0,0]  [1,1] [-3,0] [0,-1]  per-step L1 0, 2, 3, 1  -> 6
+        b2: [2,2] [-1,0] [0,0]  [4,-4]  per-step L1 4, 1, 0, 8  -> 13
+    Eq. 3 = (10 + 6 + 13) / (B*H = 12) = 29/12. The slips give other numbers: a mean over A too
+    (F.l1_loss) 29/24; summing H instead of A 29/6; summing B 29/8; |sum over A| 17/12."""
+    d = torch.tensor([[[1, -2], [0, 3], [-1, 1], [2, 0]],
+                      [[0, 0], [1, 1], [-3, 0], [0, -1]],
+                      [[2, 2], [-1, 0], [0, 0], [4, -4]]], dtype=torch.float64)
+    b, h, a = torch.meshgrid(torch.arange(3), torch.arange(4), torch.arange(2), indexing="ij")
+    target = (0.5 * (b - h) + a).double()  # non-zero, varies along every axis
+    loss = l1_chunk_loss(target + d, target)
+    assert loss.item() == pytest.approx(29 / 12, abs=1e-12), loss.item()
+    assert l1_chunk_loss(target, target + d).item() == pytest.approx(29 / 12, abs=1e-12)
+    with pytest.raises(ValueError, match="pred"):
+        l1_chunk_loss(target, target[:, :1])
+
+
+def test_copyable_core_runs_with_torch_alone():
+    """route_window, gather_queries and l1_chunk_loss, pasted alone under `import torch`."""
+    namespace = {"torch": torch}
+    for fn in (route_window, lira.gather_queries, l1_chunk_loss):
+        exec(inspect.getsource(fn), namespace)
+    x = torch.randn(2, 5, 3, 4)
+    assert torch.equal(namespace["route_window"](x, 2, 1), route_window(x, 2, 1))
+    hidden, mask = tuple(torch.randn(2, 6, 4) for _ in range(3)), torch.zeros(2, 6, dtype=torch.bool)
+    mask[:, 1:3] = True
+    assert torch.equal(namespace["gather_queries"](hidden, mask), lira.gather_queries(hidden, mask))
+    a, b = torch.randn(2, 3, 4), torch.randn(2, 3, 4)
+    assert torch.equal(namespace["l1_chunk_loss"](a, b), l1_chunk_loss(a, b))
+    with pytest.raises(ValueError, match="i="):
+        namespace["route_window"](x, 1.0, 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# The policy: gradients, the auxiliary heads, overfitting one batch, the seed
+# ---------------------------------------------------------------------------------------------
+
+def test_gradients_reach_every_parameter():
+    cfg = make_cfg()
+    torch.manual_seed(0)
+    policy = LiraPolicy(cfg)
+    # The gate starts at 0 and FiLM at zero, which blocks the gradient of what lies behind them;
+    # open them so that every parameter's path is exercised.
+    with torch.no_grad():
+        for b in policy.decoder.blocks:
+            b.bridge.gate.fill_(0.5)
+        for cam in policy.vlm.cameras:
+            cam.film.weight.normal_(std=0.1)
+    loss, _ = policy(fake_batch(cfg, 4))
+    loss.backward()
+    missing = [n for n, p in policy.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
+    assert not missing, missing
+
+
+def test_gate_gets_gradient_at_init():
+    cfg = make_cfg()
+    torch.manual_seed(0)
+    policy = LiraPolicy(cfg)
+    loss, _ = policy(fake_batch(cfg, 4))
+    loss.backward()
+    grads = [b.bridge.gate.grad.abs().item() for b in policy.decoder.blocks]
+    assert min(grads) > 1e-6, grads
+
+
+def test_aux_terms_train_the_vlm_never_the_decoder():
+    """The auxiliary L1 terms (aux_weight) reach the aux heads and the VLM (its LIRA Queries,
+    its keypoints), never the decoder: its gradient is Eq. 3's alone."""
+    def grads(aux_weight):
+        torch.manual_seed(0)
+        policy = LiraPolicy(make_cfg(aux_weight=aux_weight))
+        loss, _ = policy(fake_batch(policy.cfg, 4))
+        loss.backward()
+        return {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
+
+    on, off = grads(1.0), grads(0.0)
+    decoder = [n for n in on if n.startswith("decoder.")]
+    assert decoder and all(torch.equal(on[n], off[n]) for n in decoder), [
+        n for n in decoder if not torch.equal(on[n], off[n])]
+    for name in ("vlm.query.tokens", "vlm.cameras.0.keypoints.weight", "aux_head.weight",
+                 "scene_head.weight"):
+        moved = (on[name] - off.get(name, torch.zeros_like(on[name]))).norm().item()
+        assert moved > 1e-6, (name, moved)
+    assert all(off[n].norm() == 0 for n in off if n.startswith(("aux_head.", "scene_head."))), \
+        "aux_weight 0 still trains the aux heads"
+
+
+@pytest.mark.parametrize("aux_layers", lira.AUX_READS)
+def test_aux_signal_is_the_same_for_every_routing(aux_layers):
+    """The auxiliary heads read only VLM features (queries or task tokens, and the keypoints):
+    with the same weights and batch, every topology gets the same aux targets and loss."""
+    torch.manual_seed(0)
+    cfg = small_cfg(layers=4, aux_layers=aux_layers)
+    ref = LiraPolicy(cfg)
+    batch = fake_batch(cfg, 3)
+    losses = {}
+    for routing in lira.TOPOLOGIES:
+        p = LiraPolicy(LiraConfig(**{**vars(cfg), "routing": routing}))
+        p.load_state_dict(ref.state_dict(), strict=True)
+        _, info = p(batch)
+        losses[routing] = info["aux_l1"]
+        assert p.cfg.aux_weight == cfg.aux_weight
+    assert len(set(losses.values())) == 1, losses
+
+
+def test_each_aux_reading_supervises_every_layer_at_the_weight_last_gives_the_last():
+    """aux_layers='each': one head per layer, and the aux loss is the sum of the per-layer L1s,
+    so every layer's queries get the supervision that 'last' gives R^(L)."""
+    torch.manual_seed(0)
+    kw = dict(SMALL, layers=3, scene_dim=0)
+    each = LiraPolicy(LiraConfig.tiny(aux_layers="each", **kw))
+    batch = fake_batch(each.cfg, 4)
+    _, aux_input, _ = each._chunk(batch)
+    assert aux_input.shape == (4, 3, 32) and each.aux_head.weight.shape == (3, 32, 12)
+    est = each.aux_head(aux_input).detach()  # (B, L, aux_dim)
+    for l in range(3):  # layer l's estimate uses its own head only
+        own = (aux_input[:, l] @ each.aux_head.weight[l] + each.aux_head.bias[l]).detach()
+        torch.testing.assert_close(est[:, l], own)
+    target = (batch["aux_target"] - each.aux_mean) / each.aux_std
+    per_layer = [(est[:, l] - target).abs().mean() for l in range(3)]
+    _, info = each(batch)
+    assert info["aux_l1"] == pytest.approx(float(sum(per_layer)), rel=1e-5)
+    # "last" with layer L's head is exactly the last term of that sum
+    last = LiraPolicy(LiraConfig.tiny(aux_layers="last", **kw))
+    state = {k: v for k, v in each.state_dict().items() if not k.startswith("aux_head.")}
+    state["aux_head.weight"] = each.aux_head.weight[-1].T.detach().clone()
+    state["aux_head.bias"] = each.aux_head.bias[-1].detach().clone()
+    last.load_state_dict(state, strict=True)
+    assert last(batch)[1]["aux_l1"] == pytest.approx(float(per_layer[-1]), rel=1e-5)
+
+
+def overfit(cfg, steps, seed=0):
+    torch.manual_seed(seed)
+    policy = LiraPolicy(cfg)
+    batch = fake_batch(cfg, 4)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3, weight_decay=0.0)
+    losses = []
+    for _ in range(steps):
+        loss, info = policy(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(info["action_l1"])
+    return losses
+
+
+def test_overfit_one_batch_and_determinism():
+    cfg = make_cfg(image_size=32, layers=2)  # small, so that it runs in seconds
+    losses = overfit(cfg, 200)
+    assert losses[-1] < losses[0] / 10, (losses[0], losses[-1])
+    again, other = overfit(cfg, 5), overfit(cfg, 5, seed=1)
+    assert again == losses[:5], (again, losses[:5])
+    assert other[0] != losses[0], (other, losses[:5])  # another seed, other weights
+
+
+def test_the_seed_decides_the_initial_weights():
+    """The same seed gives the same weights; another seed changes every tensor drawn at random
+    (the rest start at constants: biases, norms, the gate, FiLM, the buffers)."""
+    def init(seed):
+        torch.manual_seed(seed)
+        return LiraPolicy(make_cfg()).state_dict()
+
+    a, b, c = init(0), init(0), init(1)
+    assert [k for k in a if not torch.equal(a[k], b[k])] == []
+    drawn = {k for k, v in a.items() if v.numel() > 1 and bool((v != v.flatten()[0]).any())}
+    assert len(drawn) > 40, sorted(drawn)
+    assert {k for k in a if not torch.equal(a[k], c[k])} == drawn, sorted(
+        drawn ^ {k for k in a if not torch.equal(a[k], c[k])})
+
+
+# ---------------------------------------------------------------------------------------------
+# Parameter counts (parity across topologies) and the tokenizer
+# ---------------------------------------------------------------------------------------------
+
+def test_tiny_parameter_count_by_hand():
+    """The tiny preset, counted by hand (D=64, L=4, M=8, H=8, A=4, d=64, P=8, 64 px, 32 px
+    patches, stem (16, 32), K=16 keypoints, 12 words, MLPs 128, aux 12 per layer, scene 24):
+      per camera: conv 3->16 3x3 448, conv 16->32 3x3 4,640, FiLM 64->32 2,080, patchify
+        8x8 32->64 131,136, pos 4x64 256, keypoint conv 528, kp_embed 1,024, kp_proj 192,
+        temperature 1 = 140,305; two cameras 280,610
+      words: (87 words + 12 positions) x 64 = 6,336; LIRA queries 8 x 64 = 512
+      VLM layer: 2 LayerNorms 256, qkv 12,480, proj 4,160, MLP 8,320 + 8,256 = 33,472; x4 133,888
+      decoder: X^(0) 512, phi_p 576, per PFB 2 LayerNorms 256 + Bridge (q 4,160, kv_self,
+        kv_query, kv_task 8,320 each, 2 LayerNorms 256, g 1, proj 4,160 = 33,537) + FFN 16,576
+        = 50,369, x4 201,476; ln_out 128, head 260 -> 202,952
+      aux heads: 4 x (64 x 12 + 12) = 3,120; scene (2 x 16 x 2 = 64) x 24 + 24 = 1,560 -> 4,680
+    total 628,978, for one-to-one and LIRA alike: routing adds no parameters."""
+    assert len(lira.VOCAB) == 87
+    expect = {"vision": 280_610, "words": 6_336, "LIRA queries": 512, "VLM layers": 133_888,
+              "action decoder": 202_952, "aux heads": 4_680, "total": 628_978}
+    for routing in ("one-to-one", "lira", "global", "last-layer"):
+        cfg = make_cfg(routing=routing)
+        table = lira.parameter_table(cfg)
+        assert table == expect, (routing, table)
+        assert lira.count_parameters(LiraPolicy(cfg)) == expect["total"]
+    assert sum(v for k, v in expect.items() if k != "total") == expect["total"]
+
+
+def test_parameter_parity_at_the_paper_size():
+    """Parity holds at the paper's sizes too (counted on the meta device)."""
+    tables = {r: lira.parameter_table(LiraConfig.paper_sized(routing=r)) for r in lira.TOPOLOGIES}
+    assert len({t["total"] for t in tables.values()}) == 1, tables
+    assert tables["lira"]["aux heads"] == 0
+    # one PFB per layer: the decoder grows with L, the routing does not change it
+    assert tables["lira"]["action decoder"] == tables["one-to-one"]["action decoder"]
+
+
+def test_parameter_parity_and_strict_load():
+    shapes = {}
+    for routing, radius in (("one-to-one", 1), ("lira", 1), ("lira", 2), ("global", 1),
+                            ("two-layer", 1), ("four-layer", 1)):
+        torch.manual_seed(0)
+        p = LiraPolicy(make_cfg(routing=routing, radius=radius))
+        shapes[(routing, radius)] = {k: tuple(v.shape) for k, v in p.state_dict().items()}
+    ref = shapes[("one-to-one", 1)]
+    for key, s in shapes.items():
+        assert s == ref, key
+    base = LiraPolicy(make_cfg(routing="one-to-one"))
+    target = LiraPolicy(make_cfg(routing="lira"))
+    target.load_state_dict(base.state_dict(), strict=True)
+    assert lira.count_parameters(base) == lira.count_parameters(target)
+
+
+def test_unknown_word_does_not_crash():
+    ids = lira.tokenize(["Put the zorblax cube, please!", ""], 6)
+    assert ids.shape == (2, 6)
+    assert ids[0, 2].item() == 1  # <unk>
+    assert ids[1].tolist() == [0] * 6
+    cfg = make_cfg()
+    batch = fake_batch(cfg, 2)
+    batch["instruction"] = ["zorblax quux", ""]
+    assert torch.isfinite(LiraPolicy(cfg).predict_chunk(batch)).all()
+
+
+def test_every_suite_instruction_fits_the_word_budget():
+    """The language category measures the policy, not a truncating tokenizer."""
+    cfg = LiraConfig.tiny()
+    assert cfg.max_words >= sim.MAX_INSTRUCTION_WORDS
+    for text in sim.all_instructions():
+        words = sim.instruction_words(text)
+        assert len(words) <= cfg.max_words, text
+        ids = lira.tokenize([text], cfg.max_words)[0]
+        assert int((ids != 0).sum()) == len(words), text  # nothing cut
+
+
+# =============================================================================================
+# sim.py
+# =============================================================================================
 
 SIM_FAST = sim.SimConfig(render=False)
 SIM_SMALL = sim.SimConfig(image_size=32)
@@ -678,7 +926,17 @@ def color_mask(img, channel):
     return img[..., channel] - img[..., others].max(-1) > 60
 
 
-# ----- the contract -----
+def place_cube(env, color, xyz):
+    adr = env.model.jnt_qposadr[env.model.body(f"cube_{color}").jntadr[0]]
+    env.data.qpos[adr:adr + 7] = (*xyz, 1, 0, 0, 0)
+    env.data.qvel[:] = 0
+    sim.mujoco.mj_forward(env.model, env.data)  # positions and contacts for the new pose
+
+
+# ---------------------------------------------------------------------------------------------
+# The contract: observations, configuration, resets, bad input, an honest success check
+# ---------------------------------------------------------------------------------------------
+
 def test_observation_contract():
     env = sim.PickPlaceEnv(SIM_SMALL)
     obs, info = env.reset(seed=3)
@@ -696,293 +954,14 @@ def test_observation_contract():
     assert np.allclose(p[:3], env.ee_pos(), atol=1e-6) and 0.1 < p[2] < 0.2, p
     assert abs(p[6] - 2 * sim.FINGER_OPEN) < 1e-3 and p[7] == -1.0, p  # starts open
     obs, reward, terminated, truncated, info = env.step(np.array([0.0, 0.0, 0.0, 1.0], np.float32))
-    assert isinstance(reward, float) and 0.0 <= reward <= 1.0
+    assert isinstance(reward, float) and reward in (0.0, 0.25, 0.5, 0.75, 1.0), reward
     assert (terminated, truncated) == (False, False) and info["is_success"] is False
-    assert info["stage"] in sim.STAGES
+    assert info["stage"] in sim.STAGES and reward == sim.STAGES.index(info["stage"]) / 4
     assert obs["proprio"][7] == 1.0 and obs["proprio"][6] < 2 * sim.FINGER_OPEN - 0.005, obs["proprio"]
     env.close()
     env = sim.PickPlaceEnv(SIM_FAST)
     obs, _ = env.reset(seed=3)
     assert set(obs) == {"instruction", "proprio"}
-
-
-def test_agentview_is_upright_and_not_mirrored():
-    # each cube's pixels sit where the camera model projects its centre: a flipped or mirrored
-    # image would put the far cubes at the bottom or the +y cubes on the left
-    env = sim.PickPlaceEnv(sim.SimConfig())
-    checked = 0
-    for seed in range(4):
-        obs, _ = env.reset(seed=seed)
-        for channel, color in enumerate(sim.COLORS):
-            rows, cols = np.nonzero(color_mask(obs["agentview"], channel))
-            if len(rows) < 30:  # partly hidden behind the gripper
-                continue
-            r, c = project(env, env.cube_positions()[color])
-            assert abs(rows.mean() + 0.5 - r) < 3 and abs(cols.mean() + 0.5 - c) < 3, (seed, color, rows.mean(), cols.mean(), r, c)
-            assert cols.max() - cols.min() + 1 >= 6, f"{color} cube only {cols.max() - cols.min() + 1} px wide"
-            checked += 1
-    assert checked >= 9, checked
-    # the floor beyond the far table edge shows at the top, never at the bottom
-    floor = np.array([0.32, 0.3, 0.28]) * 255
-    top, bottom = obs["agentview"][:2].astype(float), obs["agentview"][-2:].astype(float)
-    assert np.abs(top - floor).sum(-1).min() < np.abs(bottom - floor).sum(-1).min()
-
-
-def test_wrist_camera_centres_the_cube_above_it():
-    env = sim.PickPlaceEnv(sim.SimConfig())
-    env.reset(seed=5)
-    for _ in range(40):
-        cube = env.privileged_state()[:3]
-        if np.linalg.norm(env.ee_pos()[:2] - cube[:2]) < 0.004:
-            break
-        obs, *_ = env.step(sim.expert_action(env))
-    rows, cols = np.nonzero(color_mask(obs["wrist"], sim.COLORS.index(env.target)))
-    assert len(rows) > 100, len(rows)
-    assert abs(rows.mean() - 32) < 6 and abs(cols.mean() - 32) < 6, (rows.mean(), cols.mean())
-
-
-# ----- determinism -----
-def test_same_seed_same_observations_different_seeds_differ():
-    actions = np.random.default_rng(0).uniform(-1, 1, size=(15, 4))
-
-    def rollout(seed, options=None):
-        env = sim.PickPlaceEnv(SIM_SMALL)
-        obs, _ = env.reset(seed=seed, options=options)
-        for a in actions:
-            obs, *_ = env.step(a)
-        env.close()
-        return obs
-
-    for options in (None, {"perturbation": ("noise", 4)}, {"perturbation": ("layout", 5)}):
-        a, b = rollout(11, options), rollout(11, options)
-        for key in ("agentview", "wrist", "proprio"):
-            assert np.array_equal(a[key], b[key]), (options, key)
-    c = rollout(12)
-    assert not np.array_equal(a["agentview"], c["agentview"])
-    assert not np.array_equal(a["proprio"], c["proprio"])
-
-
-def test_reset_restores_the_nominal_scene_after_a_perturbation():
-    env = sim.PickPlaceEnv(SIM_SMALL)
-    first, _ = env.reset(seed=4)
-    for category in sim.CATEGORIES:
-        env.reset(seed=4, options={"perturbation": (category, 5)})
-        again, _ = env.reset(seed=4)
-        for key in ("agentview", "wrist", "proprio"):
-            assert np.array_equal(first[key], again[key]), (category, key)
-
-
-# ----- the expert -----
-def test_expert_succeeds_nominal():
-    env = sim.PickPlaceEnv(SIM_FAST)
-    results = [run_expert(env, seed)[0] for seed in range(20)]
-    assert np.mean(results) >= 0.98, f"expert nominal success {np.mean(results):.2f}, failed seeds {[s for s, r in enumerate(results) if not r]}"
-
-
-@pytest.mark.parametrize("category", sim.CATEGORIES)
-def test_expert_succeeds_at_level_5(category):
-    env = sim.PickPlaceEnv(SIM_FAST)
-    results = [run_expert(env, 100 + seed, {"perturbation": (category, 5)})[0] for seed in range(10)]
-    assert np.mean(results) >= 0.95, f"{category} level 5 success {np.mean(results):.2f}"
-
-
-def test_expert_retries_after_a_miss():
-    env = sim.PickPlaceEnv(SIM_FAST)
-    env.reset(seed=2)
-    for _ in range(60):  # until the fingers have closed around the cube
-        env.step(sim.expert_action(env))
-        if env.grip_closed():
-            break
-    assert env.grasped()
-    # snatch the cube away to the free spot farthest from every other object
-    others = [p for c, p in env.cube_positions().items() if c != env.target] + [env.plate_top()]
-    grid = np.stack(np.meshgrid(np.linspace(-0.12, 0.12, 13), np.linspace(-0.12, 0.12, 13)), -1).reshape(-1, 2)
-    spot = grid[np.argmax([min(np.linalg.norm(g - o[:2]) for o in others) for g in grid])]
-    adr = env.model.jnt_qposadr[env.model.body(f"cube_{env.target}").jntadr[0]]
-    env.data.qpos[adr:adr + 7] = (*spot, sim.CUBE_HALF, 1, 0, 0, 0)
-    env.data.qvel[:] = 0
-    for _ in range(100):
-        _, _, terminated, truncated, _ = env.step(sim.expert_action(env))
-        if terminated or truncated:
-            break
-    assert terminated, f"no success after the miss (t={env.t})"
-
-
-def test_expert_starts_from_a_closed_gripper():
-    env = sim.PickPlaceEnv(SIM_FAST)
-    obs, _ = env.reset(seed=8, options={"perturbation": ("robot", 5)})
-    assert obs["proprio"][6] < 0.005 and obs["proprio"][7] == 1.0, obs["proprio"]
-    assert run_expert(env, 8, {"perturbation": ("robot", 5)})[0]
-
-
-def test_staged_reward_rises_to_one():
-    env = sim.PickPlaceEnv(SIM_FAST)
-    env.reset(seed=1)
-    stages = []
-    for _ in range(120):
-        _, reward, terminated, _, info = env.step(sim.expert_action(env))
-        stages.append(info["stage"])
-        if terminated:
-            break
-    assert reward == 1.0 and stages[-1] == "placed"
-    assert {"reached", "grasped", "lifted"} <= set(stages), set(stages)
-
-
-# ----- success is honest -----
-def test_hovering_is_not_success():
-    env = sim.PickPlaceEnv(SIM_FAST)
-    env.reset(seed=0)
-    for t in range(env.cfg.max_steps):
-        _, _, terminated, truncated, info = env.step(np.zeros(4))
-        assert not terminated and not info["is_success"]
-    assert truncated and env.t == env.cfg.max_steps
-
-
-def test_holding_the_cube_over_the_plate_is_not_success():
-    env = sim.PickPlaceEnv(SIM_FAST)
-    env.reset(seed=0)
-    held_low = 0
-    for _ in range(env.cfg.max_steps):
-        action = sim.expert_action(env)
-        if env.grasped():
-            action[3] = 1.0  # never let go
-        _, _, terminated, truncated, _ = env.step(action)
-        assert not terminated, "success while holding the cube"
-        held_low += env.on_plate() and bool(env.finger_contacts())
-        if truncated:
-            break
-    assert held_low > 10, f"the test never held the cube at plate height ({held_low} steps)"
-
-
-def place_cube(env, color, xyz):
-    adr = env.model.jnt_qposadr[env.model.body(f"cube_{color}").jntadr[0]]
-    env.data.qpos[adr:adr + 7] = (*xyz, 1, 0, 0, 0)
-    env.data.qvel[:] = 0
-    sim.mujoco.mj_forward(env.model, env.data)  # positions and contacts for the new pose
-
-
-def test_success_check_by_hand():
-    env = sim.PickPlaceEnv(SIM_FAST)
-    env.reset(seed=0)
-    plate = env.plate_top()
-    resting = plate + np.array([0.02, 0.0, sim.CUBE_HALF])
-    place_cube(env, env.target, resting)
-    assert env.is_success(), "cube resting on the plate, released and still"
-    place_cube(env, env.target, resting + [0, 0, 0.03])
-    assert not env.is_success(), "3 cm above the plate"
-    place_cube(env, env.target, resting + [sim.PLATE_RADIUS - 0.01, 0, 0])
-    assert not env.is_success(), "beyond plate radius - 1 cm"
-
-
-# ----- language grounding -----
-def test_counterfactual_target_changes_which_cube_counts():
-    env = sim.PickPlaceEnv(SIM_FAST)
-    obs, info = env.reset(seed=6)
-    original, cubes = info["target"], env.cube_positions()
-    actions = []
-    for _ in range(120):
-        actions.append(sim.expert_action(env))
-        _, _, terminated, _, _ = env.step(actions[-1])
-        if terminated:
-            break
-    assert terminated
-    other = next(c for c in sim.COLORS if c != original)
-    obs, info = env.reset(seed=6, options={"target": other})
-    assert info["target"] == other and other in obs["instruction"] and original not in obs["instruction"]
-    for c, p in env.cube_positions().items():
-        assert np.array_equal(p, cubes[c]), "the counterfactual must keep the scene"
-    for a in actions:  # the same motions now put the wrong cube on the plate
-        _, _, terminated, _, info = env.step(a)
-        assert not terminated
-    assert env.is_success(original) and not info["is_success"]
-    assert run_expert(env, 6, {"target": other})[0]
-
-
-def test_held_out_language_is_never_used_for_training():
-    train = {t.format(color=c) for t in sim.TRAIN_TEMPLATES for c in sim.COLORS}
-    env = sim.PickPlaceEnv(SIM_FAST)
-    for level in range(1, 6):
-        for seed in range(6):
-            obs, info = env.reset(seed=seed, options={"perturbation": ("language", level), "target": "blue"})
-            assert obs["instruction"] not in train, obs["instruction"]
-            assert set(sim.PERTURBATIONS["language"][level - 1]["template"]).isdisjoint(sim.TRAIN_TEMPLATES)
-            assert info["target"] == "blue"
-
-
-def test_every_instruction_fits_the_word_budget():
-    assert sim.instruction_words("Could you put the RED cube, please?") == ["could", "you", "put", "the", "red", "cube", "please"]
-    assert len(sim.all_instructions(0)) == len(sim.TRAIN_TEMPLATES) * len(sim.COLORS)
-    for level in range(6):
-        longest = max(sim.all_instructions(level), key=lambda t: len(sim.instruction_words(t)))
-        assert len(sim.instruction_words(longest)) <= sim.MAX_INSTRUCTION_WORDS, (level, len(sim.instruction_words(longest)), longest)
-    assert set(sim.all_instructions()) == set().union(*(sim.all_instructions(level) for level in range(6)))
-    # the enumeration holds whatever reset writes
-    env = sim.PickPlaceEnv(SIM_FAST)
-    for level in range(6):
-        for seed in range(6):
-            obs, _ = env.reset(seed=seed, options={"perturbation": ("language", level) if level else None})
-            assert obs["instruction"] in sim.all_instructions(level), (level, obs["instruction"])
-    with pytest.raises(ValueError, match="0..5"):
-        sim.all_instructions(6)
-
-
-def test_each_category_changes_what_it_says():
-    env = sim.PickPlaceEnv(SIM_SMALL)
-    nominal, _ = env.reset(seed=9)
-    changes = {}
-    for category in sim.CATEGORIES:
-        obs, _ = env.reset(seed=9, options={"perturbation": (category, 5)})
-        changes[category] = {k for k in ("agentview", "wrist", "instruction", "proprio")
-                             if not np.array_equal(obs[k], nominal[k])}
-    assert changes["camera"] == {"agentview"}, changes
-    assert changes["noise"] >= {"agentview"} and "wrist" not in changes["noise"], changes
-    assert changes["language"] == {"instruction"}, changes
-    assert {"agentview", "wrist"} <= changes["light"] and "instruction" not in changes["light"], changes
-    assert {"agentview", "wrist"} <= changes["background"], changes
-    assert "proprio" in changes["robot"] and "proprio" in changes["noise"], changes
-    assert "agentview" in changes["layout"], changes
-
-
-def test_layout_5_puts_objects_outside_the_training_region():
-    env = sim.PickPlaceEnv(SIM_FAST)
-    cfg = env.cfg
-    for seed in range(5):
-        env.reset(seed=seed, options={"perturbation": ("layout", 5)})
-        priv = env.privileged_state()
-        assert np.abs(priv[:2]).max() > cfg.region_m and np.abs(priv[3:5]).max() > cfg.region_m, priv
-        visible = [b for b in ("cube_yellow", "cube_purple", "cube_orange") if env.data.xpos[env.model.body(b).id][2] > 0]
-        assert len(visible) == 3, visible
-
-
-# ----- bad input -----
-def test_bad_actions_and_options_are_rejected():
-    env = sim.PickPlaceEnv(SIM_FAST)
-    env.reset(seed=0)
-    for bad in (np.zeros(3), np.zeros((4, 1)), np.zeros((2, 2)), [0, 0, np.nan, 0], [np.inf, 0, 0, 0]):
-        with pytest.raises(ValueError, match=r"\(4,\)"):
-            env.step(bad)
-    for options, word in (({"perturbation": ("weather", 1)}, "camera"), ({"perturbation": ("camera", 0)}, "1..5"),
-                          ({"perturbation": ("camera", 6)}, "1..5"), ({"target": "purple"}, "green"), ({"colour": "red"}, "target")):
-        with pytest.raises(ValueError, match=word):
-            env.reset(seed=0, options=options)
-
-
-def test_out_of_range_actions_are_clipped():
-    a, b = sim.PickPlaceEnv(SIM_FAST), sim.PickPlaceEnv(SIM_FAST)
-    a.reset(seed=0), b.reset(seed=0)
-    oa, *_ = a.step([5.0, -3.0, 0.2, 9.0])
-    ob, *_ = b.step([1.0, -1.0, 0.2, 1.0])
-    assert np.array_equal(oa["proprio"], ob["proprio"])
-
-
-def test_step_after_the_end_raises():
-    env = sim.PickPlaceEnv(sim.SimConfig(render=False, max_steps=3))
-    env.reset(seed=0)
-    for _ in range(3):
-        *_, truncated, _ = env.step(np.zeros(4))
-    assert truncated
-    with pytest.raises(RuntimeError):
-        env.step(np.zeros(4))
 
 
 @pytest.mark.parametrize("kwargs", [
@@ -1051,6 +1030,103 @@ def test_a_failed_reset_ends_the_episode(monkeypatch):
             call()
 
 
+def test_bad_actions_and_options_are_rejected():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    env.reset(seed=0)
+    for bad in (np.zeros(3), np.zeros((4, 1)), np.zeros((2, 2)), [0, 0, np.nan, 0], [np.inf, 0, 0, 0]):
+        with pytest.raises(ValueError, match=r"\(4,\)"):
+            env.step(bad)
+    for options, word in (({"perturbation": ("weather", 1)}, "camera"), ({"perturbation": ("camera", 0)}, "1..5"),
+                          ({"perturbation": ("camera", 6)}, "1..5"), ({"target": "purple"}, "green"), ({"colour": "red"}, "target")):
+        with pytest.raises(ValueError, match=word):
+            env.reset(seed=0, options=options)
+
+
+def test_step_after_the_end_raises():
+    env = sim.PickPlaceEnv(sim.SimConfig(render=False, max_steps=3))
+    env.reset(seed=0)
+    for _ in range(3):
+        *_, truncated, _ = env.step(np.zeros(4))
+    assert truncated
+    with pytest.raises(RuntimeError):
+        env.step(np.zeros(4))
+
+
+def test_success_check_by_hand():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    env.reset(seed=0)
+    plate = env.plate_top()
+    resting = plate + np.array([0.02, 0.0, sim.CUBE_HALF])
+    place_cube(env, env.target, resting)
+    assert env.is_success(), "cube resting on the plate, released and still"
+    place_cube(env, env.target, resting + [0, 0, 0.03])
+    assert not env.is_success(), "3 cm above the plate"
+    place_cube(env, env.target, resting + [sim.PLATE_RADIUS - 0.01, 0, 0])
+    assert not env.is_success(), "beyond plate radius - 1 cm"
+
+
+def test_hovering_is_not_success():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    env.reset(seed=0)
+    for t in range(env.cfg.max_steps):
+        _, _, terminated, truncated, info = env.step(np.zeros(4))
+        assert not terminated and not info["is_success"]
+    assert truncated and env.t == env.cfg.max_steps
+
+
+def test_holding_the_cube_over_the_plate_is_not_success():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    env.reset(seed=0)
+    held_low = 0
+    for _ in range(env.cfg.max_steps):
+        action = sim.expert_action(env)
+        if env.grasped():
+            action[3] = 1.0  # never let go
+        _, _, terminated, truncated, _ = env.step(action)
+        assert not terminated, "success while holding the cube"
+        held_low += env.on_plate() and bool(env.finger_contacts())
+        if truncated:
+            break
+    assert held_low > 10, f"the test never held the cube at plate height ({held_low} steps)"
+
+
+# ---------------------------------------------------------------------------------------------
+# Actions: scale and direction per axis, clipping, no blow-up
+# ---------------------------------------------------------------------------------------------
+
+def test_action_scale_and_direction_per_axis():
+    """A full action moves the hand max_delta_m (2 cm) per step along +x, +y, +z of the world
+    frame, and -1 moves it back; the other axes stay put."""
+    env = sim.PickPlaceEnv(sim.SimConfig(render=False))
+    env.reset(seed=5)
+
+    def move(action, n, settle=10):
+        for _ in range(n):
+            env.step(np.asarray(action, dtype=float))
+        for _ in range(settle):
+            env.step(np.array([0.0, 0.0, 0.0, -1.0]))
+        return env.ee_pos()
+
+    p0 = move([0, 0, 0, -1], 0)
+    for axis in range(3):
+        for sign in (1, -1):
+            action = [0.0, 0.0, 0.0, -1.0]
+            action[axis] = sign
+            p1 = move(action, 3)
+            want = np.zeros(3)
+            want[axis] = sign * 3 * env.cfg.max_delta_m
+            assert np.abs((p1 - p0) - want).max() < 0.002, (axis, sign, p1 - p0)
+            p0 = p1
+
+
+def test_out_of_range_actions_are_clipped():
+    a, b = sim.PickPlaceEnv(SIM_FAST), sim.PickPlaceEnv(SIM_FAST)
+    a.reset(seed=0), b.reset(seed=0)
+    oa, *_ = a.step([5.0, -3.0, 0.2, 9.0])
+    ob, *_ = b.step([1.0, -1.0, 0.2, 1.0])
+    assert np.array_equal(oa["proprio"], ob["proprio"])
+
+
 def test_random_actions_do_not_blow_up():
     env = sim.PickPlaceEnv(SIM_FAST)
     rng = np.random.default_rng(0)
@@ -1064,7 +1140,278 @@ def test_random_actions_do_not_blow_up():
             assert np.abs(cubes[:, :2]).max() < 0.5 and -0.05 < cubes[:, 2].min() and cubes[:, 2].max() < 0.4, cubes
 
 
-# ----- demos -----
+# ---------------------------------------------------------------------------------------------
+# Cameras: agentview upright and unmirrored, the wrist camera's orientation
+# ---------------------------------------------------------------------------------------------
+
+def test_agentview_is_upright_and_not_mirrored():
+    # each cube's pixels sit where the camera model projects its centre: a flipped or mirrored
+    # image would put the far cubes at the bottom or the +y cubes on the left
+    env = sim.PickPlaceEnv(sim.SimConfig())
+    checked = 0
+    for seed in range(4):
+        obs, _ = env.reset(seed=seed)
+        for channel, color in enumerate(sim.COLORS):
+            rows, cols = np.nonzero(color_mask(obs["agentview"], channel))
+            if len(rows) < 30:  # partly hidden behind the gripper
+                continue
+            r, c = project(env, env.cube_positions()[color])
+            assert abs(rows.mean() + 0.5 - r) < 3 and abs(cols.mean() + 0.5 - c) < 3, (seed, color, rows.mean(), cols.mean(), r, c)
+            assert cols.max() - cols.min() + 1 >= 6, f"{color} cube only {cols.max() - cols.min() + 1} px wide"
+            checked += 1
+    assert checked >= 9, checked
+    # the floor beyond the far table edge shows at the top, never at the bottom
+    floor = np.array([0.32, 0.3, 0.28]) * 255
+    top, bottom = obs["agentview"][:2].astype(float), obs["agentview"][-2:].astype(float)
+    assert np.abs(top - floor).sum(-1).min() < np.abs(bottom - floor).sum(-1).min()
+
+
+@pytest.mark.parametrize("offset,where", [((0.0, -0.04), "right"), ((0.0, 0.04), "left"),
+                                          ((0.04, 0.0), "up"), ((-0.04, 0.0), "down")])
+def test_wrist_camera_orientation(offset, where):
+    """The wrist image is upright like agentview: image right = +y, image up = the far side of
+    the table (-x). With the hand 4 cm off a cube, the cube shows on that side of the picture."""
+    env = sim.PickPlaceEnv(sim.SimConfig())
+    env.reset(seed=5)
+    cube = env.cube_positions()["green"]
+    goal = np.array([cube[0] + offset[0], cube[1] + offset[1], 0.16])
+    for _ in range(40):
+        action = np.append(np.clip((goal - env.ee_pos()) / env.cfg.max_delta_m, -1, 1), -1.0)
+        obs, *_ = env.step(action)
+    assert np.abs(env.ee_pos() - goal).max() < 0.003, env.ee_pos()
+    rows, cols = np.nonzero(color_mask(obs["wrist"], sim.COLORS.index("green")))
+    assert len(rows) > 50, len(rows)
+    centre = (env.cfg.image_size - 1) / 2
+    dy, dx = rows.mean() - centre, cols.mean() - centre  # image down, image right
+    got = {"right": dx > 6, "left": dx < -6, "up": dy < -6, "down": dy > 6}
+    assert got[where] and abs(dx if where in ("up", "down") else dy) < 2, (where, dy, dx)
+    env.close()
+
+
+def test_wrist_camera_centres_the_cube_above_it():
+    env = sim.PickPlaceEnv(sim.SimConfig())
+    env.reset(seed=5)
+    for _ in range(40):
+        cube = env.privileged_state()[:3]
+        if np.linalg.norm(env.ee_pos()[:2] - cube[:2]) < 0.004:
+            break
+        obs, *_ = env.step(sim.expert_action(env))
+    rows, cols = np.nonzero(color_mask(obs["wrist"], sim.COLORS.index(env.target)))
+    assert len(rows) > 100, len(rows)
+    assert abs(rows.mean() - 32) < 6 and abs(cols.mean() - 32) < 6, (rows.mean(), cols.mean())
+
+
+# ---------------------------------------------------------------------------------------------
+# Determinism
+# ---------------------------------------------------------------------------------------------
+
+def test_same_seed_same_observations_different_seeds_differ():
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(15, 4))
+
+    def rollout(seed, options=None):
+        env = sim.PickPlaceEnv(SIM_SMALL)
+        obs, _ = env.reset(seed=seed, options=options)
+        for a in actions:
+            obs, *_ = env.step(a)
+        env.close()
+        return obs
+
+    for options in (None, {"perturbation": ("noise", 4)}, {"perturbation": ("layout", 5)}):
+        a, b, c = rollout(11, options), rollout(11, options), rollout(12, options)
+        for key in ("agentview", "wrist", "proprio"):
+            assert np.array_equal(a[key], b[key]), (options, key)
+        for key in ("agentview", "proprio"):  # like with like: only the seed differs
+            assert not np.array_equal(a[key], c[key]), (options, key)
+
+
+def test_reset_restores_the_nominal_scene_after_a_perturbation():
+    env = sim.PickPlaceEnv(SIM_SMALL)
+    first, _ = env.reset(seed=4)
+    for category in sim.CATEGORIES:
+        env.reset(seed=4, options={"perturbation": (category, 5)})
+        again, _ = env.reset(seed=4)
+        for key in ("agentview", "wrist", "proprio"):
+            assert np.array_equal(first[key], again[key]), (category, key)
+
+
+# ---------------------------------------------------------------------------------------------
+# The perturbation suite and language
+# ---------------------------------------------------------------------------------------------
+
+def test_each_category_changes_what_it_says():
+    env = sim.PickPlaceEnv(SIM_SMALL)
+    nominal, _ = env.reset(seed=9)
+    changes = {}
+    for category in sim.CATEGORIES:
+        obs, _ = env.reset(seed=9, options={"perturbation": (category, 5)})
+        changes[category] = {k for k in ("agentview", "wrist", "instruction", "proprio")
+                             if not np.array_equal(obs[k], nominal[k])}
+    assert changes["camera"] == {"agentview"}, changes
+    assert changes["noise"] >= {"agentview"} and "wrist" not in changes["noise"], changes
+    assert changes["language"] == {"instruction"}, changes
+    assert {"agentview", "wrist"} <= changes["light"] and "instruction" not in changes["light"], changes
+    assert {"agentview", "wrist"} <= changes["background"], changes
+    assert "proprio" in changes["robot"] and "proprio" in changes["noise"], changes
+    assert "agentview" in changes["layout"], changes
+
+
+def test_layout_5_puts_objects_outside_the_training_region():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    cfg = env.cfg
+    for seed in range(5):
+        env.reset(seed=seed, options={"perturbation": ("layout", 5)})
+        priv = env.privileged_state()
+        assert np.abs(priv[:2]).max() > cfg.region_m and np.abs(priv[3:5]).max() > cfg.region_m, priv
+        visible = [b for b in ("cube_yellow", "cube_purple", "cube_orange") if env.data.xpos[env.model.body(b).id][2] > 0]
+        assert len(visible) == 3, visible
+
+
+def test_held_out_language_is_never_used_for_training():
+    train_texts = {t.format(color=c) for t in sim.TRAIN_TEMPLATES for c in sim.COLORS}
+    env = sim.PickPlaceEnv(SIM_FAST)
+    for level in range(1, 6):
+        for seed in range(6):
+            obs, info = env.reset(seed=seed, options={"perturbation": ("language", level), "target": "blue"})
+            assert obs["instruction"] not in train_texts, obs["instruction"]
+            assert set(sim.PERTURBATIONS["language"][level - 1]["template"]).isdisjoint(sim.TRAIN_TEMPLATES)
+            assert info["target"] == "blue"
+
+
+def test_every_instruction_fits_the_word_budget():
+    assert sim.instruction_words("Could you put the RED cube, please?") == ["could", "you", "put", "the", "red", "cube", "please"]
+    assert len(sim.all_instructions(0)) == len(sim.TRAIN_TEMPLATES) * len(sim.COLORS)
+    for level in range(6):
+        longest = max(sim.all_instructions(level), key=lambda t: len(sim.instruction_words(t)))
+        assert len(sim.instruction_words(longest)) <= sim.MAX_INSTRUCTION_WORDS, (level, len(sim.instruction_words(longest)), longest)
+    assert set(sim.all_instructions()) == set().union(*(sim.all_instructions(level) for level in range(6)))
+    # the enumeration holds whatever reset writes
+    env = sim.PickPlaceEnv(SIM_FAST)
+    for level in range(6):
+        for seed in range(6):
+            obs, _ = env.reset(seed=seed, options={"perturbation": ("language", level) if level else None})
+            assert obs["instruction"] in sim.all_instructions(level), (level, obs["instruction"])
+    with pytest.raises(ValueError, match="0..5"):
+        sim.all_instructions(6)
+
+
+def test_counterfactual_target_changes_which_cube_counts():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    obs, info = env.reset(seed=6)
+    original, cubes = info["target"], env.cube_positions()
+    actions = []
+    for _ in range(120):
+        actions.append(sim.expert_action(env))
+        _, _, terminated, _, _ = env.step(actions[-1])
+        if terminated:
+            break
+    assert terminated
+    other = next(c for c in sim.COLORS if c != original)
+    obs, info = env.reset(seed=6, options={"target": other})
+    assert info["target"] == other and other in obs["instruction"] and original not in obs["instruction"]
+    for c, p in env.cube_positions().items():
+        assert np.array_equal(p, cubes[c]), "the counterfactual must keep the scene"
+    for a in actions:  # the same motions now put the wrong cube on the plate
+        _, _, terminated, _, info = env.step(a)
+        assert not terminated
+    assert env.is_success(original) and not info["is_success"]
+    assert run_expert(env, 6, {"target": other})[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# The expert, and closed-loop rollouts of any policy
+# ---------------------------------------------------------------------------------------------
+
+def test_expert_succeeds_nominal():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    results = [run_expert(env, seed)[0] for seed in range(20)]
+    assert np.mean(results) >= 0.98, f"expert nominal success {np.mean(results):.2f}, failed seeds {[s for s, r in enumerate(results) if not r]}"
+
+
+@pytest.mark.parametrize("category", sim.CATEGORIES)
+def test_expert_succeeds_at_level_5(category):
+    env = sim.PickPlaceEnv(SIM_FAST)
+    results = [run_expert(env, 100 + seed, {"perturbation": (category, 5)})[0] for seed in range(10)]
+    assert np.mean(results) >= 0.95, f"{category} level 5 success {np.mean(results):.2f}"
+
+
+def test_expert_retries_after_a_miss():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    env.reset(seed=2)
+    for _ in range(60):  # until the fingers have closed around the cube
+        env.step(sim.expert_action(env))
+        if env.grip_closed():
+            break
+    assert env.grasped()
+    # snatch the cube away to the free spot farthest from every other object
+    others = [p for c, p in env.cube_positions().items() if c != env.target] + [env.plate_top()]
+    grid = np.stack(np.meshgrid(np.linspace(-0.12, 0.12, 13), np.linspace(-0.12, 0.12, 13)), -1).reshape(-1, 2)
+    spot = grid[np.argmax([min(np.linalg.norm(g - o[:2]) for o in others) for g in grid])]
+    adr = env.model.jnt_qposadr[env.model.body(f"cube_{env.target}").jntadr[0]]
+    env.data.qpos[adr:adr + 7] = (*spot, sim.CUBE_HALF, 1, 0, 0, 0)
+    env.data.qvel[:] = 0
+    for _ in range(100):
+        _, _, terminated, truncated, _ = env.step(sim.expert_action(env))
+        if terminated or truncated:
+            break
+    assert terminated, f"no success after the miss (t={env.t})"
+
+
+def test_expert_starts_from_a_closed_gripper():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    obs, _ = env.reset(seed=8, options={"perturbation": ("robot", 5)})
+    assert obs["proprio"][6] < 0.005 and obs["proprio"][7] == 1.0, obs["proprio"]
+    assert run_expert(env, 8, {"perturbation": ("robot", 5)})[0]
+
+
+def test_staged_reward_rises_to_one():
+    env = sim.PickPlaceEnv(SIM_FAST)
+    env.reset(seed=1)
+    stages = []
+    for _ in range(120):
+        _, reward, terminated, _, info = env.step(sim.expert_action(env))
+        stages.append(info["stage"])
+        if terminated:
+            break
+    assert reward == 1.0 and stages[-1] == "placed"
+    assert {"reached", "grasped", "lifted"} <= set(stages), set(stages)
+
+
+def test_rollout_counts_what_an_oracle_policy_does():
+    """sim.rollout with a policy that is the expert on some seeds and holds still on the others:
+    those succeed and these fail at stage "none", whatever the lockstep order of the two
+    environments; the totals are counted from the episodes."""
+    envs = [sim.PickPlaceEnv(sim.SimConfig(image_size=32, max_steps=80)) for _ in range(2)]
+    seeds, experts = [40, 41, 42, 43, 44], {40, 43, 44}
+
+    def act(observations):  # (n, 1, A): each observation's env, found by its hand position
+        chunks = []
+        for o in observations:
+            (env,) = [e for e in envs if np.allclose(e.ee_pos(), o["proprio"][:3], atol=1e-6)]
+            still = np.array([0, 0, 0, -1], np.float32)
+            chunks.append([sim.expert_action(env) if env.seed in experts else still])
+        return np.array(chunks)
+
+    out = sim.rollout(envs, seeds, act, n_action_steps=1)
+    got = {e["seed"]: e["success"] for e in out["episodes"]}
+    assert got == {s: s in experts for s in seeds}, got
+    assert (out["n_success"], out["n_episodes"], out["success_rate"]) == (3, 5, 3 / 5), out
+    failed = [e for e in out["episodes"] if not e["success"]]
+    assert all(e["steps"] == 80 and e["best_stage"] == "none" for e in failed), failed
+    assert all(e["steps"] < 80 and e["final_stage"] == "placed"
+               for e in out["episodes"] if e["success"])
+    assert out["failures_by_stage"] == {"none": 2, "reached": 0, "grasped": 0, "lifted": 0,
+                                        "hand_at_another_cube": sum(
+                                            e["nearest_cube_at_end"] != e["target"]
+                                            for e in failed)}, out["failures_by_stage"]
+    assert out["mean_length"] == pytest.approx(np.mean([e["steps"] for e in out["episodes"]]))
+    for env in envs:
+        env.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Demos: collection, the cache on disk, and the process locks it shares with train.py
+# ---------------------------------------------------------------------------------------------
+
 def test_collect_demos_is_the_same_for_any_number_of_workers():
     a = sim.collect_demos(4, 20, SIM_SMALL, noise=0.2, workers=1)
     b = sim.collect_demos(4, 20, SIM_SMALL, noise=0.2, workers=2)
@@ -1102,50 +1449,108 @@ def test_bad_demo_and_corruption_arguments_are_rejected():
 
 
 def test_ctrl_c_during_collect_demos_exits_and_leaves_no_workers():
-    import select
-    import signal
-    import time
-
     # Ctrl-C in a terminal sends SIGINT to the whole process group: the parent and its pool workers
     code = ("import sim; sim.collect_demos(40, 0, sim.SimConfig(image_size=32), workers=2, "
             "progress=lambda done, total: print(done, total, flush=True))")
-    proc = subprocess.Popen([sys.executable, "-c", code], cwd=os.path.dirname(os.path.abspath(__file__)),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    try:
-        select.select([proc.stdout], [], [], 10)  # a first chunk done: the workers are mid-episode
-        assert proc.poll() is None, "collect_demos ended before the interrupt"
-        os.killpg(proc.pid, signal.SIGINT)
-        _, err = proc.communicate(timeout=20)
-        assert proc.returncode != 0 and "KeyboardInterrupt" in err, (proc.returncode, err[-2000:])
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline:  # orphaned workers would keep the group alive
-            try:
-                os.killpg(proc.pid, 0)
-            except ProcessLookupError:
-                break
-            time.sleep(0.1)
-        else:
-            raise AssertionError("a pool worker outlived the interrupted parent")
-    finally:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
+    rc, out, err = interrupt_when([sys.executable, "-c", code], " 40", signal.SIGINT)
+    assert rc != 0 and "KeyboardInterrupt" in err, (rc, err[-2000:])
+    assert "40 40" not in out, "collect_demos ended before the interrupt"
 
 
-# ---------------------------------------------------------------------------------------------
-# train.py: the loop, its artifacts, resume, eval-only, DDP, bad input
-# ---------------------------------------------------------------------------------------------
+def test_write_atomic_removes_temp_files_left_by_a_killed_write_only(tmp_path):
+    """A dead process's leftover temp file goes; a live run's (writing into the same folder)
+    and another file's stay."""
+    path = tmp_path / "checkpoint.pt"
+    dead, live = dead_pid(), os.getppid()
+    (tmp_path / f"checkpoint.pt.{dead}.abc123.tmp").write_bytes(b"half a checkpoint")
+    (tmp_path / f"checkpoint.pt.{live}.def456.tmp").write_bytes(b"a live run's save")
+    (tmp_path / "other.pt.1.x.tmp").write_bytes(b"not ours")
+    sim.write_atomic(str(path), lambda tmp: open(tmp, "wb").write(b"complete"), "the checkpoint")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "checkpoint.pt", f"checkpoint.pt.{live}.def456.tmp", "other.pt.1.x.tmp"]
+    assert path.read_bytes() == b"complete"
 
-SMALL = ["--image-size", "32", "--width", "32", "--heads", "2", "--mlp-hidden", "64",
-         "--decoder-width", "32", "--decoder-heads", "2", "--decoder-mlp-hidden", "64",
-         "--keypoints", "4", "--demos", "3", "--steps", "10", "--batch-size", "4",
-         "--eval-episodes", "2", "--eval-batch", "2", "--workers", "1", "--ckpt-every", "3",
-         "--warmup", "2", "--log-every", "100", "--eval-steps", "20"]
+
+def refuse_to_wait(monkeypatch):
+    """Make sim's waiting for another demo collector an error (a stale lock must not wait)."""
+    def sleep(seconds):
+        raise AssertionError("waited for a demo lock that no live process holds")
+    monkeypatch.setattr(sim.time, "sleep", sleep)
+
+
+def pid1_stale_token() -> str:
+    """PID 1 (alive in any container) with a start time other than its own: a reused PID."""
+    pid, _, start = sim.process_token(1).partition(":")
+    return f"{pid}:{int(start or 0) + 1}"
+
+
+def test_lock_tokens_name_one_process_across_pid_reuse():
+    me = sim.process_token()
+    pid, _, start = me.partition(":")
+    assert int(pid) == os.getpid() and start.isdigit(), me
+    assert sim.holder_alive(me) and sim.holder_alive(sim.process_token(os.getppid()))
+    stale = [f"{dead_pid()}:{start}",  # the writer is gone
+             f"{os.getpid()}:{int(start) + 1}", pid1_stale_token(),  # its PID names another process
+             str(os.getpid()), "1", "", "x:1", "-1:5"]  # not our format
+    assert [t for t in stale if sim.holder_alive(t)] == []
+
+
+def test_try_lock_takes_over_stale_locks_only(tmp_path):
+    lock = str(tmp_path / "x.lock")
+    assert sim.try_lock(lock) is None and open(lock).read() == sim.process_token()
+    assert sim.try_lock(lock) == os.getpid()  # held (by us): not taken again
+    for stale in (f"{dead_pid()}:1", "1", pid1_stale_token()):
+        with open(lock, "w") as f:
+            f.write(stale)
+        assert sim.try_lock(lock) is None, stale
+        assert open(lock).read() == sim.process_token(), stale
+    live = sim.process_token(os.getppid())
+    with open(lock, "w") as f:
+        f.write(live)
+    assert sim.try_lock(lock) == os.getppid() and open(lock).read() == live
+
+
+def test_demo_collection_lock(tmp_path, monkeypatch):
+    """Runs side by side collect the same demos once: a live collector is waited for; a stale
+    lock (its writer dead, or PID 1 now, or a lock in the old format) is taken over at once."""
+    path = str(tmp_path / "demos-x.npz")
+    lock = path + ".lock"
+    sleep = time.sleep
+    refuse_to_wait(monkeypatch)
+    for stale in (f"{dead_pid()}:1", "1", pid1_stale_token()):
+        with open(lock, "w") as f:
+            f.write(stale)
+        assert sim.claim_collection(path, log=lambda msg: None) == lock, stale
+        assert open(lock).read() == sim.process_token(), stale
+        os.remove(lock)
+    live = sim.process_token(os.getppid())  # another live process is collecting
+    with open(lock, "w") as f:
+        f.write(live)
+    said, waits = [], []
+    monkeypatch.setattr(sim.time, "sleep", lambda s: waits.append(s) or sleep(0.05))
+    threading.Timer(0.3, lambda: open(path, "wb").close()).start()  # ... and ends
+    assert sim.claim_collection(path, log=said.append) is None
+    assert waits and open(lock).read() == live, waits  # waited; its lock is not ours to remove
+    assert len(said) == 1 and str(os.getppid()) in said[0], said
+
+
+# =============================================================================================
+# train.py
+# =============================================================================================
+
+def flags(**kw) -> list:
+    """Command-line flags of config fields: flags(steps=10) == ["--steps", "10"]."""
+    return [x for k, v in kw.items() for x in ("--" + k.replace("_", "-"), str(v))]
+
+
+SMALL_RUN = dict(demos=3, steps=10, batch_size=4, eval_episodes=2, eval_batch=2, workers=1,
+                 ckpt_every=3, warmup=2, log_every=100, eval_steps=20)
+SMALL_FLAGS = flags(**SMALL, **SMALL_RUN)
+EVAL_FLAGS = flags(eval_episodes=2, eval_batch=2, eval_steps=20, log_every=100)
 
 
 def small_args(tmp_path, out="run", *extra):
-    return SMALL + ["--cache", str(tmp_path / "cache"), "--out", str(tmp_path / out), *extra]
+    return SMALL_FLAGS + ["--cache", str(tmp_path / "cache"), "--out", str(tmp_path / out), *extra]
 
 
 def read_losses(path):
@@ -1153,146 +1558,220 @@ def read_losses(path):
         return [(int(r["step"]), float(r["loss"])) for r in csv.DictReader(f)]
 
 
+def one_line_error(capsys, *needles):
+    """The run's stderr: one line, no traceback, holding every needle."""
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert all(n in err for n in needles), (needles, err)
+    return err
+
+
+def record_initial_weights(monkeypatch):
+    """Make train.train save the weights a fresh run starts from to OUT.initial.pt."""
+    real = train.train
+
+    def recording(policy, data, cfg, tcfg, device, out, resume=None):
+        if resume is None:
+            torch.save(policy.state_dict(), out + ".initial.pt")
+        return real(policy, data, cfg, tcfg, device, out, resume)
+    monkeypatch.setattr(train, "train", recording)
+
+
+def same_weights(a, b) -> bool:
+    a, b = (torch.load(p, weights_only=True) for p in (a, b))
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    import train
+    """One SMALL run (10 steps, a checkpoint every 3, 2 evaluation episodes) shared by the
+    tests that read a run: tmp/run, its demos in tmp/cache, its first weights tmp/run.initial.pt."""
     tmp = tmp_path_factory.mktemp("train")
-    assert train.main(small_args(tmp)) == 0
+    with pytest.MonkeyPatch.context() as mp:
+        record_initial_weights(mp)
+        assert train.main(small_args(tmp)) == 0
     return tmp
 
 
+def small_demos(trained):
+    """The trained fixture's demos (SMALL, seed 0), from its cache."""
+    return train.load_or_collect_demos(train.sim_config(small_cfg()), train.TrainConfig(
+        cache=str(trained / "cache"), demos=SMALL_RUN["demos"], log_every=100))
+
+
+def small_cache_path(cache_dir) -> str:
+    """Where the SMALL run's demos (seed 0) are cached in cache_dir."""
+    return sim.demo_cache_path(str(cache_dir), train.sim_config(small_cfg()), 0,
+                               SMALL_RUN["demos"], train.TrainConfig().demo_noise)
+
+
+# ---------------------------------------------------------------------------------------------
+# TrainConfig validation
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kw,needle", [
+    ({"key_share": 1.5}, "key_share"), ({"key_frames": 0}, "key_frames"),
+    ({"threads": (os.cpu_count() or 1) + 1}, "threads"), ({"demo_noise": 1e300}, "demo_noise"),
+    ({"demo_noise": float("nan")}, "demo_noise"), ({"seed": train.MAX_SEED + 1}, "seed"),
+    ({"steps": 2.0}, "steps"), ({"lr": 0.0}, "lr"),
+    ({"eval_seed": 0}, "overlap"), ({"eval_seed": 2**31 - 1}, "eval_seed")])
+def test_train_config_validation(kw, needle):
+    with pytest.raises(ValueError, match=needle) as e:
+        train.TrainConfig(**kw)
+    assert "\n" not in str(e.value), str(e.value)
+
+
+# ---------------------------------------------------------------------------------------------
+# Demos and their cache
+# ---------------------------------------------------------------------------------------------
+
+def test_damaged_demo_cache_is_rebuilt(tmp_path, capsys, monkeypatch):
+    small_run = ["--steps", "2", "--eval-episodes", "1"]
+    path = small_cache_path(tmp_path / "cache")
+    os.makedirs(tmp_path / "cache")
+    with open(path + ".lock", "w") as f:  # a stale lock in the old format (PID 1): no wait
+        f.write("1")
+    refuse_to_wait(monkeypatch)
+    assert train.main(small_args(tmp_path, "a", *small_run)) == 0
+    assert "waiting" not in capsys.readouterr().out and not os.path.exists(path + ".lock")
+    (cache,) = (tmp_path / "cache").glob("demos-*.npz")
+    assert str(cache) == path
+    good = cache.read_bytes()
+    cache.write_bytes(good[: len(good) // 2])  # truncated, as by a full disk or a kill
+    assert train.main(small_args(tmp_path, "b", *small_run)) == 0
+    out = capsys.readouterr().out
+    assert "damaged" in out and str(cache) in out, out[-2000:]
+    assert cache.read_bytes() == good  # the same seed gives the same demos, byte for byte
+
+
+# ---------------------------------------------------------------------------------------------
+# The dataset: frames, their chunks, the batches
+# ---------------------------------------------------------------------------------------------
+
+def tiny_demos(lengths):
+    """Demos by hand: each frame's action holds its global frame number in dx."""
+    n = int(sum(lengths))
+    actions = np.zeros((n, 4), np.float32)
+    actions[:, 0] = np.arange(n)
+    return {"lengths": np.array(lengths), "instructions": np.array(["put the red cube on the plate"] * len(lengths)),
+            "proprio": np.zeros((n, 8), np.float32), "privileged": np.zeros((n, 6), np.float32),
+            "cubes": np.zeros((n, 9), np.float32), "actions": actions,
+            "agentview": np.zeros((n, 2, 2, 3), np.uint8), "wrist": np.zeros((n, 2, 2, 3), np.uint8)}
+
+
+def test_chunks_hold_the_next_H_actions_and_repeat_the_last_past_the_end():
+    data = train.ChunkDataset(tiny_demos([3, 5]), LiraConfig.tiny(chunk=4))
+    chunks = data.batch(np.arange(8))["actions"][..., 0].int().tolist()  # (frames, H) frame ids
+    assert chunks == [[0, 1, 2, 2], [1, 2, 2, 2], [2, 2, 2, 2],  # never into the next episode
+                      [3, 4, 5, 6], [4, 5, 6, 7], [5, 6, 7, 7], [6, 7, 7, 7], [7, 7, 7, 7]], chunks
+
+
+def test_batches_oversample_episode_openings_only_when_asked():
+    """key_share = 0 draws exactly what uniform sampling draws; key_share = 0.5 draws half the
+    batch from the episodes' first key_frames frames, the same draws as commit 3bb8cfd's
+    --start-share 0.5, never past a short episode's end."""
+    lengths = np.array([5, 12, 3, 20])
+    n = int(lengths.sum())
+    data = train.ChunkDataset(tiny_demos(lengths), LiraConfig.tiny())
+    uniform = train.TrainConfig(batch_size=64, key_share=0.0)
+    assert np.array_equal(data.sample(uniform, torch.Generator().manual_seed(3)),
+                          torch.randint(n, (64,), generator=torch.Generator().manual_seed(3)).numpy())
+    start = train.TrainConfig(batch_size=64, key_share=0.5, key_frames=4)
+    idx = data.sample(start, torch.Generator().manual_seed(3))
+    offset = idx - data.starts[data.episode[idx]]  # frame number inside its episode
+    assert (offset[:32] < 4).all() and len(set(data.episode[idx[:32]])) == 4, idx[:32]
+    assert (offset[32:] >= 4).any(), idx[32:]  # the rest stays uniform
+    g = torch.Generator().manual_seed(3)  # the draws of commit 3bb8cfd's --start-share 0.5
+    old = torch.randint(n, (64,), generator=g).numpy()
+    ep, off = torch.randint(4, (32,), generator=g).numpy(), torch.randint(4, (32,), generator=g).numpy()
+    old[:32] = data.starts[ep] + np.minimum(off, lengths[ep] - 1)
+    assert np.array_equal(idx, old)
+    assert np.array_equal(idx, data.sample(start, torch.Generator().manual_seed(3)))
+
+
+# ---------------------------------------------------------------------------------------------
+# The training step and the loop: the smoke run, learning, the seed
+# ---------------------------------------------------------------------------------------------
+
 def test_smoke_run_writes_every_artifact(trained):
     out = trained / "run"
-    for name in ("checkpoint.pt", "metrics.json", "loss.csv", "loss.png", "rollout.gif"):
+    for name in ("checkpoint.pt", "metrics.json", "loss.csv", "rollout.gif"):
         assert (out / name).stat().st_size > 0, name
+    assert not (out / ".lock").exists(), "the run left its folder locked"
     m = json.loads((out / "metrics.json").read_text())
-    assert m["n_episodes"] == 2 and len(m["episodes"]) == 2
-    assert 0.0 <= m["success_rate"] <= 1.0 and len(m["ci95"]) == 2
+    episodes = m["episodes"]
+    assert m["n_episodes"] == len(episodes) == 2, (m["n_episodes"], len(episodes))
+    assert m["n_success"] == sum(e["success"] for e in episodes), m["n_success"]
+    assert m["success_rate"] == m["n_success"] / m["n_episodes"], m["success_rate"]
+    assert m["ci95"] == pytest.approx(train.wilson(m["n_success"], m["n_episodes"])), m["ci95"]
+    assert m["mean_length"] == pytest.approx(np.mean([e["steps"] for e in episodes]))
+    assert [e["seed"] for e in episodes] == [10_000_000, 10_000_001]  # disjoint from training seeds
     assert {"demos_s", "train_s", "eval_s"} <= set(m["phases"])
     assert {"torch", "mujoco", "numpy", "python"} <= set(m["versions"])
-    assert all(e["seed"] >= 10_000_000 for e in m["episodes"])  # disjoint from training seeds
-    assert [s for s, _ in read_losses(out)] == list(range(1, 11))
+    losses = read_losses(out)
+    assert [s for s, _ in losses] == list(range(1, 11)) and all(np.isfinite([l for _, l in losses]))
+    payload = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert payload["step"] == 10
+    history = [(int(h[0]), h[1]) for h in payload["history"].tolist()]
+    assert history == losses, (history, losses)  # the curve on disk is the checkpoint's
 
 
-def test_same_seed_same_loss_curve_and_resume_after_interrupt(trained, tmp_path, monkeypatch):
-    import train
-    ref = read_losses(trained / "run")
-    original = train.save_checkpoint
+def test_the_loop_learns_and_its_seed_decides_the_batches(trained, tmp_path):
+    """train() on the smoke run's demos: 60 steps bring the action L1 over every frame down
+    by a tenth or more (10 steps, the smoke run's, are too few: its loss is noise); with the
+    same weights, seed 1's sampler draws other batches than seed 0's."""
+    cfg, demos = small_cfg(), small_demos(trained)
+    data = train.ChunkDataset(demos, cfg)
+    every_frame = data.batch(np.arange(data.n))
 
-    def save_then_interrupt(*args, **kw):  # Ctrl-C right after the step-6 checkpoint
-        original(*args, **kw)
-        if inspect.signature(original).bind(*args, **kw).arguments["step"] == 6:
-            raise KeyboardInterrupt
+    def run(seed, steps):
+        torch.manual_seed(0)
+        policy = LiraPolicy(cfg)
+        policy.set_normalization(demos["actions"], demos["proprio"], *train.aux_targets(demos))
+        with torch.no_grad():
+            before = policy(every_frame)[1]["action_l1"]
+        tcfg = train.TrainConfig(seed=seed, steps=steps, batch_size=8, warmup=2, ckpt_every=steps,
+                                 log_every=1e9)
+        history = train.train(policy, data, cfg, tcfg, torch.device("cpu"), str(tmp_path / f"{seed}-{steps}"))
+        with torch.no_grad():
+            after = policy(every_frame)[1]["action_l1"]
+        return before, after, [h[1] for h in history]
 
-    monkeypatch.setattr(train, "save_checkpoint", save_then_interrupt)
-    args = small_args(trained, "interrupted")
-    assert train.main(args) == 130
-    monkeypatch.setattr(train, "save_checkpoint", original)
-    payload = torch.load(trained / "interrupted" / "checkpoint.pt", weights_only=True)
-    assert payload["step"] == 6
-    assert train.main(args + ["--resume"]) == 0
-    got = read_losses(trained / "interrupted")
-    assert got == ref, (got, ref)
-
-
-def test_eval_only_reproduces_metrics(trained):
-    import train
-    out = trained / "reeval"
-    ckpt = str(trained / "run" / "checkpoint.pt")
-    assert train.main(["--eval-only", ckpt, "--eval-episodes", "2", "--eval-batch", "2",
-                       "--eval-steps", "20", "--out", str(out), "--log-every", "100"]) == 0
-    a = json.loads((trained / "run" / "metrics.json").read_text())
-    b = json.loads((out / "metrics.json").read_text())
-    assert a["episodes"] == b["episodes"]
-    assert a["success_rate"] == b["success_rate"]
+    before, after, curve = run(0, 60)
+    assert after < 0.9 * before, (before, after)
+    assert np.mean(curve[-5:]) < np.mean(curve[:5]), (curve[:5], curve[-5:])
+    a, b = run(0, 3)[2], run(1, 3)[2]
+    assert a != b, (a, b)
 
 
-@pytest.mark.parametrize("extra,needle", [
-    (["--routing", "diagonal"], "routing"),
-    (["--radius", "-1"], "radius"),
-    (["--eval-seed", "0"], "overlap"),
-])
-def test_bad_input_one_line_exit_2(tmp_path, capsys, extra, needle):
-    import train
-    assert train.main(small_args(tmp_path, "bad", *extra)) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err, err
+def test_first_losses_and_demos_are_those_of_the_code_before_the_restructure(trained):
+    """Computed with commit 9736552's train.py (SMALL, seed 0, one torch thread): a change in
+    the demos, the sampler, the model, the optimiser or the schedule moves these numbers."""
+    before = [7.242796897888184, 6.588708877563477, 10.071819305419922, 6.790715217590332,
+              8.1243257522583]
+    got = [loss for _, loss in read_losses(trained / "run")[:5]]
+    assert got == pytest.approx(before, rel=1e-5), (got, before)
+    m = json.loads((trained / "run" / "metrics.json").read_text())
+    with np.load(m["demo_cache"]) as d:
+        assert d["lengths"].tolist() == [44, 40, 50] and d["seeds"].tolist() == [0, 1, 2]
 
 
-def test_eval_only_of_a_missing_checkpoint_exit_2(tmp_path, capsys):
-    import train
-    assert train.main(["--eval-only", "/nonexistent/ckpt.pt", "--out", str(tmp_path)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "no such checkpoint" in err, err
+def test_another_seed_gives_other_demos_initial_weights_and_loss_curve(trained, monkeypatch):
+    record_initial_weights(monkeypatch)
+    assert train.main(small_args(trained, "seed1", "--seed", "1", "--steps", "3",
+                                 "--eval-episodes", "1")) == 0
+    a, b = (json.loads((trained / r / "metrics.json").read_text()) for r in ("run", "seed1"))
+    assert a["demo_cache"] != b["demo_cache"]
+    with np.load(a["demo_cache"]) as da, np.load(b["demo_cache"]) as db:
+        assert db["seeds"].tolist() == [100_000, 100_001, 100_002]
+        assert da["actions"].shape != db["actions"].shape or not np.array_equal(da["actions"], db["actions"])
+    assert not same_weights(trained / "run.initial.pt", trained / "seed1.initial.pt")
+    got = [loss for _, loss in read_losses(trained / "seed1")]
+    assert got == pytest.approx([6.75535774230957, 8.809020042419434, 8.758990287780762], rel=1e-5), got
+    assert got != [loss for _, loss in read_losses(trained / "run")[:3]]
 
 
-def test_resume_from_other_config_exit_2(trained, capsys):
-    import train
-    ckpt = str(trained / "run" / "checkpoint.pt")
-    args = small_args(trained, "other") + ["--width", "64", "--resume", ckpt]
-    assert train.main(args) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "width" in err, err
-
-
-def test_ddp_two_processes_identical_weights(trained):
-    out = trained / "ddp"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "train.py"] + small_args(trained, "ddp") + ["--steps", "4", "--eval-episodes", "1"]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env,
-                       cwd=os.path.dirname(os.path.abspath(__file__)))
-    assert r.returncode == 0, r.stderr[-3000:]
-    m = json.loads((out / "metrics.json").read_text())
-    shas = m["ddp"]["weight_sha256"]
-    assert m["ddp"]["world_size"] == 2 and len(shas) == 2 and shas[0] == shas[1], shas
-
-
-# ----- reliability: refuse bad input before any work, interrupts, damaged caches -----
-@pytest.mark.parametrize("extra,needle", [
-    (["--eval-seed", "-5"], "eval_seed"),
-    (["--device", "cuda"], "device"),
-    (["--device", "foo"], "device"),
-    (["--ckpt-every", "0"], "ckpt_every"),
-    (["--keypoints", "-1"], "keypoints"),
-    (["--mlp-hidden", "-1"], "mlp_hidden"),
-    (["--aux-dim", "-1"], "aux_dim"),
-    (["--stem-channels", "0"], "stem_channels"),
-    (["--n-cameras", "3"], "n_cameras"),
-    (["--n-cameras", "1"], "n_cameras"),
-    (["--threads", "-1"], "threads"),
-    (["--eval-episodes", "0"], "eval_episodes"),
-    (["--demo-noise", "-1"], "demo_noise"),
-    (["--aux-weight", "nan"], "aux_weight"),
-    (["--lr", "inf"], "lr"),
-    (["--ema", "1"], "ema"),
-    (["--seed", "100000000000000000000"], "seed"),
-    (["--n-action-steps", "9"], "n_action_steps"),
-    (["--eval-only", __file__, "--width", "64"], "--width"),
-    (["--study"], "--study"),
-])
-def test_bad_flags_refused_before_any_demo(tmp_path, capsys, extra, needle):
-    import train
-    assert train.main(small_args(tmp_path, "bad", *extra)) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err, err
-    assert not (tmp_path / "cache").exists(), "demos were collected before the check"
-
-
-def test_bad_output_paths_refused(tmp_path, capsys):
-    import train
-    afile = tmp_path / "afile"
-    afile.write_text("keep me")
-    for flag, path in (("--out", afile), ("--out", afile / "sub"), ("--cache", afile)):
-        args = SMALL + ["--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "o"), flag, str(path)]
-        assert train.main(args) == 2
-        err = capsys.readouterr().err.strip()
-        assert len(err.splitlines()) == 1 and "is a file" in err, err
-    assert afile.read_text() == "keep me"
-
-
-def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, capsys, monkeypatch):
-    import train
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(trained, capsys, monkeypatch):
     real = LiraPolicy.forward
     calls = {"n": 0}
 
@@ -1304,226 +1783,483 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, caps
             info = {**info, "loss": float("nan")}
         return loss, info
     monkeypatch.setattr(LiraPolicy, "forward", nan_at_step_5)
-    assert train.main(small_args(tmp_path)) == 1
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "step 5" in err and "step 3" in err, err
-    payload = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert train.main(small_args(trained, "nan")) == 1
+    one_line_error(capsys, "step 5", "step 3")
+    payload = torch.load(trained / "nan" / "checkpoint.pt", weights_only=True)
     assert payload["step"] == 3
     assert all(torch.isfinite(v).all() for v in payload["state_dict"].values() if v.is_floating_point())
 
 
-def test_damaged_demo_cache_is_rebuilt(tmp_path, capsys):
-    import train
-    assert train.main(small_args(tmp_path, "a", "--steps", "2", "--eval-episodes", "1")) == 0
-    (cache,) = (tmp_path / "cache").glob("demos-*.npz")
-    good = cache.read_bytes()
-    cache.write_bytes(good[: len(good) // 2])  # truncated, as by a full disk or a kill
-    capsys.readouterr()
-    assert train.main(small_args(tmp_path, "b", "--steps", "2", "--eval-episodes", "1")) == 0
-    out = capsys.readouterr().out
-    assert "damaged" in out and str(cache) in out, out[-2000:]
-    assert cache.read_bytes() == good  # the same demos again: they are derived data
+# ---------------------------------------------------------------------------------------------
+# Checkpoints and resume
+# ---------------------------------------------------------------------------------------------
+
+CHECKPOINT_KEYS = {"format", "config", "state_dict", "train_config", "optimizer", "step",
+                   "sampler_state", "torch_rng", "history"}
 
 
-def test_ctrl_c_during_demo_collection_exits_130(tmp_path):
-    import select
-    import signal
-    import time as _time
-    cmd = [sys.executable, "train.py", *small_args(tmp_path), "--demos", "60", "--workers", "2",
-           "--log-every", "0.5"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True, cwd=os.path.dirname(os.path.abspath(__file__)))
-    try:
-        deadline = _time.time() + 60
-        while _time.time() < deadline:  # wait for the first [demos] progress line
-            ready, _, _ = select.select([proc.stdout], [], [], 1.0)
-            if ready and "[demos]" in proc.stdout.readline():
-                break
-        os.killpg(proc.pid, signal.SIGINT)
-        _, err = proc.communicate(timeout=30)
-        assert proc.returncode == 130, (proc.returncode, err[-2000:])
-        assert "no checkpoint had been written yet" in err and "Traceback" not in err, err[-2000:]
-    finally:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-    assert not list((tmp_path / "cache").glob("*.npz")), "a partial cache was left"
-
-
-def test_eval_only_labels_a_privileged_checkpoint(tmp_path):
-    import train
-    mlp_ignores = {"--width", "--heads", "--mlp-hidden", "--decoder-width", "--decoder-heads",
-                   "--decoder-mlp-hidden", "--keypoints"}
-    args = [x for i, x in enumerate(SMALL) if x not in mlp_ignores and
-            not (i and SMALL[i - 1] in mlp_ignores)]
-    assert train.main(args + ["--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "priv"),
-                              "--obs", "privileged", "--steps", "3", "--eval-episodes", "1"]) == 0
-    out = tmp_path / "re"
-    assert train.main(["--eval-only", str(tmp_path / "priv" / "checkpoint.pt"), "--eval-episodes",
-                       "1", "--eval-batch", "1", "--eval-steps", "20", "--out", str(out),
-                       "--log-every", "100"]) == 0
-    m = json.loads((out / "metrics.json").read_text())
-    assert m["routing"].startswith("privileged"), m["routing"]
-
-
-# ----- the recipe: a fair auxiliary signal, the weight average, the profile -----
-@pytest.mark.parametrize("aux_layers", lira.AUX_READS)
-def test_aux_signal_is_the_same_for_every_routing(aux_layers):
-    """The auxiliary heads read only VLM features (queries or task tokens, and the keypoints):
-    with the same weights and batch, every topology gets the same aux targets and loss."""
+def test_checkpoint_round_trip(tmp_path):
+    cfg = make_cfg()
     torch.manual_seed(0)
-    cfg = LiraConfig.tiny(image_size=32, width=32, heads=2, mlp_hidden=64, decoder_width=32,
-                          decoder_heads=2, decoder_mlp_hidden=64, keypoints=4, layers=4,
-                          aux_layers=aux_layers)
-    ref = LiraPolicy(cfg)
+    policy = LiraPolicy(cfg).eval()
+    policy.set_normalization(torch.randn(100, cfg.action_dim) * 3, torch.randn(100, cfg.proprio_dim))
+    tcfg = train.TrainConfig(out=str(tmp_path))
+    opt = train.make_optimizer(policy, tcfg, torch.device("cpu"))
+    train.save_checkpoint(policy, tcfg, opt, torch.Generator(), 7, [(7, 1.0, 0.5, 0.5, 1e-3)],
+                          str(tmp_path))
+    loaded, payload = train.load_policy(str(tmp_path / "checkpoint.pt"), cfg)
+    assert set(payload) == CHECKPOINT_KEYS and payload["step"] == 7, sorted(payload)
     batch = fake_batch(cfg, 3)
-    losses = {}
-    for routing in lira.TOPOLOGIES:
-        p = LiraPolicy(LiraConfig(**{**vars(cfg), "routing": routing}))
-        p.load_state_dict(ref.state_dict(), strict=True)
-        _, info = p(batch)
-        losses[routing] = info["aux_l1"]
-        assert p.cfg.aux_weight == cfg.aux_weight
-    assert len(set(losses.values())) == 1, losses
+    assert torch.equal(policy.predict_chunk(batch), loaded.eval().predict_chunk(batch))
+    for k, v in policy.state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k]), k
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]  # no temp file left
 
 
-def test_each_aux_reading_supervises_every_layer_at_the_weight_last_gives_the_last():
-    """aux_layers='each': one head per layer, and the aux loss is the sum of the per-layer L1s,
-    so every layer's queries get the supervision that 'last' gives R^(L)."""
+def test_load_rejects_foreign_files(tmp_path):
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(2)}, other)
+    for path in (junk, other):
+        with pytest.raises(ValueError, match="not a lira checkpoint"):
+            train.load_policy(str(path))
+    with pytest.raises(FileNotFoundError):
+        train.load_policy(str(tmp_path / "missing.pt"))
+    good = tmp_path / "good.pt"
+    train.save_atomic({"format": train.CHECKPOINT_FORMAT, "config": dataclasses.asdict(make_cfg()),
+                       "state_dict": LiraPolicy(make_cfg()).state_dict()}, str(good))
+    with pytest.raises(ValueError, match="width: checkpoint 64, expected 32"):
+        train.load_policy(str(good), make_cfg(width=32))
+
+
+def tamper(payload, how):
+    if how == "unknown config key":
+        payload["config"]["colour"] = "red"
+    elif how == "invalid config":
+        payload["config"]["routing"] = "diagonal"
+    elif how == "config missing":
+        del payload["config"]
+    elif how == "state_dict missing":
+        del payload["state_dict"]
+    elif how == "weights that do not fit":
+        payload["state_dict"].pop("decoder.action_queries")
+    elif how == "NaN in a weight":
+        payload["state_dict"]["decoder.head.weight"][0, 0] = float("nan")
+    return payload
+
+
+@pytest.mark.parametrize("how,needle", [
+    ("unknown config key", "unknown keys ['colour']"), ("invalid config", "routing"),
+    ("config missing", "damaged"), ("state_dict missing", "damaged"),
+    ("weights that do not fit", "do not fit"), ("NaN in a weight", "non-finite")])
+def test_tampered_checkpoint_is_a_one_line_error(trained, tmp_path, capsys, how, needle):
+    """A checkpoint that still unpickles but is not what lira.py writes: one line naming the
+    file, from load_policy and from --eval-only (exit 2), with nothing written."""
+    payload = torch.load(trained / "run" / "checkpoint.pt", weights_only=True)
+    path = str(tmp_path / "tampered.pt")
+    torch.save(tamper(payload, how), path)
+    with pytest.raises(ValueError, match=re.escape(needle)) as e:
+        train.load_policy(path)
+    assert path in str(e.value) and "\n" not in str(e.value), str(e.value)
+    assert train.main(["--eval-only", path, "--out", str(tmp_path / "ev")]) == 2
+    one_line_error(capsys, path, needle)
+    assert not (tmp_path / "ev").exists()
+
+
+def test_same_seed_same_loss_curve_and_resume_after_interrupt(trained, monkeypatch):
+    ref = read_losses(trained / "run")
+    original = train.save_checkpoint
+
+    def save_then_interrupt(*args, **kw):  # Ctrl-C right after the step-6 checkpoint
+        original(*args, **kw)
+        if inspect.signature(original).bind(*args, **kw).arguments["step"] == 6:
+            raise KeyboardInterrupt
+
+    record_initial_weights(monkeypatch)
+    monkeypatch.setattr(train, "save_checkpoint", save_then_interrupt)
+    args = small_args(trained, "interrupted")
+    assert train.main(args) == 130
+    monkeypatch.setattr(train, "save_checkpoint", original)
+    assert same_weights(trained / "run.initial.pt", trained / "interrupted.initial.pt")
+    payload = torch.load(trained / "interrupted" / "checkpoint.pt", weights_only=True)
+    assert payload["step"] == 6
+    assert train.main(args + ["--resume"]) == 0
+    got = read_losses(trained / "interrupted")
+    assert got == ref, (got, ref)
+
+
+def test_resume_from_other_config_exit_2(trained, capsys):
+    ckpt = str(trained / "run" / "checkpoint.pt")
+    args = small_args(trained, "other") + ["--width", "64", "--resume", ckpt]
+    assert train.main(args) == 2
+    one_line_error(capsys, "width")
+
+
+@pytest.mark.parametrize("case", ["steps equal", "steps below", "other demos", "no training state"])
+def test_resume_refused_before_any_work(trained, tmp_path, capsys, case):
+    ckpt = str(trained / "run" / "checkpoint.pt")  # 10 steps done
+    extra, needle = {"steps equal": (["--steps", "10"], "--steps 10"),
+                     "steps below": (["--steps", "5"], "--steps 5"),
+                     "other demos": (["--steps", "20", "--demos", "4"], "--demos 3"),
+                     "no training state": (["--steps", "20"], "no training state")}[case]
+    if case == "no training state":
+        payload = torch.load(ckpt, weights_only=True)
+        ckpt = str(tmp_path / "weights-only.pt")
+        torch.save({k: payload[k] for k in ("format", "config", "state_dict")}, ckpt)
+    assert train.main(small_args(tmp_path, "resumed", "--resume", ckpt, *extra)) == 2
+    one_line_error(capsys, needle, ckpt)
+    assert not (tmp_path / "cache").exists(), "demos were collected before the refusal"
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation and its probes
+# ---------------------------------------------------------------------------------------------
+
+def test_wilson_interval_by_hand():
+    # p = 1/2, n = 10: centre 1/2, half-width 1.96 sqrt(0.025 + 0.0096) / 1.38416 = 0.2634
+    assert train.wilson(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    # k = 0, n = 2: centre = half-width = (1.96^2 / 4) / (1 + 1.96^2 / 2) = 0.3288
+    assert train.wilson(0, 2) == pytest.approx((0.0, 0.6576), abs=1e-4)
+    assert train.wilson(2, 2) == pytest.approx((0.3424, 1.0), abs=1e-4)
+
+
+def test_eval_only_writes_beside_the_run_never_over_it(trained, capsys):
+    run = trained / "run"
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    assert train.main(["--eval-only", str(run / "checkpoint.pt"), "--out", str(run), *EVAL_FLAGS]) == 0
+    folder = run / "eval-seed10000000-n2"
+    assert str(folder) == train.eval_folder(train.TrainConfig(out=str(run), eval_episodes=2))
+    assert f"[eval] results in {folder}" in capsys.readouterr().out
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
+    assert sorted(p.name for p in folder.iterdir()) == ["metrics.json", "rollout.gif"]
+    a, b = (json.loads((d / "metrics.json").read_text()) for d in (run, folder))
+    assert a["episodes"] == b["episodes"] and a["success_rate"] == b["success_rate"]
+    assert b["checkpoint"] == str(run / "checkpoint.pt") and b["train_steps"] == 10
+
+
+def test_eval_only_of_a_missing_checkpoint_exit_2(tmp_path, capsys):
+    assert train.main(["--eval-only", "/nonexistent/ckpt.pt", "--out", str(tmp_path)]) == 2
+    one_line_error(capsys, "no such checkpoint")
+
+
+def test_evaluation_records_how_far_each_failure_got(trained):
+    m = json.loads((trained / "run" / "metrics.json").read_text())
+    failed = [e for e in m["episodes"] if not e["success"]]
+    expect = {st: sum(e["best_stage"] == st for e in failed) for st in sim.STAGES[:-1]}
+    expect["hand_at_another_cube"] = sum(e["nearest_cube_at_end"] != e["target"] for e in failed)
+    assert m["failures_by_stage"] == expect, (m["failures_by_stage"], expect)
+    assert sum(expect[st] for st in sim.STAGES[:-1]) == m["n_episodes"] - m["n_success"]
+    assert all(e["nearest_cube_at_end"] in sim.COLORS for e in m["episodes"])
+    probe = m["grounding_probe"]  # the default aux reading, "each": one estimate per layer
+    assert probe["frames"] == m["n_episodes"] and len(probe["layers"]) == m["config"]["layers"]
+    shares = [l["wrong_cube"] * probe["frames"] for l in probe["layers"]]  # frames, counted
+    assert all(abs(s - round(s)) < 1e-9 for s in shares), shares
+
+
+def test_attention_probe_shares():
+    """AttentionProbe's per-PFB shares are attention_mass of every recorded routed softmax of
+    the forwards it saw (here two, of 3 and 1 frames), with tanh(g) of each gate."""
+    cfg = small_cfg(layers=5)
     torch.manual_seed(0)
-    kw = dict(image_size=32, width=32, heads=2, mlp_hidden=64, decoder_width=32, decoder_heads=2,
-              decoder_mlp_hidden=64, keypoints=4, layers=3, scene_dim=0)
-    each = LiraPolicy(LiraConfig.tiny(aux_layers="each", **kw))
-    batch = fake_batch(each.cfg, 4)
-    _, aux_input, _ = each._chunk(batch)
-    assert aux_input.shape == (4, 3, 32) and each.aux_head.weight.shape == (3, 32, 12)
-    est = each.aux_head(aux_input).detach()  # (B, L, aux_dim)
-    for l in range(3):  # layer l's estimate uses its own head only
-        own = (aux_input[:, l] @ each.aux_head.weight[l] + each.aux_head.bias[l]).detach()
-        torch.testing.assert_close(est[:, l], own)
-    target = (batch["aux_target"] - each.aux_mean) / each.aux_std
-    per_layer = [(est[:, l] - target).abs().mean() for l in range(3)]
-    _, info = each(batch)
-    assert info["aux_l1"] == pytest.approx(float(sum(per_layer)), rel=1e-5)
-    # "last" with layer L's head is exactly the last term of that sum
-    last = LiraPolicy(LiraConfig.tiny(aux_layers="last", **kw))
-    state = {k: v for k, v in each.state_dict().items() if not k.startswith("aux_head.")}
-    state["aux_head.weight"] = each.aux_head.weight[-1].T.detach().clone()
-    state["aux_head.bias"] = each.aux_head.bias[-1].detach().clone()
-    last.load_state_dict(state, strict=True)
-    assert last(batch)[1]["aux_l1"] == pytest.approx(float(per_layer[-1]), rel=1e-5)
+    policy = LiraPolicy(cfg).eval()
+    with torch.no_grad():  # uneven attention, and gates that differ per PFB
+        for i, block in enumerate(policy.decoder.blocks):
+            block.bridge.q.weight.normal_(std=0.5)
+            block.bridge.kv_query.weight.normal_(std=0.5)
+            block.bridge.gate.fill_(0.1 * (i + 1))
+    probe = train.AttentionProbe(policy)
+    seen = {i: [] for i in range(cfg.layers)}
+    for i, block in enumerate(policy.decoder.blocks):
+        block.bridge.register_forward_hook(
+            lambda m, inp, out, i=i: seen[i].append(m.routed_weights.clone()))
+    policy.predict_chunk(fake_batch(cfg, 3))
+    policy.predict_chunk(fake_batch(cfg, 1, seed=1))
+    att = probe.close()
+    assert att["frames"] == 4 and len(att["pfb"]) == 5
+    for i, m in enumerate(att["pfb"]):
+        layers = lira.routing_table(cfg)[i][1]
+        ref = lira.attention_mass(torch.cat(seen[i]), layers, cfg.queries)  # (4, heads, H, .)
+        assert [int(l) for l in m["layers"]] == layers, (i, m["layers"])
+        assert list(m["layers"].values()) == pytest.approx(list(ref["layers"].values()), abs=1e-9), (i, m, ref)
+        assert m["proprio"] == pytest.approx(ref["proprio"], abs=1e-9), (i, m, ref)
+        assert m["gate"] == pytest.approx(np.tanh(0.1 * (i + 1))), (i, m["gate"])
+    assert not any(b.bridge.record for b in policy.decoder.blocks)
 
 
-def test_compare_gives_both_routings_the_same_aux_setup(tmp_path):
-    import train
-    assert train.main(small_args(tmp_path, "cmp", "--compare", "--steps", "2",
+class _CubeOracle:
+    """Stands in for a policy in grounding_probe: puts the named cube (offset=0) or the next
+    colour's cube (offset=1) of each environment's scene at every one of `reads` layers."""
+
+    def __init__(self, envs, offset, reads=2):
+        self.envs, self.offset, self.reads = envs, offset, reads
+
+    def predict_aux(self, obs):
+        rows = []
+        for env, instruction in zip(self.envs, obs["instruction"]):
+            colour = sim.COLORS[(sim.COLORS.index(env.target) + self.offset) % len(sim.COLORS)]
+            rows.append(np.tile(env.cube_positions()[colour], (self.reads, 1)))
+        est = torch.tensor(np.stack(rows), dtype=torch.float32)  # (B, reads, 3)
+        return torch.cat([est, torch.zeros(len(rows), self.reads, 9)], -1)  # (B, reads, 12)
+
+
+def test_grounding_probe_scores_the_named_cube_right_and_another_cube_wrong():
+    envs = [sim.PickPlaceEnv(SIM_SMALL) for _ in range(2)]
+    seeds = [10_000_000 + k for k in range(3)]  # two waves, the second not full
+    right = train.grounding_probe(_CubeOracle(envs, 0), envs, seeds, torch.device("cpu"))
+    assert right["frames"] == 3 and len(right["layers"]) == 2
+    assert all(l["median_cm"] < 1e-3 and l["wrong_cube"] == 0 for l in right["layers"])
+    wrong = train.grounding_probe(_CubeOracle(envs, 1), envs, seeds, torch.device("cpu"))
+    assert all(l["wrong_cube"] == 1 and l["median_cm"] > 2 for l in wrong["layers"])
+    for env in envs:
+        env.close()
+
+
+def test_compare_gives_both_routings_the_same_aux_setup(trained):
+    assert train.main(small_args(trained, "cmp", "--compare", "--steps", "2",
                                  "--eval-episodes", "1")) == 0
-    rows = json.loads((tmp_path / "cmp" / "compare.json").read_text())
+    rows = json.loads((trained / "cmp" / "compare.json").read_text())
     assert [r["routing"] for r in rows] == ["one-to-one", "lira"]
     for key in ("aux_dim", "scene_dim", "aux_weight", "queries", "layers"):
         assert rows[0]["config"][key] == rows[1]["config"][key], key
     assert rows[0]["demo_cache"] == rows[1]["demo_cache"]  # the same demos, so the same targets
+    assert not (trained / "cmp" / ".lock").exists()
 
 
-def test_weight_average_is_what_gets_saved(tmp_path):
-    import train
-    assert train.main(small_args(tmp_path, "ema", "--steps", "4", "--eval-episodes", "1",
-                                 "--ema", "0.99")) == 0
-    payload = torch.load(tmp_path / "ema" / "checkpoint.pt", weights_only=True)
-    avg, last = payload["state_dict"], payload["train_state_dict"]
-    assert avg.keys() == last.keys()
-    assert any(not torch.equal(avg[k], last[k]) for k in avg), "the average equals the last iterate"
-    assert train.main(small_args(tmp_path, "noema", "--steps", "4", "--eval-episodes", "1",
-                                 "--ema", "0")) == 0
-    p0 = torch.load(tmp_path / "noema" / "checkpoint.pt", weights_only=True)
-    assert all(torch.equal(p0["state_dict"][k], p0["train_state_dict"][k]) for k in avg)
+# ---------------------------------------------------------------------------------------------
+# The command line and its refusals (before any work, exit 2, one line naming the flag)
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("extra,needle", [
+    (["--routing", "diagonal"], "routing"),
+    (["--radius", "-1"], "radius"),
+    (["--eval-seed", "0"], "overlap"),
+    (["--eval-seed", "-5"], "eval_seed"),
+    (["--device", "cuda"], "device"),
+    (["--device", "foo"], "device"),
+    (["--ckpt-every", "0"], "ckpt_every"),
+    (["--keypoints", "-1"], "keypoints"),
+    (["--mlp-hidden", "-1"], "mlp_hidden"),
+    (["--aux-dim", "-1"], "aux_dim"),
+    (["--stem-channels", "0"], "stem_channels"),
+    (["--n-cameras", "3"], "n_cameras"),
+    (["--n-cameras", "1"], "n_cameras"),
+    (["--threads", "-1"], "threads"),
+    (["--threads", str((os.cpu_count() or 1) + 1)], "threads"),
+    (["--eval-episodes", "0"], "eval_episodes"),
+    (["--demo-noise", "-1"], "demo_noise"),
+    (["--demo-noise", "1e300"], "demo_noise"),
+    (["--max-words", str(sim.MAX_INSTRUCTION_WORDS - 1)], "max_words"),
+    (["--aux-weight", "nan"], "aux_weight"),
+    (["--lr", "inf"], "lr"),
+    (["--seed", "100000000000000000000"], "seed"),
+    (["--n-action-steps", "9"], "n_action_steps"),
+    (["--eval-only", __file__, "--width", "64"], "--width"),
+    (["--study"], "--study"),
+])
+def test_bad_flags_refused_before_any_demo(tmp_path, capsys, extra, needle):
+    assert train.main(small_args(tmp_path, "bad", *extra)) == 2
+    one_line_error(capsys, needle)
+    assert not (tmp_path / "cache").exists(), "demos were collected before the check"
+    assert not (tmp_path / "bad").exists(), "the run folder was made before the check"
 
 
-def test_profile_command_reports_every_part_and_times_the_loops_step(tmp_path, monkeypatch):
-    """study.py --profile times train.train_step, the function the training loop calls: every
-    step it times (5 warm-up + 2) and every step of the train() run after it go through it."""
-    import study
-    import train
-    calls, real = [], train.train_step
-    monkeypatch.setattr(train, "train_step", lambda *a, **k: calls.append(1) or real(*a, **k))
-    out = tmp_path / "prof"
-    assert study.main(["--profile", "--smoke", "--profile-steps", "2", "--profile-demos", "1",
-                       "--cache", str(tmp_path / "cache"), "--out", str(out)]) == 0
-    assert len(calls) == 5 + 2 + 2, len(calls)
-    prof = json.loads((out / "profile.json").read_text())
-    assert {"data", "vision", "vlm", "decoder", "backward", "optimizer"} <= set(prof["train_step"]["split_ms"])
-    assert {"physics", "render", "expert", "save+reload"} <= set(prof["demos"]["per_frame_ms"])
-    assert all(v >= 0 for v in prof["demos"]["per_frame_ms"].values())
+def test_bad_output_paths_refused(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("keep me")
+    for flag, path in (("--out", afile), ("--out", afile / "sub"), ("--cache", afile)):
+        args = SMALL_FLAGS + ["--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "o"), flag, str(path)]
+        assert train.main(args) == 2
+        one_line_error(capsys, "is a file")
+    assert afile.read_text() == "keep me"
 
 
-# ----- the routing study -----
-def test_paired_bootstrap_on_known_data():
-    import study
-    same = {0: np.ones(40), 1: np.zeros(40)}
-    assert study.paired_bootstrap(same, same)[:3] == (0.0, 0.0, 0.0)
-    a = {s: np.zeros(50) for s in range(3)}
-    b = {s: np.r_[np.ones(25), np.zeros(25)] for s in range(3)}
-    b[9] = np.ones(50)  # a seed without a partner does not count
-    d, lo, hi, n = study.paired_bootstrap(a, b)
-    assert n == 3 and d == 0.5
-    # 150 paired episodes, half improved: the normal approximation gives about +-0.08
-    assert 0.38 < lo < 0.46 and 0.54 < hi < 0.62, (lo, hi)
-    with pytest.raises(ValueError):
-        study.paired_bootstrap({0: np.ones(3)}, {0: np.ones(4)})
+TRAIN_REFUSED = [  # (flags, a flag the refusal names): each combination would ignore that flag
+    (["--eval-only", __file__, "--compare"], "--compare"),
+    (["--eval-only", __file__, "--resume"], "--resume"),
+    (["--eval-only", __file__, "--steps", "5"], "--steps"),
+    (["--eval-only", __file__, "--demos", "5"], "--demos"),
+    (["--eval-only", __file__, "--lr", "0.1"], "--lr"),
+    (["--eval-only", __file__, "--seed", "1"], "--seed"),
+    (["--eval-only", __file__, "--layers", "8"], "--layers"),
+    (["--levels", "1"], "--levels"),
+    (["--suite-episodes", "3"], "--suite-episodes"),
+    (["--compare", "--routing", "global"], "--routing"),
+    (["--compare", "--resume", "x.pt"], "--resume"),
+    (["--routing", "global", "--radius", "2"], "--radius"),
+    (["--key-share", "0", "--key-frames", "2"], "--key-frames"),
+]
+TRAIN_READ = [  # combinations whose every flag is read
+    ["--eval-only", "x.pt", "--tiny", "--perturb", "all", "--levels", "1", "--eval-episodes", "3",
+     "--suite-episodes", "2", "--threads", "1", "--device", "cpu"],
+    ["--compare", "--resume", "--radius", "2", "--steps", "5"],
+    ["--routing", "lira", "--radius", "2"],
+    ["--image-size", "32", "--chunk", "8"],
+    ["--key-share", "0.5", "--key-frames", "2"],
+]
 
 
-def test_beside_paper_tables_pool_what_ran_and_mark_the_rest():
-    import study
-    stats = {"one-to-one": {"seeds": [0, 1], "nominal": [190, 200, 0.9, 0.97],
-                            "suite": [700, 1400, 0.47, 0.53]},
-             "lira": {"seeds": [0], "nominal": [99, 100, 0.9, 1.0], "suite": None}}
-    text = study.format_beside_paper(stats)
-    window, budget = text.split("\n\n")
-    rows = {line.split(" | ")[0].strip("| "): line.strip("|").split(" | ")[1:]
-            for line in window.splitlines()[2:]}
-    assert [x.strip() for x in rows["paper, LIBERO-Long"]] == ["95.4", "96.2", "97.6", "96.4", "93.7"]
-    assert [x.strip() for x in rows["here, nominal (seeds)"]] == ["95.0 (2)", "-", "99.0 (1)", "-", "-"]
-    assert [x.strip() for x in rows["here, suite average (seeds)"]] == ["50.0 (2)", "-", "-", "-", "-"]
-    assert budget.splitlines()[0] == "| query budget | last-layer | last-layer-3M | lira |"
-    assert "| here, nominal (seeds) | - | - | 99.0 (1) |" in budget
+@pytest.mark.parametrize("extra,needle", TRAIN_REFUSED)
+def test_train_refuses_a_flag_its_mode_would_ignore(tmp_path, capsys, extra, needle):
+    assert train.main(extra + ["--out", str(tmp_path / "o"), "--cache", str(tmp_path / "c")]
+                      if "--eval-only" not in extra else extra + ["--out", str(tmp_path / "o")]) == 2
+    one_line_error(capsys, needle, "would be ignored")
+    assert not (tmp_path / "o").exists() and not (tmp_path / "c").exists()
 
 
-def test_attention_by_distance_on_a_known_case():
-    import study
-    # PFB 0 sees layers 0, 1; PFB 1 sees 0, 1, 2 (+ a far layer 3); shares with E^p sum to 1
-    rec = {"config": "x", "attention_mass": [
-        {"layers": {"0": 0.5, "1": 0.25}, "proprio": 0.25},
-        {"layers": {"0": 0.1, "1": 0.2, "2": 0.3, "3": 0.3}, "proprio": 0.1}]}
-    rows = study.attention_by_distance([rec, {**rec, "attention_mass": []}])
-    matched, near, far, prop, seeds = rows["x"]
-    assert seeds == 1
-    assert matched == pytest.approx((0.5 + 0.2) / 2) and near == pytest.approx((0.25 + 0.4) / 2)
-    assert far == pytest.approx(0.3 / 2) and prop == pytest.approx(0.35 / 2)
-    assert matched + near + far + prop == pytest.approx(1.0)
-    assert "| x | 0.35 | 0.33 | 0.15 | 0.17 | 1 |" in study.format_attention_by_distance(study.attention_by_distance([rec]))
+@pytest.mark.parametrize("argv", TRAIN_READ)
+def test_train_accepts_combinations_whose_every_flag_is_read(argv):
+    args = train.build_parser().parse_args(argv)
+    train.refuse_ignored(args, train.mode_rules(args))
 
 
-def test_attention_probe_shares(tmp_path):
-    import train
-    cfg = LiraConfig.tiny(image_size=32, width=32, heads=2, mlp_hidden=64, decoder_width=32,
-                          decoder_heads=2, decoder_mlp_hidden=64, keypoints=4, layers=5)
-    policy = LiraPolicy(cfg)
-    probe = train.AttentionProbe(policy)
-    policy.predict_chunk(fake_batch(cfg, 4))
-    att = probe.close()
-    assert att["frames"] == 4 and len(att["pfb"]) == 5
-    for i, m in enumerate(att["pfb"]):
-        assert [int(l) for l in m["layers"]] == lira.routing_table(cfg)[i][1]
-        assert min(m["layers"].values()) >= 0 and m["proprio"] >= 0
-        assert abs(sum(m["layers"].values()) + m["proprio"] - 1) < 1e-6, m
-        assert m["gate"] == 0.0
-    assert not any(b.bridge.record for b in policy.decoder.blocks)
+# ---------------------------------------------------------------------------------------------
+# Reliability: one run per folder, signals, failed writes
+# ---------------------------------------------------------------------------------------------
 
+@pytest.mark.parametrize("mode", ["run", "compare", "eval-only"])
+def test_a_second_run_into_a_folder_in_use_is_refused(trained, tmp_path, capsys, mode):
+    """OUT/.lock names a live process (here our parent): the run is refused before any work,
+    naming the folder and that process, and leaves the lock to its holder."""
+    holder, folder = os.getppid(), tmp_path / "busy"
+    args = small_args(tmp_path, "busy") + (["--compare"] if mode == "compare" else [])
+    if mode == "eval-only":
+        args = ["--eval-only", str(trained / "run" / "checkpoint.pt"), "--out", str(folder), *EVAL_FLAGS]
+        folder = folder / "eval-seed10000000-n2"
+    folder.mkdir(parents=True)
+    token = sim.process_token(holder)
+    (folder / ".lock").write_text(token)
+    assert train.main(args) == 2
+    one_line_error(capsys, str(folder), f"process {holder}")
+    assert sorted(p.name for p in folder.iterdir()) == [".lock"] and (folder / ".lock").read_text() == token
+    assert not (tmp_path / "cache").exists(), "demos were collected before the refusal"
+
+
+def test_a_stale_run_lock_is_taken_over(trained, tmp_path):
+    """A lock whose writer is gone, or whose PID now names another process, does not stop a
+    run: here PID 1 in a token of the old format."""
+    out = tmp_path / "stale"
+    out.mkdir()
+    (out / ".lock").write_text("1")
+    args = SMALL_FLAGS + ["--cache", str(trained / "cache"), "--out", str(out), "--steps", "2",
+                          "--eval-episodes", "1"]
+    assert train.main(args) == 0
+    assert (out / "metrics.json").exists() and not (out / ".lock").exists()
+    for stale in (f"{dead_pid()}:1", pid1_stale_token()):
+        (out / ".lock").write_text(stale)
+        with train.claim_folder(str(out)):
+            assert (out / ".lock").read_text() == sim.process_token(), stale
+        assert not (out / ".lock").exists()
+
+
+PHASES = {  # phase -> (extra flags, the output line that shows it started, what is on disk)
+    "demos": (["--demos", "60", "--workers", "2", "--log-every", "0.5"], "[demos] ",
+              "no checkpoint had been written yet"),
+    "train": (["--steps", "100000", "--log-every", "0.5"],  # a line after the step-3 checkpoint
+              lambda line: bool(re.match(r"\[train\] .* step ([4-9]|\d\d+)/", line)),
+              "the last complete checkpoint is intact"),
+    "eval": (["--eval-episodes", "5000", "--log-every", "0.3"], "/5000 success",
+             "no results were written"),
+}
+
+
+@pytest.mark.parametrize("phase,sig,code,word", [
+    ("demos", signal.SIGINT, 130, "interrupted"), ("demos", signal.SIGTERM, 143, "terminated"),
+    ("train", signal.SIGINT, 130, "interrupted"), ("train", signal.SIGTERM, 143, "terminated"),
+    ("eval", signal.SIGTERM, 143, "terminated")])
+def test_ctrl_c_and_sigterm_in_every_phase(trained, tmp_path, capsys, phase, sig, code, word):
+    """Ctrl-C (130) and SIGTERM (143), each sent once the phase has started: one line saying
+    what is on disk, no traceback, no process left (demo workers included), no lock left, no
+    partial cache; while training, a second run into the same folder is refused."""
+    extra, marker, on_disk = PHASES[phase]
+    cache = tmp_path / "cache" if phase == "demos" else trained / "cache"
+    out = tmp_path / "run"
+    cmd = [sys.executable, "train.py", *SMALL_FLAGS, "--cache", str(cache), "--out", str(out),
+           "--threads", "1", *extra]  # two threads are slower for this model, and spin
+    if phase == "eval":
+        out = tmp_path / "ev" / "eval-seed10000000-n5000"
+        cmd = [sys.executable, "train.py", "--eval-only", str(trained / "run" / "checkpoint.pt"),
+               "--eval-batch", "2", "--eval-steps", "20", "--out", str(tmp_path / "ev"),
+               "--threads", "1", *extra]
+
+    def second_run(proc):
+        if phase == "train":
+            assert train.main(SMALL_FLAGS + ["--cache", str(cache), "--out", str(out)]) == 2
+            one_line_error(capsys, str(out), f"process {proc.pid}")
+
+    rc, stdout, err = interrupt_when(cmd, marker, sig, second_run)
+    assert rc == code, (rc, err[-2000:])
+    assert err.strip().splitlines()[-1].startswith(f"train.py: {word}; {on_disk}"), err[-2000:]
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err[-2000:]
+    assert not (out / ".lock").exists(), "the run folder is still locked"
+    assert not list(cache.glob("*.lock")) and not list(cache.glob("*.tmp")), list(cache.iterdir())
+    if phase == "demos":
+        assert not list(cache.glob("*.npz")), "a partial cache was left"
+    if phase == "train":
+        assert str(out / "checkpoint.pt") in err, err
+        _, payload = train.load_policy(str(out / "checkpoint.pt"))  # complete and loadable
+        assert payload["step"] >= 3 and payload["step"] % 3 == 0, payload["step"]
+    if phase == "eval":
+        assert not (out / "metrics.json").exists()
+
+
+def full_disk(monkeypatch, module, name, when=lambda *a, **k: True):
+    """Make module.name raise ENOSPC (a full disk) on the calls for which when(*args) holds."""
+    real = getattr(module, name)
+
+    def write(*args, **kw):
+        if when(*args, **kw):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(*args, **kw)
+    monkeypatch.setattr(module, name, write)
+
+
+def test_full_disk_while_saving_a_checkpoint(trained, capsys, monkeypatch):
+    """The step-6 checkpoint cannot be written: exit 1, one line naming the file, the full
+    disk and what is on disk; the step-3 checkpoint stays intact and loadable."""
+    full_disk(monkeypatch, torch, "save",
+              lambda obj, *a, **k: isinstance(obj, dict) and obj.get("step") == 6)
+    out = trained / "full"
+    assert train.main(small_args(trained, "full")) == 1
+    ckpt = str(out / "checkpoint.pt")
+    one_line_error(capsys, f"cannot write the checkpoint {ckpt}", "disk is full",
+                   f"the last complete checkpoint is intact ({ckpt})")
+    _, payload = train.load_policy(ckpt)
+    assert payload["step"] == 3
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt"], sorted(out.iterdir())
+
+
+@pytest.mark.xfail(strict=True, reason="train.write_json writes metrics.json with a plain open(): "
+                   "a full disk is reported without the file's name and leaves "
+                   "metrics.json.<pid>.tmp behind (reported to the lead, not fixed here)")
+def test_full_disk_while_writing_the_metrics(trained, capsys, monkeypatch):
+    full_disk(monkeypatch, json, "dump")
+    out = trained / "full-metrics"
+    assert train.main(small_args(trained, "full-metrics", "--steps", "3", "--eval-episodes", "1")) == 1
+    one_line_error(capsys, str(out / "metrics.json"), "disk is full",
+                   "the last complete checkpoint is intact")
+    assert not list(out.glob("*.tmp")), sorted(p.name for p in out.iterdir())
+
+
+def test_full_disk_while_caching_demos(tmp_path, capsys, monkeypatch):
+    full_disk(monkeypatch, np, "savez")
+    assert train.main(small_args(tmp_path)) == 1
+    path = small_cache_path(tmp_path / "cache")
+    one_line_error(capsys, f"cannot write the demo cache {path}", "disk is full",
+                   "no checkpoint had been written yet")
+    assert list((tmp_path / "cache").iterdir()) == [], "a partial cache, temp file or lock was left"
+    assert not (tmp_path / "run" / ".lock").exists()
+
+
+# =============================================================================================
+# study.py
+# =============================================================================================
+
+# ---------------------------------------------------------------------------------------------
+# The study's runs: skipped when done, one process per run, the committed report
+# ---------------------------------------------------------------------------------------------
 
 def test_study_skips_finished_runs_and_refuses_another_config(tmp_path, capsys, monkeypatch):
-    import study
-    import train
     args = ["--smoke", "--configs", "last-layer", "--other-seeds", "0", "--levels", "1",
             "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "study")]
     assert study.main(args) == 0
@@ -1549,209 +2285,30 @@ def test_study_skips_finished_runs_and_refuses_another_config(tmp_path, capsys, 
     assert study.main(args) == 0
     assert capsys.readouterr().out.count("done earlier, skipped") == 1
     # a committed report is enough: the run folder may be gone (another machine, a new clone)
-    import shutil
     shutil.rmtree(tmp_path / "study" / "last-layer-seed0")
     assert study.main(args) == 0
     assert capsys.readouterr().out.count("done earlier, skipped") == 1
     before = (tmp_path / "study" / "study.json").read_text()
     assert study.main(args + ["--steps", "7"]) == 2  # another recipe in the same folder
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "steps" in err, err
+    one_line_error(capsys, "steps")
     assert (tmp_path / "study" / "study.json").read_text() == before
-
-
-def test_save_removes_temp_files_left_by_a_killed_save_only(tmp_path):
-    """A dead process's leftover temp file goes; a live run's (saving into the same folder) and
-    another file's stay."""
-    path = tmp_path / "checkpoint.pt"
-    dead = subprocess.Popen([sys.executable, "-c", "pass"])
-    dead.wait()
-    live = os.getppid()
-    (tmp_path / f"checkpoint.pt.{dead.pid}.abc123.tmp").write_bytes(b"half a checkpoint")
-    (tmp_path / f"checkpoint.pt.{live}.def456.tmp").write_bytes(b"a live run's save")
-    (tmp_path / "other.pt.1.x.tmp").write_bytes(b"not ours")
-    lira.save_atomic({"format": lira.CHECKPOINT_FORMAT, "x": torch.ones(2)}, str(path))
-    assert sorted(p.name for p in tmp_path.iterdir()) == [
-        "checkpoint.pt", f"checkpoint.pt.{live}.def456.tmp", "other.pt.1.x.tmp"]
-    assert torch.equal(torch.load(path, weights_only=True)["x"], torch.ones(2))
-
-
-def test_every_suite_instruction_fits_the_word_budget():
-    """The language category measures the policy, not a truncating tokenizer."""
-    cfg = LiraConfig.tiny()
-    assert cfg.max_words >= sim.MAX_INSTRUCTION_WORDS
-    for text in sim.all_instructions():
-        words = sim.instruction_words(text)
-        assert len(words) <= cfg.max_words, text
-        ids = lira.tokenize([text], cfg.max_words)[0]
-        assert int((ids != 0).sum()) == len(words), text  # nothing cut
-
-
-def test_demo_collection_lock(tmp_path):
-    """Runs side by side collect the same demos once: a live collector is waited for, a dead
-    one's lock is taken over."""
-    import threading
-    import train
-    path = str(tmp_path / "demos-x.npz")
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                          capture_output=True, text=True).stdout.strip()
-    (tmp_path / "demos-x.npz.lock").write_text(dead)
-    lock = train.claim_collection(path)
-    assert lock == path + ".lock" and open(lock).read() == str(os.getpid())
-    threading.Timer(0.5, lambda: open(path, "wb").close()).start()  # the "other" collector ends
-    assert train.claim_collection(path) is None  # we hold the lock as that other process here
-    os.remove(lock)
-
-
-# ----- augmentation and the evaluation record -----
-def test_random_shift_crops_a_shifted_window_of_the_padded_image():
-    import train
-    g = torch.Generator().manual_seed(0)
-    img = torch.arange(2 * 8 * 8 * 3, dtype=torch.int64).remainder(251).to(torch.uint8)
-    img = img.view(2, 8, 8, 3)  # (B, S, S, 3)
-    batch = {"agentview": img, "wrist": img.clone(), "proprio": torch.zeros(2, 8)}
-    out = train.random_shift(batch, 2, g)
-    assert out["agentview"].shape == img.shape and out["agentview"].dtype == torch.uint8
-    assert out["proprio"] is batch["proprio"]
-    padded = torch.nn.functional.pad(img.permute(0, 3, 1, 2).float(), (2,) * 4, mode="replicate")
-    padded = padded.permute(0, 2, 3, 1).to(torch.uint8)  # (B, 12, 12, 3)
-    for b in range(2):  # every output is some 8x8 window of the padded image
-        windows = [(dy, dx) for dy in range(5) for dx in range(5)
-                   if torch.equal(padded[b, dy:dy + 8, dx:dx + 8], out["agentview"][b])]
-        assert windows, f"sample {b} is not a crop of its padded image"
-    again = train.random_shift(batch, 2, torch.Generator().manual_seed(0))
-    assert torch.equal(again["agentview"], out["agentview"]), "the same generator state must give the same shifts"
-    assert torch.equal(train.random_shift(batch, 0, g)["wrist"], img)
-
-
-def test_evaluation_records_how_far_each_failure_got(tmp_path):
-    import train
-    assert train.main(small_args(tmp_path, "stages", "--steps", "2", "--eval-episodes", "2")) == 0
-    m = json.loads((tmp_path / "stages" / "metrics.json").read_text())
-    stages = dict(m["failures_by_stage"])
-    wrong = stages.pop("hand_at_another_cube")
-    assert set(stages) == set(sim.STAGES[:-1])
-    assert sum(stages.values()) == m["n_episodes"] - m["n_success"] >= wrong >= 0
-    assert all(e["nearest_cube_at_end"] in sim.COLORS for e in m["episodes"])
-    assert all(e["best_stage"] in sim.STAGES for e in m["episodes"])
-    probe = m["grounding_probe"]  # the default aux reading, "each": one estimate per layer
-    assert probe["frames"] == m["n_episodes"] and len(probe["layers"]) == m["config"]["layers"]
-    assert all(l["median_cm"] >= 0 and 0 <= l["wrong_cube"] <= 1 for l in probe["layers"])
-
-
-class _CubeOracle:
-    """Stands in for a policy in grounding_probe: puts the named cube (offset=0) or the next
-    colour's cube (offset=1) of each environment's scene at every one of `reads` layers."""
-
-    def __init__(self, envs, offset, reads=2):
-        self.envs, self.offset, self.reads = envs, offset, reads
-
-    def predict_aux(self, obs):
-        rows = []
-        for env, instruction in zip(self.envs, obs["instruction"]):
-            colour = sim.COLORS[(sim.COLORS.index(env.target) + self.offset) % len(sim.COLORS)]
-            rows.append(np.tile(env.cube_positions()[colour], (self.reads, 1)))
-        est = torch.tensor(np.stack(rows), dtype=torch.float32)  # (B, reads, 3)
-        return torch.cat([est, torch.zeros(len(rows), self.reads, 9)], -1)  # (B, reads, 12)
-
-
-def test_grounding_probe_scores_the_named_cube_right_and_another_cube_wrong():
-    import train
-    envs = [sim.PickPlaceEnv(sim.SimConfig(image_size=32)) for _ in range(2)]
-    seeds = [10_000_000 + k for k in range(3)]  # two waves, the second not full
-    right = train.grounding_probe(_CubeOracle(envs, 0), envs, seeds, torch.device("cpu"))
-    assert right["frames"] == 3 and len(right["layers"]) == 2
-    assert all(l["median_cm"] < 1e-3 and l["wrong_cube"] == 0 for l in right["layers"])
-    wrong = train.grounding_probe(_CubeOracle(envs, 1), envs, seeds, torch.device("cpu"))
-    assert all(l["wrong_cube"] == 1 and l["median_cm"] > 2 for l in wrong["layers"])
-    for env in envs:
-        env.close()
-
-
-def test_batches_oversample_key_frames_only_when_asked():
-    """key_share = 0 draws exactly what uniform sampling draws; key_share = 0.5 draws half the
-    batch from the key frames: each episode's first key_frames frames and the key_frames up to
-    each change of the gripper label, never across episodes."""
-    import train
-    lengths = np.array([5, 12, 3, 20])
-    n = int(lengths.sum())
-    grip = np.concatenate([[-1] * 5, [-1] * 6 + [1] * 4 + [-1] * 2, [1] * 3, [-1] * 20])
-    actions = np.zeros((n, 4), np.float32)
-    actions[:, 3] = grip  # changes at frame 11 (close) and 15 (open) of episode 1 only
-    demos = {"lengths": lengths, "instructions": np.array(["put the red cube on the plate"] * 4),
-             "proprio": np.zeros((n, 8), np.float32), "privileged": np.zeros((n, 6), np.float32),
-             "cubes": np.zeros((n, 9), np.float32), "actions": actions}
-    data = train.ChunkDataset(demos, LiraConfig.tiny())
-    openings = {0, 1, 2, 3, 5, 6, 7, 8, 17, 18, 19, 20, 21, 22, 23}  # episode 2 has 3 frames
-    assert set(data.key_frame_index(4).tolist()) == openings | {8, 9, 10, 11, 12, 13, 14, 15}
-    assert set(data.key_frame_index(1).tolist()) == {0, 5, 17, 20, 11, 15}
-    uniform = train.TrainConfig(batch_size=64, key_share=0.0)
-    assert np.array_equal(data.sample(uniform, torch.Generator().manual_seed(3)),
-                          torch.randint(n, (64,), generator=torch.Generator().manual_seed(3)).numpy())
-    tcfg = train.TrainConfig(batch_size=64, key_share=0.5, key_frames=4, key_events="both")
-    idx = data.sample(tcfg, torch.Generator().manual_seed(3))
-    assert idx.shape == (64,) and idx.min() >= 0 and idx.max() < n
-    assert set(idx[:32].tolist()) <= set(data.key_frame_index(4).tolist())
-    assert len(set(idx[:32].tolist())) > 4 and not set(idx[32:].tolist()) <= set(data.key_frame_index(4).tolist())
-    assert np.array_equal(idx, data.sample(tcfg, torch.Generator().manual_seed(3)))
-    start = train.TrainConfig(batch_size=64, key_share=0.5, key_frames=4, key_events="start")
-    idx = data.sample(start, torch.Generator().manual_seed(3))
-    offset = idx - data.starts[data.episode[idx]]  # frame number inside its episode
-    assert (offset[:32] < 4).all() and len(set(data.episode[idx[:32]])) > 1
-    g = torch.Generator().manual_seed(3)  # the draws of commit 3bb8cfd's --start-share 0.5
-    old = torch.randint(n, (64,), generator=g).numpy()
-    ep, off = torch.randint(4, (32,), generator=g).numpy(), torch.randint(4, (32,), generator=g).numpy()
-    old[:32] = data.starts[ep] + np.minimum(off, lengths[ep] - 1)
-    assert np.array_equal(idx, old)
-    with pytest.raises(ValueError, match="key_events"):
-        train.TrainConfig(key_events="grip")
-    with pytest.raises(ValueError, match="key_share"):
-        train.TrainConfig(key_share=1.5)
-    with pytest.raises(ValueError, match="key_frames"):
-        train.TrainConfig(key_frames=0)
-
-
-@pytest.mark.parametrize("words_first", [False, True])
-def test_word_order_decides_whether_camera_tokens_see_the_instruction(words_first):
-    """Causal attention: camera tokens see the words only when the words come first; the
-    queries (last) see them either way; an empty instruction gives finite features."""
-    torch.manual_seed(0)
-    cfg = LiraConfig.tiny(image_size=32, width=32, heads=2, mlp_hidden=64, keypoints=4,
-                          film=False, words_first=words_first)
-    vlm = lira.TinyVLM(cfg).eval()
-    img = torch.randint(0, 255, (1, 32, 32, 3), dtype=torch.uint8)
-    a = lira.tokenize(["put the red cube on the plate"], cfg.max_words)
-    b = lira.tokenize(["put the blue cube on the plate"], cfg.max_words)
-    with torch.no_grad():
-        (ha, va, _), (hb, _, _) = vlm([img, img], a), vlm([img, img], b)
-        h0, _, _ = vlm([img, img], lira.tokenize([""], cfg.max_words))
-    n_cam = cfg.n_cameras * (cfg.grid ** 2 + cfg.keypoints)
-    cams = slice(cfg.max_words, cfg.n_task) if words_first else slice(0, n_cam)
-    moved = (ha[-1][:, cams] - hb[-1][:, cams]).abs().max().item()
-    assert (moved > 1e-4) == words_first, moved
-    assert (ha[-1][:, -cfg.queries:] - hb[-1][:, -cfg.queries:]).abs().max() > 1e-4
-    assert va.shape == (1, cfg.n_task) and int(va.sum()) == n_cam + 7
-    assert all(torch.isfinite(h).all() for h in h0)
 
 
 def test_study_side_by_side_skips_a_run_another_process_holds(tmp_path, capsys, monkeypatch):
     """Two studies in one folder: a run whose lock a live process holds is skipped, not run
     twice; a lock left by a dead process is taken over; no lock is left behind."""
-    import study
     args = ["--smoke", "--configs", "last-layer", "--other-seeds", "0", "1", "--levels", "1",
             "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "study")]
     held, stale = tmp_path / "study" / "last-layer-seed0", tmp_path / "study" / "last-layer-seed1"
     held.mkdir(parents=True), stale.mkdir(parents=True)
-    (held / "study-run.lock").write_text(str(os.getppid()))  # alive, and not us
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                          capture_output=True, text=True).stdout.strip()
-    (stale / "study-run.lock").write_text(dead)
+    (held / "study-run.lock").write_text(sim.process_token(os.getppid()))  # alive, and not us
+    (stale / "study-run.lock").write_text(f"{dead_pid()}:1")
     ran = []
     real = study.study_run
     monkeypatch.setattr(study, "study_run", lambda name, c, t, *a: ran.append(t.seed) or real(name, c, t, *a))
     assert study.main(args) == 0
     assert ran == [1], ran
-    assert "is running it; skipped" in capsys.readouterr().out
+    assert f"process {os.getppid()} is running it; skipped" in capsys.readouterr().out
     assert not (stale / "study-run.lock").exists() and (held / "study-run.lock").exists()
     report = json.loads((tmp_path / "study" / "study.json").read_text())
     assert {(r["config"], r["seed"]) for r in report["runs"]} == {("last-layer", 1)}
@@ -1760,13 +2317,11 @@ def test_study_side_by_side_skips_a_run_another_process_holds(tmp_path, capsys, 
 def test_the_committed_study_report_still_matches_its_settings():
     """docs/study.json was made before key_share existed: its manifest must still match the
     settings its README command gives (uniform sampling), or the study could not be resumed."""
-    import dataclasses
-    import study
-    import train
-    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "docs", "study.json")
+    path = os.path.join(ROOT, "docs", "study.json")
     if not os.path.exists(path):
         pytest.skip("no committed study report")
-    report = json.load(open(path))
+    with open(path) as f:
+        report = json.load(f)
     command = report["runs"][0]["command"].split()
     args = train.build_parser().parse_args(command[2:])
     train.refuse_ignored(args, train.mode_rules(args))
@@ -1775,93 +2330,99 @@ def test_the_committed_study_report_still_matches_its_settings():
     assert m == report["manifest"]
 
 
-# ----- the restructure changed nothing that learns; the command line tells the truth -----
-def test_first_losses_and_demos_are_those_of_the_code_before_the_restructure(trained):
-    """Computed with commit 9736552's train.py (SMALL, seed 0, one torch thread): a change in
-    the demos, the sampler, the model, the optimiser or the schedule moves these numbers."""
-    before = [7.242796897888184, 6.588708877563477, 10.071819305419922, 6.790715217590332,
-              8.1243257522583]
-    got = [loss for _, loss in read_losses(trained / "run")[:5]]
-    assert got == pytest.approx(before, rel=1e-5), (got, before)
-    m = json.loads((trained / "run" / "metrics.json").read_text())
-    with np.load(m["demo_cache"]) as d:
-        assert d["lengths"].tolist() == [44, 40, 50] and d["seeds"].tolist() == [0, 1, 2]
-
-
-def test_another_seed_gives_other_demos_and_another_loss_curve(trained):
-    import train
-    assert train.main(small_args(trained, "seed1", "--seed", "1", "--steps", "3",
-                                 "--eval-episodes", "1")) == 0
-    a, b = (json.loads((trained / r / "metrics.json").read_text()) for r in ("run", "seed1"))
-    assert a["demo_cache"] != b["demo_cache"]
-    with np.load(a["demo_cache"]) as da, np.load(b["demo_cache"]) as db:
-        assert db["seeds"].tolist() == [100_000, 100_001, 100_002]
-        assert da["actions"].shape != db["actions"].shape or not np.array_equal(da["actions"], db["actions"])
-    got = [loss for _, loss in read_losses(trained / "seed1")]
-    assert got == pytest.approx([6.75535774230957, 8.809020042419434, 8.758990287780762], rel=1e-5), got
-    assert got != [loss for _, loss in read_losses(trained / "run")[:3]]
-
-
 def test_report_only_rewrites_the_committed_report(tmp_path):
     """study.py --report-only on a copy of docs/study.json writes the committed docs/study.md."""
-    import shutil
-    import study
-    root = os.path.dirname(os.path.abspath(__file__))
-    if not os.path.exists(os.path.join(root, "docs", "study.json")):
+    if not os.path.exists(os.path.join(ROOT, "docs", "study.json")):
         pytest.skip("no committed study report")
     (tmp_path / "rep").mkdir()
-    shutil.copy(os.path.join(root, "docs", "study.json"), tmp_path / "rep")
+    shutil.copy(os.path.join(ROOT, "docs", "study.json"), tmp_path / "rep")
     assert study.main(["--demos", "1000", "--steps", "6000", "--key-share", "0", "--aux-layers",
                        "last", "--out", str(tmp_path / "runs"), "--report", str(tmp_path / "rep"),
                        "--report-only"]) == 0
-    with open(os.path.join(root, "docs", "study.md")) as f:
+    with open(os.path.join(ROOT, "docs", "study.md")) as f:
         assert (tmp_path / "rep" / "study.md").read_text() == f.read()
 
 
-TRAIN_REFUSED = [  # (flags, a flag the refusal names): each combination would ignore that flag
-    (["--eval-only", __file__, "--compare"], "--compare"),
-    (["--eval-only", __file__, "--resume"], "--resume"),
-    (["--eval-only", __file__, "--steps", "5"], "--steps"),
-    (["--eval-only", __file__, "--demos", "5"], "--demos"),
-    (["--eval-only", __file__, "--lr", "0.1"], "--lr"),
-    (["--eval-only", __file__, "--seed", "1"], "--seed"),
-    (["--eval-only", __file__, "--layers", "8"], "--layers"),
-    (["--eval-only", __file__, "--obs", "privileged"], "--obs"),
-    (["--levels", "1"], "--levels"),
-    (["--suite-episodes", "3"], "--suite-episodes"),
-    (["--compare", "--routing", "global"], "--routing"),
-    (["--compare", "--resume", "x.pt"], "--resume"),
-    (["--routing", "global", "--radius", "2"], "--radius"),
-    (["--obs", "privileged", "--width", "32"], "--width"),
-    (["--obs", "privileged", "--compare"], "--compare"),
-    (["--key-share", "0", "--key-frames", "2"], "--key-frames"),
-]
-TRAIN_READ = [  # combinations whose every flag is read
-    ["--eval-only", "x.pt", "--tiny", "--perturb", "all", "--levels", "1", "--eval-episodes", "3",
-     "--suite-episodes", "2", "--target", "red", "--threads", "1", "--device", "cpu"],
-    ["--compare", "--resume", "--radius", "2", "--steps", "5"],
-    ["--routing", "lira", "--radius", "2"],
-    ["--obs", "privileged", "--image-size", "32", "--chunk", "8"],
-    ["--key-share", "0.5", "--key-frames", "2", "--key-events", "both"],
-]
+# ---------------------------------------------------------------------------------------------
+# Its statistics and tables, on known data
+# ---------------------------------------------------------------------------------------------
+
+def test_paired_bootstrap_on_known_data():
+    same = {0: np.ones(40), 1: np.zeros(40)}
+    assert study.paired_bootstrap(same, same)[:3] == (0.0, 0.0, 0.0)
+    a = {s: np.zeros(50) for s in range(3)}
+    b = {s: np.r_[np.ones(25), np.zeros(25)] for s in range(3)}
+    b[9] = np.ones(50)  # a seed without a partner does not count
+    d, lo, hi, n = study.paired_bootstrap(a, b)
+    assert n == 3 and d == 0.5
+    # 150 paired episodes, half improved: the normal approximation gives about +-0.08
+    assert 0.38 < lo < 0.46 and 0.54 < hi < 0.62, (lo, hi)
+    with pytest.raises(ValueError):
+        study.paired_bootstrap({0: np.ones(3)}, {0: np.ones(4)})
 
 
-@pytest.mark.parametrize("extra,needle", TRAIN_REFUSED)
-def test_train_refuses_a_flag_its_mode_would_ignore(tmp_path, capsys, extra, needle):
-    import train
-    assert train.main(extra + ["--out", str(tmp_path / "o"), "--cache", str(tmp_path / "c")]
-                      if "--eval-only" not in extra else extra + ["--out", str(tmp_path / "o")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and needle in err and "would be ignored" in err, err
-    assert not (tmp_path / "o").exists() and not (tmp_path / "c").exists()
+def test_beside_paper_tables_pool_what_ran_and_mark_the_rest():
+    stats = {"one-to-one": {"seeds": [0, 1], "nominal": [190, 200, 0.9, 0.97],
+                            "suite": [700, 1400, 0.47, 0.53]},
+             "lira": {"seeds": [0], "nominal": [99, 100, 0.9, 1.0], "suite": None}}
+    text = study.format_beside_paper(stats)
+    window, budget = text.split("\n\n")
+    rows = {line.split(" | ")[0].strip("| "): line.strip("|").split(" | ")[1:]
+            for line in window.splitlines()[2:]}
+    assert [x.strip() for x in rows["paper, LIBERO-Long"]] == ["95.4", "96.2", "97.6", "96.4", "93.7"]
+    assert [x.strip() for x in rows["here, nominal (seeds)"]] == ["95.0 (2)", "-", "99.0 (1)", "-", "-"]
+    assert [x.strip() for x in rows["here, suite average (seeds)"]] == ["50.0 (2)", "-", "-", "-", "-"]
+    assert budget.splitlines()[0] == "| query budget | last-layer | last-layer-3M | lira |"
+    assert "| here, nominal (seeds) | - | - | 99.0 (1) |" in budget
 
 
-@pytest.mark.parametrize("argv", TRAIN_READ)
-def test_train_accepts_combinations_whose_every_flag_is_read(argv):
-    import train
-    args = train.build_parser().parse_args(argv)
-    train.refuse_ignored(args, train.mode_rules(args))
+def test_attention_by_distance_on_a_known_case():
+    # PFB 0 sees layers 0, 1; PFB 1 sees 0, 1, 2 (+ a far layer 3); shares with E^p sum to 1
+    rec = {"config": "x", "attention_mass": [
+        {"layers": {"0": 0.5, "1": 0.25}, "proprio": 0.25},
+        {"layers": {"0": 0.1, "1": 0.2, "2": 0.3, "3": 0.3}, "proprio": 0.1}]}
+    rows = study.attention_by_distance([rec, {**rec, "attention_mass": []}])
+    matched, near, far, prop, seeds = rows["x"]
+    assert seeds == 1
+    assert matched == pytest.approx((0.5 + 0.2) / 2) and near == pytest.approx((0.25 + 0.4) / 2)
+    assert far == pytest.approx(0.3 / 2) and prop == pytest.approx(0.35 / 2)
+    assert matched + near + far + prop == pytest.approx(1.0)
+    assert "| x | 0.35 | 0.33 | 0.15 | 0.17 | 1 |" in study.format_attention_by_distance(study.attention_by_distance([rec]))
 
+
+# ---------------------------------------------------------------------------------------------
+# The profiler
+# ---------------------------------------------------------------------------------------------
+
+def test_profile_command_reports_every_part_and_times_the_loops_step(tmp_path, monkeypatch):
+    """study.py --profile times train.train_step, the function the training loop calls: every
+    step it times (5 warm-up + 2) and every step of the train() run after it go through it;
+    the timed parts account for the measured step time."""
+    calls, real = [], train.train_step
+    monkeypatch.setattr(train, "train_step", lambda *a, **k: calls.append(1) or real(*a, **k))
+    out = tmp_path / "prof"
+    assert study.main(["--profile", "--smoke", "--profile-steps", "2", "--profile-demos", "1",
+                       "--cache", str(tmp_path / "cache"), "--out", str(out)]) == 0
+    assert len(calls) == 5 + 2 + 2, len(calls)
+    prof = json.loads((out / "profile.json").read_text())
+    split, step = prof["train_step"]["split_ms"], prof["train_step"]["ms_per_step"]
+    parts = {k: v for k, v in split.items() if k != "other"}
+    assert set(parts) == {"data", "vision", "vlm", "decoder", "heads+loss", "backward",
+                          "optimizer"}, split
+    assert all(v > 0 for v in parts.values()), split
+    # the parts are disjoint stretches of the step: their sum is at most the step (a part
+    # counted twice passes it) and, besides loop overhead, all of it (a part left out falls short)
+    left = step - sum(parts.values())
+    assert -1e-6 * step <= left < 0.15 * step, (left, step, split)
+    demo = prof["demos"]["per_frame_ms"]
+    assert {"physics", "render", "expert", "reset", "save+reload", "workers_wall"} <= set(demo)
+    assert all(v > 0 for v in demo.values()), demo
+
+
+# ---------------------------------------------------------------------------------------------
+# The command line of study.py, and of both scripts: --help, docs/cli.md, every documented
+# command
+# ---------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("extra,needle", [
     (["--configs", "diagonal"], "diagonal"),
@@ -1873,21 +2434,16 @@ def test_train_accepts_combinations_whose_every_flag_is_read(argv):
     (["--profile", "--eval-episodes", "3"], "--eval-episodes"),
     (["--profile-steps", "3"], "--profile-steps"),
     (["--write-cli", "x.md", "--steps", "3"], "--steps"),
-    (["--obs", "privileged"], "--obs"),
     (["--seeds", "-1"], "seed"),
     (["--levels", "6"], "levels"),
 ])
 def test_study_refuses_bad_or_ignored_flags_before_any_work(tmp_path, capsys, extra, needle):
-    import study
     assert study.main(extra + ["--out", str(tmp_path / "o"), "--cache", str(tmp_path / "c")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err, err
+    one_line_error(capsys, needle)
     assert not (tmp_path / "o").exists() and not (tmp_path / "c").exists()
 
 
 def test_help_gives_every_flag_a_description_and_the_default_that_applies():
-    import study
-    import train
     for parser, layers in ((train.build_parser(), 4), (study.build_parser(), 8)):
         groups = [g.title for g in parser._action_groups if g._group_actions]
         assert groups[1] in ("common flags", "study"), groups
@@ -1903,9 +2459,7 @@ def test_help_gives_every_flag_a_description_and_the_default_that_applies():
 
 def test_cli_reference_is_current():
     """docs/cli.md is what `python study.py --write-cli docs/cli.md` writes today."""
-    import study
-    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "docs", "cli.md")
-    with open(path) as f:
+    with open(os.path.join(ROOT, "docs", "cli.md")) as f:
         assert f.read() == study.cli_markdown(), f"regenerate it: {study.WRITE_CLI}"
 
 
@@ -1916,15 +2470,14 @@ def documented_commands():
     """(file:line, script, argv) of every python train.py / study.py / sim.py in README.md and
     docs/*.md; a command stops at a backtick, #, |, &&, > or ;, and '...' and --help are left
     out (--help parses by definition, and would exit)."""
-    root = os.path.dirname(os.path.abspath(__file__))
-    paths = [os.path.join(root, "README.md")] + sorted(
-        os.path.join(root, "docs", n) for n in os.listdir(os.path.join(root, "docs"))
+    paths = [os.path.join(ROOT, "README.md")] + sorted(
+        os.path.join(ROOT, "docs", n) for n in os.listdir(os.path.join(ROOT, "docs"))
         if n.endswith(".md"))
     for path in paths:
         with open(path) as f:
             for k, line in enumerate(f, 1):
                 for m in COMMAND.finditer(line):
-                    yield (f"{os.path.relpath(path, root)}:{k}", m.group(1),
+                    yield (f"{os.path.relpath(path, ROOT)}:{k}", m.group(1),
                            [t for t in m.group(2).split() if t not in ("...", "--help")])
 
 
@@ -1935,8 +2488,6 @@ DOCUMENTED = list(documented_commands())
 def test_every_documented_command_parses(where, script, argv):
     """Each command the docs give parses with its script's own parser and passes the same
     combination rules as its main: a renamed or ignored flag fails here, naming the line."""
-    import study
-    import train
     module = {"train": train, "study": study, "sim": sim}[script]
     parser = module.build_parser()
     parser.exit = lambda status=0, message=None: pytest.fail(f"{where}: {message}")
