@@ -76,12 +76,11 @@ def dead_pid() -> int:
 
 
 def interrupt_when(cmd, marker, sig, meanwhile=None, timeout=90):
-    """Run cmd in a process group of its own; once a line of its stdout contains marker (or,
-    marker a function, marker(line) holds: the phase the signal is meant for has started, what
-    the test expects on disk is there), call meanwhile(proc) if given, then send sig to
-    the whole group, as a terminal's Ctrl-C or a scheduler's SIGTERM does. Returns (exit code,
-    stdout, stderr) once every process of the group is gone; fails if the marker never shows
-    or a process (a demo worker) outlives the one it belonged to."""
+    """Run cmd in a process group of its own. Once a line of its stdout shows marker (a
+    substring, or a predicate of the line): the phase the signal is meant for has started, call
+    meanwhile(proc) if given, then send sig to the whole group, as a terminal's Ctrl-C or a
+    scheduler's SIGTERM does. Returns (exit code, stdout, stderr) once every process of the
+    group is gone; fails if the marker never shows or a process (a demo worker) outlives it."""
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, start_new_session=True)
     lines, err = queue.Queue(), []
@@ -2153,7 +2152,8 @@ def test_a_stale_run_lock_is_taken_over(trained, tmp_path):
 
 
 PHASES = {  # phase -> (extra flags, the output line that shows it started, what is on disk)
-    "demos": (["--demos", "60", "--workers", "2", "--log-every", "0.5"], "[demos] ",
+    "demos": (["--demos", "60", "--workers", "2", "--log-every", "0.5"],  # a chunk collected
+              lambda line: bool(re.match(r"\[demos\] \d+/60 ", line)),
               "no checkpoint had been written yet"),
     "train": (["--steps", "100000", "--log-every", "0.5"],  # a line after the step-3 checkpoint
               lambda line: bool(re.match(r"\[train\] .* step ([4-9]|\d\d+)/", line)),
@@ -2229,16 +2229,35 @@ def test_full_disk_while_saving_a_checkpoint(trained, capsys, monkeypatch):
     assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt"], sorted(out.iterdir())
 
 
-@pytest.mark.xfail(strict=True, reason="train.write_json writes metrics.json with a plain open(): "
-                   "a full disk is reported without the file's name and leaves "
-                   "metrics.json.<pid>.tmp behind (reported to the lead, not fixed here)")
 def test_full_disk_while_writing_the_metrics(trained, capsys, monkeypatch):
-    full_disk(monkeypatch, json, "dump")
+    """Every write into a file named metrics.json* (its temp file) fails as on a full disk:
+    exit 1, one line naming metrics.json; no temp file left; the checkpoint is intact."""
+    real_open = open
+
+    class FullFile:
+        def __init__(self, f):
+            self.f = f
+
+        def write(self, data):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+    def full_open(file, mode="r", *args, **kw):
+        f = real_open(file, mode, *args, **kw)
+        return FullFile(f) if "metrics.json" in str(file) and "w" in mode else f
+    monkeypatch.setattr("builtins.open", full_open)
     out = trained / "full-metrics"
     assert train.main(small_args(trained, "full-metrics", "--steps", "3", "--eval-episodes", "1")) == 1
+    monkeypatch.undo()
     one_line_error(capsys, str(out / "metrics.json"), "disk is full",
                    "the last complete checkpoint is intact")
-    assert not list(out.glob("*.tmp")), sorted(p.name for p in out.iterdir())
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt", "loss.csv", "rollout.gif"]
+    assert train.load_policy(str(out / "checkpoint.pt"))[1]["step"] == 3
 
 
 def test_full_disk_while_caching_demos(tmp_path, capsys, monkeypatch):
