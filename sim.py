@@ -1121,21 +1121,25 @@ def holder_alive(token):
 
 def try_lock(lock):
     """Create the file `lock` holding our process token: None if we hold it now, else the PID
-    of the live process that does. A stale lock (holder_alive) is taken over. The demo cache
-    uses it, and train.py for its run folders."""
-    while True:
-        try:
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            with contextlib.suppress(FileNotFoundError), open(lock) as f:
-                token = f.read()
-                if holder_alive(token):
-                    return int(token.partition(":")[0])
-                os.remove(lock)
-            continue
-        os.write(fd, process_token().encode())
-        os.close(fd)
-        return None
+    of the live process that does. A stale lock (holder_alive) is taken over. The token is
+    written to a temp file first and linked into place, so a lock is never seen empty. The
+    demo cache uses it, and train.py for its run folders."""
+    tmp = f"{lock}.{os.getpid()}.tmp"
+    with open(tmp, "w") as f:
+        f.write(process_token())
+    try:
+        while True:
+            try:
+                os.link(tmp, lock)  # atomic: fails if the lock exists
+                return None
+            except FileExistsError:
+                with contextlib.suppress(FileNotFoundError), open(lock) as f:
+                    token = f.read()
+                    if holder_alive(token):
+                        return int(token.partition(":")[0])
+                    os.remove(lock)
+    finally:
+        os.remove(tmp)
 
 
 def claim_collection(path, log=print):

@@ -1927,8 +1927,13 @@ def test_eval_only_writes_beside_the_run_never_over_it(trained, capsys):
     run = trained / "run"
     before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
     assert train.main(["--eval-only", str(run / "checkpoint.pt"), "--out", str(run), *EVAL_FLAGS]) == 0
-    folder = run / "eval-seed10000000-n2"
-    assert str(folder) == train.eval_folder(train.TrainConfig(out=str(run), eval_episodes=2))
+    folder = run / "eval-seed10000000-n2-eval-steps20"  # named by the settings that decide it
+    assert str(folder) == train.eval_folder(train.TrainConfig(out=str(run), eval_episodes=2,
+                                                              eval_steps=20))
+    assert train.eval_folder(train.TrainConfig(out="o")) != train.eval_folder(
+        train.TrainConfig(out="o", n_action_steps=2))
+    assert train.eval_folder(train.TrainConfig(out="o")) != train.eval_folder(
+        train.TrainConfig(out="o"), train.RunOptions(perturb="all"))
     assert f"[eval] results in {folder}" in capsys.readouterr().out
     assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
     assert sorted(p.name for p in folder.iterdir()) == ["metrics.json", "rollout.gif"]
@@ -2124,7 +2129,7 @@ def test_a_second_run_into_a_folder_in_use_is_refused(trained, tmp_path, capsys,
     args = small_args(tmp_path, "busy") + (["--compare"] if mode == "compare" else [])
     if mode == "eval-only":
         args = ["--eval-only", str(trained / "run" / "checkpoint.pt"), "--out", str(folder), *EVAL_FLAGS]
-        folder = folder / "eval-seed10000000-n2"
+        folder = folder / "eval-seed10000000-n2-eval-steps20"
     folder.mkdir(parents=True)
     token = sim.process_token(holder)
     (folder / ".lock").write_text(token)

@@ -597,10 +597,19 @@ class RunOptions:
             raise ValueError(f"--levels {list(self.levels)}: expected levels between 1 and 5")
 
 
-def eval_folder(tcfg: TrainConfig) -> str:
+def eval_folder(tcfg: TrainConfig, opts: RunOptions = None) -> str:
     """Where --eval-only writes: beside a training run's files, never over them, in a folder
-    named by what decides the episodes (OUT/eval-seedS-nE)."""
-    return os.path.join(tcfg.out, f"eval-seed{tcfg.eval_seed}-n{tcfg.eval_episodes}")
+    named by what decides the results (OUT/eval-seedS-nE, then each evaluation setting that
+    differs from the default, and the suite)."""
+    base, name = TrainConfig.tiny(), f"eval-seed{tcfg.eval_seed}-n{tcfg.eval_episodes}"
+    for f in fields(TrainConfig):
+        if f.metadata["group"] == "evaluation" and f.name not in ("eval_seed", "eval_episodes",
+                                                                  "eval_batch"):
+            v = getattr(tcfg, f.name)
+            name += f"-{f.name.replace('_', '-')}{v}" if v != getattr(base, f.name) else ""
+    if opts is not None and opts.perturb:
+        name += f"-{opts.perturb}-L{''.join(map(str, opts.levels))}"
+    return os.path.join(tcfg.out, name)
 
 
 def pick_device(name: str):
@@ -724,7 +733,7 @@ def run(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> int:
         if tcfg.n_action_steps > policy.cfg.chunk:
             raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the "
                              f"checkpoint's chunk length H = {policy.cfg.chunk}")
-        tcfg = replace(tcfg, out=eval_folder(tcfg))
+        tcfg = replace(tcfg, out=eval_folder(tcfg, opts))
         device = pick_device(tcfg.device)
         m = {"routing": policy.cfg.routing, "radius": policy.cfg.radius,
              "checkpoint": opts.eval_only, "parameters": lira.count_parameters(policy),
