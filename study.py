@@ -37,7 +37,7 @@ import torch.nn as nn
 import sim
 import train
 from lira import LiraConfig, LiraPolicy
-from train import RunOptions, TrainConfig, log, try_lock, versions, wilson, write_json
+from train import RunOptions, TrainConfig, log, versions, wilson, write_json
 
 
 # ---------------------------------------------------------------------------------------------
@@ -163,7 +163,7 @@ def run_study(cfg: LiraConfig, tcfg: TrainConfig, opts: StudyOptions) -> int:
     else:
         write_json(manifest, path)
     report_dir = opts.report or root
-    # runs recorded in the report (e.g. docs/study.json, committed by an earlier session) count
+    # runs recorded in the report (e.g. docs/study.json, committed with the code) count
     # as finished too, so a study can go on across machines from its committed report
     reported = {(r["config"], r["seed"]): r for r in read_study_report(report_dir, manifest)}
     log(f"[study] {len(plan)} runs in {root}: " + ", ".join(f"{n}/{s}" for n, s in plan))
@@ -184,7 +184,7 @@ def run_study(cfg: LiraConfig, tcfg: TrainConfig, opts: StudyOptions) -> int:
             continue
         os.makedirs(t.out, exist_ok=True)
         lock = os.path.join(t.out, "study-run.lock")  # two studies side by side: one per run
-        holder = try_lock(lock)
+        holder = sim.try_lock(lock)
         if holder is not None:
             log(f"[study] {k + 1}/{len(plan)} {name} seed {seed}: process {holder} is running "
                 f"it; skipped (its report has it when it ends)")

@@ -39,7 +39,6 @@ import torch.nn as nn
 import lira
 import sim
 from lira import LiraConfig, LiraPolicy
-from sim import DEMO_KEYS, DamagedCache, read_demo_cache, try_lock  # noqa: F401
 
 
 MAX_SEED = (2**31 - 1) // 100_000 - 1  # the largest --seed whose demo seeds fit in int32
@@ -159,7 +158,7 @@ def claim_folder(path: str):
     """Hold path/.lock while a run writes into path: a second run into it is refused."""
     os.makedirs(path, exist_ok=True)
     lock = os.path.join(path, ".lock")
-    if (pid := try_lock(lock)) is not None:
+    if (pid := sim.try_lock(lock)) is not None:
         raise ValueError(f"--out {path} is in use by another lira run (process {pid}): wait for "
                          f"it to finish or choose another --out")
     try:
