@@ -575,11 +575,10 @@ def profile_training(cfg: LiraConfig, tcfg: TrainConfig, data: train.ChunkDatase
     policy = LiraPolicy(cfg).to(device)
     policy.set_normalization(data.d["actions"], data.d["proprio"], data.aux, data.scene)
     sw = Stopwatch()
-    if isinstance(policy, LiraPolicy):
-        for cam in policy.vlm.cameras:
-            sw.hook(cam, "vision")
-        sw.hook(policy.vlm, "vlm+vision")
-        sw.hook(policy.decoder, "decoder")
+    for cam in policy.vlm.cameras:
+        sw.hook(cam, "vision")
+    sw.hook(policy.vlm, "vlm+vision")
+    sw.hook(policy.decoder, "decoder")
     sw.hook(policy, "forward")
     opt = train.make_optimizer(policy, tcfg, device)
     sampler, warm = torch.Generator().manual_seed(0), 5
@@ -592,13 +591,8 @@ def profile_training(cfg: LiraConfig, tcfg: TrainConfig, data: train.ChunkDatase
         train.train_step(policy, opt, batch, tcfg.lr, tcfg, timer=sw)
     wall = 1e3 * (time.perf_counter() - t_start) / steps
     t = {k: 1e3 * v / steps for k, v in sw.total.items()}
-    split = {"data": t["data"]}
-    if "vlm+vision" in t:
-        split.update({"vision": t["vision"], "vlm": t["vlm+vision"] - t["vision"],
-                      "decoder": t["decoder"],
-                      "heads+loss": t["forward"] - t["vlm+vision"] - t["decoder"]})
-    else:
-        split["forward"] = t["forward"]
+    split = {"data": t["data"], "vision": t["vision"], "vlm": t["vlm+vision"] - t["vision"],
+             "decoder": t["decoder"], "heads+loss": t["forward"] - t["vlm+vision"] - t["decoder"]}
     split.update({"backward": t["backward"], "optimizer": t["optimizer"]})
     split["other"] = wall - sum(split.values())
     return {"ms_per_step": wall, "split_ms": split, "steps": steps,
