@@ -92,6 +92,7 @@ class LiraConfig:
     layers: int = _opt(4, "L, VLM layers = Parallel Fusion Blocks")
     heads: int = _opt(4, "VLM attention heads")
     mlp_hidden: int = _opt(128, "VLM MLP hidden width")
+    lora_rank: int = _opt(0, "rank of LoRA adapters on every linear layer of the VLM (0 = none)")
     queries: int = _opt(8, "M, LIRA Query tokens")
     # --- action decoder ----------------------------------------------------------------------
     chunk: int = _opt(8, "H, actions predicted per call")
@@ -120,7 +121,7 @@ class LiraConfig:
             v = getattr(self, f.name)
             if f.type == "int" and (isinstance(v, bool) or not isinstance(v, int)):
                 raise ValueError(f"{f.name}={v!r}: expected an integer")
-            lo = 0 if f.name in ("radius", "keypoints", "aux_dim", "scene_dim") else 1
+            lo = 0 if f.name in ("radius", "keypoints", "aux_dim", "scene_dim", "lora_rank") else 1
             if f.type == "int" and v < lo:
                 raise ValueError(f"{f.name}={v}: expected an integer >= {lo}")
         for name, allowed in (("routing", TOPOLOGIES), ("bridge", BRIDGE_FORMS),
@@ -193,12 +194,27 @@ def attention(q, k, v, mask=None):
     return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
 
 
+class LoRALinear(nn.Linear):
+    """nn.Linear with an optional low-rank update (LoRA): y = W x + b + B A x, rank = A's rows.
+    B starts at zero, so a pretrained W is unchanged at the start; rank 0 is a plain nn.Linear
+    (the same parameters, names and initialisation). Scale 1 (alpha = rank), our choice."""
+
+    def __init__(self, n_in: int, n_out: int, rank: int = 0):
+        super().__init__(n_in, n_out)
+        self.lora_a = nn.Parameter(torch.randn(rank, n_in) / math.sqrt(n_in)) if rank else None
+        self.lora_b = nn.Parameter(torch.zeros(n_out, rank)) if rank else None
+
+    def forward(self, x):
+        y = super().forward(x)
+        return y if self.lora_a is None else y + (x @ self.lora_a.T) @ self.lora_b.T
+
+
 class SelfAttention(nn.Module):
-    def __init__(self, dim: int, heads: int):
+    def __init__(self, dim: int, heads: int, rank: int = 0):
         super().__init__()
         self.heads = heads
-        self.qkv = nn.Linear(dim, 3 * dim)
-        self.proj = nn.Linear(dim, dim)
+        self.qkv = LoRALinear(dim, 3 * dim, rank)
+        self.proj = LoRALinear(dim, dim, rank)
 
     def forward(self, x, mask=None):
         B, S, C = x.shape
@@ -209,10 +225,10 @@ class SelfAttention(nn.Module):
 
 
 class MLP(nn.Module):
-    def __init__(self, dim: int, hidden: int):
+    def __init__(self, dim: int, hidden: int, rank: int = 0):
         super().__init__()
-        self.fc = nn.Linear(dim, hidden)
-        self.proj = nn.Linear(hidden, dim)
+        self.fc = LoRALinear(dim, hidden, rank)
+        self.proj = LoRALinear(hidden, dim, rank)
 
     def forward(self, x):
         return self.proj(F.gelu(self.fc(x)))
@@ -224,8 +240,8 @@ class VLMLayer(nn.Module):
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.ln1, self.ln2 = nn.LayerNorm(cfg.width), nn.LayerNorm(cfg.width)
-        self.attn = SelfAttention(cfg.width, cfg.heads)
-        self.mlp = MLP(cfg.width, cfg.mlp_hidden)
+        self.attn = SelfAttention(cfg.width, cfg.heads, cfg.lora_rank)
+        self.mlp = MLP(cfg.width, cfg.mlp_hidden, cfg.lora_rank)
 
     def forward(self, x, mask):
         x = x + self.attn(self.ln1(x), mask)
@@ -748,7 +764,10 @@ VOCAB = (
     "red green blue yellow orange purple white black gray grey pink brown "
     "cube block box plate dish tray table object one thing item "
     "please could would you can kindly i want need like me robot now carefully gently "
-    "left right front back near far big small other first"
+    "left right front back near far big small other first "
+    # the visual questions of the VLM's pretraining (sim.QUESTION_WORDS)
+    "where does sit sits which leftmost rightmost frontmost backmost nearest gripper hold yes no "
+    "behind middle"
 ).split()
 VOCAB_INDEX = {w: k for k, w in enumerate(VOCAB)}  # word -> id, built once
 

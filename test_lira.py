@@ -826,22 +826,47 @@ def test_tiny_parameter_count_by_hand():
       per camera: conv 3->16 3x3 448, conv 16->32 3x3 4,640, FiLM 64->32 2,080, patchify
         8x8 32->64 131,136, pos 4x64 256, keypoint conv 528, kp_embed 1,024, kp_proj 192,
         temperature 1 = 140,305; two cameras 280,610
-      words: (87 words + 12 positions) x 64 = 6,336; LIRA queries 8 x 64 = 512
+      words: (103 words + 12 positions) x 64 = 7,360; LIRA queries 8 x 64 = 512
       VLM layer: 2 LayerNorms 256, qkv 12,480, proj 4,160, MLP 8,320 + 8,256 = 33,472; x4 133,888
       decoder: X^(0) 512, phi_p 576, per PFB 2 LayerNorms 256 + Bridge (q 4,160, kv_self,
         kv_query, kv_task 8,320 each, 2 LayerNorms 256, g 1, proj 4,160 = 33,537) + FFN 16,576
         = 50,369, x4 201,476; ln_out 128, head 260 -> 202,952
       aux heads: 4 x (64 x 12 + 12) = 3,120; scene (2 x 16 x 2 = 64) x 24 + 24 = 1,560 -> 4,680
-    total 628,978, for one-to-one and LIRA alike: routing adds no parameters."""
-    assert len(lira.VOCAB) == 87
-    expect = {"vision": 280_610, "words": 6_336, "LIRA queries": 512, "VLM layers": 133_888,
-              "action decoder": 202_952, "aux heads": 4_680, "total": 628_978}
+    total 630,002, for one-to-one and LIRA alike: routing adds no parameters."""
+    assert len(lira.VOCAB) == 103
+    expect = {"vision": 280_610, "words": 7_360, "LIRA queries": 512, "VLM layers": 133_888,
+              "action decoder": 202_952, "aux heads": 4_680, "total": 630_002}
     for routing in ("one-to-one", "lira", "global", "last-layer"):
         cfg = make_cfg(routing=routing)
         table = lira.parameter_table(cfg)
         assert table == expect, (routing, table)
         assert lira.count_parameters(LiraPolicy(cfg)) == expect["total"]
     assert sum(v for k, v in expect.items() if k != "total") == expect["total"]
+
+
+def test_lora_starts_as_the_plain_layer_and_adds_only_its_adapters():
+    """LoRALinear rank 0 is nn.Linear (same names, same initialisation stream); rank r adds
+    A (r, n_in) and B (n_out, r) with B = 0, so a policy with adapters computes what the same
+    weights compute without them, and its parameters differ by the adapters alone, for every
+    routing."""
+    torch.manual_seed(0)
+    plain = LiraPolicy(small_cfg())
+    torch.manual_seed(0)
+    again = LiraPolicy(small_cfg(lora_rank=0))
+    assert all(torch.equal(a, b) for a, b in zip(plain.state_dict().values(),
+                                                 again.state_dict().values()))
+    lora = LiraPolicy(small_cfg(lora_rank=3))
+    missing, unexpected = lora.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and missing and all(".lora_" in k for k in missing)
+    assert len(missing) == 2 * 4 * small_cfg().layers  # qkv, proj, fc, proj of every layer
+    batch = fake_batch(small_cfg(), 2)
+    plain.eval(), lora.eval()
+    assert torch.allclose(plain.predict_chunk(batch), lora.predict_chunk(batch), atol=1e-6)
+    D, hid, L = small_cfg().width, small_cfg().mlp_hidden, small_cfg().layers
+    per_layer = 3 * ((D + 3 * D) + (D + D) + (D + hid) + (hid + D))  # r (n_in + n_out) each
+    counts = {r: lira.count_parameters(LiraPolicy(small_cfg(lora_rank=3, routing=r)))
+              for r in ("one-to-one", "lira", "global")}
+    assert set(counts.values()) == {lira.count_parameters(plain) + L * per_layer}, counts
 
 
 def test_parameter_parity_at_the_paper_size():
@@ -1274,6 +1299,83 @@ def test_held_out_language_is_never_used_for_training():
             assert obs["instruction"] not in train_texts, obs["instruction"]
             assert set(sim.PERTURBATIONS["language"][level - 1]["template"]).isdisjoint(sim.TRAIN_TEMPLATES)
             assert info["target"] == "blue"
+
+
+def fake_scenes(states, instruction="put the red cube on the plate"):
+    """A cached_demos-shaped dict of one episode whose frames are the given (cubes {colour:
+    xyz}, plate xyz, proprio (8,)) states, for sim.frame_questions."""
+    return {"lengths": np.array([len(states)]), "instructions": np.array([instruction]),
+            "cubes": np.stack([np.concatenate([c[k] for k in sim.COLORS]) for c, _, _ in states]),
+            "privileged": np.stack([np.concatenate([c["red"], p]) for c, p, _ in states]),
+            "proprio": np.stack([q for _, _, q in states]).astype(np.float32)}
+
+
+def test_visual_questions_are_answered_from_the_true_state():
+    h = sim.CUBE_HALF
+    cubes = {"red": np.array([0.08, -0.08, h]), "green": np.array([-0.08, 0.08, h]),
+             "blue": np.array([0.0, 0.01, h])}
+    plate = np.array([-0.08, -0.08, 0.012])
+    hand = np.array([0.0, 0.01, h, 0, 0, 0, 0.04, 1.0])  # closed on the blue cube
+    assert [sim.place_words(cubes[c]) for c in sim.COLORS] == ["front left", "back right",
+                                                                "middle middle"]
+    rng = np.random.default_rng(0)
+    seen = {}
+    for _ in range(3000):
+        kind = sim.QUESTION_TYPES[rng.integers(6)]
+        q, a = sim.visual_question(kind, cubes, plate, hand, "put the red cube on the plate",
+                                   "red", rng)
+        seen[q] = a
+    expect = {"where does the red cube sit": "front left", "where does the plate sit":
+              "back left", "which cube sits leftmost": "red", "which cube sits rightmost":
+              "green", "which cube sits frontmost": "red", "which cube sits backmost": "green",
+              "which cube sits nearest the gripper": "blue", "does the gripper hold a cube": "yes",
+              "does the red cube sit left from the green cube": "yes",
+              "does the green cube sit left from the red cube": "no",
+              "does the red cube sit behind the green cube": "no",
+              "does the green cube sit behind the red cube": "yes",
+              "does the red cube sit on the plate": "no",
+              "put the red cube on the plate which cube": "red"}
+    for q, a in expect.items():
+        assert seen.get(q) == a, (q, seen.get(q), a)
+    opened = hand.copy()
+    opened[7] = -1.0
+    assert sim.visual_question("holding", cubes, plate, opened, "", "red", rng)[1] == "no"
+    on = {**cubes, "red": np.array([-0.07, -0.08, 0.012 + h])}
+    answers = {sim.visual_question("relation", on, plate, hand, "", "red", np.random.default_rng(k))
+               for k in range(60)}
+    assert ("does the red cube sit on the plate", "yes") in answers
+    # an answer that would hang on less than the margin is not asked: a where question instead
+    close = {**cubes, "green": np.array([0.075, 0.06, h])}  # as far front as red, within 2 cm
+    for k in range(40):
+        q, _ = sim.visual_question("colour", close, plate, hand, "", "red", np.random.default_rng(k))
+        assert q not in ("which cube sits frontmost", "which cube sits backmost") or "backmost" in q
+    with pytest.raises(ValueError, match="kind="):
+        sim.visual_question("count", cubes, plate, hand, "", "red", rng)
+
+
+def test_pretraining_text_uses_training_words_only():
+    """The language suite stays zero-shot: no word it holds out appears in any question or
+    answer, every word is in the tokenizer's VOCAB, and every text fits train.vqa_words()."""
+    rng = np.random.default_rng(1)
+    states = [({c: np.array([*rng.uniform(-0.12, 0.12, 2), rng.uniform(0.02, 0.1)])
+                for c in sim.COLORS}, np.array([*rng.uniform(-0.12, 0.12, 2), 0.012]),
+               np.array([*rng.uniform(-0.12, 0.12, 2), rng.uniform(0.02, 0.16), 0, 0, 0,
+                         rng.uniform(0, 0.076), rng.choice([-1.0, 1.0])])) for _ in range(50)]
+    train_words = {w for t in sim.all_instructions(0) for w in sim.instruction_words(t)}
+    held = set(sim.held_out_words())
+    assert {"transfer", "crimson", "dish", "of", "is"} <= held and not held & train_words
+    words, kinds = set(), set()
+    for instruction in sim.all_instructions(0):
+        demos = fake_scenes(states, instruction)
+        for kind, q, a in sim.frame_questions(demos, np.arange(50), rng):
+            text = sim.instruction_words(f"{q} {a}")
+            assert len(text) <= train.vqa_words(), (q, a)
+            words |= set(text)
+            kinds.add(kind)
+    assert kinds == set(sim.QUESTION_TYPES)
+    assert not words & held, words & held
+    assert words <= train_words | set(sim.QUESTION_WORDS), words - train_words - set(sim.QUESTION_WORDS)
+    assert all(w in lira.VOCAB_INDEX for w in words)
 
 
 def test_every_instruction_fits_the_word_budget():
@@ -2273,6 +2375,151 @@ def test_full_disk_while_caching_demos(tmp_path, capsys, monkeypatch):
                    "no checkpoint had been written yet")
     assert list((tmp_path / "cache").iterdir()) == [], "a partial cache, temp file or lock was left"
     assert not (tmp_path / "run" / ".lock").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# The pretrained VLM stand-in: --pretrain, then --vlm frozen | lora | full
+# ---------------------------------------------------------------------------------------------
+
+PT_MODEL = ["--no-film", "--no-words-first", "--max-words", "14"]
+PT_FLAGS = flags(**SMALL) + PT_MODEL + flags(vqa_scenes=3, vqa_steps=6, vqa_batch=4,
+                                             vqa_eval=12, workers=1, warmup=2, ckpt_every=3,
+                                             log_every=100)
+
+
+def pretrain_args(tmp, out, *extra):
+    return ["--pretrain", *PT_FLAGS, "--cache", str(tmp / "cache"), "--out", str(tmp / out),
+            *extra]
+
+
+@pytest.fixture(scope="module")
+def pretrained_vlm(tmp_path_factory):
+    """A SMALL VLM pretrained for 6 steps: tmp/vlm/vlm.pt, its scenes in tmp/cache."""
+    tmp = tmp_path_factory.mktemp("pretrain")
+    assert train.main(pretrain_args(tmp, "vlm")) == 0
+    return tmp
+
+
+def test_pretraining_is_deterministic_resumable_and_reports_every_question_type(pretrained_vlm):
+    tmp = pretrained_vlm
+    acc = json.loads((tmp / "vlm" / "vqa.json").read_text())["accuracy"]
+    assert set(acc) == {*sim.QUESTION_TYPES, "all"} and acc["all"]["n"] == 12
+    assert sum(acc[k]["n"] for k in sim.QUESTION_TYPES) == 12
+    assert train.main(pretrain_args(tmp, "again")) == 0
+    assert train.main(pretrain_args(tmp, "half", "--vqa-steps", "3")) == 0
+    assert train.main(pretrain_args(tmp, "half", "--resume")) == 0  # 3 -> 6 steps
+    vlm = {r: torch.load(tmp / r / "vlm.pt", weights_only=True) for r in ("vlm", "again", "half")}
+    for r in ("again", "half"):
+        assert vlm[r]["state_dict"].keys() == vlm["vlm"]["state_dict"].keys()
+        assert all(torch.equal(v, vlm[r]["state_dict"][k])
+                   for k, v in vlm["vlm"]["state_dict"].items()), r
+        assert read_losses(tmp / r) == read_losses(tmp / "vlm"), r
+    assert vlm["vlm"]["state_dict"]["layers.0.attn.qkv.weight"].dtype == torch.float16
+    assert not any(k.startswith("query.") for k in vlm["vlm"]["state_dict"])
+
+
+def test_the_loss_is_on_the_answer_tokens_only():
+    cfg = LiraConfig.tiny(film=False, words_first=False, max_words=14)
+    demos = {"agentview": np.zeros((1, 64, 64, 3), np.uint8), "wrist": np.zeros((1, 64, 64, 3),
+                                                                               np.uint8)}
+    b = train.QuestionSet({**demos, "lengths": np.array([1])}, cfg).batch(
+        (np.array([0]), [("where", "where does the red cube sit", "front left")]))
+    ids = [lira.VOCAB_INDEX[w] for w in "where does the red cube sit front left".split()]
+    assert b["words"][0, :8].tolist() == ids and b["words"][0, 8:].eq(0).all()
+    expect = [-100] * 14
+    expect[5], expect[6] = ids[6], ids[7]  # "sit" predicts "front", "front" predicts "left"
+    assert b["targets"][0].tolist() == expect
+
+
+def action_args(pretrained_vlm, tmp_path, out, *extra):
+    return (SMALL_FLAGS + PT_MODEL + ["--aux-dim", "0", "--scene-dim", "0", "--key-share", "0",
+            "--vlm-checkpoint", str(pretrained_vlm / "vlm" / "vlm.pt"), "--cache",
+            str(pretrained_vlm / "cache"), "--out", str(tmp_path / out), *extra])
+
+
+def test_vlm_modes_train_what_they_say(pretrained_vlm, tmp_path):
+    """frozen: the VLM's weights stay the pretrained ones (its LIRA Queries train); lora: they
+    stay too and the adapters train; full: they train. Routing adds no parameters in any."""
+    start = torch.load(pretrained_vlm / "vlm" / "vlm.pt", weights_only=True)["state_dict"]
+    params = {}
+    for mode, extra in (("frozen", []), ("lora", ["--lora-rank", "2"]), ("full", [])):
+        for routing in ("lira", "one-to-one"):
+            out = f"{mode}-{routing}"
+            assert train.main(action_args(pretrained_vlm, tmp_path, out, "--vlm", mode,
+                                          "--routing", routing, *extra)) == 0
+            params[out] = json.loads((tmp_path / out / "metrics.json").read_text())["parameters"]
+        policy, _ = train.load_policy(str(tmp_path / f"{mode}-lira" / "checkpoint.pt"))
+        vlm = policy.vlm.state_dict()
+        same = [torch.equal(vlm[k], v.float()) for k, v in start.items()]
+        assert all(same) if mode in ("frozen", "lora") else not all(same), mode
+        fresh = LiraPolicy(policy.cfg)
+        assert not torch.equal(policy.vlm.query.tokens, fresh.vlm.query.tokens)
+        if mode == "lora":
+            assert all(v.abs().sum() > 0 for k, v in vlm.items() if k.endswith("lora_b"))
+        assert params[f"{mode}-lira"] == params[f"{mode}-one-to-one"], mode
+
+
+@pytest.mark.parametrize("extra,needle", [
+    (["--vlm", "lora"], "--lora-rank"),
+    (["--vlm", "frozen", "--lora-rank", "2"], "--lora-rank"),
+    (["--vlm", "frozen", "--max-words", "15"], "max_words"),
+    (["--vlm", "frozen", "--vlm-checkpoint", "nowhere.pt"], "nowhere.pt"),
+    (["--vlm", "pretrained"], "vlm="),
+    (["--vqa-steps", "5"], "--vqa-steps"),
+])
+def test_bad_vlm_flags_refused_before_any_demo(pretrained_vlm, tmp_path, capsys, extra, needle):
+    args = action_args(pretrained_vlm, tmp_path, "bad", *extra)
+    args[args.index("--cache") + 1] = str(tmp_path / "cache")
+    assert train.main(args) == 2
+    one_line_error(capsys, needle)
+    assert not (tmp_path / "cache").exists() and not (tmp_path / "bad").exists()
+
+
+@pytest.mark.parametrize("extra,needle", [
+    (["--words-first"], "--no-words-first"), (["--max-words", "13"], "--max-words"),
+    (["--steps", "5"], "--steps"), (["--vlm", "frozen"], "--vlm"),
+    (["--resume", "x.pt"], "--resume")])
+def test_bad_pretrain_flags_refused_before_any_work(tmp_path, capsys, extra, needle):
+    assert train.main(pretrain_args(tmp_path, "bad", *extra)) == 2
+    one_line_error(capsys, needle)
+    assert not (tmp_path / "cache").exists() and not (tmp_path / "bad").exists()
+
+
+def test_ctrl_c_in_pretraining_then_resume(pretrained_vlm, tmp_path):
+    out = tmp_path / "pt"
+    cmd = [sys.executable, "train.py", *pretrain_args(pretrained_vlm, "x"), "--threads", "1",
+           "--vqa-steps", "100000", "--log-every", "0.5"]
+    cmd[cmd.index("--out") + 1] = str(out)
+    rc, _, err = interrupt_when(cmd, lambda line: bool(re.match(
+        r"\[train\] .* step ([4-9]|\d\d+)/", line)), signal.SIGINT)
+    assert rc == 130 and "add --resume to continue" in err, err[-2000:]
+    assert not (out / ".lock").exists()
+    step = torch.load(out / "checkpoint.pt", weights_only=True)["step"]
+    args = pretrain_args(pretrained_vlm, "x", "--vqa-steps", str(step + 3), "--resume")
+    args[args.index("--out") + 1] = str(out)
+    assert train.main(args) == 0
+    assert read_losses(out)[-1][0] == step + 3
+
+
+@pytest.mark.parametrize("layers", [4, 8])
+def test_committed_vlm_checkpoint_fits_today_and_answers_held_out_questions(tmp_path, layers):
+    """docs/tinyvlm-L{layers}.pt: at most 2 MB, loads strictly into today's TinyVLM, and
+    answers 240 held-out questions as well as it did when it was written (within 8 points)."""
+    path = os.path.join(ROOT, "docs", f"tinyvlm-L{layers}.pt")
+    assert os.path.getsize(path) <= 2 * 2**20
+    payload = torch.load(path, weights_only=True)
+    cfg = LiraConfig(**{**payload["config"], "stem_channels": tuple(payload["config"][
+        "stem_channels"])})
+    model = train.LanguageModel(cfg)
+    model.vlm.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()} | {
+        "query.tokens": model.vlm.query.tokens}, strict=True)
+    model.norm.load_state_dict({k: v.float() for k, v in payload["head"].items()})
+    held = sim.cached_demos(12, sim.VQA_SEED + sim.VQA_HELD_OUT, train.sim_config(cfg), 0.3, 1,
+                            str(tmp_path / "cache"), None, lambda m: None)
+    acc = train.question_accuracy(model, held, 240, 1, torch.device("cpu"))
+    recorded = payload["accuracy"]["all"]["accuracy"]
+    assert acc["all"]["n"] == 240 and acc["all"]["accuracy"] >= recorded - 0.08, (acc, recorded)
+    assert acc["instruction"]["accuracy"] >= 0.9, acc["instruction"]
 
 
 # =============================================================================================

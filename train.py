@@ -42,6 +42,7 @@ from lira import LiraConfig, LiraPolicy
 
 
 MAX_SEED = (2**31 - 1) // 100_000 - 1  # the largest --seed whose demo seeds fit in int32
+VLM_MODES = ("scratch", "frozen", "lora", "full")  # how the action stage treats the VLM
 
 
 def _opt(default, help: str, group: str = "training", low=None, high=None):
@@ -70,6 +71,10 @@ class TrainConfig:
     key_share: float = _opt(0.25, "share of each batch from the episodes' openings (0 = uniform)")
     key_frames: int = _opt(4, "opening frames per episode that key frames come from", low=1)
     ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
+    vlm: str = _opt("scratch", "the VLM: scratch (trained with the decoder), or the pretrained "
+                    "one frozen, with LoRA adapters (--lora-rank) or fully fine-tuned")
+    vlm_checkpoint: str = _opt("docs/tinyvlm-L{layers}.pt", "the pretrained VLM (--vlm frozen, "
+                               "lora, full); {layers} is replaced by L")
     # --- evaluation ---------------------------------------------------------------------------
     eval_episodes: int = _opt(100, "closed-loop evaluation episodes", "evaluation", 1)
     eval_seed: int = _opt(10_000_000, "first evaluation seed; never a training seed", "evaluation")
@@ -98,6 +103,8 @@ class TrainConfig:
                                  if high is not None else f"{f.name}={v}: expected >= {low}")
         if self.lr <= 0 or self.log_every <= 0:
             raise ValueError(f"lr={self.lr}, log_every={self.log_every}: expected numbers > 0")
+        if self.vlm not in VLM_MODES:
+            raise ValueError(f"vlm={self.vlm!r}: expected one of {list(VLM_MODES)}")
         if not 0 <= self.key_share <= 1:
             raise ValueError(f"key_share={self.key_share}: expected a share in [0, 1]")
         if self.demos > 100_000 or self.seed > MAX_SEED:  # demo seeds are int32 for MuJoCo
@@ -238,7 +245,7 @@ def save_atomic(payload: dict, path: str):
     sim.write_atomic(path, lambda tmp: torch.save(payload, tmp), "the checkpoint")
 
 
-def read_checkpoint(path: str, map_location="cpu") -> dict:
+def read_checkpoint(path: str, map_location="cpu", fmt: str = CHECKPOINT_FORMAT) -> dict:
     """torch.load(weights_only=True) with one-line errors for a missing or foreign file."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such checkpoint file")
@@ -246,8 +253,8 @@ def read_checkpoint(path: str, map_location="cpu") -> dict:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:
         raise ValueError(f"{path}: not a lira checkpoint ({type(e).__name__})") from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a lira checkpoint (expected format {CHECKPOINT_FORMAT!r})")
+    if not isinstance(payload, dict) or payload.get("format") != fmt:
+        raise ValueError(f"{path}: not a lira checkpoint (expected format {fmt!r})")
     return payload
 
 
@@ -310,8 +317,8 @@ def next_batch(data: ChunkDataset, tcfg: TrainConfig, sampler: torch.Generator, 
 
 def make_optimizer(policy: nn.Module, tcfg: TrainConfig, device) -> torch.optim.AdamW:
     """AdamW; weight decay on the parameters of 2+ dims only (not on biases, norms, gates)."""
-    decay = [p for p in policy.parameters() if p.dim() >= 2]
-    no_decay = [p for p in policy.parameters() if p.dim() < 2]
+    params = [p for p in policy.parameters() if p.requires_grad]  # what --vlm leaves trainable
+    decay, no_decay = [p for p in params if p.dim() >= 2], [p for p in params if p.dim() < 2]
     fused = device.type in ("cpu", "cuda")  # one kernel for all parameters (same results to 1e-5)
     return torch.optim.AdamW([{"params": decay, "weight_decay": tcfg.weight_decay},
                               {"params": no_decay, "weight_decay": 0.0}], lr=tcfg.lr, fused=fused)
@@ -327,8 +334,8 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
         group["lr"] = lr
     loss, info = model(batch)
     if not math.isfinite(info["loss"]):
-        raise TrainingFailed(f"the loss is {info['loss']} (action L1 {info['action_l1']}, "
-                             f"aux L1 {info.get('aux_l1', '-')})")
+        raise TrainingFailed(f"the loss is {info['loss']} (action L1 "
+                             f"{info.get('action_l1', '-')}, aux L1 {info.get('aux_l1', '-')})")
     with timer("backward"):
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -365,8 +372,8 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
             raise TrainingFailed(f"step {step + 1}: {e}; stopped, {kept}. Lower --lr or check "
                                  f"the flags") from None
         done = step + 1
-        history.append((done, info["loss"], info["action_l1"], info.get("aux_l1", float("nan")),
-                        lr))
+        history.append((done, info["loss"], info.get("action_l1", float("nan")),
+                        info.get("aux_l1", float("nan")), lr))
         if time.perf_counter() - progress.last >= tcfg.log_every or done == tcfg.steps:
             ms = 1e3 * (time.perf_counter() - progress.t0) / (done - start)  # since the (re)start
             progress(done - start, tcfg.steps - start, f"step {done}/{tcfg.steps} loss "
@@ -380,12 +387,200 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
 def save_checkpoint(policy, tcfg, opt, sampler, step, history, out):
     """OUT/checkpoint.pt: the weights and config (what --eval-only loads), and the training
     state that --resume continues (optimizer, sampler and torch RNG, step, loss history)."""
-    save_atomic({"format": CHECKPOINT_FORMAT, "config": asdict(policy.cfg),
+    save_atomic({"format": getattr(policy, "FORMAT", CHECKPOINT_FORMAT), "config": asdict(policy.cfg),
                  "state_dict": policy.state_dict(), "train_config": asdict(tcfg),
                  "optimizer": opt.state_dict(), "step": step, "sampler_state": sampler.get_state(),
                  "torch_rng": torch.get_rng_state(),
                  "history": torch.tensor(history, dtype=torch.float64)},
                 os.path.join(out, "checkpoint.pt"))
+
+
+# ---------------------------------------------------------------------------------------------
+# The pretrained VLM stand-in: visual questions, next-token prediction, then --vlm
+# ---------------------------------------------------------------------------------------------
+
+VLM_FORMAT = "lira-vlm-v1"
+# what the pretrained VLM decides; a policy that loads it must agree on each
+VLM_FIELDS = ("image_size", "n_cameras", "patch_size", "stem_channels", "keypoints", "film",
+              "max_words", "words_first", "width", "layers", "heads", "mlp_hidden")
+
+
+@dataclass
+class PretrainConfig:
+    """python train.py --pretrain: TinyVLM answers visual questions (sim.visual_question)."""
+    vqa_scenes: int = _opt(300, "expert episodes (scene seeds sim.VQA_SEED + j) asked about",
+                           "pretraining", 1)
+    vqa_steps: int = _opt(3000, "pretraining steps", "pretraining", 1)
+    vqa_batch: int = _opt(64, "questions per pretraining batch", "pretraining", 1)
+    vqa_lr: float = _opt(2e-3, "peak AdamW learning rate of the pretraining", "pretraining")
+    vqa_eval: int = _opt(600, "held-out questions, as many of each type", "pretraining",
+                         len(sim.QUESTION_TYPES))
+
+
+def vqa_words() -> int:
+    """Tokens the longest question and its answer need (the instruction question's)."""
+    return max(len(sim.instruction_words(t)) for t in sim.all_instructions(0)) + 3
+
+
+class QuestionSet:
+    """Frames of expert episodes and questions about them, drawn afresh for every batch."""
+
+    def __init__(self, demos: dict, cfg: LiraConfig):
+        self.d, self.cfg, self.n = demos, cfg, int(demos["lengths"].sum())
+
+    def sample(self, tcfg, generator: torch.Generator):
+        frames = torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()
+        seed = int(torch.randint(2**31, (1,), generator=generator))
+        return frames, sim.frame_questions(self.d, frames, np.random.default_rng(seed))
+
+    def batch(self, sample) -> dict:
+        frames, questions = sample
+        words = lira.tokenize([f"{q} {a}" for _, q, a in questions], self.cfg.max_words)
+        targets = torch.full_like(words, -100)  # -100: no loss; else the next token's id
+        for b, (_, q, a) in enumerate(questions):
+            n_q, n_a = len(sim.instruction_words(q)), len(a.split())
+            targets[b, n_q - 1:n_q + n_a - 1] = words[b, n_q:n_q + n_a]  # predict the answer
+        return {"agentview": torch.from_numpy(self.d["agentview"][frames]),  # (B, S, S, 3)
+                "wrist": torch.from_numpy(self.d["wrist"][frames]), "words": words,
+                "targets": targets}  # (B, max_words) each
+
+
+class LanguageModel(nn.Module):
+    """TinyVLM with a language-model head tied to its word embeddings (a final LayerNorm, then
+    the embedding matrix): next-token prediction on the answer tokens. Cameras first (Prismatic
+    order), so every word sees both images under causal attention."""
+    FORMAT = VLM_FORMAT + "-training"
+
+    def __init__(self, cfg: LiraConfig):
+        super().__init__()
+        self.cfg, self.vlm, self.norm = cfg, lira.TinyVLM(cfg), nn.LayerNorm(cfg.width)
+        self.apply(LiraPolicy._init_weights)
+
+    def logits(self, batch):
+        hidden, _, _ = self.vlm([batch["agentview"], batch["wrist"]], batch["words"])
+        start = self.cfg.n_task - self.cfg.max_words  # the words follow the camera tokens
+        h = hidden[-1][:, start:start + self.cfg.max_words]  # (B, max_words, D)
+        return nn.functional.linear(self.norm(h), self.vlm.word_embed.weight)  # (B, max_words, V)
+
+    def forward(self, batch):
+        logits, targets = self.logits(batch), batch["targets"]
+        loss = nn.functional.cross_entropy(logits.flatten(0, 1), targets.flatten())
+        return loss, {"loss": loss.item()}
+
+
+@torch.no_grad()
+def question_accuracy(model: LanguageModel, demos: dict, n: int, seed: int, device) -> dict:
+    """Held-out accuracy per question type: n questions (n / 6 of each kind asked; a kind whose
+    answer would hang on < 2 cm becomes a where question) on frames of held-out scenes. An
+    answer counts when every token is the argmax (greedy decoding, exactly). With each type's
+    most common answer, the accuracy of always giving it (the prior)."""
+    model.eval()
+    rng = np.random.default_rng([seed, 31337])
+    frames = rng.integers(int(demos["lengths"].sum()), size=n)
+    kinds = [sim.QUESTION_TYPES[j % len(sim.QUESTION_TYPES)] for j in range(n)]
+    qs = [("where" if q.startswith("where") else k, q, a)
+          for k, q, a in sim.frame_questions(demos, frames, rng, kinds)]
+    data, right = QuestionSet(demos, model.cfg), []
+    for b in range(0, n, 100):
+        batch = {k: v.to(device) for k, v in data.batch((frames[b:b + 100], qs[b:b + 100])).items()}
+        logits, t = model.logits(batch), batch["targets"]
+        right += ((logits.argmax(-1) == t) | (t == -100)).all(1).tolist()
+    model.train()
+    table = {}
+    for kind in sim.QUESTION_TYPES:
+        ok = [r for r, (k, _, _) in zip(right, qs) if k == kind]
+        answers = [a for k, _, a in qs if k == kind]
+        prior = max(answers.count(a) for a in set(answers)) / len(answers)
+        table[kind] = {"n": len(ok), "accuracy": sum(ok) / len(ok),
+                       "ci95": wilson(sum(ok), len(ok)), "prior": prior}
+    table["all"] = {"n": n, "accuracy": sum(right) / n, "ci95": wilson(sum(right), n)}
+    return table
+
+
+def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: bool) -> int:
+    """python train.py --pretrain: visual questions on sim.VQA_SEED scenes -> OUT/vlm.pt (the
+    VLM's weights in float16, its config and held-out accuracy) and OUT/vqa.json."""
+    if tcfg.threads:
+        torch.set_num_threads(tcfg.threads)
+    with claim_folder(tcfg.out):
+        device = pick_device(tcfg.device)
+        step_cfg = replace(tcfg, steps=pcfg.vqa_steps, lr=pcfg.vqa_lr, batch_size=pcfg.vqa_batch)
+        ckpt, state = os.path.join(tcfg.out, "checkpoint.pt"), None
+        torch.manual_seed(tcfg.seed)
+        model = LanguageModel(cfg)
+        if resume:
+            state = read_checkpoint(ckpt, fmt=LanguageModel.FORMAT)
+            if state["config"] != asdict(cfg) or state["train_config"]["seed"] != tcfg.seed:
+                raise ValueError(f"{ckpt} was pretrained with other model flags or --seed: "
+                                 f"resume it with those")
+            if pcfg.vqa_steps <= int(state["step"]):
+                raise ValueError(f"--vqa-steps {pcfg.vqa_steps}: {ckpt} has trained "
+                                 f"{int(state['step'])} steps already; give more to continue it")
+            model.load_state_dict(state["state_dict"])
+        sim_cfg = sim_config(cfg)
+        scenes = sim.cached_demos(pcfg.vqa_scenes, sim.VQA_SEED + tcfg.seed * 100_000, sim_cfg,
+                                  tcfg.demo_noise, tcfg.workers, tcfg.cache,
+                                  Progress("scenes", pcfg.vqa_scenes, tcfg.log_every), log)
+        held = sim.cached_demos(max(10, pcfg.vqa_eval // 20), sim.VQA_SEED + sim.VQA_HELD_OUT,
+                                sim_cfg, tcfg.demo_noise, tcfg.workers, tcfg.cache, None, log)
+        log(f"[pretrain] {int(scenes['lengths'].sum())} frames of {len(scenes['lengths'])} "
+            f"scenes; VLM {lira.count_parameters(model.vlm):,} parameters, L={cfg.layers}")
+        t0 = time.perf_counter()
+        history = train(model.to(device), QuestionSet(scenes, cfg), cfg, step_cfg, device,
+                        tcfg.out, state)
+        acc = question_accuracy(model, held, pcfg.vqa_eval, tcfg.seed, device)
+        lines = [f"  {k:<12} {100 * v['accuracy']:5.1f}% [{100 * v['ci95'][0]:.1f}, "
+                 f"{100 * v['ci95'][1]:.1f}]  n={v['n']}" + (
+                     f"  prior {100 * v['prior']:.0f}%" if "prior" in v else "")
+                 for k, v in acc.items()]
+        log("[pretrain] held-out accuracy per question type:\n" + "\n".join(lines))
+        weights = {k: v.half() for k, v in model.vlm.state_dict().items()
+                   if not k.startswith("query.")}  # the policy brings its own LIRA Queries
+        head = {k: v.half() for k, v in model.norm.state_dict().items()}  # the LM head's norm
+        save_atomic({"format": VLM_FORMAT, "config": asdict(cfg), "state_dict": weights,
+                     "head": head, "accuracy": acc, "pretrain_config": asdict(pcfg), "seed": tcfg.seed},
+                    os.path.join(tcfg.out, "vlm.pt"))
+        write_loss_curve(history, tcfg.out)
+        write_json({"accuracy": acc, "pretrain_config": asdict(pcfg), "config": asdict(cfg),
+                    "seed": tcfg.seed, "train_s": time.perf_counter() - t0,
+                    "versions": versions()}, os.path.join(tcfg.out, "vqa.json"))
+        log(f"[pretrain] {tcfg.out}/vlm.pt written ({time.perf_counter() - t0:.0f}s of training)")
+    return 0
+
+
+def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
+    """The pretrained VLM that --vlm frozen, lora or full starts from (OUT/vlm.pt of
+    --pretrain), refused in one line if its config differs from cfg in a VLM_FIELDS field."""
+    path = tcfg.vlm_checkpoint.replace("{layers}", str(cfg.layers))
+    payload = read_checkpoint(path, fmt=VLM_FORMAT)
+    diff = [f"{k}: checkpoint {show(payload['config'].get(k))}, policy "
+            f"{show(getattr(cfg, k))}" for k in VLM_FIELDS
+            if (tuple(v) if isinstance(v := payload["config"].get(k), list) else v)
+            != getattr(cfg, k)]
+    if diff:
+        raise ValueError(f"{path}: the pretrained VLM does not fit this model: "
+                         + "; ".join(diff))
+    return {**payload, "path": path}
+
+
+def load_vlm(policy: LiraPolicy, payload: dict):
+    """Its weights into policy.vlm. The LIRA Queries and any LoRA adapters keep their
+    initialisation (LoRA's B = 0: the pretrained function, unchanged, at the start)."""
+    missing, unexpected = policy.vlm.load_state_dict(
+        {k: v.float() for k, v in payload["state_dict"].items()}, strict=False)
+    missing = [k for k in missing if not (k.startswith("query.") or ".lora_" in k)]
+    if missing or unexpected:
+        raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM (missing "
+                         f"{missing[:2]}, unexpected {unexpected[:2]})")
+
+
+def adapt_vlm(policy: LiraPolicy, mode: str):
+    """Which VLM parameters the action stage trains (Sec. 3.3 trains with Eq. 3 alone):
+    scratch, full: all; lora: the LoRA adapters only (VLA-Adapter's setting); frozen: none.
+    In every mode the LIRA Queries, the proprio projector and the decoder train."""
+    for name, p in policy.vlm.named_parameters():
+        p.requires_grad = (mode in ("scratch", "full") or name.startswith("query.")
+                           or (mode == "lora" and ".lora_" in name))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -481,6 +676,46 @@ def grounding_probe(policy: LiraPolicy, envs: list, seeds: list, device) -> dict
     return {"frames": len(errors),
             "layers": [{"median_cm": float(np.median(errors[:, l]) * 100),
                         "wrong_cube": float(wrong[:, l].mean())} for l in range(errors.shape[1])]}
+
+
+@torch.no_grad()
+def layer_probe(policy: LiraPolicy, sim_cfg, device, n: int = 400, fit: int = 300) -> dict:
+    """What each depth holds: per VLM layer, a ridge probe from its LIRA Query features (the
+    mean over the M queries) to the named cube's xy, fitted on the first frames of `fit` scenes
+    and tested on n - fit others (seeds no demo or evaluation uses). {"frames", "layers":
+    [{"median_cm", "wrong_cube": share nearer another cube}], "mean_cm": always the mean}."""
+    env, obs, xy, cubes, named = sim.PickPlaceEnv(sim_cfg), [], [], [], []
+    for j in range(n):
+        o, info = env.reset(seed=sim.VQA_SEED + sim.VQA_HELD_OUT + 10_000 + j)
+        obs.append(o), xy.append(info["privileged"][:2]), named.append(
+            sim.COLORS.index(info["target"]))
+        cubes.append(np.stack([p[:2] for p in env.cube_positions().values()]))  # (3, 2)
+    env.close()
+    policy.eval()
+    feats = torch.cat([policy.features(obs_batch(obs[b:b + 100], device))[1].mean(2).cpu()
+                       for b in range(0, n, 100)]).double()  # (n, L, D)
+    y, cubes = torch.tensor(np.stack(xy), dtype=torch.float64), np.stack(cubes)  # (n, 2), (n, 3, 2)
+    out = {"frames": n - fit, "layers": [],
+           "mean_cm": float((y[fit:] - y[:fit].mean(0)).norm(dim=1).median() * 100)}
+    for l in range(feats.shape[1]):
+        x = feats[:, l]
+        x = (x - x[:fit].mean(0)) / (x[:fit].std(0) + 1e-6)
+        x = torch.cat([x, torch.ones(n, 1, dtype=x.dtype)], 1)  # (n, D+1)
+        w = torch.linalg.solve(x[:fit].T @ x[:fit] + torch.eye(x.shape[1], dtype=x.dtype),
+                               x[:fit].T @ y[:fit])  # ridge, lambda = 1
+        pred = (x[fit:] @ w).numpy()  # (n - fit, 2)
+        nearest = np.linalg.norm(cubes[fit:] - pred[:, None], axis=-1).argmin(1)
+        out["layers"].append({"median_cm": float(np.median(np.linalg.norm(
+            pred - y[fit:].numpy(), axis=1)) * 100), "wrong_cube": float(
+            (nearest != np.array(named[fit:])).mean())})
+    return out
+
+
+def format_probe(p: dict) -> str:
+    cells = "  ".join(f"{l}: {m['median_cm']:.1f} cm, {m['wrong_cube']:.0%} wrong"
+                      for l, m in enumerate(p["layers"]))
+    return (f"[probe] named cube from each VLM layer's LIRA Queries (ridge, {p['frames']} "
+            f"held-out first frames; the mean is off by {p['mean_cm']:.1f} cm): {cells}")
 
 
 def format_grounding(g: dict) -> str:
@@ -587,6 +822,7 @@ class RunOptions:
     compare: bool = False  # train one-to-one and lira on the same demos, into OUT/ROUTING
     perturb: str = ""  # "" = nominal only; one of sim.CATEGORIES, "grounding" or "all"
     levels: tuple = (1, 3, 5)  # the perturbation levels evaluated
+    pretrain: PretrainConfig | None = None  # set: pretrain the VLM stand-in instead
 
     def __post_init__(self):
         self.levels, valid = tuple(self.levels), (*sim.CATEGORIES, "grounding", "all")
@@ -664,16 +900,20 @@ def _run_one(cfg, tcfg, opts, demos, demos_s) -> dict:
     torch.manual_seed(tcfg.seed)
     if resume is None:
         policy = LiraPolicy(cfg)
+        if tcfg.vlm != "scratch":
+            load_vlm(policy, vlm_payload(tcfg, cfg))
         policy.set_normalization(demos["actions"], demos["proprio"], *aux_targets(demos))
+    adapt_vlm(policy, tcfg.vlm)
     policy.to(device)
     n_params = lira.count_parameters(policy)
+    n_train = sum(p.numel() for p in policy.parameters() if p.requires_grad)
     log(f"[model] {type(policy).__name__} routing={cfg.routing} r={cfg.radius} "
-        f"parameters {n_params:,} device {device}")
+        f"parameters {n_params:,} ({n_train:,} trained, --vlm {tcfg.vlm}) device {device}")
     t0 = time.perf_counter()
     history = train(policy, ChunkDataset(demos, cfg), cfg, tcfg, device, tcfg.out, resume)
     phases["train_s"] = time.perf_counter() - t0
-    metrics = {"routing": cfg.routing, "radius": cfg.radius,
-               "parameters": n_params, "train_steps": tcfg.steps, "config": asdict(cfg),
+    metrics = {"routing": cfg.routing, "radius": cfg.radius, "vlm": tcfg.vlm,
+               "parameters": n_params, "trained_parameters": n_train, "train_steps": tcfg.steps, "config": asdict(cfg),
                "train_config": asdict(tcfg), "versions": versions(), "demo_cache": demos["cache"]}
     write_loss_curve(history, tcfg.out)
     metrics.update(evaluate_and_report(policy, cfg, tcfg, opts, device, phases))
@@ -698,6 +938,8 @@ def evaluate_and_report(policy, cfg, tcfg, opts: RunOptions, device, phases: dic
     if policy.aux_head is not None:
         out["grounding_probe"] = grounding_probe(policy, envs, seeds, device)
         log(format_grounding(out["grounding_probe"]))
+    out["layer_probe"] = layer_probe(policy, sim_config(cfg), device)
+    log(format_probe(out["layer_probe"]))
     if opts.perturb:
         cats = [*sim.CATEGORIES, "grounding"] if opts.perturb == "all" else [opts.perturb]
         t0 = time.perf_counter()
@@ -727,6 +969,8 @@ def run(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> int:
     t_start = time.perf_counter()
     if tcfg.threads:
         torch.set_num_threads(tcfg.threads)
+    if opts.pretrain is not None:
+        return pretrain(cfg, tcfg, opts.pretrain, opts.resume is not None)
     if opts.eval_only:
         policy, payload = load_policy(opts.eval_only)
         if tcfg.n_action_steps > policy.cfg.chunk:
@@ -797,18 +1041,31 @@ MODE_FLAGS = {  # train.py's flags that are not config fields: they choose the m
                    f"(default {show(RunOptions.levels)})"),
     "resume": dict(nargs="?", const="", metavar="CHECKPOINT", help="continue training from "
                    "CHECKPOINT (default OUT/checkpoint.pt), given the flags that started it"),
+    "pretrain": dict(action="store_true", help="pretrain the VLM stand-in on visual questions "
+                     "into OUT/vlm.pt (default OUT: runs/vlm-L<layers>) instead of a policy"),
 }
 COMMON = ("tiny", "seed", "routing", "radius", "layers", "steps", "demos", "out", "compare",
-          "eval_only", "perturb", "levels", "resume", "threads", "device")  # a learner's flags
+          "eval_only", "perturb", "levels", "resume", "pretrain", "threads", "device")
 GROUP_TITLES = {"common": "common flags", "model": "model (LiraConfig)",
-                "training": "training (TrainConfig)", "evaluation": "evaluation (TrainConfig)"}
+                "training": "training (TrainConfig)", "evaluation": "evaluation (TrainConfig)",
+                "pretraining": "VLM pretraining, --pretrain (PretrainConfig)"}
+PRETRAIN_SKIPS = {"demos", "steps", "batch_size", "lr", "key_share", "key_frames", "vlm",
+                  "vlm_checkpoint", "compare", "eval_only", "perturb", "levels", "routing",
+                  "radius", "eval_episodes", "eval_seed", "n_action_steps", "eval_batch",
+                  "suite_episodes", "eval_steps"}  # what --pretrain does not read
 EVAL_ONLY_READS = {f.name for f in fields(TrainConfig) if f.metadata["group"] == "evaluation"} | {
     "eval_only", "tiny", "perturb", "levels", "out", "device", "threads", "log_every"}
 
 
 def mode_rules(a) -> list:
     """train.py's table: [(a combination of flags, the flags it does not read, why)]."""
-    return [(a.eval_only, set(vars(a)) - EVAL_ONLY_READS,
+    vqa = {f.name for f in fields(PretrainConfig)}
+    return [(a.pretrain, PRETRAIN_SKIPS, "--pretrain trains the VLM on visual questions alone "
+             "(its own flags: --vqa-*)"),
+            (a.pretrain and a.resume, {"resume"}, "--pretrain resumes OUT/checkpoint.pt: give "
+             "--resume no path"),
+            (not a.pretrain, vqa, "--vqa-* flags shape --pretrain"),
+            (a.eval_only, set(vars(a)) - EVAL_ONLY_READS,
              "--eval-only takes the model and its training from the checkpoint"),
             (not a.perturb, {"levels", "suite_episodes"}, "they shape the suite of --perturb"),
             (a.compare, {"routing"}, "--compare trains both one-to-one and lira"),
@@ -864,7 +1121,8 @@ def add_flags(parser, explicit: list, mode_flags: dict, presets: tuple, skip=())
 def build_parser() -> Parser:
     p = Parser(prog="train.py", description="\n\n".join(__doc__.split("\n\n")[:2]),
                formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
-    add_flags(p, [("common", COMMON)], MODE_FLAGS, (LiraConfig.tiny(), TrainConfig.tiny()))
+    add_flags(p, [("common", COMMON)], MODE_FLAGS, (LiraConfig.tiny(), TrainConfig.tiny(),
+                                                   PretrainConfig()))
     return p
 
 
@@ -898,11 +1156,18 @@ def parse(args):
     refuse_ignored(args, mode_rules(args))
     if args.eval_only and not os.path.isfile(args.eval_only):
         raise FileNotFoundError(f"--eval-only {args.eval_only}: no such checkpoint file")
-    opts = RunOptions(args.eval_only or "", args.resume, args.compare, args.perturb or "",
-                      args.levels or RunOptions.levels)
     cfg, tcfg = configs_from_args(args)
+    pcfg = configs_from_args(args, (PretrainConfig(),))[0] if args.pretrain else None
+    opts = RunOptions(args.eval_only or "", args.resume, args.compare, args.perturb or "",
+                      args.levels or RunOptions.levels, pcfg)
+    if pcfg is not None:
+        tcfg = replace(tcfg, out=args.out or f"runs/vlm-L{cfg.layers}")
+        if cfg.words_first or cfg.max_words < vqa_words():
+            raise ValueError(f"--pretrain: expected --no-words-first (the answer must see the "
+                             f"images under causal attention) and --max-words >= {vqa_words()}"
+                             f" (the longest question and answer)")
     check_machine(tcfg, cache=not opts.eval_only)
-    if not opts.eval_only:  # an evaluation takes its model from the checkpoint
+    if not opts.eval_only and pcfg is None:  # an evaluation takes its model from the checkpoint
         check_run(cfg, tcfg)
     return cfg, tcfg, opts
 
@@ -915,6 +1180,11 @@ def check_run(cfg: LiraConfig, tcfg: TrainConfig):
     if cfg.max_words < sim.MAX_INSTRUCTION_WORDS:
         raise ValueError(f"max_words={cfg.max_words}: expected at least "
                          f"{sim.MAX_INSTRUCTION_WORDS} (sim's longest instruction)")
+    if (tcfg.vlm == "lora") != (cfg.lora_rank > 0):
+        raise ValueError(f"--vlm {tcfg.vlm} with --lora-rank {cfg.lora_rank}: LoRA adapters "
+                         f"(rank > 0) go with --vlm lora, and only with it")
+    if tcfg.vlm != "scratch":
+        vlm_payload(tcfg, cfg)  # refused now, before any demo, if it does not fit
     if (cfg.action_dim, cfg.proprio_dim) != (sim.ACTION_DIM, sim.PROPRIO_DIM):
         raise ValueError(f"action_dim={cfg.action_dim}, proprio_dim={cfg.proprio_dim}: "
                          f"sim.py needs {sim.ACTION_DIM} and {sim.PROPRIO_DIM}")
@@ -970,8 +1240,10 @@ def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help (0), or a flag argparse refused (2, said in one line)
         return e.code
-    return exit_code("train.py", lambda: run(*parse(args)), lambda: interrupted_state(
-        args.out or TrainConfig.tiny().out, bool(args.eval_only)))
+    out = args.out or (f"runs/vlm-L{args.layers or LiraConfig.layers}" if args.pretrain
+                       else TrainConfig.tiny().out)
+    return exit_code("train.py", lambda: run(*parse(args)),
+                     lambda: interrupted_state(out, bool(args.eval_only)))
 
 
 if __name__ == "__main__":
