@@ -68,8 +68,6 @@ class TrainConfig:
     weight_decay: float = _opt(0.01, "AdamW weight decay of the matrices", low=0)
     warmup: int = _opt(200, "linear warm-up steps, then cosine decay to lr/10", low=0)
     grad_clip: float = _opt(1.0, "gradient-norm clip (0 = off)", low=0)
-    key_share: float = _opt(0.25, "share of each batch from the episodes' openings (0 = uniform)")
-    key_frames: int = _opt(4, "opening frames per episode that key frames come from", low=1)
     ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
     vlm: str = _opt("scratch", "the VLM: scratch (trained with the decoder), or the pretrained "
                     "one frozen, with LoRA adapters (--lora-rank) or fully fine-tuned")
@@ -82,6 +80,8 @@ class TrainConfig:
     eval_batch: int = _opt(25, "environments stepped in lockstep", "evaluation", 1)
     suite_episodes: int = _opt(0, "episodes per suite cell (0 = eval_episodes)", "evaluation", 0)
     eval_steps: int = _opt(0, "step limit of an episode (0 = sim's max_steps)", "evaluation", 0)
+    probe_scenes: int = _opt(400, "first frames of the per-layer probe, 3/4 to fit it, 1/4 to "
+                             "test it (0 = no probe)", "evaluation", 0)
     # --- where it runs ------------------------------------------------------------------------
     device: str = _opt("auto", "auto (cuda, mps, cpu), cpu, cuda, cuda:K or mps", "common")
     out: str = _opt("runs/tiny", "directory of the run's artifacts", "common")
@@ -105,8 +105,6 @@ class TrainConfig:
             raise ValueError(f"lr={self.lr}, log_every={self.log_every}: expected numbers > 0")
         if self.vlm not in VLM_MODES:
             raise ValueError(f"vlm={self.vlm!r}: expected one of {list(VLM_MODES)}")
-        if not 0 <= self.key_share <= 1:
-            raise ValueError(f"key_share={self.key_share}: expected a share in [0, 1]")
         if self.demos > 100_000 or self.seed > MAX_SEED:  # demo seeds are int32 for MuJoCo
             raise ValueError(f"demos={self.demos}, seed={self.seed}: expected at most 100000 "
                              f"demos and seed <= {MAX_SEED} (demo seeds seed*100000 + j)")
@@ -194,22 +192,10 @@ class ChunkDataset:
         self.starts, self.lengths = starts, lengths  # (episodes,) each
         self.words = lira.tokenize([str(s) for s in demos["instructions"]], cfg.max_words)
         self.n = int(lengths.sum())
-        self.aux, self.scene = aux_targets(demos)  # (frames, 12), (frames, 24)
 
     def sample(self, tcfg: TrainConfig, generator: torch.Generator) -> np.ndarray:
-        """Frame indices of one training batch (B,), drawn from `generator`: uniform over all
-        frames, except that a share tcfg.key_share of the batch is drawn from the episodes'
-        openings (an episode, then one of its first key_frames frames; our choice, not in the
-        paper). Why: the scripted expert heads for the named cube from its first step, so after
-        a few frames the hand's path gives the cube away; only the openings need the words, and
-        uniform batches give them ~4/43 of the samples (docs/recipe.md)."""
-        idx = torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()
-        n_key = int(round(tcfg.key_share * tcfg.batch_size))
-        if n_key:
-            ep = torch.randint(len(self.starts), (n_key,), generator=generator).numpy()
-            offset = torch.randint(tcfg.key_frames, (n_key,), generator=generator).numpy()
-            idx[:n_key] = self.starts[ep] + np.minimum(offset, self.lengths[ep] - 1)
-        return idx  # (B,)
+        """Frame indices of one training batch (B,), uniform over all frames, from generator."""
+        return torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()  # (B,)
 
     def batch(self, idx: np.ndarray) -> dict:
         d = self.d  # frames of all episodes, concatenated
@@ -219,22 +205,7 @@ class ChunkDataset:
             "words": self.words[self.episode[idx]],  # (B, max_words)
             "proprio": torch.from_numpy(d["proprio"][idx]),  # (B, P)
             "actions": torch.from_numpy(d["actions"][self.chunk_idx[idx]]),  # (B, H, A)
-            "aux_target": torch.from_numpy(self.aux[idx]),  # (B, 12)
-            "scene_target": torch.from_numpy(self.scene[idx]),  # (B, 24)
         }
-
-
-def aux_targets(demos: dict):
-    """What the auxiliary heads regress (training only), in metres.
-    From the LIRA Queries (12): the named cube and the plate, absolute and relative to the hand.
-    From the keypoints of both cameras (24): the red, green, blue cubes and the plate, absolute
-    (what agentview sees) and relative to the hand (what the wrist camera sees)."""
-    ee = demos["proprio"][:, None, :3]  # (frames, 1, 3)
-    named = demos["privileged"].reshape(-1, 2, 3)  # (frames, 2, 3): target cube, plate
-    scene = np.concatenate([demos["cubes"].reshape(-1, 3, 3), named[:, 1:]], 1)  # (frames, 4, 3)
-    aux = np.concatenate([named, named - ee], 1).reshape(len(ee), -1)  # (frames, 12)
-    scene = np.concatenate([scene, scene - ee], 1).reshape(len(ee), -1)  # (frames, 24)
-    return aux.astype(np.float32), scene.astype(np.float32)
 
 
 CHECKPOINT_FORMAT = "lira-policy-v1"
@@ -327,15 +298,14 @@ def make_optimizer(policy: nn.Module, tcfg: TrainConfig, device) -> torch.optim.
 def train_step(model: nn.Module, opt, batch: dict, lr: float,
                tcfg: TrainConfig, timer=lambda name: contextlib.nullcontext()) -> dict:
     """One optimisation step, the one the loop runs and study.py --profile times: forward (Eq. 3
-    plus the aux terms), a check that the loss is finite, backward, gradient clipping, AdamW at
+    alone), a check that the loss is finite, backward, gradient clipping, AdamW at
     learning rate lr. timer(name): a context manager around "backward" and "optimizer".
     Returns forward's info."""
     for group in opt.param_groups:
         group["lr"] = lr
     loss, info = model(batch)
     if not math.isfinite(info["loss"]):
-        raise TrainingFailed(f"the loss is {info['loss']} (action L1 "
-                             f"{info.get('action_l1', '-')}, aux L1 {info.get('aux_l1', '-')})")
+        raise TrainingFailed(f"the loss is {info['loss']}")
     with timer("backward"):
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -348,7 +318,7 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
 
 def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device, out: str,
           resume: dict = None):
-    """Trains in place; returns the loss history [(step, loss, action_l1, aux_l1, lr)]."""
+    """Trains in place; returns the loss history [(step, loss, lr)]."""
     opt = make_optimizer(policy, tcfg, device)
     sampler = torch.Generator().manual_seed(tcfg.seed * 1000)
     start, history = 0, []
@@ -372,8 +342,7 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
             raise TrainingFailed(f"step {step + 1}: {e}; stopped, {kept}. Lower --lr or check "
                                  f"the flags") from None
         done = step + 1
-        history.append((done, info["loss"], info.get("action_l1", float("nan")),
-                        info.get("aux_l1", float("nan")), lr))
+        history.append((done, info["loss"], lr))
         if time.perf_counter() - progress.last >= tcfg.log_every or done == tcfg.steps:
             ms = 1e3 * (time.perf_counter() - progress.t0) / (done - start)  # since the (re)start
             progress(done - start, tcfg.steps - start, f"step {done}/{tcfg.steps} loss "
@@ -401,8 +370,8 @@ def save_checkpoint(policy, tcfg, opt, sampler, step, history, out):
 
 VLM_FORMAT = "lira-vlm-v1"
 # what the pretrained VLM decides; a policy that loads it must agree on each
-VLM_FIELDS = ("image_size", "n_cameras", "patch_size", "stem_channels", "keypoints", "film",
-              "max_words", "words_first", "width", "layers", "heads", "mlp_hidden")
+VLM_FIELDS = ("image_size", "n_cameras", "patch_size", "stem_channels", "keypoints",
+              "max_words", "width", "layers", "heads", "mlp_hidden")
 
 
 @dataclass
@@ -457,7 +426,7 @@ class LanguageModel(nn.Module):
         self.apply(LiraPolicy._init_weights)
 
     def logits(self, batch):
-        hidden, _, _ = self.vlm([batch["agentview"], batch["wrist"]], batch["words"])
+        hidden, _ = self.vlm([batch["agentview"], batch["wrist"]], batch["words"])
         start = self.cfg.n_task - self.cfg.max_words  # the words follow the camera tokens
         h = hidden[-1][:, start:start + self.cfg.max_words]  # (B, max_words, D)
         return nn.functional.linear(self.norm(h), self.vlm.word_embed.weight)  # (B, max_words, V)
@@ -557,6 +526,9 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
             f"{show(getattr(cfg, k))}" for k in VLM_FIELDS
             if (tuple(v) if isinstance(v := payload["config"].get(k), list) else v)
             != getattr(cfg, k)]
+    rows = payload["state_dict"].get("word_embed.weight", torch.empty(0)).shape[:1]
+    if rows != (len(lira.VOCAB),):
+        diff.append(f"vocabulary: checkpoint {tuple(rows)} words, lira.VOCAB {len(lira.VOCAB)}")
     if diff:
         raise ValueError(f"{path}: the pretrained VLM does not fit this model: "
                          + "; ".join(diff))
@@ -566,12 +538,27 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
 def load_vlm(policy: LiraPolicy, payload: dict):
     """Its weights into policy.vlm. The LIRA Queries and any LoRA adapters keep their
     initialisation (LoRA's B = 0: the pretrained function, unchanged, at the start)."""
-    missing, unexpected = policy.vlm.load_state_dict(
-        {k: v.float() for k, v in payload["state_dict"].items()}, strict=False)
+    try:
+        missing, unexpected = policy.vlm.load_state_dict(
+            {k: v.float() for k, v in payload["state_dict"].items()}, strict=False)
+    except RuntimeError as e:  # a shape that differs
+        first = (str(e).strip().splitlines() or ["?"])[-1].strip()
+        raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM ({first})") from None
     missing = [k for k in missing if not (k.startswith("query.") or ".lora_" in k)]
     if missing or unexpected:
         raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM (missing "
                          f"{missing[:2]}, unexpected {unexpected[:2]})")
+
+
+def make_policy(cfg: LiraConfig, tcfg: TrainConfig, demos: dict) -> LiraPolicy:
+    """A fresh policy (torch seeded with tcfg.seed), its VLM the pretrained one unless --vlm
+    scratch, normalised with the demos' statistics."""
+    torch.manual_seed(tcfg.seed)
+    policy = LiraPolicy(cfg)
+    if tcfg.vlm != "scratch":
+        load_vlm(policy, vlm_payload(tcfg, cfg))
+    policy.set_normalization(demos["actions"], demos["proprio"])
+    return policy
 
 
 def adapt_vlm(policy: LiraPolicy, mode: str):
@@ -618,10 +605,24 @@ def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options
     return {**out, "ci95": wilson(out["n_success"], out["n_episodes"])}
 
 
+def attention_mass(weights: torch.Tensor, layers, M: int) -> dict:
+    """Where a PFB's routed-branch attention goes. weights (B, heads, H, W*M+1) over its keys
+    [R~; E^p]: the M queries of each of the W = len(layers) layers in that order, E^p last.
+    Returns {"layers": {l: share}, "proprio": share, "total": share}, means over batch, heads
+    and Action Queries of the weight summed over each layer's M keys."""
+    W = len(layers)
+    if weights.dim() != 4 or weights.shape[-1] != W * M + 1:
+        raise ValueError(f"weights: expected (B, heads, H, {W}*{M}+1), got {tuple(weights.shape)}")
+    per_key = weights.double().mean(dim=(0, 1, 2))  # (W*M+1,)
+    per_layer = per_key[:-1].view(W, M).sum(1)  # (W,)
+    return {"layers": {int(l): float(v) for l, v in zip(layers, per_layer)},
+            "proprio": float(per_key[-1]), "total": float(per_key.sum())}
+
+
 class AttentionProbe:
     """The attention-mass diagnostic: while open, every Bridge Attention forward adds its
     routed-branch weights (summed over batch, heads and Action Queries) to a running total;
-    close() returns, per PFB i, lira.attention_mass of the mean: the share of the branch that
+    close() returns, per PFB i, attention_mass of the mean: the share of the branch that
     falls on each source layer and on E^p, with tanh(g), over `frames` observations."""
 
     def __init__(self, policy: LiraPolicy):
@@ -648,42 +649,17 @@ class AttentionProbe:
             block.bridge.record, block.bridge.routed_weights = False, None
             layers = lira.routing_table(cfg)[i][1] if cfg.condition != "task" else []
             mean = self.sums[i] / (self.frames * self.heads_queries)  # (W*M+1,)
-            mass = lira.attention_mass(mean.view(1, 1, 1, -1), layers, cfg.queries)
+            mass = attention_mass(mean.view(1, 1, 1, -1), layers, cfg.queries)
             mass["gate"] = float(torch.tanh(block.bridge.gate).item())
             pfbs.append(mass)
         return {"frames": self.frames, "pfb": pfbs}
 
 
-def grounding_probe(policy: LiraPolicy, envs: list, seeds: list, device) -> dict:
-    """The grounding diagnostic: on the first frame of each held-out episode (before the policy
-    acts), where aux_head puts the named cube, per layer read (LiraConfig.aux_layers):
-    {"frames", "layers": [{"median_cm" from the true cube, "wrong_cube": share nearer another
-    cube}]}. Features that picked the wrong cube show here; right features, wrong actions not."""
-    errors, wrong = [], []
-    for w0 in range(0, len(seeds), len(envs)):
-        obs, infos, cubes = [], [], []
-        for env, seed in zip(envs, seeds[w0:w0 + len(envs)]):
-            o, info = env.reset(seed=int(seed))
-            obs.append(o), infos.append(info), cubes.append(env.cube_positions())
-        est = policy.predict_aux(obs_batch(obs, device))[..., :3].cpu().numpy()
-        for j, info in enumerate(infos):  # est[j]: (layers read, 3), the named cube per layer
-            true = np.asarray(info["privileged"][:3])
-            errors.append(np.linalg.norm(est[j] - true, axis=-1))
-            dists = {c: np.linalg.norm(est[j] - p, axis=-1) for c, p in cubes[j].items()}
-            wrong.append(np.stack([dists[c] for c in dists if c != info["target"]]).min(0)
-                         < dists[info["target"]])
-    errors, wrong = np.stack(errors), np.stack(wrong)  # (episodes, layers read)
-    return {"frames": len(errors),
-            "layers": [{"median_cm": float(np.median(errors[:, l]) * 100),
-                        "wrong_cube": float(wrong[:, l].mean())} for l in range(errors.shape[1])]}
-
-
 @torch.no_grad()
-def layer_probe(policy: LiraPolicy, sim_cfg, device, n: int = 400, fit: int = 300) -> dict:
-    """What each depth holds: per VLM layer, a ridge probe from its LIRA Query features (the
-    mean over the M queries) to the named cube's xy, fitted on the first frames of `fit` scenes
-    and tested on n - fit others (seeds no demo or evaluation uses). {"frames", "layers":
-    [{"median_cm", "wrong_cube": share nearer another cube}], "mean_cm": always the mean}."""
+def layer_probe(policy: LiraPolicy, sim_cfg, device, n: int = 400) -> dict:
+    """What each depth holds: per VLM layer, a ridge probe (ridge_probe) from its LIRA Query
+    features, the mean over the M queries, to the named cube's xy, on the first frames of n
+    scenes whose seeds no demo or evaluation uses, before the policy acts."""
     env, obs, xy, cubes, named = sim.PickPlaceEnv(sim_cfg), [], [], [], []
     for j in range(n):
         o, info = env.reset(seed=sim.VQA_SEED + sim.VQA_HELD_OUT + 10_000 + j)
@@ -693,21 +669,29 @@ def layer_probe(policy: LiraPolicy, sim_cfg, device, n: int = 400, fit: int = 30
     env.close()
     policy.eval()
     feats = torch.cat([policy.features(obs_batch(obs[b:b + 100], device))[1].mean(2).cpu()
-                       for b in range(0, n, 100)]).double()  # (n, L, D)
-    y, cubes = torch.tensor(np.stack(xy), dtype=torch.float64), np.stack(cubes)  # (n, 2), (n, 3, 2)
-    out = {"frames": n - fit, "layers": [],
+                       for b in range(0, n, 100)])  # (n, L, D)
+    return ridge_probe(feats, np.stack(xy), np.stack(cubes), np.array(named), 3 * n // 4)
+
+
+def ridge_probe(feats, xy, cubes, named, fit: int) -> dict:
+    """Per layer l, ridge regression (lambda 1, standardised features) of xy (n, 2) from
+    feats[:, l] (n, L, D), fitted on the first `fit` rows and tested on the rest: {"frames",
+    "layers": [{"median_cm", "wrong_cube": share whose estimate is nearer another of the
+    cubes (n, 3, 2) than the named one}], "mean_cm": the error of always guessing the mean}."""
+    feats, y = torch.as_tensor(feats).double(), torch.as_tensor(xy).double()
+    out = {"frames": len(y) - fit, "layers": [],
            "mean_cm": float((y[fit:] - y[:fit].mean(0)).norm(dim=1).median() * 100)}
     for l in range(feats.shape[1]):
         x = feats[:, l]
         x = (x - x[:fit].mean(0)) / (x[:fit].std(0) + 1e-6)
-        x = torch.cat([x, torch.ones(n, 1, dtype=x.dtype)], 1)  # (n, D+1)
+        x = torch.cat([x, torch.ones(len(x), 1, dtype=x.dtype)], 1)  # (n, D+1)
         w = torch.linalg.solve(x[:fit].T @ x[:fit] + torch.eye(x.shape[1], dtype=x.dtype),
-                               x[:fit].T @ y[:fit])  # ridge, lambda = 1
+                               x[:fit].T @ y[:fit])  # (D+1, 2)
         pred = (x[fit:] @ w).numpy()  # (n - fit, 2)
         nearest = np.linalg.norm(cubes[fit:] - pred[:, None], axis=-1).argmin(1)
         out["layers"].append({"median_cm": float(np.median(np.linalg.norm(
             pred - y[fit:].numpy(), axis=1)) * 100), "wrong_cube": float(
-            (nearest != np.array(named[fit:])).mean())})
+            (nearest != named[fit:]).mean())})
     return out
 
 
@@ -716,13 +700,6 @@ def format_probe(p: dict) -> str:
                       for l, m in enumerate(p["layers"]))
     return (f"[probe] named cube from each VLM layer's LIRA Queries (ridge, {p['frames']} "
             f"held-out first frames; the mean is off by {p['mean_cm']:.1f} cm): {cells}")
-
-
-def format_grounding(g: dict) -> str:
-    cells = "  ".join(f"{l + 1}: {m['median_cm']:.1f} cm, {m['wrong_cube']:.0%} wrong"
-                      for l, m in enumerate(g["layers"]))
-    return (f"[grounding] aux_head's named-cube estimate on the first frame of {g['frames']} "
-            f"held-out episodes, per layer read: {cells}")
 
 
 def format_attention(att: dict) -> str:
@@ -767,9 +744,9 @@ def format_perturbations(table: dict, levels) -> str:
 # ---------------------------------------------------------------------------------------------
 
 def write_loss_curve(history, out: str):
-    """loss.csv: every step's loss, its action and auxiliary L1 terms, and learning rate."""
+    """loss.csv: every step's loss and learning rate."""
     with open(os.path.join(out, "loss.csv"), "w", newline="") as f:
-        csv.writer(f).writerows([("step", "loss", "action_l1", "aux_l1", "lr"), *history])
+        csv.writer(f).writerows([("step", "loss", "lr"), *history])
 
 
 def write_gif(clips: dict, out: str, scale: int = 3):
@@ -897,12 +874,8 @@ def _run_one(cfg, tcfg, opts, demos, demos_s) -> dict:
     log(f"[demos] {len(demos['lengths'])} successful episodes of {tcfg.demos}, "
         f"{int(demos['lengths'].sum())} frames, mean length {demos['lengths'].mean():.1f}, "
         f"cache {demos['cache']}, {phases['demos_s']:.1f}s")
-    torch.manual_seed(tcfg.seed)
     if resume is None:
-        policy = LiraPolicy(cfg)
-        if tcfg.vlm != "scratch":
-            load_vlm(policy, vlm_payload(tcfg, cfg))
-        policy.set_normalization(demos["actions"], demos["proprio"], *aux_targets(demos))
+        policy = make_policy(cfg, tcfg, demos)
     adapt_vlm(policy, tcfg.vlm)
     policy.to(device)
     n_params = lira.count_parameters(policy)
@@ -935,11 +908,9 @@ def evaluate_and_report(policy, cfg, tcfg, opts: RunOptions, device, phases: dic
     log(f"[eval] failures by the furthest stage reached (and where the hand ended): {fails}")
     out["attention"] = probe.close()  # on the nominal held-out frames the policy re-planned on
     log(format_attention(out["attention"]))
-    if policy.aux_head is not None:
-        out["grounding_probe"] = grounding_probe(policy, envs, seeds, device)
-        log(format_grounding(out["grounding_probe"]))
-    out["layer_probe"] = layer_probe(policy, sim_config(cfg), device)
-    log(format_probe(out["layer_probe"]))
+    if tcfg.probe_scenes:
+        out["layer_probe"] = layer_probe(policy, sim_config(cfg), device, tcfg.probe_scenes)
+        log(format_probe(out["layer_probe"]))
     if opts.perturb:
         cats = [*sim.CATEGORIES, "grounding"] if opts.perturb == "all" else [opts.perturb]
         t0 = time.perf_counter()
@@ -1049,10 +1020,9 @@ COMMON = ("tiny", "seed", "routing", "radius", "layers", "steps", "demos", "out"
 GROUP_TITLES = {"common": "common flags", "model": "model (LiraConfig)",
                 "training": "training (TrainConfig)", "evaluation": "evaluation (TrainConfig)",
                 "pretraining": "VLM pretraining, --pretrain (PretrainConfig)"}
-PRETRAIN_SKIPS = {"demos", "steps", "batch_size", "lr", "key_share", "key_frames", "vlm",
-                  "vlm_checkpoint", "compare", "eval_only", "perturb", "levels", "routing",
-                  "radius", "eval_episodes", "eval_seed", "n_action_steps", "eval_batch",
-                  "suite_episodes", "eval_steps"}  # what --pretrain does not read
+PRETRAIN_SKIPS = {"demos", "steps", "batch_size", "lr", "vlm", "vlm_checkpoint", "compare",
+                  "eval_only", "perturb", "levels", "routing", "radius"} | {
+    f.name for f in fields(TrainConfig) if f.metadata["group"] == "evaluation"}
 EVAL_ONLY_READS = {f.name for f in fields(TrainConfig) if f.metadata["group"] == "evaluation"} | {
     "eval_only", "tiny", "perturb", "levels", "out", "device", "threads", "log_every"}
 
@@ -1071,8 +1041,7 @@ def mode_rules(a) -> list:
             (a.compare, {"routing"}, "--compare trains both one-to-one and lira"),
             (a.compare and a.resume, {"resume"}, "--compare resumes each routing from "
              "OUT/ROUTING/checkpoint.pt: give --resume no path"),
-            (a.routing not in (None, "lira"), {"radius"}, "only --routing lira reads r (Eq. 1)"),
-            (a.key_share == 0, {"key_frames"}, "--key-share 0 draws no key frames")]
+            (a.routing not in (None, "lira"), {"radius"}, "only --routing lira reads r (Eq. 1)")]
 
 
 def refuse_ignored(args, rules: list):
@@ -1162,10 +1131,9 @@ def parse(args):
                       args.levels or RunOptions.levels, pcfg)
     if pcfg is not None:
         tcfg = replace(tcfg, out=args.out or f"runs/vlm-L{cfg.layers}")
-        if cfg.words_first or cfg.max_words < vqa_words():
-            raise ValueError(f"--pretrain: expected --no-words-first (the answer must see the "
-                             f"images under causal attention) and --max-words >= {vqa_words()}"
-                             f" (the longest question and answer)")
+        if cfg.max_words < vqa_words():
+            raise ValueError(f"--pretrain: expected --max-words >= {vqa_words()} (the longest "
+                             f"question and its answer)")
     check_machine(tcfg, cache=not opts.eval_only)
     if not opts.eval_only and pcfg is None:  # an evaluation takes its model from the checkpoint
         check_run(cfg, tcfg)
