@@ -19,8 +19,8 @@ Symbols (used in every shape comment):
 Index convention: the paper indexes layers 1..L; the code indexes PFBs and VLM layers 0..L-1, so
 PFB i is matched to VLM layer i, i.e. to HF ``hidden_states[i + 1]`` (0 is the embedding output).
 
-Training: Eq. 3 alone. As in the paper, the VLM is pretrained first (here on the sim's visual
-questions: train.py --pretrain) and then adapted (train.py --vlm frozen, lora or full).
+Training: Eq. 3 alone with aux_dim = scene_dim = 0 (paper_sized); the tiny preset, its VLM trained
+from scratch, adds two auxiliary L1 terms the paper does not have (docs/recipe.md says why).
 
 Shape trace of LiraConfig.paper_sized() (D=896, L=24, M=64, H=8, A=7, d=512, N = 2 cameras x
 16^2 patches + 32 words = 544; test_paper_sized_preset_shapes checks it):
@@ -66,6 +66,7 @@ TOPOLOGIES = {
 }
 BRIDGE_FORMS = ("separate", "joint")  # Bridge Attention: see BridgeAttention
 CONDITIONS = ("both", "task", "query")  # what a PFB attends to besides itself (Fig. 3 ablation)
+AUX_READS = ("each", "last")  # what aux_head reads (LiraConfig.aux_layers)
 
 
 def _opt(default, help: str):
@@ -82,8 +83,9 @@ class LiraConfig:
     patch_size: int = _opt(32, "pixels per patch side: (image_size / patch_size)^2 patches each")
     stem_channels: tuple = _opt((16, 32), "channels of the stride-2 conv stem; none = ViT patchify")
     keypoints: int = _opt(16, "spatial-softmax keypoint tokens per camera (0 = none)")
-    max_words: int = _opt(14, "word tokens, padded: the longest instruction (12) and the "
-                                "pretraining's longest question and answer (14)")
+    film: bool = _opt(True, "the instruction modulates the conv stem (FiLM); needs a stem")
+    max_words: int = _opt(12, "instruction tokens, padded (sim's longest instruction has 12)")
+    words_first: bool = _opt(True, "VLM input [words; cameras; queries], not [cameras; words; ...]")
     proprio_dim: int = _opt(8, "P, proprio dim (sim.PROPRIO_DIM)")
     # --- VLM stand-in ----------------------------------------------------------------------
     width: int = _opt(64, "D, VLM width")
@@ -103,6 +105,11 @@ class LiraConfig:
     radius: int = _opt(1, "r of Eq. 1 (routing lira only)")
     bridge: str = _opt("separate", "Bridge Attention: separate softmaxes or one joint softmax")
     condition: str = _opt("both", "what a PFB reads: both, task (T, E^p) or query ([R~; E^p])")
+    # --- auxiliary heads (not in the paper; a training signal only; 0 = off) -------------------
+    aux_dim: int = _opt(12, "aux_head target size: the named cube and plate (train.aux_targets)")
+    scene_dim: int = _opt(24, "scene_head target size: every object, from the keypoints")
+    aux_weight: float = _opt(1.0, "weight of the auxiliary L1 terms in the loss")
+    aux_layers: str = _opt("each", "aux_head reads each layer's queries (one probe each) or last")
 
     def __post_init__(self):
         c = self.stem_channels
@@ -114,30 +121,35 @@ class LiraConfig:
             v = getattr(self, f.name)
             if f.type == "int" and (isinstance(v, bool) or not isinstance(v, int)):
                 raise ValueError(f"{f.name}={v!r}: expected an integer")
-            lo = 0 if f.name in ("radius", "keypoints", "lora_rank") else 1
+            lo = 0 if f.name in ("radius", "keypoints", "aux_dim", "scene_dim", "lora_rank") else 1
             if f.type == "int" and v < lo:
                 raise ValueError(f"{f.name}={v}: expected an integer >= {lo}")
         for name, allowed in (("routing", TOPOLOGIES), ("bridge", BRIDGE_FORMS),
-                              ("condition", CONDITIONS)):
+                              ("condition", CONDITIONS), ("aux_layers", AUX_READS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r}: expected one of {list(allowed)}")
+        w = self.aux_weight
         for bad, message in (
                 (self.n_cameras != 2, f"n_cameras={self.n_cameras}: expected 2 (sim.py renders "
                                       f"agentview and wrist)"),
+                (isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w)
+                 or w < 0, f"aux_weight={w!r}: expected a finite number >= 0"),
                 (self.image_size % self.patch_size, f"image_size={self.image_size} is not a "
                  f"multiple of patch_size={self.patch_size}: change one of them"),
                 (self.patch_size % 2 ** len(self.stem_channels), f"patch_size={self.patch_size}"
                  f" must be a multiple of the stem's downsampling 2^{len(self.stem_channels)}"),
                 (self.width % self.heads or self.decoder_width % self.decoder_heads,
                  "width must be divisible by heads and decoder_width by decoder_heads"),
-                (self.keypoints and not self.stem_channels, "keypoints act on conv-stem "
-                 "features: set stem_channels or keypoints=0")):
+                (self.scene_dim and not self.keypoints, "scene_dim > 0 reads the keypoints: set "
+                 "keypoints > 0 or scene_dim=0"),
+                ((self.film or self.keypoints) and not self.stem_channels, "film and keypoints "
+                 "act on conv-stem features: set stem_channels or film=False, keypoints=0")):
             if bad:
                 raise ValueError(message)
 
     @classmethod
     def tiny(cls, **overrides) -> "LiraConfig":
-        """Trains on a laptop CPU in minutes: 64 px, D=64, L=4, M=8."""
+        """Trains on a laptop CPU in minutes: 64 px, D=64, L=4, M=8, auxiliary heads on."""
         return cls(**overrides)
 
     @classmethod
@@ -149,10 +161,11 @@ class LiraConfig:
         code: H=8, A=7, P=8 (LIBERO), 224 px in 14 px patches, 8 decoder heads. Ours: d=512, FFN
         2048, 32 words. It keeps this file's decoder choices, so it is not VLA-Adapter's
         decoder: docs/vla-adapter.md lists every difference."""
-        sizes = dict(image_size=224, patch_size=14, stem_channels=(), keypoints=0,
-                     max_words=32, width=896, layers=24, heads=14,
+        sizes = dict(image_size=224, patch_size=14, stem_channels=(), keypoints=0, film=False,
+                     words_first=False, max_words=32, width=896, layers=24, heads=14,
                      mlp_hidden=4864, queries=64, chunk=8, action_dim=7, proprio_dim=8,
-                     decoder_width=512, decoder_heads=8, decoder_mlp_hidden=2048, lora_rank=64)
+                     decoder_width=512, decoder_heads=8, decoder_mlp_hidden=2048, aux_dim=0,
+                     scene_dim=0)
         return cls(**{**sizes, **overrides})
 
     @property
@@ -173,9 +186,8 @@ class LiraConfig:
 # ---------------------------------------------------------------------------------------------
 
 # The paper's VLM is a Prismatic-style ViT + Qwen2.5-0.5B. None can be downloaded here, so a small
-# VLM of the same shape (tokens in, L+1 hidden states out, HF convention) is pretrained on the
-# sim's visual questions instead. Its building blocks come first; `attention` also serves Bridge
-# Attention (Sec. 3.2).
+# VLM of the same shape (tokens in, L+1 hidden states out, HF convention) is trained with the
+# policy. Its building blocks come first; `attention` also serves Bridge Attention (Sec. 3.2).
 
 def attention(q, k, v, mask=None):
     """Batch-first attention: q (B, h, Sq, hs), k/v (B, h, Sk, hs), bool mask (True: attend)."""
@@ -246,16 +258,17 @@ def images_to_float(images: torch.Tensor) -> torch.Tensor:
 
 
 class VisionEncoder(nn.Module):
-    """One camera -> task tokens: a conv stem, patch tokens, then K spatial-softmax keypoint
-    tokens (the expected (x, y) of K maps: sub-patch positions of small objects, which 32 px
-    patches would blur). stem_channels=() and keypoints=0 give a plain ViT patch embedding.
-    forward(img (B, 3, px, px)) -> (B, grid^2 + K, D)."""
+    """One camera -> task tokens: a conv stem (FiLM-modulated by the instruction), patch tokens,
+    then K spatial-softmax keypoint tokens (the expected (x, y) of K maps: sub-patch positions
+    of small objects). stem_channels=() and keypoints=0 give a plain ViT patch embedding.
+    forward(img (B, 3, px, px), text_summary (B, D)) -> (B, grid^2 + K, D), keypoints (B, K, 2)."""
 
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         chans = (3,) + cfg.stem_channels
         self.stem = nn.ModuleList(nn.Conv2d(c_in, c_out, 3, stride=2, padding=1)
                                   for c_in, c_out in zip(chans[:-1], chans[1:]))
+        self.film = nn.Linear(cfg.width, 2 * chans[1]) if cfg.film else None
         k = cfg.patch_size // 2 ** len(cfg.stem_channels)
         self.patchify = nn.Conv2d(chans[-1], cfg.width, k, stride=k)
         self.pos = nn.Parameter(torch.randn(cfg.grid ** 2, cfg.width) * 0.02)
@@ -266,13 +279,16 @@ class VisionEncoder(nn.Module):
             # starts sharp: under a flat softmax the gradient that moves a keypoint is ~1/(h*w)
             self.kp_log_temp = nn.Parameter(torch.tensor(math.log(10.0)))
 
-    def forward(self, img):
+    def forward(self, img, text_summary):
         x = img  # (B, 3, px, px)
-        for conv in self.stem:
-            x = F.relu(conv(x))  # (B, C, px/2^(j+1), px/2^(j+1)) after conv j
+        for j, conv in enumerate(self.stem):
+            x = F.relu(conv(x))  # (B, C, px/2^(j+1), px/2^(j+1))
+            if j == 0 and self.film is not None:
+                gamma, beta = self.film(text_summary)[:, :, None, None].chunk(2, dim=1)
+                x = x * (1 + gamma) + beta  # (B, C, s, s)
         tokens = self.patchify(x).flatten(2).transpose(1, 2) + self.pos  # (B, grid^2, D)
         if self.keypoints is None:
-            return tokens
+            return tokens, None
         B, _, h, w = x.shape
         logits = self.keypoints(x).flatten(2) * self.kp_log_temp.exp()  # (B, K, h*w)
         heat = logits.softmax(dim=-1)
@@ -280,7 +296,7 @@ class VisionEncoder(nn.Module):
                                         torch.linspace(-1, 1, w, device=x.device), indexing="ij")
         coords = torch.stack([grid_x.flatten(), grid_y.flatten()], dim=-1)  # (h*w, 2)
         kp = heat @ coords  # (B, K, 2): expected image coordinates
-        return torch.cat([tokens, self.kp_proj(kp) + self.kp_embed], dim=1)  # (B, grid^2+K, D)
+        return torch.cat([tokens, self.kp_proj(kp) + self.kp_embed], dim=1), kp  # (B, grid^2+K, D)
 
 
 class LiraQuery(nn.Module):
@@ -295,13 +311,13 @@ class LiraQuery(nn.Module):
 
 
 class TinyVLM(nn.Module):
-    """Prismatic-style stand-in: [camera; word; LIRA Query tokens] -> L layers (the tiny default).
+    """Prismatic-style stand-in: [word; camera; LIRA Query tokens] -> L layers (tiny default).
 
-    Causal attention with padded words masked, as in the Qwen2.5 it stands for: every word sees
-    both images, the queries, last, see everything. Pretrained as a language model on visual
-    questions (train.py --pretrain), then adapted (--vlm). No final norm: all L+1 states are
-    alike (the language-model head brings its own). forward -> (hidden: L+1 states
-    (B, N+M, D), index 0 = embeddings, as HF returns them; task_valid (B, N), False at padding)."""
+    Causal attention with padded words masked, as in the Qwen2.5 it stands for: the queries,
+    last, see everything. cfg.words_first puts the words first, so camera tokens can attend to
+    them (our choice for a VLM trained from scratch). No final norm: all L+1 states are alike.
+    forward -> (hidden: L+1 states (B, N+M, D), index 0 = embeddings, as HF returns them;
+    task_valid (B, N), False at padded words; keypoints, per camera)."""
 
     def __init__(self, cfg: LiraConfig):
         super().__init__()
@@ -313,25 +329,31 @@ class TinyVLM(nn.Module):
         self.layers = nn.ModuleList(VLMLayer(cfg) for _ in range(cfg.layers))
 
     def forward(self, images: Sequence[torch.Tensor], words: torch.Tensor):
-        B, M = words.shape[0], self.cfg.queries
-        image_tokens = torch.cat([enc(images_to_float(img)) for enc, img in
-                                  zip(self.cameras, images)], dim=1)  # (B, cams*(grid^2+K), D)
-        x = torch.cat([image_tokens, self.word_embed(words) + self.word_pos, self.query(B)],
-                      dim=1)  # (B, S = N+M, D)
+        B = words.shape[0]
+        word_valid = words != 0  # (B, max_words)
+        w = self.word_embed(words)  # (B, max_words, D)
+        summary = (w * word_valid[..., None]).sum(1) / word_valid.sum(1, keepdim=True).clamp(min=1)
+        cams = [enc(images_to_float(img), summary) for enc, img in zip(self.cameras, images)]
+        image_tokens = [c for c, _ in cams]
+        image_valid = torch.ones(B, sum(c.shape[1] for c in image_tokens), dtype=torch.bool,
+                                 device=words.device)  # (B, cams*(grid^2+K))
+        parts = [(w + self.word_pos, word_valid), (torch.cat(image_tokens, 1), image_valid)]
+        parts = parts if self.cfg.words_first else parts[::-1]  # words first, or cameras first
+        task_valid = torch.cat([v for _, v in parts], dim=1)  # (B, N)
+        x = torch.cat([t for t, _ in parts] + [self.query(B)], dim=1)  # (B, S = N+M, D)
         S = x.shape[1]
-        ones = torch.ones(B, image_tokens.shape[1], dtype=torch.bool, device=x.device)
-        task_valid = torch.cat([ones, words != 0], dim=1)  # (B, N): padded words are False
-        valid = torch.cat([task_valid, torch.ones(B, M, dtype=torch.bool, device=x.device)], 1)  # (B, S)
+        queries_valid = torch.ones(B, self.cfg.queries, dtype=torch.bool, device=x.device)
+        valid = torch.cat([task_valid, queries_valid], dim=1)  # (B, S)
         causal = torch.ones(S, S, dtype=torch.bool, device=x.device).tril()
-        # every position may attend to itself, so that no softmax row is all masked; padded
-        # positions are never keys for anything else
+        # every position may attend to itself, so that no softmax row is all masked (an empty
+        # instruction, words first); padded positions are never keys for anything else
         mask = (causal[None, None] & valid[:, None, None, :]) | torch.eye(
             S, dtype=torch.bool, device=x.device)  # (B, 1, S, S)
         hidden = [x]
         for layer in self.layers:
             x = layer(x, mask)
             hidden.append(x)
-        return tuple(hidden), task_valid
+        return tuple(hidden), task_valid, [kp for _, kp in cams]
 
 
 def split_features(hidden_state: torch.Tensor, M: int):
@@ -520,6 +542,20 @@ def attention_weights(q, k, mask=None):
     return logits.softmax(dim=-1)
 
 
+def attention_mass(weights: torch.Tensor, layers: Sequence[int], M: int) -> dict:
+    """Where a PFB's routed-branch attention goes. weights (B, heads, H, W*M+1) over its keys
+    [R~; E^p]: the M queries of each of the W = len(layers) layers in that order, E^p last.
+    Returns {"layers": {l: share}, "proprio": share, "total": share}, means over batch, heads
+    and Action Queries of the weight summed over each layer's M keys."""
+    W = len(layers)
+    if weights.dim() != 4 or weights.shape[-1] != W * M + 1:
+        raise ValueError(f"weights: expected (B, heads, H, {W}*{M}+1), got {tuple(weights.shape)}")
+    per_key = weights.double().mean(dim=(0, 1, 2))  # (W*M+1,)
+    per_layer = per_key[:-1].view(W, M).sum(1)  # (W,)
+    return {"layers": {int(l): float(v) for l, v in zip(layers, per_layer)},
+            "proprio": float(per_key[-1]), "total": float(per_key.sum())}
+
+
 class ParallelFusionBlock(nn.Module):
     """Eq. 2: X^(i) = PFB_i(X^(i-1); T^(i), R~^(i), E^p): Bridge Attention, then an FFN."""
 
@@ -591,23 +627,53 @@ def l1_chunk_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 # The policy: VLM + decoder, normalisation, training and inference
 # ---------------------------------------------------------------------------------------------
 
+class LayerwiseLinear(nn.Module):
+    """L independent linear maps, one per layer read: (B, L, n_in) -> (B, L, n_out)."""
+
+    def __init__(self, n_layers: int, n_in: int, n_out: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.randn(n_layers, n_in, n_out) * 0.02)
+        self.bias = nn.Parameter(torch.zeros(n_layers, n_out))
+
+    def forward(self, x):
+        return torch.einsum("bli,lio->blo", x, self.weight) + self.bias  # (B, L, n_out)
+
+
 class LiraPolicy(nn.Module):
     """TinyVLM + ActionDecoder, with normalisation statistics stored as buffers.
 
     batch keys: "agentview", "wrist" uint8 (B, px, px, 3); "proprio" (B, P); "words" (B,
-    max_words) from tokenize, or "instruction" (B str); for training "actions" (B, H, A) raw.
-    Actions and proprio are z-scored with the training data's statistics and Eq. 3 is applied
-    to z-scored actions (our choice; VLA-Adapter maps each dimension's q01 and q99 to -1, 1)."""
+    max_words) from tokenize, or "instruction" (B str); for training "actions" (B, H, A) raw,
+    "aux_target", "scene_target". Actions and proprio are z-scored with the training data's
+    statistics and Eq. 3 is applied to z-scored actions (our choice; VLA-Adapter maps each
+    dimension's q01 and q99 to -1 and 1)."""
 
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.cfg = cfg
         self.vlm = TinyVLM(cfg)
         self.decoder = ActionDecoder(cfg)
-        for name, dim in (("action", cfg.action_dim), ("proprio", cfg.proprio_dim)):
+        # Auxiliary heads, a training signal only (docs/recipe.md): aux_head regresses the named
+        # cube and plate from each layer's pooled queries ("each": a probe per layer, so every
+        # layer is supervised alike whatever the routing) or R^(L) ("last"); scene_head every
+        # object from the keypoints.
+        if not cfg.aux_dim:
+            self.aux_head = None
+        elif cfg.aux_layers == "each":
+            self.aux_head = LayerwiseLinear(cfg.layers, cfg.width, cfg.aux_dim)
+        else:
+            self.aux_head = nn.Linear(cfg.width, cfg.aux_dim)
+        self.scene_head = (nn.Linear(cfg.n_cameras * cfg.keypoints * 2, cfg.scene_dim)
+                           if cfg.scene_dim else None)
+        for name, dim in (("action", cfg.action_dim), ("proprio", cfg.proprio_dim),
+                          ("aux", cfg.aux_dim), ("scene", cfg.scene_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
         self.apply(self._init_weights)
+        for cam in self.vlm.cameras:  # FiLM starts as the identity modulation
+            if cam.film is not None:
+                nn.init.zeros_(cam.film.weight)
+                nn.init.zeros_(cam.film.bias)
 
     @staticmethod
     def _init_weights(m):
@@ -617,41 +683,73 @@ class LiraPolicy(nn.Module):
         elif isinstance(m, nn.Embedding):
             nn.init.normal_(m.weight, std=0.02)
 
-    def set_normalization(self, actions, proprio):
-        """Fit mean/std from training data: actions (..., A), proprio (..., P). std is clamped
-        at 1e-2, so a constant dimension does not blow up."""
-        for name, x in (("action", actions), ("proprio", proprio)):
+    def set_normalization(self, actions, proprio, aux_target=None, scene_target=None):
+        """Fit mean/std from training data: actions (..., A), proprio (..., P) and the auxiliary
+        targets. std is clamped at 1e-2, so a constant dimension does not blow up."""
+        for name, x in (("action", actions), ("proprio", proprio), ("aux", aux_target),
+                        ("scene", scene_target)):
             mean, std = getattr(self, f"{name}_mean"), getattr(self, f"{name}_std")
-            x = torch.as_tensor(x, dtype=torch.float32).reshape(-1, mean.numel())  # (n, dim)
-            mean[:], std[:] = x.mean(0), x.std(0).clamp(min=1e-2)
+            if x is not None and mean.numel():
+                x = torch.as_tensor(x, dtype=torch.float32).reshape(-1, mean.numel())  # (n, dim)
+                mean[:], std[:] = x.mean(0), x.std(0).clamp(min=1e-2)
 
     def features(self, batch):
-        """The VLM's T^(l) (L tensors (B, N, D)), R (B, L, M, D) and the task mask (B, N)."""
+        """The VLM's T^(l) (L tensors (B, N, D)), R (B, L, M, D), task mask (B, N), keypoints."""
         words = batch["words"] if "words" in batch else tokenize(batch["instruction"],
                                                                   self.cfg.max_words)
         words = words.to(self.action_mean.device)
-        hidden, task_valid = self.vlm([batch["agentview"], batch["wrist"]], words)
+        hidden, task_valid, keypoints = self.vlm([batch["agentview"], batch["wrist"]], words)
         split = [split_features(h, self.cfg.queries) for h in hidden[1:]]  # drop embeddings
         task_feats = [t for t, _ in split]
         query_feats = torch.stack([r for _, r in split], dim=1)  # (B, L, M, D)
-        return task_feats, query_feats, task_valid
+        return task_feats, query_feats, task_valid, keypoints
 
     def _chunk(self, batch):
-        """The normalised action chunk (B, H, A)."""
-        task_feats, query_feats, task_valid = self.features(batch)
+        """(normalised chunk (B, H, A), aux_head's input (B, L or 1, D), keypoints)."""
+        task_feats, query_feats, task_valid, keypoints = self.features(batch)
         proprio = (batch["proprio"] - self.proprio_mean) / self.proprio_std  # (B, P)
-        return self.decoder(task_feats, query_feats, proprio, task_valid)  # (B, H, A)
+        pred = self.decoder(task_feats, query_feats, proprio, task_valid)  # (B, H, A)
+        read = query_feats if self.cfg.aux_layers == "each" else query_feats[:, -1:]
+        return pred, read.mean(2), keypoints  # each read layer's queries pooled: (B, L or 1, D)
 
     def forward(self, batch):
-        """Training: (loss, info), the loss Eq. 3 on the z-scored chunk."""
+        """Training: (loss, info). loss = Eq. 3, plus aux_weight x the auxiliary L1 terms of the
+        heads that are on (aux_dim, scene_dim > 0) when the batch carries their targets."""
+        pred, aux_input, keypoints = self._chunk(batch)
         target = (batch["actions"] - self.action_mean) / self.action_std  # (B, H, A)
-        loss = l1_chunk_loss(self._chunk(batch), target)
-        return loss, {"loss": loss.item(), "action_l1": loss.item()}
+        action_loss = l1_chunk_loss(pred, target)
+        info = {"action_l1": action_loss.item()}
+        terms = []
+        if self.aux_head is not None and "aux_target" in batch:
+            aux = self.aux_head(aux_input)  # (B, layers read, aux_dim): one estimate each
+            aux_target = (batch["aux_target"] - self.aux_mean) / self.aux_std  # (B, aux_dim)
+            # one L1 per layer read, added: every layer gets what "last" gives R^(L)
+            terms.append((aux - aux_target[:, None]).abs().mean(dim=(0, 2)).sum())
+        if self.scene_head is not None and "scene_target" in batch:
+            kp = torch.cat([k.flatten(1) for k in keypoints], dim=1)  # (B, cams*K*2)
+            scene_target = (batch["scene_target"] - self.scene_mean) / self.scene_std
+            terms.append((self.scene_head(kp) - scene_target).abs().mean())  # (B, scene_dim)
+        loss = action_loss
+        if terms:
+            aux_loss = sum(terms[1:], terms[0])
+            info["aux_l1"] = aux_loss.item()
+            loss = loss + self.cfg.aux_weight * aux_loss
+        info["loss"] = loss.item()
+        return loss, info
 
     @torch.no_grad()
     def predict_chunk(self, obs) -> torch.Tensor:
         """Inference: obs (batched, see the class docstring) -> actions (B, H, A) in raw units."""
-        return self._chunk(obs) * self.action_std + self.action_mean
+        pred, _, _ = self._chunk(obs)
+        return pred * self.action_std + self.action_mean
+
+    @torch.no_grad()
+    def predict_aux(self, obs) -> torch.Tensor:
+        """aux_head's estimates in raw units (B, layers read, aux_dim) (train.grounding_probe)."""
+        if self.aux_head is None:
+            raise ValueError("predict_aux: this policy has no aux_head (aux_dim=0)")
+        _, aux_input, _ = self._chunk(obs)
+        return self.aux_head(aux_input) * self.aux_std + self.aux_mean  # (B, layers read, aux_dim)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -694,7 +792,8 @@ def parameter_table(cfg: LiraConfig) -> dict:
         policy = LiraPolicy(cfg)
     vlm = policy.vlm
     parts = {"vision": [vlm.cameras], "words": [vlm.word_embed], "LIRA queries": [vlm.query],
-             "VLM layers": [vlm.layers], "action decoder": [policy.decoder]}
+             "VLM layers": [vlm.layers], "action decoder": [policy.decoder],
+             "aux heads": [m for m in (policy.aux_head, policy.scene_head) if m is not None]}
     table = {k: sum(count_parameters(m) for m in v) for k, v in parts.items()}
     table["words"] += vlm.word_pos.numel()
     table["total"] = count_parameters(policy)
@@ -721,24 +820,25 @@ def _report(name: str, cfg: LiraConfig, batch: int, repeats: int):
     print(f"\n=== preset {name}: D={cfg.width} L={cfg.layers} M={cfg.queries} N={cfg.n_task} "
           f"H={cfg.chunk} A={cfg.action_dim} d={cfg.decoder_width} ===")
     variant = {r: LiraConfig(**{**asdict(cfg), "routing": r}) for r in TOPOLOGIES}
-    for label, c in (("one-to-one (VLA-Adapter)", variant["one-to-one"]), (f"lira r={cfg.radius}",
-                     cfg), ("last-layer (query-budget control)", variant["last-layer"])):
-        rows = routing_table(c)
+    base = variant["one-to-one"]
+    for label, c in (("one-to-one (VLA-Adapter)", base), (f"lira r={cfg.radius}", cfg),
+                     ("last-layer (query-budget control)", variant["last-layer"])):
         print(f"\nrouting: {label}\n  {'PFB':>4}  {'VLM layers':<14} {'query tokens':>12}  "
               f"{'keys attended':>13}")
+        rows = routing_table(c)
         for row in (rows if len(rows) <= 8 else rows[:3] + [None] + rows[-3:]):
             print(f"  {'...':>4}" if row is None else
                   f"  {row[0]:>4}  {str(row[1]):<14} {row[2]:>12}  {row[3]:>13}")
     cols = sorted({0, cfg.layers // 2, cfg.layers - 1})
-    print("\n  E^p's share of the routed softmax [R~; E^p] under uniform attention, 1/(W*M+1):\n"
-          f"    {'routing':<14}" + "".join(f"{'PFB ' + str(i):>10}" for i in cols))
+    print("\n  E^p's share of the routed softmax [R~; E^p] under uniform attention, 1/(W*M+1):")
+    print(f"    {'routing':<14}" + "".join(f"{'PFB ' + str(i):>10}" for i in cols))
     for routing, c in variant.items():
-        print(f"    {routing:<14}" + "".join(f"{proprio_share(c)[i]:>10.4f}" for i in cols))
-    base, tables = variant["one-to-one"], [parameter_table(variant["one-to-one"]),
-                                           parameter_table(cfg)]
+        label = f"lira r={c.radius}" if routing == "lira" else routing
+        print(f"    {label:<14}" + "".join(f"{proprio_share(c)[i]:>10.4f}" for i in cols))
+    params = {"one-to-one": parameter_table(base), "lira": parameter_table(cfg)}
     print(f"\n  {'parameters':<16} {'one-to-one':>14} {'lira':>14}")
-    for part in tables[1]:
-        print(f"  {part:<16} {tables[0][part]:>14,} {tables[1][part]:>14,}")
+    for part in params["lira"]:
+        print(f"  {part:<16} {params['one-to-one'][part]:>14,} {params['lira'][part]:>14,}")
     keys = [sum(r[3] for r in routing_table(c)) for c in (base, cfg)]
     t = [benchmark_decoder(c, batch, repeats) for c in (base, cfg)]
     print(f"\n  decoder forward, batch {batch}, median of {repeats} (threads="

@@ -135,6 +135,8 @@ def study_manifest(cfg: LiraConfig, tcfg: TrainConfig, levels) -> dict:
     """What every run of a study shares; a study folder made with other settings is refused."""
     shared = {k: v for k, v in asdict(tcfg).items()
               if k not in ("out", "seed", "workers", "threads", "device", "log_every", "cache")}
+    if not tcfg.key_share:  # uniform batches: the key-frame settings are not read, not recorded
+        del shared["key_share"], shared["key_frames"]
     model = {k: v for k, v in asdict(cfg).items() if k not in ("routing", "radius", "queries")}
     return json.loads(json.dumps({"model": model, "train": shared, "levels": list(levels)}))
 
@@ -569,9 +571,9 @@ def profile_training(cfg: LiraConfig, tcfg: TrainConfig, data: train.ChunkDatase
     """Milliseconds per training step, split into data, vision, VLM, decoder, heads+loss,
     backward and optimizer (means: medians would hide the data stalls). The step timed is
     train.train_step, the loop's own, with the loop's optimiser (train.make_optimizer)."""
-    policy = train.make_policy(cfg, tcfg, data.d)
-    train.adapt_vlm(policy, tcfg.vlm)
-    policy.to(device)
+    torch.manual_seed(tcfg.seed)
+    policy = LiraPolicy(cfg).to(device)
+    policy.set_normalization(data.d["actions"], data.d["proprio"], data.aux, data.scene)
     sw = Stopwatch()
     for cam in policy.vlm.cameras:
         sw.hook(cam, "vision")
@@ -616,9 +618,9 @@ def run_profile(cfg: LiraConfig, tcfg: TrainConfig, steps: int, n_demos: int) ->
         log(f"  {k:<14} {v:7.2f} ms")
     log(f"  {'total':<14} {prof['ms_per_step']:7.2f} ms/step")
     with tempfile.TemporaryDirectory() as tmp:
-        policy = train.make_policy(cfg, tcfg, data.d)
-        train.adapt_vlm(policy, tcfg.vlm)
-        policy.to(device)
+        torch.manual_seed(tcfg.seed)
+        policy = LiraPolicy(cfg).to(device)
+        policy.set_normalization(data.d["actions"], data.d["proprio"], data.aux, data.scene)
         short = replace(tcfg, steps=steps, warmup=1, ckpt_every=steps, log_every=1e9)
         t0 = time.perf_counter()
         train.train(policy, data, cfg, short, device, tmp)
@@ -701,7 +703,8 @@ def mode_rules(a) -> list:
              "--profile times demos and training steps and runs no study"),
             (not a.profile, {"profile_steps", "profile_demos"}, "they size --profile"),
             (a.report_only, {"threads", "device", "workers", "cache", "log_every"},
-             "--report-only rewrites the report and runs nothing")]
+             "--report-only rewrites the report and runs nothing"),
+            (a.key_share == 0, {"key_frames"}, "--key-share 0 draws no key frames")]
 
 
 def cli_markdown() -> str:

@@ -63,6 +63,8 @@ def fake_batch(cfg, B, seed=0):
         "instruction": [f"put the {colors[b % 3]} cube on the plate" for b in range(B)],
         "proprio": torch.randn(B, cfg.proprio_dim, generator=g),
         "actions": torch.randn(B, cfg.chunk, cfg.action_dim, generator=g),
+        "aux_target": torch.randn(B, cfg.aux_dim, generator=g),
+        "scene_target": torch.randn(B, cfg.scene_dim, generator=g),
     }
 
 
@@ -170,25 +172,24 @@ def test_paper_sized_preset_shapes():
 # by mask, not by h[:, -M:])
 # ---------------------------------------------------------------------------------------------
 
-def test_every_word_sees_both_images_and_the_queries_see_everything():
-    """Causal attention in Prismatic's order [cameras; words; queries]: camera tokens never see
-    the words (they come first), the queries (last) do, and so do later words: a changed word
-    moves what follows it only. An empty instruction gives finite features."""
+@pytest.mark.parametrize("words_first", [False, True])
+def test_word_order_decides_whether_camera_tokens_see_the_instruction(words_first):
+    """Causal attention: camera tokens see the words only when the words come first; the
+    queries (last) see them either way; an empty instruction gives finite features."""
     torch.manual_seed(0)
-    cfg = small_cfg()
+    cfg = small_cfg(film=False, words_first=words_first)
     vlm = lira.TinyVLM(cfg).eval()
     img = torch.randint(0, 255, (1, 32, 32, 3), dtype=torch.uint8)
     a = lira.tokenize(["put the red cube on the plate"], cfg.max_words)
     b = lira.tokenize(["put the blue cube on the plate"], cfg.max_words)
-    other = torch.randint(0, 255, (1, 32, 32, 3), dtype=torch.uint8)
     with torch.no_grad():
-        (ha, va), (hb, _) = vlm([img, img], a), vlm([img, img], b)
-        (hc, _), (h0, _) = vlm([other, img], a), vlm([img, img], lira.tokenize([""], 14))
+        (ha, va, _), (hb, _, _) = vlm([img, img], a), vlm([img, img], b)
+        h0, _, _ = vlm([img, img], lira.tokenize([""], cfg.max_words))
     n_cam = cfg.n_cameras * (cfg.grid ** 2 + cfg.keypoints)
-    diff = (ha[-1] - hb[-1]).abs().amax(dim=(0, 2))  # (S,)
-    assert diff[:n_cam + 2].max() < 1e-6 and diff[n_cam + 3] > 1e-4  # "red" is word 2
-    assert diff[-cfg.queries:].min() > 1e-4
-    assert (ha[-1] - hc[-1]).abs().amax(dim=(0, 2))[n_cam:].min() > 1e-4  # words see images
+    cams = slice(cfg.max_words, cfg.n_task) if words_first else slice(0, n_cam)
+    moved = (ha[-1][:, cams] - hb[-1][:, cams]).abs().max().item()
+    assert (moved > 1e-4) == words_first, moved
+    assert (ha[-1][:, -cfg.queries:] - hb[-1][:, -cfg.queries:]).abs().max() > 1e-4
     assert va.shape == (1, cfg.n_task) and int(va.sum()) == n_cam + 7
     assert all(torch.isfinite(h).all() for h in h0)
 
@@ -246,9 +247,9 @@ def test_gather_queries_agrees_with_split_features_on_tiny_vlm():
     policy = LiraPolicy(cfg).eval()
     batch = fake_batch(cfg, 2)
     with torch.no_grad():
-        _, query_feats, _ = policy.features(batch)
+        _, query_feats, _, _ = policy.features(batch)
         words = lira.tokenize(batch["instruction"], cfg.max_words)
-        hidden, _ = policy.vlm([batch["agentview"], batch["wrist"]], words)
+        hidden, _, _ = policy.vlm([batch["agentview"], batch["wrist"]], words)
     mask = torch.zeros(2, hidden[0].shape[1], dtype=torch.bool)
     mask[:, -cfg.queries:] = True
     assert torch.equal(lira.gather_queries(hidden, mask), query_feats)
@@ -463,15 +464,15 @@ def test_attention_mass_by_hand():
     # (B=1, heads=1, H=2, W*M+1 = 2*2+1): keys [layer 3: 2 keys; layer 4: 2 keys; E^p]
     w = torch.tensor([[[[0.1, 0.2, 0.3, 0.1, 0.3],
                         [0.3, 0.0, 0.1, 0.4, 0.2]]]])
-    mass = train.attention_mass(w, [3, 4], M=2)
+    mass = lira.attention_mass(w, [3, 4], M=2)
     # per-key means [0.2, 0.1, 0.2, 0.25, 0.25]: layer 3 = 0.3, layer 4 = 0.45, E^p = 0.25
     assert mass["layers"] == pytest.approx({3: 0.3, 4: 0.45}), mass
     assert mass["proprio"] == pytest.approx(0.25) and mass["total"] == pytest.approx(1.0), mass
-    half = train.attention_mass(w / 2, [3, 4], M=2)  # a branch holding half of a joint softmax
+    half = lira.attention_mass(w / 2, [3, 4], M=2)  # a branch holding half of a joint softmax
     assert half["layers"] == pytest.approx({3: 0.15, 4: 0.225}), half
     assert half["proprio"] == pytest.approx(0.125) and half["total"] == pytest.approx(0.5), half
     with pytest.raises(ValueError, match="weights"):
-        train.attention_mass(w, [3, 4, 5], M=2)
+        lira.attention_mass(w, [3, 4, 5], M=2)
 
 
 @pytest.mark.parametrize("form", ["separate", "joint"])
@@ -495,7 +496,7 @@ def test_attention_mass_of_recorded_weights(form):
     spread = (ref.max(-1).values / ref.min(-1).values).min().item()
     assert spread > 2, spread  # not uniform: a wrong slice or key set would differ
     torch.testing.assert_close(got, ref, atol=1e-6, rtol=1e-5)
-    mass = train.attention_mass(got, [1, 2], cfg.queries)
+    mass = lira.attention_mass(got, [1, 2], cfg.queries)
     total = ref.double().sum(-1).mean().item()  # 1 for the separate softmax, less for joint
     assert mass["total"] == pytest.approx(total, abs=1e-6), (mass, total)
     assert (total == pytest.approx(1.0)) == (form == "separate"), total
@@ -514,7 +515,7 @@ def test_proprio_share_is_what_uniform_attention_gives():
     x, task, cond = torch.randn(2, cfg.chunk, cfg.decoder_width), torch.randn(2, 5, cfg.width), \
         torch.randn(2, W * M + 1, cfg.width)
     bridge(x, task, cond, torch.ones(2, 5, dtype=torch.bool))
-    mass = train.attention_mass(bridge.routed_weights, [0, 1, 2], M)
+    mass = lira.attention_mass(bridge.routed_weights, [0, 1, 2], M)
     assert mass["proprio"] == pytest.approx(lira.proprio_share(cfg)[1]), mass
     assert mass["proprio"] == pytest.approx(1 / (W * M + 1))
 
@@ -558,7 +559,7 @@ def test_r0_is_vla_adapter_mapping():
     policy = LiraPolicy(cfg).eval()
     batch = fake_batch(cfg, 2)
     words = lira.tokenize(batch["instruction"], cfg.max_words)
-    hidden, _ = policy.vlm([batch["agentview"], batch["wrist"]], words)
+    hidden, _, _ = policy.vlm([batch["agentview"], batch["wrist"]], words)
     got = []
     for block in policy.decoder.blocks:
         block.bridge.kv_query.register_forward_hook(lambda m, inp, out: got.append(inp[0]))
@@ -680,18 +681,20 @@ def test_copyable_core_runs_with_torch_alone():
 
 
 # ---------------------------------------------------------------------------------------------
-# The policy: gradients, overfitting one batch, the seed
+# The policy: gradients, the auxiliary heads, overfitting one batch, the seed
 # ---------------------------------------------------------------------------------------------
 
 def test_gradients_reach_every_parameter():
     cfg = make_cfg()
     torch.manual_seed(0)
     policy = LiraPolicy(cfg)
-    # The gate starts at 0, which blocks the gradient of what lies behind it; open it so that
-    # every parameter's path is exercised.
+    # The gate starts at 0 and FiLM at zero, which blocks the gradient of what lies behind them;
+    # open them so that every parameter's path is exercised.
     with torch.no_grad():
         for b in policy.decoder.blocks:
             b.bridge.gate.fill_(0.5)
+        for cam in policy.vlm.cameras:
+            cam.film.weight.normal_(std=0.1)
     loss, _ = policy(fake_batch(cfg, 4))
     loss.backward()
     missing = [n for n, p in policy.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
@@ -706,6 +709,72 @@ def test_gate_gets_gradient_at_init():
     loss.backward()
     grads = [b.bridge.gate.grad.abs().item() for b in policy.decoder.blocks]
     assert min(grads) > 1e-6, grads
+
+
+def test_aux_terms_train_the_vlm_never_the_decoder():
+    """The auxiliary L1 terms (aux_weight) reach the aux heads and the VLM (its LIRA Queries,
+    its keypoints), never the decoder: its gradient is Eq. 3's alone."""
+    def grads(aux_weight):
+        torch.manual_seed(0)
+        policy = LiraPolicy(make_cfg(aux_weight=aux_weight))
+        loss, _ = policy(fake_batch(policy.cfg, 4))
+        loss.backward()
+        return {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
+
+    on, off = grads(1.0), grads(0.0)
+    decoder = [n for n in on if n.startswith("decoder.")]
+    assert decoder and all(torch.equal(on[n], off[n]) for n in decoder), [
+        n for n in decoder if not torch.equal(on[n], off[n])]
+    for name in ("vlm.query.tokens", "vlm.cameras.0.keypoints.weight", "aux_head.weight",
+                 "scene_head.weight"):
+        moved = (on[name] - off.get(name, torch.zeros_like(on[name]))).norm().item()
+        assert moved > 1e-6, (name, moved)
+    assert all(off[n].norm() == 0 for n in off if n.startswith(("aux_head.", "scene_head."))), \
+        "aux_weight 0 still trains the aux heads"
+
+
+@pytest.mark.parametrize("aux_layers", lira.AUX_READS)
+def test_aux_signal_is_the_same_for_every_routing(aux_layers):
+    """The auxiliary heads read only VLM features (queries or task tokens, and the keypoints):
+    with the same weights and batch, every topology gets the same aux targets and loss."""
+    torch.manual_seed(0)
+    cfg = small_cfg(layers=4, aux_layers=aux_layers)
+    ref = LiraPolicy(cfg)
+    batch = fake_batch(cfg, 3)
+    losses = {}
+    for routing in lira.TOPOLOGIES:
+        p = LiraPolicy(LiraConfig(**{**vars(cfg), "routing": routing}))
+        p.load_state_dict(ref.state_dict(), strict=True)
+        _, info = p(batch)
+        losses[routing] = info["aux_l1"]
+        assert p.cfg.aux_weight == cfg.aux_weight
+    assert len(set(losses.values())) == 1, losses
+
+
+def test_each_aux_reading_supervises_every_layer_at_the_weight_last_gives_the_last():
+    """aux_layers='each': one head per layer, and the aux loss is the sum of the per-layer L1s,
+    so every layer's queries get the supervision that 'last' gives R^(L)."""
+    torch.manual_seed(0)
+    kw = dict(SMALL, layers=3, scene_dim=0)
+    each = LiraPolicy(LiraConfig.tiny(aux_layers="each", **kw))
+    batch = fake_batch(each.cfg, 4)
+    _, aux_input, _ = each._chunk(batch)
+    assert aux_input.shape == (4, 3, 32) and each.aux_head.weight.shape == (3, 32, 12)
+    est = each.aux_head(aux_input).detach()  # (B, L, aux_dim)
+    for l in range(3):  # layer l's estimate uses its own head only
+        own = (aux_input[:, l] @ each.aux_head.weight[l] + each.aux_head.bias[l]).detach()
+        torch.testing.assert_close(est[:, l], own)
+    target = (batch["aux_target"] - each.aux_mean) / each.aux_std
+    per_layer = [(est[:, l] - target).abs().mean() for l in range(3)]
+    _, info = each(batch)
+    assert info["aux_l1"] == pytest.approx(float(sum(per_layer)), rel=1e-5)
+    # "last" with layer L's head is exactly the last term of that sum
+    last = LiraPolicy(LiraConfig.tiny(aux_layers="last", **kw))
+    state = {k: v for k, v in each.state_dict().items() if not k.startswith("aux_head.")}
+    state["aux_head.weight"] = each.aux_head.weight[-1].T.detach().clone()
+    state["aux_head.bias"] = each.aux_head.bias[-1].detach().clone()
+    last.load_state_dict(state, strict=True)
+    assert last(batch)[1]["aux_l1"] == pytest.approx(float(per_layer[-1]), rel=1e-5)
 
 
 def overfit(cfg, steps, seed=0):
@@ -753,21 +822,22 @@ def test_the_seed_decides_the_initial_weights():
 
 def test_tiny_parameter_count_by_hand():
     """The tiny preset, counted by hand (D=64, L=4, M=8, H=8, A=4, d=64, P=8, 64 px, 32 px
-    patches, stem (16, 32), K=16 keypoints, 14 words, MLPs 128, no LoRA):
-      per camera: conv 3->16 3x3 448, conv 16->32 3x3 4,640, patchify 8x8 32->64 131,136,
-        pos 4x64 256, keypoint conv 528, kp_embed 1,024, kp_proj 192, temperature 1
-        = 138,225; two cameras 276,450
-      words: (103 words + 14 positions) x 64 = 7,488; LIRA queries 8 x 64 = 512
+    patches, stem (16, 32), K=16 keypoints, 12 words, MLPs 128, aux 12 per layer, scene 24):
+      per camera: conv 3->16 3x3 448, conv 16->32 3x3 4,640, FiLM 64->32 2,080, patchify
+        8x8 32->64 131,136, pos 4x64 256, keypoint conv 528, kp_embed 1,024, kp_proj 192,
+        temperature 1 = 140,305; two cameras 280,610
+      words: (103 words + 12 positions) x 64 = 7,360; LIRA queries 8 x 64 = 512
       VLM layer: 2 LayerNorms 256, qkv 12,480, proj 4,160, MLP 8,320 + 8,256 = 33,472; x4 133,888
       decoder: X^(0) 512, phi_p 576, per PFB 2 LayerNorms 256 + Bridge (q 4,160, kv_self,
         kv_query, kv_task 8,320 each, 2 LayerNorms 256, g 1, proj 4,160 = 33,537) + FFN 16,576
         = 50,369, x4 201,476; ln_out 128, head 260 -> 202,952
-    total 621,290, for one-to-one and LIRA alike: routing adds no parameters."""
+      aux heads: 4 x (64 x 12 + 12) = 3,120; scene (2 x 16 x 2 = 64) x 24 + 24 = 1,560 -> 4,680
+    total 630,002, for one-to-one and LIRA alike: routing adds no parameters."""
     assert len(lira.VOCAB) == 103
-    expect = {"vision": 276_450, "words": 7_488, "LIRA queries": 512, "VLM layers": 133_888,
-              "action decoder": 202_952, "total": 621_290}
+    expect = {"vision": 280_610, "words": 7_360, "LIRA queries": 512, "VLM layers": 133_888,
+              "action decoder": 202_952, "aux heads": 4_680, "total": 630_002}
     for routing in ("one-to-one", "lira", "global", "last-layer"):
-        cfg = make_cfg(routing=routing, lora_rank=0)
+        cfg = make_cfg(routing=routing)
         table = lira.parameter_table(cfg)
         assert table == expect, (routing, table)
         assert lira.count_parameters(LiraPolicy(cfg)) == expect["total"]
@@ -803,6 +873,7 @@ def test_parameter_parity_at_the_paper_size():
     """Parity holds at the paper's sizes too (counted on the meta device)."""
     tables = {r: lira.parameter_table(LiraConfig.paper_sized(routing=r)) for r in lira.TOPOLOGIES}
     assert len({t["total"] for t in tables.values()}) == 1, tables
+    assert tables["lira"]["aux heads"] == 0
     # one PFB per layer: the decoder grows with L, the routing does not change it
     assert tables["lira"]["action decoder"] == tables["one-to-one"]["action decoder"]
 
@@ -1640,7 +1711,7 @@ def small_cache_path(cache_dir) -> str:
 # ---------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("kw,needle", [
-    ({"vlm": "pretrained"}, "vlm"),
+    ({"key_share": 1.5}, "key_share"), ({"key_frames": 0}, "key_frames"), ({"vlm": "x"}, "vlm"),
     ({"threads": (os.cpu_count() or 1) + 1}, "threads"), ({"demo_noise": 1e300}, "demo_noise"),
     ({"demo_noise": float("nan")}, "demo_noise"), ({"seed": train.MAX_SEED + 1}, "seed"),
     ({"steps": 2.0}, "steps"), ({"lr": 0.0}, "lr"),
@@ -1696,14 +1767,27 @@ def test_chunks_hold_the_next_H_actions_and_repeat_the_last_past_the_end():
                       [3, 4, 5, 6], [4, 5, 6, 7], [5, 6, 7, 7], [6, 7, 7, 7], [7, 7, 7, 7]], chunks
 
 
-def test_batches_are_uniform_over_frames_and_decided_by_the_generator():
+def test_batches_oversample_episode_openings_only_when_asked():
+    """key_share = 0 draws exactly what uniform sampling draws; key_share = 0.5 draws half the
+    batch from the episodes' first key_frames frames, the same draws as commit 3bb8cfd's
+    --start-share 0.5, never past a short episode's end."""
     lengths = np.array([5, 12, 3, 20])
+    n = int(lengths.sum())
     data = train.ChunkDataset(tiny_demos(lengths), LiraConfig.tiny())
-    tcfg = train.TrainConfig(batch_size=64)
-    idx = data.sample(tcfg, torch.Generator().manual_seed(3))
-    assert np.array_equal(idx, torch.randint(40, (64,), generator=torch.Generator().manual_seed(
-        3)).numpy())
-    assert not np.array_equal(idx, data.sample(tcfg, torch.Generator().manual_seed(4)))
+    uniform = train.TrainConfig(batch_size=64, key_share=0.0)
+    assert np.array_equal(data.sample(uniform, torch.Generator().manual_seed(3)),
+                          torch.randint(n, (64,), generator=torch.Generator().manual_seed(3)).numpy())
+    start = train.TrainConfig(batch_size=64, key_share=0.5, key_frames=4)
+    idx = data.sample(start, torch.Generator().manual_seed(3))
+    offset = idx - data.starts[data.episode[idx]]  # frame number inside its episode
+    assert (offset[:32] < 4).all() and len(set(data.episode[idx[:32]])) == 4, idx[:32]
+    assert (offset[32:] >= 4).any(), idx[32:]  # the rest stays uniform
+    g = torch.Generator().manual_seed(3)  # the draws of commit 3bb8cfd's --start-share 0.5
+    old = torch.randint(n, (64,), generator=g).numpy()
+    ep, off = torch.randint(4, (32,), generator=g).numpy(), torch.randint(4, (32,), generator=g).numpy()
+    old[:32] = data.starts[ep] + np.minimum(off, lengths[ep] - 1)
+    assert np.array_equal(idx, old)
+    assert np.array_equal(idx, data.sample(start, torch.Generator().manual_seed(3)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1744,7 +1828,7 @@ def test_the_loop_learns_and_its_seed_decides_the_batches(trained, tmp_path):
     def run(seed, steps):
         torch.manual_seed(0)
         policy = LiraPolicy(cfg)
-        policy.set_normalization(demos["actions"], demos["proprio"])
+        policy.set_normalization(demos["actions"], demos["proprio"], *train.aux_targets(demos))
         with torch.no_grad():
             before = policy(every_frame)[1]["action_l1"]
         tcfg = train.TrainConfig(seed=seed, steps=steps, batch_size=8, warmup=2, ckpt_every=steps,
@@ -1761,11 +1845,12 @@ def test_the_loop_learns_and_its_seed_decides_the_batches(trained, tmp_path):
     assert a != b, (a, b)
 
 
-def test_first_losses_and_demos_are_those_of_the_code_before_the_restructure(trained):
-    """Computed with commit 9736552's train.py (SMALL, seed 0, one torch thread): a change in
-    the demos, the sampler, the model, the optimiser or the schedule moves these numbers."""
-    before = [7.242796897888184, 6.588708877563477, 10.071819305419922, 6.790715217590332,
-              8.1243257522583]
+def test_first_losses_and_demos_are_pinned(trained):
+    """The SMALL run's first five losses (seed 0, one torch thread), pinned: a change in the
+    demos, the sampler, the model's initialisation (the vocabulary's size included), the
+    optimiser or the schedule moves these numbers."""
+    before = [7.161703586578369, 6.909228801727295, 10.084678649902344, 6.868701934814453,
+              8.10539436340332]
     got = [loss for _, loss in read_losses(trained / "run")[:5]]
     assert got == pytest.approx(before, rel=1e-5), (got, before)
     m = json.loads((trained / "run" / "metrics.json").read_text())
@@ -1784,7 +1869,7 @@ def test_another_seed_gives_other_demos_initial_weights_and_loss_curve(trained, 
         assert da["actions"].shape != db["actions"].shape or not np.array_equal(da["actions"], db["actions"])
     assert not same_weights(trained / "run.initial.pt", trained / "seed1.initial.pt")
     got = [loss for _, loss in read_losses(trained / "seed1")]
-    assert got == pytest.approx([6.75535774230957, 8.809020042419434, 8.758990287780762], rel=1e-5), got
+    assert got == pytest.approx([6.722826957702637, 8.931007385253906, 8.478439331054688], rel=1e-5), got
     assert got != [loss for _, loss in read_losses(trained / "run")[:3]]
 
 
@@ -1973,6 +2058,10 @@ def test_evaluation_records_how_far_each_failure_got(trained):
     assert m["failures_by_stage"] == expect, (m["failures_by_stage"], expect)
     assert sum(expect[st] for st in sim.STAGES[:-1]) == m["n_episodes"] - m["n_success"]
     assert all(e["nearest_cube_at_end"] in sim.COLORS for e in m["episodes"])
+    probe = m["grounding_probe"]  # the default aux reading, "each": one estimate per layer
+    assert probe["frames"] == m["n_episodes"] and len(probe["layers"]) == m["config"]["layers"]
+    shares = [l["wrong_cube"] * probe["frames"] for l in probe["layers"]]  # frames, counted
+    assert all(abs(s - round(s)) < 1e-9 for s in shares), shares
     probe = m["layer_probe"]  # one ridge probe per VLM layer, 8 scenes: 6 to fit, 2 to test
     assert probe["frames"] == 2 and len(probe["layers"]) == m["config"]["layers"]
     assert all(0 <= l["wrong_cube"] <= 1 and l["median_cm"] > 0 for l in probe["layers"])
@@ -2000,12 +2089,40 @@ def test_attention_probe_shares():
     assert att["frames"] == 4 and len(att["pfb"]) == 5
     for i, m in enumerate(att["pfb"]):
         layers = lira.routing_table(cfg)[i][1]
-        ref = train.attention_mass(torch.cat(seen[i]), layers, cfg.queries)  # (4, heads, H, .)
+        ref = lira.attention_mass(torch.cat(seen[i]), layers, cfg.queries)  # (4, heads, H, .)
         assert [int(l) for l in m["layers"]] == layers, (i, m["layers"])
         assert list(m["layers"].values()) == pytest.approx(list(ref["layers"].values()), abs=1e-9), (i, m, ref)
         assert m["proprio"] == pytest.approx(ref["proprio"], abs=1e-9), (i, m, ref)
         assert m["gate"] == pytest.approx(np.tanh(0.1 * (i + 1))), (i, m["gate"])
     assert not any(b.bridge.record for b in policy.decoder.blocks)
+
+
+class _CubeOracle:
+    """Stands in for a policy in grounding_probe: puts the named cube (offset=0) or the next
+    colour's cube (offset=1) of each environment's scene at every one of `reads` layers."""
+
+    def __init__(self, envs, offset, reads=2):
+        self.envs, self.offset, self.reads = envs, offset, reads
+
+    def predict_aux(self, obs):
+        rows = []
+        for env, instruction in zip(self.envs, obs["instruction"]):
+            colour = sim.COLORS[(sim.COLORS.index(env.target) + self.offset) % len(sim.COLORS)]
+            rows.append(np.tile(env.cube_positions()[colour], (self.reads, 1)))
+        est = torch.tensor(np.stack(rows), dtype=torch.float32)  # (B, reads, 3)
+        return torch.cat([est, torch.zeros(len(rows), self.reads, 9)], -1)  # (B, reads, 12)
+
+
+def test_grounding_probe_scores_the_named_cube_right_and_another_cube_wrong():
+    envs = [sim.PickPlaceEnv(SIM_SMALL) for _ in range(2)]
+    seeds = [10_000_000 + k for k in range(3)]  # two waves, the second not full
+    right = train.grounding_probe(_CubeOracle(envs, 0), envs, seeds, torch.device("cpu"))
+    assert right["frames"] == 3 and len(right["layers"]) == 2
+    assert all(l["median_cm"] < 1e-3 and l["wrong_cube"] == 0 for l in right["layers"])
+    wrong = train.grounding_probe(_CubeOracle(envs, 1), envs, seeds, torch.device("cpu"))
+    assert all(l["wrong_cube"] == 1 and l["median_cm"] > 2 for l in wrong["layers"])
+    for env in envs:
+        env.close()
 
 
 def test_ridge_probe_reads_a_layer_that_holds_the_cube_and_not_one_that_does_not():
@@ -2026,14 +2143,14 @@ def test_ridge_probe_reads_a_layer_that_holds_the_cube_and_not_one_that_does_not
     assert p["layers"][1]["wrong_cube"] > 0.3
 
 
-def test_compare_gives_both_routings_the_same_model_and_demos(trained):
+def test_compare_gives_both_routings_the_same_aux_setup(trained):
     assert train.main(small_args(trained, "cmp", "--compare", "--steps", "2",
                                  "--eval-episodes", "1")) == 0
     rows = json.loads((trained / "cmp" / "compare.json").read_text())
     assert [r["routing"] for r in rows] == ["one-to-one", "lira"]
-    for key in ("queries", "layers", "width"):
+    for key in ("aux_dim", "scene_dim", "aux_weight", "queries", "layers"):
         assert rows[0]["config"][key] == rows[1]["config"][key], key
-    assert rows[0]["demo_cache"] == rows[1]["demo_cache"]
+    assert rows[0]["demo_cache"] == rows[1]["demo_cache"]  # the same demos, so the same targets
     assert not (trained / "cmp" / ".lock").exists()
 
 
@@ -2051,6 +2168,7 @@ def test_compare_gives_both_routings_the_same_model_and_demos(trained):
     (["--ckpt-every", "0"], "ckpt_every"),
     (["--keypoints", "-1"], "keypoints"),
     (["--mlp-hidden", "-1"], "mlp_hidden"),
+    (["--aux-dim", "-1"], "aux_dim"),
     (["--stem-channels", "0"], "stem_channels"),
     (["--n-cameras", "3"], "n_cameras"),
     (["--n-cameras", "1"], "n_cameras"),
@@ -2060,6 +2178,7 @@ def test_compare_gives_both_routings_the_same_model_and_demos(trained):
     (["--demo-noise", "-1"], "demo_noise"),
     (["--demo-noise", "1e300"], "demo_noise"),
     (["--max-words", str(sim.MAX_INSTRUCTION_WORDS - 1)], "max_words"),
+    (["--aux-weight", "nan"], "aux_weight"),
     (["--lr", "inf"], "lr"),
     (["--seed", "100000000000000000000"], "seed"),
     (["--n-action-steps", "9"], "n_action_steps"),
@@ -2284,7 +2403,8 @@ def test_full_disk_while_caching_demos(tmp_path, capsys, monkeypatch):
 # The pretrained VLM stand-in: --pretrain, then --vlm frozen | lora | full
 # ---------------------------------------------------------------------------------------------
 
-PT_FLAGS = flags(**SMALL) + flags(vqa_scenes=3, vqa_steps=6, vqa_batch=4,
+PT_MODEL = ["--no-film", "--no-words-first", "--max-words", "14"]
+PT_FLAGS = flags(**SMALL) + PT_MODEL + flags(vqa_scenes=3, vqa_steps=6, vqa_batch=4,
                                              vqa_eval=12, workers=1, warmup=2, ckpt_every=3,
                                              log_every=100)
 
@@ -2321,7 +2441,7 @@ def test_pretraining_is_deterministic_resumable_and_reports_every_question_type(
 
 
 def test_the_loss_is_on_the_answer_tokens_only():
-    cfg = LiraConfig.tiny()
+    cfg = LiraConfig.tiny(film=False, words_first=False, max_words=14)
     demos = {"agentview": np.zeros((1, 64, 64, 3), np.uint8), "wrist": np.zeros((1, 64, 64, 3),
                                                                                np.uint8)}
     b = train.QuestionSet({**demos, "lengths": np.array([1])}, cfg).batch(
@@ -2334,7 +2454,8 @@ def test_the_loss_is_on_the_answer_tokens_only():
 
 
 def action_args(pretrained_vlm, tmp_path, out, *extra):
-    return (SMALL_FLAGS + ["--vlm-checkpoint", str(pretrained_vlm / "vlm" / "vlm.pt"), "--cache",
+    return (SMALL_FLAGS + PT_MODEL + ["--aux-dim", "0", "--scene-dim", "0", "--key-share", "0",
+            "--vlm-checkpoint", str(pretrained_vlm / "vlm" / "vlm.pt"), "--cache",
             str(pretrained_vlm / "cache"), "--out", str(tmp_path / out), *extra])
 
 
@@ -2387,7 +2508,7 @@ def test_a_vlm_of_another_vocabulary_is_refused_in_one_line(pretrained_vlm, tmp_
 
 
 @pytest.mark.parametrize("extra,needle", [
-    (["--max-words", "13"], "--max-words"),
+    (["--words-first"], "--no-words-first"), (["--max-words", "13"], "--max-words"),
     (["--steps", "5"], "--steps"), (["--vlm", "frozen"], "--vlm"),
     (["--resume", "x.pt"], "--resume")])
 def test_bad_pretrain_flags_refused_before_any_work(tmp_path, capsys, extra, needle):

@@ -68,6 +68,8 @@ class TrainConfig:
     weight_decay: float = _opt(0.01, "AdamW weight decay of the matrices", low=0)
     warmup: int = _opt(200, "linear warm-up steps, then cosine decay to lr/10", low=0)
     grad_clip: float = _opt(1.0, "gradient-norm clip (0 = off)", low=0)
+    key_share: float = _opt(0.25, "share of each batch from the episodes' openings (0 = uniform)")
+    key_frames: int = _opt(4, "opening frames per episode that key frames come from", low=1)
     ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
     vlm: str = _opt("scratch", "the VLM: scratch (trained with the decoder), or the pretrained "
                     "one frozen, with LoRA adapters (--lora-rank) or fully fine-tuned")
@@ -105,6 +107,8 @@ class TrainConfig:
             raise ValueError(f"lr={self.lr}, log_every={self.log_every}: expected numbers > 0")
         if self.vlm not in VLM_MODES:
             raise ValueError(f"vlm={self.vlm!r}: expected one of {list(VLM_MODES)}")
+        if not 0 <= self.key_share <= 1:
+            raise ValueError(f"key_share={self.key_share}: expected a share in [0, 1]")
         if self.demos > 100_000 or self.seed > MAX_SEED:  # demo seeds are int32 for MuJoCo
             raise ValueError(f"demos={self.demos}, seed={self.seed}: expected at most 100000 "
                              f"demos and seed <= {MAX_SEED} (demo seeds seed*100000 + j)")
@@ -192,10 +196,22 @@ class ChunkDataset:
         self.starts, self.lengths = starts, lengths  # (episodes,) each
         self.words = lira.tokenize([str(s) for s in demos["instructions"]], cfg.max_words)
         self.n = int(lengths.sum())
+        self.aux, self.scene = aux_targets(demos)  # (frames, 12), (frames, 24)
 
     def sample(self, tcfg: TrainConfig, generator: torch.Generator) -> np.ndarray:
-        """Frame indices of one training batch (B,), uniform over all frames, from generator."""
-        return torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()  # (B,)
+        """Frame indices of one training batch (B,), drawn from `generator`: uniform over all
+        frames, except that a share tcfg.key_share of the batch is drawn from the episodes'
+        openings (an episode, then one of its first key_frames frames; our choice, not in the
+        paper). Why: the scripted expert heads for the named cube from its first step, so after
+        a few frames the hand's path gives the cube away; only the openings need the words, and
+        uniform batches give them ~4/43 of the samples (docs/recipe.md)."""
+        idx = torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()
+        n_key = int(round(tcfg.key_share * tcfg.batch_size))
+        if n_key:
+            ep = torch.randint(len(self.starts), (n_key,), generator=generator).numpy()
+            offset = torch.randint(tcfg.key_frames, (n_key,), generator=generator).numpy()
+            idx[:n_key] = self.starts[ep] + np.minimum(offset, self.lengths[ep] - 1)
+        return idx  # (B,)
 
     def batch(self, idx: np.ndarray) -> dict:
         d = self.d  # frames of all episodes, concatenated
@@ -205,7 +221,22 @@ class ChunkDataset:
             "words": self.words[self.episode[idx]],  # (B, max_words)
             "proprio": torch.from_numpy(d["proprio"][idx]),  # (B, P)
             "actions": torch.from_numpy(d["actions"][self.chunk_idx[idx]]),  # (B, H, A)
+            "aux_target": torch.from_numpy(self.aux[idx]),  # (B, 12)
+            "scene_target": torch.from_numpy(self.scene[idx]),  # (B, 24)
         }
+
+
+def aux_targets(demos: dict):
+    """What the auxiliary heads regress (training only), in metres.
+    From the LIRA Queries (12): the named cube and the plate, absolute and relative to the hand.
+    From the keypoints of both cameras (24): the red, green, blue cubes and the plate, absolute
+    (what agentview sees) and relative to the hand (what the wrist camera sees)."""
+    ee = demos["proprio"][:, None, :3]  # (frames, 1, 3)
+    named = demos["privileged"].reshape(-1, 2, 3)  # (frames, 2, 3): target cube, plate
+    scene = np.concatenate([demos["cubes"].reshape(-1, 3, 3), named[:, 1:]], 1)  # (frames, 4, 3)
+    aux = np.concatenate([named, named - ee], 1).reshape(len(ee), -1)  # (frames, 12)
+    scene = np.concatenate([scene, scene - ee], 1).reshape(len(ee), -1)  # (frames, 24)
+    return aux.astype(np.float32), scene.astype(np.float32)
 
 
 CHECKPOINT_FORMAT = "lira-policy-v1"
@@ -298,14 +329,15 @@ def make_optimizer(policy: nn.Module, tcfg: TrainConfig, device) -> torch.optim.
 def train_step(model: nn.Module, opt, batch: dict, lr: float,
                tcfg: TrainConfig, timer=lambda name: contextlib.nullcontext()) -> dict:
     """One optimisation step, the one the loop runs and study.py --profile times: forward (Eq. 3
-    alone), a check that the loss is finite, backward, gradient clipping, AdamW at
+    plus the aux terms), a check that the loss is finite, backward, gradient clipping, AdamW at
     learning rate lr. timer(name): a context manager around "backward" and "optimizer".
     Returns forward's info."""
     for group in opt.param_groups:
         group["lr"] = lr
     loss, info = model(batch)
     if not math.isfinite(info["loss"]):
-        raise TrainingFailed(f"the loss is {info['loss']}")
+        raise TrainingFailed(f"the loss is {info['loss']} (action L1 "
+                             f"{info.get('action_l1', '-')}, aux L1 {info.get('aux_l1', '-')})")
     with timer("backward"):
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -318,7 +350,7 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
 
 def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device, out: str,
           resume: dict = None):
-    """Trains in place; returns the loss history [(step, loss, lr)]."""
+    """Trains in place; returns the loss history [(step, loss, action_l1, aux_l1, lr)]."""
     opt = make_optimizer(policy, tcfg, device)
     sampler = torch.Generator().manual_seed(tcfg.seed * 1000)
     start, history = 0, []
@@ -342,7 +374,8 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
             raise TrainingFailed(f"step {step + 1}: {e}; stopped, {kept}. Lower --lr or check "
                                  f"the flags") from None
         done = step + 1
-        history.append((done, info["loss"], lr))
+        history.append((done, info["loss"], info.get("action_l1", float("nan")),
+                        info.get("aux_l1", float("nan")), lr))
         if time.perf_counter() - progress.last >= tcfg.log_every or done == tcfg.steps:
             ms = 1e3 * (time.perf_counter() - progress.t0) / (done - start)  # since the (re)start
             progress(done - start, tcfg.steps - start, f"step {done}/{tcfg.steps} loss "
@@ -370,8 +403,8 @@ def save_checkpoint(policy, tcfg, opt, sampler, step, history, out):
 
 VLM_FORMAT = "lira-vlm-v1"
 # what the pretrained VLM decides; a policy that loads it must agree on each
-VLM_FIELDS = ("image_size", "n_cameras", "patch_size", "stem_channels", "keypoints",
-              "max_words", "width", "layers", "heads", "mlp_hidden")
+VLM_FIELDS = ("image_size", "n_cameras", "patch_size", "stem_channels", "keypoints", "film",
+              "max_words", "words_first", "width", "layers", "heads", "mlp_hidden")
 
 
 @dataclass
@@ -426,7 +459,7 @@ class LanguageModel(nn.Module):
         self.apply(LiraPolicy._init_weights)
 
     def logits(self, batch):
-        hidden, _ = self.vlm([batch["agentview"], batch["wrist"]], batch["words"])
+        hidden, _, _ = self.vlm([batch["agentview"], batch["wrist"]], batch["words"])
         start = self.cfg.n_task - self.cfg.max_words  # the words follow the camera tokens
         h = hidden[-1][:, start:start + self.cfg.max_words]  # (B, max_words, D)
         return nn.functional.linear(self.norm(h), self.vlm.word_embed.weight)  # (B, max_words, V)
@@ -550,17 +583,6 @@ def load_vlm(policy: LiraPolicy, payload: dict):
                          f"{missing[:2]}, unexpected {unexpected[:2]})")
 
 
-def make_policy(cfg: LiraConfig, tcfg: TrainConfig, demos: dict) -> LiraPolicy:
-    """A fresh policy (torch seeded with tcfg.seed), its VLM the pretrained one unless --vlm
-    scratch, normalised with the demos' statistics."""
-    torch.manual_seed(tcfg.seed)
-    policy = LiraPolicy(cfg)
-    if tcfg.vlm != "scratch":
-        load_vlm(policy, vlm_payload(tcfg, cfg))
-    policy.set_normalization(demos["actions"], demos["proprio"])
-    return policy
-
-
 def adapt_vlm(policy: LiraPolicy, mode: str):
     """Which VLM parameters the action stage trains (Sec. 3.3 trains with Eq. 3 alone):
     scratch, full: all; lora: the LoRA adapters only (VLA-Adapter's setting); frozen: none.
@@ -605,24 +627,10 @@ def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options
     return {**out, "ci95": wilson(out["n_success"], out["n_episodes"])}
 
 
-def attention_mass(weights: torch.Tensor, layers, M: int) -> dict:
-    """Where a PFB's routed-branch attention goes. weights (B, heads, H, W*M+1) over its keys
-    [R~; E^p]: the M queries of each of the W = len(layers) layers in that order, E^p last.
-    Returns {"layers": {l: share}, "proprio": share, "total": share}, means over batch, heads
-    and Action Queries of the weight summed over each layer's M keys."""
-    W = len(layers)
-    if weights.dim() != 4 or weights.shape[-1] != W * M + 1:
-        raise ValueError(f"weights: expected (B, heads, H, {W}*{M}+1), got {tuple(weights.shape)}")
-    per_key = weights.double().mean(dim=(0, 1, 2))  # (W*M+1,)
-    per_layer = per_key[:-1].view(W, M).sum(1)  # (W,)
-    return {"layers": {int(l): float(v) for l, v in zip(layers, per_layer)},
-            "proprio": float(per_key[-1]), "total": float(per_key.sum())}
-
-
 class AttentionProbe:
     """The attention-mass diagnostic: while open, every Bridge Attention forward adds its
     routed-branch weights (summed over batch, heads and Action Queries) to a running total;
-    close() returns, per PFB i, attention_mass of the mean: the share of the branch that
+    close() returns, per PFB i, lira.attention_mass of the mean: the share of the branch that
     falls on each source layer and on E^p, with tanh(g), over `frames` observations."""
 
     def __init__(self, policy: LiraPolicy):
@@ -649,10 +657,34 @@ class AttentionProbe:
             block.bridge.record, block.bridge.routed_weights = False, None
             layers = lira.routing_table(cfg)[i][1] if cfg.condition != "task" else []
             mean = self.sums[i] / (self.frames * self.heads_queries)  # (W*M+1,)
-            mass = attention_mass(mean.view(1, 1, 1, -1), layers, cfg.queries)
+            mass = lira.attention_mass(mean.view(1, 1, 1, -1), layers, cfg.queries)
             mass["gate"] = float(torch.tanh(block.bridge.gate).item())
             pfbs.append(mass)
         return {"frames": self.frames, "pfb": pfbs}
+
+
+def grounding_probe(policy: LiraPolicy, envs: list, seeds: list, device) -> dict:
+    """The grounding diagnostic: on the first frame of each held-out episode (before the policy
+    acts), where aux_head puts the named cube, per layer read (LiraConfig.aux_layers):
+    {"frames", "layers": [{"median_cm" from the true cube, "wrong_cube": share nearer another
+    cube}]}. Features that picked the wrong cube show here; right features, wrong actions not."""
+    errors, wrong = [], []
+    for w0 in range(0, len(seeds), len(envs)):
+        obs, infos, cubes = [], [], []
+        for env, seed in zip(envs, seeds[w0:w0 + len(envs)]):
+            o, info = env.reset(seed=int(seed))
+            obs.append(o), infos.append(info), cubes.append(env.cube_positions())
+        est = policy.predict_aux(obs_batch(obs, device))[..., :3].cpu().numpy()
+        for j, info in enumerate(infos):  # est[j]: (layers read, 3), the named cube per layer
+            true = np.asarray(info["privileged"][:3])
+            errors.append(np.linalg.norm(est[j] - true, axis=-1))
+            dists = {c: np.linalg.norm(est[j] - p, axis=-1) for c, p in cubes[j].items()}
+            wrong.append(np.stack([dists[c] for c in dists if c != info["target"]]).min(0)
+                         < dists[info["target"]])
+    errors, wrong = np.stack(errors), np.stack(wrong)  # (episodes, layers read)
+    return {"frames": len(errors),
+            "layers": [{"median_cm": float(np.median(errors[:, l]) * 100),
+                        "wrong_cube": float(wrong[:, l].mean())} for l in range(errors.shape[1])]}
 
 
 @torch.no_grad()
@@ -702,6 +734,13 @@ def format_probe(p: dict) -> str:
             f"held-out first frames; the mean is off by {p['mean_cm']:.1f} cm): {cells}")
 
 
+def format_grounding(g: dict) -> str:
+    cells = "  ".join(f"{l + 1}: {m['median_cm']:.1f} cm, {m['wrong_cube']:.0%} wrong"
+                      for l, m in enumerate(g["layers"]))
+    return (f"[grounding] aux_head's named-cube estimate on the first frame of {g['frames']} "
+            f"held-out episodes, per layer read: {cells}")
+
+
 def format_attention(att: dict) -> str:
     lines = [f"[attention] routed-branch share per source layer, E^p and tanh(g), "
              f"over {att['frames']} held-out frames"]
@@ -744,9 +783,9 @@ def format_perturbations(table: dict, levels) -> str:
 # ---------------------------------------------------------------------------------------------
 
 def write_loss_curve(history, out: str):
-    """loss.csv: every step's loss and learning rate."""
+    """loss.csv: every step's loss, its action and auxiliary L1 terms, and learning rate."""
     with open(os.path.join(out, "loss.csv"), "w", newline="") as f:
-        csv.writer(f).writerows([("step", "loss", "lr"), *history])
+        csv.writer(f).writerows([("step", "loss", "action_l1", "aux_l1", "lr"), *history])
 
 
 def write_gif(clips: dict, out: str, scale: int = 3):
@@ -874,8 +913,12 @@ def _run_one(cfg, tcfg, opts, demos, demos_s) -> dict:
     log(f"[demos] {len(demos['lengths'])} successful episodes of {tcfg.demos}, "
         f"{int(demos['lengths'].sum())} frames, mean length {demos['lengths'].mean():.1f}, "
         f"cache {demos['cache']}, {phases['demos_s']:.1f}s")
+    torch.manual_seed(tcfg.seed)
     if resume is None:
-        policy = make_policy(cfg, tcfg, demos)
+        policy = LiraPolicy(cfg)
+        if tcfg.vlm != "scratch":
+            load_vlm(policy, vlm_payload(tcfg, cfg))
+        policy.set_normalization(demos["actions"], demos["proprio"], *aux_targets(demos))
     adapt_vlm(policy, tcfg.vlm)
     policy.to(device)
     n_params = lira.count_parameters(policy)
@@ -908,6 +951,9 @@ def evaluate_and_report(policy, cfg, tcfg, opts: RunOptions, device, phases: dic
     log(f"[eval] failures by the furthest stage reached (and where the hand ended): {fails}")
     out["attention"] = probe.close()  # on the nominal held-out frames the policy re-planned on
     log(format_attention(out["attention"]))
+    if policy.aux_head is not None:
+        out["grounding_probe"] = grounding_probe(policy, envs, seeds, device)
+        log(format_grounding(out["grounding_probe"]))
     if tcfg.probe_scenes:
         out["layer_probe"] = layer_probe(policy, sim_config(cfg), device, tcfg.probe_scenes)
         log(format_probe(out["layer_probe"]))
@@ -1020,9 +1066,10 @@ COMMON = ("tiny", "seed", "routing", "radius", "layers", "steps", "demos", "out"
 GROUP_TITLES = {"common": "common flags", "model": "model (LiraConfig)",
                 "training": "training (TrainConfig)", "evaluation": "evaluation (TrainConfig)",
                 "pretraining": "VLM pretraining, --pretrain (PretrainConfig)"}
-PRETRAIN_SKIPS = {"demos", "steps", "batch_size", "lr", "vlm", "vlm_checkpoint", "compare",
-                  "eval_only", "perturb", "levels", "routing", "radius"} | {
-    f.name for f in fields(TrainConfig) if f.metadata["group"] == "evaluation"}
+PRETRAIN_SKIPS = {"demos", "steps", "batch_size", "lr", "key_share", "key_frames", "vlm",
+                  "vlm_checkpoint", "compare", "eval_only", "perturb", "levels", "routing",
+                  "radius"} | {f.name for f in fields(TrainConfig)
+                               if f.metadata["group"] == "evaluation"}  # --pretrain reads none
 EVAL_ONLY_READS = {f.name for f in fields(TrainConfig) if f.metadata["group"] == "evaluation"} | {
     "eval_only", "tiny", "perturb", "levels", "out", "device", "threads", "log_every"}
 
@@ -1041,7 +1088,8 @@ def mode_rules(a) -> list:
             (a.compare, {"routing"}, "--compare trains both one-to-one and lira"),
             (a.compare and a.resume, {"resume"}, "--compare resumes each routing from "
              "OUT/ROUTING/checkpoint.pt: give --resume no path"),
-            (a.routing not in (None, "lira"), {"radius"}, "only --routing lira reads r (Eq. 1)")]
+            (a.routing not in (None, "lira"), {"radius"}, "only --routing lira reads r (Eq. 1)"),
+            (a.key_share == 0, {"key_frames"}, "--key-share 0 draws no key frames")]
 
 
 def refuse_ignored(args, rules: list):
@@ -1131,9 +1179,10 @@ def parse(args):
                       args.levels or RunOptions.levels, pcfg)
     if pcfg is not None:
         tcfg = replace(tcfg, out=args.out or f"runs/vlm-L{cfg.layers}")
-        if cfg.max_words < vqa_words():
-            raise ValueError(f"--pretrain: expected --max-words >= {vqa_words()} (the longest "
-                             f"question and its answer)")
+        if cfg.words_first or cfg.max_words < vqa_words():
+            raise ValueError(f"--pretrain: expected --no-words-first (the answer must see the "
+                             f"images under causal attention) and --max-words >= {vqa_words()}"
+                             f" (the longest question and answer)")
     check_machine(tcfg, cache=not opts.eval_only)
     if not opts.eval_only and pcfg is None:  # an evaluation takes its model from the checkpoint
         check_run(cfg, tcfg)
