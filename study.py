@@ -137,7 +137,11 @@ def study_manifest(cfg: LiraConfig, tcfg: TrainConfig, levels) -> dict:
               if k not in ("out", "seed", "workers", "threads", "device", "log_every", "cache")}
     if not tcfg.key_share:  # uniform batches: the key-frame settings are not read, not recorded
         del shared["key_share"], shared["key_frames"]
-    model = {k: v for k, v in asdict(cfg).items() if k not in ("routing", "radius", "queries")}
+    if tcfg.vlm == "scratch":  # no pretrained VLM is read: recorded as before --vlm existed
+        del shared["vlm"], shared["vlm_checkpoint"]
+    del shared["probe_scenes"]  # a diagnostic: it changes no outcome
+    model = {k: v for k, v in asdict(cfg).items() if k not in ("routing", "radius", "queries")
+             and not (k == "lora_rank" and v == 0)}
     return json.loads(json.dumps({"model": model, "train": shared, "levels": list(levels)}))
 
 
