@@ -92,7 +92,8 @@ class LiraConfig:
     layers: int = _opt(4, "L, VLM layers = Parallel Fusion Blocks")
     heads: int = _opt(4, "VLM attention heads")
     mlp_hidden: int = _opt(128, "VLM MLP hidden width")
-    lora_rank: int = _opt(0, "rank of LoRA adapters on every linear layer of the VLM (0 = none)")
+    lora_rank: int = _opt(0, "rank of LoRA adapters on the linear maps of every VLM layer "
+                             "(0 = none; train.py --vlm lora)")
     queries: int = _opt(8, "M, LIRA Query tokens")
     # --- action decoder ----------------------------------------------------------------------
     chunk: int = _opt(8, "H, actions predicted per call")

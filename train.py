@@ -389,7 +389,8 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
 def save_checkpoint(policy, tcfg, opt, sampler, step, history, out):
     """OUT/checkpoint.pt: the weights and config (what --eval-only loads), and the training
     state that --resume continues (optimizer, sampler and torch RNG, step, loss history)."""
-    save_atomic({"format": getattr(policy, "FORMAT", CHECKPOINT_FORMAT), "config": asdict(policy.cfg),
+    save_atomic({"format": getattr(policy, "FORMAT", CHECKPOINT_FORMAT),
+                 "config": asdict(policy.cfg),
                  "state_dict": policy.state_dict(), "train_config": asdict(tcfg),
                  "optimizer": opt.state_dict(), "step": step, "sampler_state": sampler.get_state(),
                  "torch_rng": torch.get_rng_state(),
@@ -540,7 +541,8 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
                    if not k.startswith("query.")}  # the policy brings its own LIRA Queries
         head = {k: v.half() for k, v in model.norm.state_dict().items()}  # the LM head's norm
         save_atomic({"format": VLM_FORMAT, "config": asdict(cfg), "state_dict": weights,
-                     "head": head, "accuracy": acc, "pretrain_config": asdict(pcfg), "seed": tcfg.seed},
+                     "head": head, "accuracy": acc, "pretrain_config": asdict(pcfg),
+                     "seed": tcfg.seed},
                     os.path.join(tcfg.out, "vlm.pt"))
         write_loss_curve(history, tcfg.out)
         write_json({"accuracy": acc, "pretrain_config": asdict(pcfg), "config": asdict(cfg),
@@ -584,9 +586,9 @@ def load_vlm(policy: LiraPolicy, payload: dict):
 
 
 def adapt_vlm(policy: LiraPolicy, mode: str):
-    """Which VLM parameters the action stage trains (Sec. 3.3 trains with Eq. 3 alone):
-    scratch, full: all; lora: the LoRA adapters only (VLA-Adapter's setting); frozen: none.
-    In every mode the LIRA Queries, the proprio projector and the decoder train."""
+    """Which VLM parameters the action stage trains: scratch and full all of them; lora the
+    LoRA adapters only (VLA-Adapter's setting, there rank 64 on every linear layer); frozen
+    none. The LIRA Queries, the proprio projector and the decoder train in every mode."""
     for name, p in policy.vlm.named_parameters():
         p.requires_grad = (mode in ("scratch", "full") or name.startswith("query.")
                            or (mode == "lora" and ".lora_" in name))
@@ -929,8 +931,9 @@ def _run_one(cfg, tcfg, opts, demos, demos_s) -> dict:
     history = train(policy, ChunkDataset(demos, cfg), cfg, tcfg, device, tcfg.out, resume)
     phases["train_s"] = time.perf_counter() - t0
     metrics = {"routing": cfg.routing, "radius": cfg.radius, "vlm": tcfg.vlm,
-               "parameters": n_params, "trained_parameters": n_train, "train_steps": tcfg.steps, "config": asdict(cfg),
-               "train_config": asdict(tcfg), "versions": versions(), "demo_cache": demos["cache"]}
+               "parameters": n_params, "trained_parameters": n_train, "train_steps": tcfg.steps,
+               "config": asdict(cfg), "train_config": asdict(tcfg), "versions": versions(),
+               "demo_cache": demos["cache"]}
     write_loss_curve(history, tcfg.out)
     metrics.update(evaluate_and_report(policy, cfg, tcfg, opts, device, phases))
     write_json(metrics, os.path.join(tcfg.out, "metrics.json"))
