@@ -92,8 +92,7 @@ class LiraConfig:
     layers: int = _opt(4, "L, VLM layers = Parallel Fusion Blocks")
     heads: int = _opt(4, "VLM attention heads")
     mlp_hidden: int = _opt(128, "VLM MLP hidden width")
-    lora_rank: int = _opt(0, "rank of LoRA adapters on the linear maps of every VLM layer "
-                             "(0 = none; train.py --vlm lora)")
+    lora_rank: int = _opt(0, "LoRA rank on the linear maps of every VLM layer (0 = none)")
     queries: int = _opt(8, "M, LIRA Query tokens")
     # --- action decoder ----------------------------------------------------------------------
     chunk: int = _opt(8, "H, actions predicted per call")
@@ -177,10 +176,6 @@ class LiraConfig:
     def n_task(self) -> int:  # N: task tokens per sample
         return self.n_cameras * (self.grid ** 2 + self.keypoints) + self.max_words
 
-    @property
-    def vocab_size(self) -> int:
-        return len(VOCAB)
-
 
 # ---------------------------------------------------------------------------------------------
 # Sec. 3.1: the VLM, its LIRA Query tokens, and the features T^(l), R^(l)
@@ -188,7 +183,7 @@ class LiraConfig:
 
 # The paper's VLM is a Prismatic-style ViT + Qwen2.5-0.5B. None can be downloaded here, so a small
 # VLM of the same shape (tokens in, L+1 hidden states out, HF convention) is trained with the
-# policy. Its building blocks come first; `attention` also serves Bridge Attention (Sec. 3.2).
+# policy, or pretrained first (train.py --pretrain). `attention` also serves Bridge Attention.
 
 def attention(q, k, v, mask=None):
     """Batch-first attention: q (B, h, Sq, hs), k/v (B, h, Sk, hs), bool mask (True: attend)."""
@@ -196,9 +191,8 @@ def attention(q, k, v, mask=None):
 
 
 class LoRALinear(nn.Linear):
-    """nn.Linear with an optional low-rank update (LoRA): y = W x + b + B A x, rank = A's rows.
-    B starts at zero, so a pretrained W is unchanged at the start; rank 0 is a plain nn.Linear
-    (the same parameters, names and initialisation). Scale 1 (alpha = rank), our choice."""
+    """nn.Linear plus an optional low-rank update (LoRA): y = W x + b + B A x, scale 1 (our
+    choice). B starts at zero: a pretrained W unchanged; rank 0 is nn.Linear exactly."""
 
     def __init__(self, n_in: int, n_out: int, rank: int = 0):
         super().__init__(n_in, n_out)
@@ -324,7 +318,7 @@ class TinyVLM(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.cameras = nn.ModuleList(VisionEncoder(cfg) for _ in range(cfg.n_cameras))
-        self.word_embed = nn.Embedding(cfg.vocab_size, cfg.width)
+        self.word_embed = nn.Embedding(len(VOCAB), cfg.width)
         self.word_pos = nn.Parameter(torch.randn(cfg.max_words, cfg.width) * 0.02)
         self.query = LiraQuery(cfg)
         self.layers = nn.ModuleList(VLMLayer(cfg) for _ in range(cfg.layers))
@@ -543,20 +537,6 @@ def attention_weights(q, k, mask=None):
     return logits.softmax(dim=-1)
 
 
-def attention_mass(weights: torch.Tensor, layers: Sequence[int], M: int) -> dict:
-    """Where a PFB's routed-branch attention goes. weights (B, heads, H, W*M+1) over its keys
-    [R~; E^p]: the M queries of each of the W = len(layers) layers in that order, E^p last.
-    Returns {"layers": {l: share}, "proprio": share, "total": share}, means over batch, heads
-    and Action Queries of the weight summed over each layer's M keys."""
-    W = len(layers)
-    if weights.dim() != 4 or weights.shape[-1] != W * M + 1:
-        raise ValueError(f"weights: expected (B, heads, H, {W}*{M}+1), got {tuple(weights.shape)}")
-    per_key = weights.double().mean(dim=(0, 1, 2))  # (W*M+1,)
-    per_layer = per_key[:-1].view(W, M).sum(1)  # (W,)
-    return {"layers": {int(l): float(v) for l, v in zip(layers, per_layer)},
-            "proprio": float(per_key[-1]), "total": float(per_key.sum())}
-
-
 class ParallelFusionBlock(nn.Module):
     """Eq. 2: X^(i) = PFB_i(X^(i-1); T^(i), R~^(i), E^p): Bridge Attention, then an FFN."""
 
@@ -757,7 +737,8 @@ class LiraPolicy(nn.Module):
 # Infrastructure: tokenizer, parameter counts, and python lira.py
 # ---------------------------------------------------------------------------------------------
 
-# A small fixed word-level vocabulary (lower case). Words outside it map to <unk>.
+# A small fixed word-level vocabulary (lower case; the last line: the questions of the VLM's
+# pretraining, sim.QUESTION_WORDS). Words outside it map to <unk>.
 VOCAB = (
     "<pad> <unk> "
     "the a an this that it its of on onto in into to at and then with from over top up down "
@@ -766,7 +747,6 @@ VOCAB = (
     "cube block box plate dish tray table object one thing item "
     "please could would you can kindly i want need like me robot now carefully gently "
     "left right front back near far big small other first "
-    # the visual questions of the VLM's pretraining (sim.QUESTION_WORDS)
     "where does sit sits which leftmost rightmost frontmost backmost nearest gripper hold yes no "
     "behind middle"
 ).split()
@@ -824,22 +804,22 @@ def _report(name: str, cfg: LiraConfig, batch: int, repeats: int):
     base = variant["one-to-one"]
     for label, c in (("one-to-one (VLA-Adapter)", base), (f"lira r={cfg.radius}", cfg),
                      ("last-layer (query-budget control)", variant["last-layer"])):
+        rows = routing_table(c)
         print(f"\nrouting: {label}\n  {'PFB':>4}  {'VLM layers':<14} {'query tokens':>12}  "
               f"{'keys attended':>13}")
-        rows = routing_table(c)
         for row in (rows if len(rows) <= 8 else rows[:3] + [None] + rows[-3:]):
             print(f"  {'...':>4}" if row is None else
                   f"  {row[0]:>4}  {str(row[1]):<14} {row[2]:>12}  {row[3]:>13}")
     cols = sorted({0, cfg.layers // 2, cfg.layers - 1})
-    print("\n  E^p's share of the routed softmax [R~; E^p] under uniform attention, 1/(W*M+1):")
-    print(f"    {'routing':<14}" + "".join(f"{'PFB ' + str(i):>10}" for i in cols))
+    print("\n  E^p's share of the routed softmax [R~; E^p] under uniform attention, 1/(W*M+1):\n"
+          f"    {'routing':<14}" + "".join(f"{'PFB ' + str(i):>10}" for i in cols))
     for routing, c in variant.items():
         label = f"lira r={c.radius}" if routing == "lira" else routing
         print(f"    {label:<14}" + "".join(f"{proprio_share(c)[i]:>10.4f}" for i in cols))
-    params = {"one-to-one": parameter_table(base), "lira": parameter_table(cfg)}
+    tables = [parameter_table(base), parameter_table(cfg)]
     print(f"\n  {'parameters':<16} {'one-to-one':>14} {'lira':>14}")
-    for part in params["lira"]:
-        print(f"  {part:<16} {params['one-to-one'][part]:>14,} {params['lira'][part]:>14,}")
+    for part in tables[1]:
+        print(f"  {part:<16} {tables[0][part]:>14,} {tables[1][part]:>14,}")
     keys = [sum(r[3] for r in routing_table(c)) for c in (base, cfg)]
     t = [benchmark_decoder(c, batch, repeats) for c in (base, cfg)]
     print(f"\n  decoder forward, batch {batch}, median of {repeats} (threads="
@@ -853,10 +833,10 @@ def main(argv=None):
                                             "and decoder timing, per preset")
     p.add_argument("--preset", choices=["tiny", "paper_sized", "both"], default="both",
                    help="the preset to report (default both)")
-    p.add_argument("--repeats", type=int, default=21,
-                   help="timed decoder forwards (default 21; the paper-sized preset a quarter)")
-    p.add_argument("--batch", type=int, default=None,
-                   help="batch of the timed forward (default 32 tiny, 8 paper_sized)")
+    p.add_argument("--repeats", type=int, default=21, help="timed decoder forwards (default 21; "
+                   "the paper-sized preset a quarter)")
+    p.add_argument("--batch", type=int, help="batch of the timed forward (default 32 tiny, 8 "
+                   "paper_sized)")
     args = p.parse_args(argv)
     if args.repeats < 1 or (args.batch is not None and args.batch < 1):
         p.error(f"--repeats {args.repeats} --batch {args.batch}: expected positive integers")

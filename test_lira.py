@@ -464,15 +464,15 @@ def test_attention_mass_by_hand():
     # (B=1, heads=1, H=2, W*M+1 = 2*2+1): keys [layer 3: 2 keys; layer 4: 2 keys; E^p]
     w = torch.tensor([[[[0.1, 0.2, 0.3, 0.1, 0.3],
                         [0.3, 0.0, 0.1, 0.4, 0.2]]]])
-    mass = lira.attention_mass(w, [3, 4], M=2)
+    mass = train.attention_mass(w, [3, 4], M=2)
     # per-key means [0.2, 0.1, 0.2, 0.25, 0.25]: layer 3 = 0.3, layer 4 = 0.45, E^p = 0.25
     assert mass["layers"] == pytest.approx({3: 0.3, 4: 0.45}), mass
     assert mass["proprio"] == pytest.approx(0.25) and mass["total"] == pytest.approx(1.0), mass
-    half = lira.attention_mass(w / 2, [3, 4], M=2)  # a branch holding half of a joint softmax
+    half = train.attention_mass(w / 2, [3, 4], M=2)  # a branch holding half of a joint softmax
     assert half["layers"] == pytest.approx({3: 0.15, 4: 0.225}), half
     assert half["proprio"] == pytest.approx(0.125) and half["total"] == pytest.approx(0.5), half
     with pytest.raises(ValueError, match="weights"):
-        lira.attention_mass(w, [3, 4, 5], M=2)
+        train.attention_mass(w, [3, 4, 5], M=2)
 
 
 @pytest.mark.parametrize("form", ["separate", "joint"])
@@ -496,7 +496,7 @@ def test_attention_mass_of_recorded_weights(form):
     spread = (ref.max(-1).values / ref.min(-1).values).min().item()
     assert spread > 2, spread  # not uniform: a wrong slice or key set would differ
     torch.testing.assert_close(got, ref, atol=1e-6, rtol=1e-5)
-    mass = lira.attention_mass(got, [1, 2], cfg.queries)
+    mass = train.attention_mass(got, [1, 2], cfg.queries)
     total = ref.double().sum(-1).mean().item()  # 1 for the separate softmax, less for joint
     assert mass["total"] == pytest.approx(total, abs=1e-6), (mass, total)
     assert (total == pytest.approx(1.0)) == (form == "separate"), total
@@ -515,7 +515,7 @@ def test_proprio_share_is_what_uniform_attention_gives():
     x, task, cond = torch.randn(2, cfg.chunk, cfg.decoder_width), torch.randn(2, 5, cfg.width), \
         torch.randn(2, W * M + 1, cfg.width)
     bridge(x, task, cond, torch.ones(2, 5, dtype=torch.bool))
-    mass = lira.attention_mass(bridge.routed_weights, [0, 1, 2], M)
+    mass = train.attention_mass(bridge.routed_weights, [0, 1, 2], M)
     assert mass["proprio"] == pytest.approx(lira.proprio_share(cfg)[1]), mass
     assert mass["proprio"] == pytest.approx(1 / (W * M + 1))
 
@@ -2089,7 +2089,7 @@ def test_attention_probe_shares():
     assert att["frames"] == 4 and len(att["pfb"]) == 5
     for i, m in enumerate(att["pfb"]):
         layers = lira.routing_table(cfg)[i][1]
-        ref = lira.attention_mass(torch.cat(seen[i]), layers, cfg.queries)  # (4, heads, H, .)
+        ref = train.attention_mass(torch.cat(seen[i]), layers, cfg.queries)  # (4, heads, H, .)
         assert [int(l) for l in m["layers"]] == layers, (i, m["layers"])
         assert list(m["layers"].values()) == pytest.approx(list(ref["layers"].values()), abs=1e-9), (i, m, ref)
         assert m["proprio"] == pytest.approx(ref["proprio"], abs=1e-9), (i, m, ref)

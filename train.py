@@ -629,10 +629,24 @@ def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options
     return {**out, "ci95": wilson(out["n_success"], out["n_episodes"])}
 
 
+def attention_mass(weights: torch.Tensor, layers, M: int) -> dict:
+    """Where a PFB's routed-branch attention goes. weights (B, heads, H, W*M+1) over its keys
+    [R~; E^p]: the M queries of each of the W = len(layers) layers in that order, E^p last.
+    Returns {"layers": {l: share}, "proprio": share, "total": share}, means over batch, heads
+    and Action Queries of the weight summed over each layer's M keys."""
+    W = len(layers)
+    if weights.dim() != 4 or weights.shape[-1] != W * M + 1:
+        raise ValueError(f"weights: expected (B, heads, H, {W}*{M}+1), got {tuple(weights.shape)}")
+    per_key = weights.double().mean(dim=(0, 1, 2))  # (W*M+1,)
+    per_layer = per_key[:-1].view(W, M).sum(1)  # (W,)
+    return {"layers": {int(l): float(v) for l, v in zip(layers, per_layer)},
+            "proprio": float(per_key[-1]), "total": float(per_key.sum())}
+
+
 class AttentionProbe:
     """The attention-mass diagnostic: while open, every Bridge Attention forward adds its
     routed-branch weights (summed over batch, heads and Action Queries) to a running total;
-    close() returns, per PFB i, lira.attention_mass of the mean: the share of the branch that
+    close() returns, per PFB i, attention_mass of the mean: the share of the branch that
     falls on each source layer and on E^p, with tanh(g), over `frames` observations."""
 
     def __init__(self, policy: LiraPolicy):
@@ -659,7 +673,7 @@ class AttentionProbe:
             block.bridge.record, block.bridge.routed_weights = False, None
             layers = lira.routing_table(cfg)[i][1] if cfg.condition != "task" else []
             mean = self.sums[i] / (self.frames * self.heads_queries)  # (W*M+1,)
-            mass = lira.attention_mass(mean.view(1, 1, 1, -1), layers, cfg.queries)
+            mass = attention_mass(mean.view(1, 1, 1, -1), layers, cfg.queries)
             mass["gate"] = float(torch.tanh(block.bridge.gate).item())
             pfbs.append(mass)
         return {"frames": self.frames, "pfb": pfbs}
