@@ -1167,7 +1167,8 @@ def claim_collection(path, log=print):
 # training instructions' plus QUESTION_WORDS, so the language suite's words stay unseen.
 # ---------------------------------------------------------------------------------------------
 VQA_SEED = 2_147_400_000  # scene seeds from here: above every demo seed (train.MAX_SEED) and eval seed
-VQA_HELD_OUT = 50_000  # held-out questions use scenes VQA_SEED + VQA_HELD_OUT + j
+VQA_HELD_OUT = 50_000  # held-out questions ask about scenes VQA_SEED + VQA_HELD_OUT + j (j < 1000)
+VQA_PROBE, VQA_PROBE_MAX = 60_000, 20_000  # train.layer_probe's scenes: VQA_SEED + VQA_PROBE + j
 QUESTION_TYPES = ("where", "colour", "nearest", "holding", "relation", "instruction")
 QUESTION_WORDS = ("where does sit sits which leftmost rightmost frontmost backmost nearest gripper hold a yes no "
                   "behind from left right front back middle").split()

@@ -2510,6 +2510,8 @@ def test_a_vlm_of_another_vocabulary_is_refused_in_one_line(pretrained_vlm, tmp_
 @pytest.mark.parametrize("extra,needle", [
     (["--words-first"], "--no-words-first"), (["--max-words", "13"], "--max-words"),
     (["--steps", "5"], "--steps"), (["--vlm", "frozen"], "--vlm"),
+    (["--vqa-steps", "0"], "vqa_steps"), (["--vqa-scenes", "50001"], "vqa_scenes"),
+    (["--vqa-lr", "0"], "vqa_lr"),
     (["--resume", "x.pt"], "--resume")])
 def test_bad_pretrain_flags_refused_before_any_work(tmp_path, capsys, extra, needle):
     assert train.main(pretrain_args(tmp_path, "bad", *extra)) == 2

@@ -51,6 +51,21 @@ def _opt(default, help: str, group: str = "training", low=None, high=None):
                                             "high": high})
 
 
+def check_ranges(config):
+    """ValueError naming the first field of config whose type or range (_opt) is wrong."""
+    for f in fields(config):
+        v, low = getattr(config, f.name), f.metadata["low"]
+        if f.type == "int" and (isinstance(v, bool) or not isinstance(v, int)):
+            raise ValueError(f"{f.name}={v!r}: expected an integer")
+        if f.type == "float" and (isinstance(v, bool) or not isinstance(v, (int, float))
+                                  or not math.isfinite(v)):
+            raise ValueError(f"{f.name}={v!r}: expected a finite number")
+        high = f.metadata["high"]() if callable(f.metadata["high"]) else f.metadata["high"]
+        if (low is not None and v < low) or (high is not None and v > high):
+            raise ValueError(f"{f.name}={v}: expected a number in [{low}, {high}]"
+                             if high is not None else f"{f.name}={v}: expected >= {low}")
+
+
 @dataclass
 class TrainConfig:
     """Demos, training, evaluation. Class defaults are the tiny preset (TrainConfig.tiny())."""
@@ -83,7 +98,7 @@ class TrainConfig:
     suite_episodes: int = _opt(0, "episodes per suite cell (0 = eval_episodes)", "evaluation", 0)
     eval_steps: int = _opt(0, "step limit of an episode (0 = sim's max_steps)", "evaluation", 0)
     probe_scenes: int = _opt(400, "first frames of the per-layer probe, 3/4 to fit it, 1/4 to "
-                             "test it (0 = no probe)", "evaluation", 0)
+                             "test it (0 = no probe)", "evaluation", 0, sim.VQA_PROBE_MAX)
     # --- where it runs ------------------------------------------------------------------------
     device: str = _opt("auto", "auto (cuda, mps, cpu), cpu, cuda, cuda:K or mps", "common")
     out: str = _opt("runs/tiny", "directory of the run's artifacts", "common")
@@ -92,17 +107,7 @@ class TrainConfig:
     log_every: float = _opt(5.0, "seconds between progress lines")
 
     def __post_init__(self):
-        for f in fields(self):
-            v, low = getattr(self, f.name), f.metadata["low"]
-            if f.type == "int" and (isinstance(v, bool) or not isinstance(v, int)):
-                raise ValueError(f"{f.name}={v!r}: expected an integer")
-            if f.type == "float" and (isinstance(v, bool) or not isinstance(v, (int, float))
-                                      or not math.isfinite(v)):
-                raise ValueError(f"{f.name}={v!r}: expected a finite number")
-            high = f.metadata["high"]() if callable(f.metadata["high"]) else f.metadata["high"]
-            if (low is not None and v < low) or (high is not None and v > high):
-                raise ValueError(f"{f.name}={v}: expected a number in [{low}, {high}]"
-                                 if high is not None else f"{f.name}={v}: expected >= {low}")
+        check_ranges(self)
         if self.lr <= 0 or self.log_every <= 0:
             raise ValueError(f"lr={self.lr}, log_every={self.log_every}: expected numbers > 0")
         if self.vlm not in VLM_MODES:
@@ -412,12 +417,17 @@ VLM_FIELDS = ("image_size", "n_cameras", "patch_size", "stem_channels", "keypoin
 class PretrainConfig:
     """python train.py --pretrain: TinyVLM answers visual questions (sim.visual_question)."""
     vqa_scenes: int = _opt(300, "expert episodes (scene seeds sim.VQA_SEED + j) asked about",
-                           "pretraining", 1)
+                           "pretraining", 1, sim.VQA_HELD_OUT)
     vqa_steps: int = _opt(3000, "pretraining steps", "pretraining", 1)
     vqa_batch: int = _opt(64, "questions per pretraining batch", "pretraining", 1)
     vqa_lr: float = _opt(2e-3, "peak AdamW learning rate of the pretraining", "pretraining")
     vqa_eval: int = _opt(600, "held-out questions, as many of each type", "pretraining",
-                         len(sim.QUESTION_TYPES))
+                         len(sim.QUESTION_TYPES), 20_000)  # 1000 scenes
+
+    def __post_init__(self):
+        check_ranges(self)
+        if self.vqa_lr <= 0:
+            raise ValueError(f"vqa_lr={self.vqa_lr}: expected a number > 0")
 
 
 def vqa_words() -> int:
@@ -521,7 +531,7 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
                                  f"{int(state['step'])} steps already; give more to continue it")
             model.load_state_dict(state["state_dict"])
         sim_cfg = sim_config(cfg)
-        scenes = sim.cached_demos(pcfg.vqa_scenes, sim.VQA_SEED + tcfg.seed * 100_000, sim_cfg,
+        scenes = sim.cached_demos(pcfg.vqa_scenes, sim.VQA_SEED, sim_cfg,
                                   tcfg.demo_noise, tcfg.workers, tcfg.cache,
                                   Progress("scenes", pcfg.vqa_scenes, tcfg.log_every), log)
         held = sim.cached_demos(max(10, pcfg.vqa_eval // 20), sim.VQA_SEED + sim.VQA_HELD_OUT,
@@ -710,7 +720,7 @@ def layer_probe(policy: LiraPolicy, sim_cfg, device, n: int = 400) -> dict:
     scenes whose seeds no demo or evaluation uses, before the policy acts."""
     env, obs, xy, cubes, named = sim.PickPlaceEnv(sim_cfg), [], [], [], []
     for j in range(n):
-        o, info = env.reset(seed=sim.VQA_SEED + sim.VQA_HELD_OUT + 10_000 + j)
+        o, info = env.reset(seed=sim.VQA_SEED + sim.VQA_PROBE + j)
         obs.append(o), xy.append(info["privileged"][:2]), named.append(
             sim.COLORS.index(info["target"]))
         cubes.append(np.stack([p[:2] for p in env.cube_positions().values()]))  # (3, 2)
