@@ -914,7 +914,7 @@ def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig):
         raise ValueError(f"--steps {tcfg.steps}: {path} has trained {int(payload['step'])} steps "
                          f"already; give more to continue it")
     differ = [f"--{k.replace('_', '-')} {show(v)}" for k, v in payload["train_config"].items()
-              if k in ("seed", "demos", "demo_noise") and getattr(tcfg, k) != v]
+              if k in ("seed", "demos", "demo_noise", "vlm") and getattr(tcfg, k) != v]
     if differ:
         raise ValueError(f"{path} was trained with {' '.join(differ)}: resume it with those")
     return policy, payload
