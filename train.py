@@ -906,7 +906,7 @@ def sim_config(cfg: LiraConfig, tcfg: TrainConfig = None) -> sim.SimConfig:
 
 def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig):
     """(policy, payload) of a run to continue; refused unless it holds a training state and was
-    started with this model and with the flags that decide its demos."""
+    started with this model, the flags that decide its demos and its --vlm."""
     policy, payload = load_policy(path, cfg)
     if not {"optimizer", "train_config", "sampler_state", "history", "step"} <= set(payload):
         raise ValueError(f"{path}: holds weights but no training state to resume from")
