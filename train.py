@@ -265,6 +265,11 @@ def read_checkpoint(path: str, map_location="cpu", fmt: str = CHECKPOINT_FORMAT)
     return payload
 
 
+def last_line(e: Exception) -> str:
+    """The last line of an exception's message (torch's load_state_dict names the key there)."""
+    return (str(e).strip().splitlines() or ["?"])[-1].strip()
+
+
 def load_policy(path: str, cfg: LiraConfig = None):
     """(policy, payload) from a checkpoint; with cfg given, refuse one of another config.
     Every way a file can fail (missing, foreign, damaged, another version's) is one line."""
@@ -289,8 +294,7 @@ def load_policy(path: str, cfg: LiraConfig = None):
     try:
         policy.load_state_dict(payload["state_dict"], strict=True)
     except (RuntimeError, TypeError) as e:  # another version of lira.py wrote it
-        first = (str(e).strip().splitlines() or ["?"])[-1].strip()
-        raise ValueError(f"{path}: weights do not fit this LiraPolicy ({first})") from None
+        raise ValueError(f"{path}: weights do not fit this LiraPolicy ({last_line(e)})") from None
     bad = [k for k, v in policy.state_dict().items()
            if v.is_floating_point() and not bool(torch.isfinite(v).all())]
     if bad:
@@ -569,8 +573,7 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
     payload = read_checkpoint(path, fmt=VLM_FORMAT)
     diff = [f"{k}: checkpoint {show(payload['config'].get(k))}, policy "
             f"{show(getattr(cfg, k))}" for k in VLM_FIELDS
-            if (tuple(v) if isinstance(v := payload["config"].get(k), list) else v)
-            != getattr(cfg, k)]
+            if payload["config"].get(k) != getattr(cfg, k)]
     rows = payload["state_dict"].get("word_embed.weight", torch.empty(0)).shape[:1]
     if rows != (len(lira.VOCAB),):
         diff.append(f"vocabulary: checkpoint {tuple(rows)} words, lira.VOCAB {len(lira.VOCAB)}")
@@ -587,8 +590,8 @@ def load_vlm(policy: LiraPolicy, payload: dict):
         missing, unexpected = policy.vlm.load_state_dict(
             {k: v.float() for k, v in payload["state_dict"].items()}, strict=False)
     except RuntimeError as e:  # a shape that differs
-        first = (str(e).strip().splitlines() or ["?"])[-1].strip()
-        raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM ({first})") from None
+        raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM "
+                         f"({last_line(e)})") from None
     missing = [k for k in missing if not (k.startswith("query.") or ".lora_" in k)]
     if missing or unexpected:
         raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM (missing "
