@@ -139,6 +139,8 @@ def study_manifest(cfg: LiraConfig, tcfg: TrainConfig, levels) -> dict:
         del shared["key_share"], shared["key_frames"]
     if tcfg.vlm == "scratch":  # no pretrained VLM is read: recorded as before --vlm existed
         del shared["vlm"], shared["vlm_checkpoint"]
+    if tcfg.vlm_lr == 1:  # the default rate: recorded as before --vlm-lr existed
+        del shared["vlm_lr"]
     del shared["probe_scenes"]  # a diagnostic: it changes no outcome
     model = {k: v for k, v in asdict(cfg).items() if k not in ("routing", "radius", "queries")
              and not (k == "lora_rank" and v == 0)}

@@ -4,6 +4,7 @@ Run: python -m pytest -q"""
 
 import argparse
 import contextlib
+import copy
 import csv
 import dataclasses
 import errno
@@ -2481,7 +2482,31 @@ def test_vlm_modes_train_what_they_say(pretrained_vlm, tmp_path):
         assert params[f"{mode}-lira"] == params[f"{mode}-one-to-one"], mode
 
 
+def test_vlm_lr_scales_the_pretrained_vlm_and_nothing_else():
+    """--vlm-lr s: one step moves every VLM weight but the LIRA Queries by s x what it moves
+    at s = 1 (Adam's first step is lr x sign(g), so the ratio is exact up to rounding); the
+    queries, the decoder and the projector move by the same amount either way."""
+    cfg = small_cfg(aux_dim=0, scene_dim=0)
+    torch.manual_seed(0)
+    start = LiraPolicy(cfg)
+    start.set_normalization(torch.randn(100, cfg.action_dim), torch.randn(100, cfg.proprio_dim))
+    steps = {}
+    for scale in (1.0, 0.1):
+        policy = copy.deepcopy(start)
+        tcfg = train.TrainConfig(vlm="full", vlm_lr=scale, grad_clip=0, weight_decay=0)
+        opt = train.make_optimizer(policy, tcfg, torch.device("cpu"))
+        train.train_step(policy, opt, fake_batch(cfg, 4), 1e-3, tcfg)
+        steps[scale] = {n: (p.detach() - start.state_dict()[n]).abs().max().item()
+                        for n, p in policy.named_parameters()}
+    vlm = [n for n in steps[1.0] if n.startswith("vlm.") and not n.startswith("vlm.query.")]
+    assert vlm and all(steps[1.0][n] > 0 for n in vlm)
+    for n, moved in steps[1.0].items():
+        want = 0.1 * moved if n in vlm else moved
+        assert steps[0.1][n] == pytest.approx(want, rel=1e-3, abs=1e-9), n
+
+
 @pytest.mark.parametrize("extra,needle", [
+    (["--vlm", "frozen", "--vlm-lr", "0.1"], "--vlm-lr"),
     (["--vlm", "lora"], "--lora-rank"),
     (["--vlm", "frozen", "--lora-rank", "2"], "--lora-rank"),
     (["--vlm", "frozen", "--max-words", "15"], "max_words"),

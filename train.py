@@ -88,6 +88,9 @@ class TrainConfig:
     ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
     vlm: str = _opt("scratch", "the VLM: scratch (trained with the decoder), or the pretrained "
                     "one frozen, with LoRA adapters (--lora-rank) or fully fine-tuned")
+    vlm_lr: float = _opt(1.0, "learning-rate multiplier of the pretrained VLM's parameters "
+                         "(layers or LoRA adapters, not its LIRA Queries), --vlm lora, full",
+                         low=0)
     vlm_checkpoint: str = _opt("docs/tinyvlm-L{layers}.pt", "the pretrained VLM (--vlm frozen, "
                                "lora, full); {layers} is replaced by L")
     # --- evaluation ---------------------------------------------------------------------------
@@ -327,22 +330,28 @@ def next_batch(data: ChunkDataset, tcfg: TrainConfig, sampler: torch.Generator, 
 
 
 def make_optimizer(policy: nn.Module, tcfg: TrainConfig, device) -> torch.optim.AdamW:
-    """AdamW; weight decay on the parameters of 2+ dims only (not on biases, norms, gates)."""
-    params = [p for p in policy.parameters() if p.requires_grad]  # what --vlm leaves trainable
-    decay, no_decay = [p for p in params if p.dim() >= 2], [p for p in params if p.dim() < 2]
+    """AdamW; weight decay on the parameters of 2+ dims only (not on biases, norms, gates). With
+    --vlm-lr s != 1 the pretrained VLM's parameters but its LIRA Queries learn at s x the rate
+    (each group's "lr_scale"; train_step applies it)."""
+    params = [(n, p) for n, p in policy.named_parameters() if p.requires_grad]  # what --vlm trains
+    scaled = lambda n: tcfg.vlm_lr != 1 and n.startswith("vlm.") and not n.startswith("vlm.query.")
+    groups = [{"params": [p for n, p in params if (p.dim() >= 2) == matrix and scaled(n) == s],
+               "weight_decay": tcfg.weight_decay if matrix else 0.0,
+               "lr_scale": tcfg.vlm_lr if s else 1.0}
+              for s in (False, True) for matrix in (True, False)]
     fused = device.type in ("cpu", "cuda")  # one kernel for all parameters (same results to 1e-5)
-    return torch.optim.AdamW([{"params": decay, "weight_decay": tcfg.weight_decay},
-                              {"params": no_decay, "weight_decay": 0.0}], lr=tcfg.lr, fused=fused)
+    return torch.optim.AdamW([g for g in groups if g["params"]], lr=tcfg.lr, fused=fused)
 
 
 def train_step(model: nn.Module, opt, batch: dict, lr: float,
                tcfg: TrainConfig, timer=lambda name: contextlib.nullcontext()) -> dict:
     """One optimisation step, the one the loop runs and study.py --profile times: forward (Eq. 3
     plus the aux terms), a check that the loss is finite, backward, gradient clipping, AdamW at
-    learning rate lr. timer(name): a context manager around "backward" and "optimizer".
+    learning rate lr (times each group's lr_scale). timer(name): a context manager around
+    "backward" and "optimizer".
     Returns forward's info."""
     for group in opt.param_groups:
-        group["lr"] = lr
+        group["lr"] = lr * group.get("lr_scale", 1.0)
     loss, info = model(batch)
     if not math.isfinite(info["loss"]):
         raise TrainingFailed(f"the loss is {info['loss']} (action L1 "
@@ -917,7 +926,7 @@ def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig):
         raise ValueError(f"--steps {tcfg.steps}: {path} has trained {int(payload['step'])} steps "
                          f"already; give more to continue it")
     differ = [f"--{k.replace('_', '-')} {show(v)}" for k, v in payload["train_config"].items()
-              if k in ("seed", "demos", "demo_noise", "vlm") and getattr(tcfg, k) != v]
+              if k in ("seed", "demos", "demo_noise", "vlm", "vlm_lr") and getattr(tcfg, k) != v]
     if differ:
         raise ValueError(f"{path} was trained with {' '.join(differ)}: resume it with those")
     return policy, payload
@@ -1097,8 +1106,8 @@ GROUP_TITLES = {"common": "common flags", "model": "model (LiraConfig)",
                 "training": "training (TrainConfig)", "evaluation": "evaluation (TrainConfig)",
                 "pretraining": "VLM pretraining, --pretrain (PretrainConfig)"}
 PRETRAIN_SKIPS = {"demos", "steps", "batch_size", "lr", "key_share", "key_frames", "vlm",
-                  "vlm_checkpoint", "compare", "eval_only", "perturb", "levels", "routing",
-                  "radius"} | {f.name for f in fields(TrainConfig)
+                  "vlm_checkpoint", "vlm_lr", "compare", "eval_only", "perturb", "levels",
+                  "routing", "radius"} | {f.name for f in fields(TrainConfig)
                                if f.metadata["group"] == "evaluation"}  # --pretrain reads none
 EVAL_ONLY_READS = {f.name for f in fields(TrainConfig) if f.metadata["group"] == "evaluation"} | {
     "eval_only", "tiny", "perturb", "levels", "out", "device", "threads", "log_every"}
@@ -1230,6 +1239,9 @@ def check_run(cfg: LiraConfig, tcfg: TrainConfig):
     if (tcfg.vlm == "lora") != (cfg.lora_rank > 0):
         raise ValueError(f"--vlm {tcfg.vlm} with --lora-rank {cfg.lora_rank}: LoRA adapters "
                          f"(rank > 0) go with --vlm lora, and only with it")
+    if tcfg.vlm_lr != 1 and tcfg.vlm not in ("lora", "full"):
+        raise ValueError(f"--vlm-lr {tcfg.vlm_lr} with --vlm {tcfg.vlm}: it scales the rate of "
+                         f"a pretrained VLM that trains, so it goes with --vlm lora or full")
     if tcfg.vlm != "scratch":
         vlm_payload(tcfg, cfg)  # refused now, before any demo, if it does not fit
     if (cfg.action_dim, cfg.proprio_dim) != (sim.ACTION_DIM, sim.PROPRIO_DIM):
