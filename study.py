@@ -260,6 +260,38 @@ def paired_bootstrap(a: dict, b: dict, n_boot: int = 2000, seed: int = 0):
     return float(d.mean()), float(lo), float(hi), S
 
 
+def compare_runs(base: list, other: list) -> str:
+    """python study.py --paired BASE... --against OTHER...: nominal success of two sets of
+    finished runs (their metrics.json), other - base with paired_bootstrap's interval, runs
+    paired by training seed and episodes by episode seed."""
+    def outcomes(dirs, flag):
+        out = {}
+        for d in dirs:
+            path = os.path.join(d, "metrics.json")
+            if not os.path.isfile(path):
+                raise ValueError(f"{flag} {d}: no metrics.json there (not a finished run)")
+            with open(path) as f:
+                m = json.load(f)
+            seed = m["train_config"]["seed"]
+            if seed in out:
+                raise ValueError(f"{flag}: two runs of training seed {seed}; give one per seed")
+            out[seed] = {e["seed"]: float(e["success"]) for e in m["episodes"]}
+        return out
+    a, b = outcomes(base, "--paired"), outcomes(other, "--against")
+    common = sorted(set(a) & set(b))
+    if not common or any(a[s].keys() != b[s].keys() for s in common):
+        raise ValueError("--paired and --against: expected runs of the same training seeds, "
+                         "evaluated on the same episode seeds")
+    pa = {s: [a[s][e] for e in sorted(a[s])] for s in common}
+    pb = {s: [b[s][e] for e in sorted(a[s])] for s in common}
+    diff, lo, hi, n = paired_bootstrap(pa, pb)
+    per_seed = "  ".join(f"{s}: {100 * np.mean(pa[s]):.0f} -> {100 * np.mean(pb[s]):.0f}"
+                         for s in common)
+    return (f"[paired] nominal success per training seed, --paired -> --against: {per_seed}\n"
+            f"[paired] --against - --paired: {100 * diff:+.1f} points, 95% [{100 * lo:+.1f}, "
+            f"{100 * hi:+.1f}] (paired bootstrap over {n} seeds, then episodes)")
+
+
 def study_stats(records: list, names: list) -> dict:
     by = {n: [r for r in records if r["config"] == n] for n in names}
     base = {r["seed"]: np.array([int(c) for c in r["nominal_outcomes"]]) for r in by.get("one-to-one", [])}
@@ -667,13 +699,18 @@ STUDY_FLAGS = {  # study.py's flags that are not config fields
                           "(default 50)"),
     "profile_demos": dict(type=int, metavar="N", help="episodes that --profile times "
                           "(default 20)"),
+    "paired": dict(nargs="+", metavar="RUN", help="compare finished runs instead: the run "
+                   "folders of the baseline (one per training seed), against --against's"),
+    "against": dict(nargs="+", metavar="RUN", help="the run folders compared with --paired's "
+                    "(their metrics.json, paired by training seed and episode seed)"),
     "write_cli": dict(metavar="PATH", help="write the flag reference of train.py and study.py "
                       "to PATH (docs/cli.md) and exit (default: run the study)"),
 }
 GROUPS = [("study", ("configs", "seeds", "other_seeds", "levels", "report", "report_only",
                      "smoke")),
           ("common", ("layers", "steps", "demos", "out", "threads", "device")),
-          ("profiler and docs", ("profile", "profile_steps", "profile_demos", "write_cli"))]
+          ("profiler and docs", ("profile", "profile_steps", "profile_demos", "paired",
+                                 "against", "write_cli"))]
 SKIP = ("routing", "radius", "seed")  # the study sets them per run
 SMOKE = {"image_size": 32, "width": 32, "heads": 2, "mlp_hidden": 64, "decoder_width": 32,
          "decoder_heads": 2, "decoder_mlp_hidden": 64, "keypoints": 4, "demos": 3, "steps": 6,
@@ -705,6 +742,8 @@ def mode_rules(a) -> list:
     study = {"configs", "seeds", "other_seeds", "levels", "report", "report_only"}
     evaluation = {f.name for f in fields(TrainConfig) if f.metadata["group"] == "evaluation"}
     return [(a.write_cli, set(vars(a)) - {"write_cli"}, "--write-cli only writes the reference"),
+            (a.paired or a.against, set(vars(a)) - {"paired", "against"},
+             "--paired compares finished runs and runs nothing"),
             (a.profile, study | evaluation | {"steps", "warmup", "ckpt_every", "log_every"},
              "--profile times demos and training steps and runs no study"),
             (not a.profile, {"profile_steps", "profile_demos"}, "they size --profile"),
@@ -766,6 +805,11 @@ def main(argv=None) -> int:
             with open(args.write_cli, "w") as f:
                 f.write(cli_markdown())
             log(f"[docs] wrote {args.write_cli}")
+            return 0
+        if args.paired or args.against:
+            if not (args.paired and args.against):
+                raise ValueError("--paired and --against go together: the run folders of each")
+            log(compare_runs(args.paired, args.against))
             return 0
         cfg, tcfg, opts = parse(args)
         if tcfg.threads:

@@ -2691,6 +2691,32 @@ def test_paired_bootstrap_on_known_data():
         study.paired_bootstrap({0: np.ones(3)}, {0: np.ones(4)})
 
 
+def test_paired_compares_finished_runs_by_seed_and_episode(tmp_path, capsys):
+    """study.py --paired: runs paired by training seed, episodes by episode seed (listed in
+    another order in one run), the difference as paired_bootstrap gives it; bad folders refused."""
+    def run(name, seed, wins, order=1):
+        (tmp_path / name).mkdir()
+        episodes = [{"seed": 100 + e, "success": e < wins} for e in range(10)][::order]
+        (tmp_path / name / "metrics.json").write_text(json.dumps(
+            {"train_config": {"seed": seed}, "episodes": episodes}))
+        return str(tmp_path / name)
+    base = [run("a0", 0, 2), run("a1", 1, 4)]
+    other = [run("b1", 1, 8, order=-1), run("b0", 0, 5), run("b7", 7, 10)]
+    assert study.main(["--paired", *base, "--against", *other]) == 0
+    out = capsys.readouterr().out
+    want = study.paired_bootstrap({0: [1.0] * 2 + [0.0] * 8, 1: [1.0] * 4 + [0.0] * 6},
+                                  {0: [1.0] * 5 + [0.0] * 5, 1: [1.0] * 8 + [0.0] * 2})
+    assert "0: 20 -> 50  1: 40 -> 80" in out and "over 2 seeds" in out, out
+    assert f"{100 * want[0]:+.1f} points, 95% [{100 * want[1]:+.1f}, {100 * want[2]:+.1f}]" in out
+    for args, needle in ((["--paired", *base], "go together"),
+                         (["--paired", str(tmp_path), "--against", *other], "no metrics.json"),
+                         (["--paired", base[0], base[0], "--against", *other], "two runs"),
+                         (["--paired", base[0], "--against", other[0]], "same training seeds"),
+                         (["--paired", *base, "--against", *other, "--steps", "3"], "--steps")):
+        assert study.main(args) == 2
+        one_line_error(capsys, needle)
+
+
 def test_beside_paper_tables_pool_what_ran_and_mark_the_rest():
     stats = {"one-to-one": {"seeds": [0, 1], "nominal": [190, 200, 0.9, 0.97],
                             "suite": [700, 1400, 0.47, 0.53]},
