@@ -260,28 +260,45 @@ def paired_bootstrap(a: dict, b: dict, n_boot: int = 2000, seed: int = 0):
     return float(d.mean()), float(lo), float(hi), S
 
 
+EVAL_SAME = ("n_action_steps", "eval_steps")  # --paired refuses runs that differ in these
+
+
 def compare_runs(base: list, other: list) -> str:
     """python study.py --paired BASE... --against OTHER...: nominal success of two sets of
     finished runs (their metrics.json), other - base with paired_bootstrap's interval, runs
     paired by training seed and episodes by episode seed."""
-    def outcomes(dirs, flag):
+    settings = set()
+
+    def outcomes(dirs, flag):  # {training seed: {episode seed: 0/1}}
         out = {}
         for d in dirs:
             path = os.path.join(d, "metrics.json")
             if not os.path.isfile(path):
                 raise ValueError(f"{flag} {d}: no metrics.json there (not a finished run)")
-            with open(path) as f:
-                m = json.load(f)
-            seed = m["train_config"]["seed"]
+            try:
+                with open(path) as f:
+                    m = json.load(f)
+                seed, episodes = m["train_config"]["seed"], m["episodes"]
+                settings.add(", ".join(f"{k} {m['train_config'].get(k)}" for k in EVAL_SAME))
+            except (ValueError, KeyError, TypeError) as e:
+                raise ValueError(f"{flag} {path}: not a training run's metrics.json ({e!r}; an "
+                                 f"--eval-only folder?)") from None
             if seed in out:
                 raise ValueError(f"{flag}: two runs of training seed {seed}; give one per seed")
-            out[seed] = {e["seed"]: float(e["success"]) for e in m["episodes"]}
+            out[seed] = {e["seed"]: float(e["success"]) for e in episodes}
         return out
     a, b = outcomes(base, "--paired"), outcomes(other, "--against")
-    common = sorted(set(a) & set(b))
-    if not common or any(a[s].keys() != b[s].keys() for s in common):
-        raise ValueError("--paired and --against: expected runs of the same training seeds, "
-                         "evaluated on the same episode seeds")
+    if len(settings) > 1:
+        raise ValueError(f"--paired and --against: runs evaluated with other settings: "
+                         f"{' / '.join(sorted(settings))}")
+    if set(a) != set(b):
+        raise ValueError(f"--paired and --against: expected the same training seeds, got "
+                         f"{sorted(a)} and {sorted(b)}")
+    for s in a:
+        if a[s].keys() != b[s].keys():
+            raise ValueError(f"--paired and --against: the runs of training seed {s} were "
+                             f"evaluated on other episode seeds")
+    common = sorted(a)
     pa = {s: [a[s][e] for e in sorted(a[s])] for s in common}
     pb = {s: [b[s][e] for e in sorted(a[s])] for s in common}
     diff, lo, hi, n = paired_bootstrap(pa, pb)

@@ -2498,15 +2498,34 @@ def test_vlm_lr_scales_the_pretrained_vlm_and_nothing_else():
         train.train_step(policy, opt, fake_batch(cfg, 4), 1e-3, tcfg)
         steps[scale] = {n: (p.detach() - start.state_dict()[n]).abs().max().item()
                         for n, p in policy.named_parameters()}
-    vlm = [n for n in steps[1.0] if n.startswith("vlm.") and not n.startswith("vlm.query.")]
-    assert vlm and all(steps[1.0][n] > 0 for n in vlm)
+    queries = {id(p) for p in start.vlm.query.parameters()}  # the VLM's, found by module
+    vlm = {n for n, p in start.named_parameters()
+           if any(p is q for q in start.vlm.parameters()) and id(p) not in queries}
+    assert vlm and queries and all(steps[1.0][n] > 0 for n in vlm)
     for n, moved in steps[1.0].items():
         want = 0.1 * moved if n in vlm else moved
         assert steps[0.1][n] == pytest.approx(want, rel=1e-3, abs=1e-9), n
 
 
+def test_resume_refuses_another_vlm_lr_also_from_older_checkpoints(pretrained_vlm, tmp_path,
+                                                                   capsys):
+    """A run at the default rate, and the same checkpoint as written before --vlm-lr existed
+    (no vlm_lr in its train_config): resuming either at 0.1 x is refused, naming the file."""
+    assert train.main(action_args(pretrained_vlm, tmp_path, "run", "--vlm", "full")) == 0
+    ckpt = tmp_path / "run" / "checkpoint.pt"
+    payload = torch.load(ckpt, weights_only=True)
+    del payload["train_config"]["vlm_lr"]
+    torch.save(payload, tmp_path / "older.pt")
+    for path in (ckpt, tmp_path / "older.pt"):
+        assert train.main(action_args(pretrained_vlm, tmp_path, "resumed", "--vlm", "full",
+                                      "--vlm-lr", "0.1", "--steps", "50",
+                                      "--resume", str(path))) == 2
+        one_line_error(capsys, "--vlm-lr 1", str(path))
+
+
 @pytest.mark.parametrize("extra,needle", [
     (["--vlm", "frozen", "--vlm-lr", "0.1"], "--vlm-lr"),
+    (["--vlm", "full", "--vlm-lr", "0"], "vlm_lr"),
     (["--vlm", "lora"], "--lora-rank"),
     (["--vlm", "frozen", "--lora-rank", "2"], "--lora-rank"),
     (["--vlm", "frozen", "--max-words", "15"], "max_words"),
@@ -2694,14 +2713,16 @@ def test_paired_bootstrap_on_known_data():
 def test_paired_compares_finished_runs_by_seed_and_episode(tmp_path, capsys):
     """study.py --paired: runs paired by training seed, episodes by episode seed (listed in
     another order in one run), the difference as paired_bootstrap gives it; bad folders refused."""
-    def run(name, seed, wins, order=1):
+    def run(name, seed, wins, order=1, first=100, steps=4):
         (tmp_path / name).mkdir()
-        episodes = [{"seed": 100 + e, "success": e < wins} for e in range(10)][::order]
+        episodes = [{"seed": first + e, "success": e < wins} for e in range(10)][::order]
         (tmp_path / name / "metrics.json").write_text(json.dumps(
-            {"train_config": {"seed": seed}, "episodes": episodes}))
+            {"train_config": {"seed": seed, "n_action_steps": steps}, "episodes": episodes}))
         return str(tmp_path / name)
     base = [run("a0", 0, 2), run("a1", 1, 4)]
-    other = [run("b1", 1, 8, order=-1), run("b0", 0, 5), run("b7", 7, 10)]
+    other = [run("b1", 1, 8, order=-1), run("b0", 0, 5)]
+    (tmp_path / "eval-only").mkdir()
+    (tmp_path / "eval-only" / "metrics.json").write_text(json.dumps({"episodes": []}))
     assert study.main(["--paired", *base, "--against", *other]) == 0
     out = capsys.readouterr().out
     want = study.paired_bootstrap({0: [1.0] * 2 + [0.0] * 8, 1: [1.0] * 4 + [0.0] * 6},
@@ -2712,6 +2733,13 @@ def test_paired_compares_finished_runs_by_seed_and_episode(tmp_path, capsys):
                          (["--paired", str(tmp_path), "--against", *other], "no metrics.json"),
                          (["--paired", base[0], base[0], "--against", *other], "two runs"),
                          (["--paired", base[0], "--against", other[0]], "same training seeds"),
+                         (["--paired", *base, "--against", *other, run("b7", 7, 9)], "[0, 1]"),
+                         (["--paired", base[1], "--against", run("c1", 1, 3, first=200)],
+                          "training seed 1 were evaluated on other episode seeds"),
+                         (["--paired", base[1], "--against", run("d1", 1, 3, steps=8)],
+                          "n_action_steps 8"),
+                         (["--paired", str(tmp_path / "eval-only"), "--against", *other],
+                          "not a training run's"),
                          (["--paired", *base, "--against", *other, "--steps", "3"], "--steps")):
         assert study.main(args) == 2
         one_line_error(capsys, needle)

@@ -90,7 +90,7 @@ class TrainConfig:
                     "one frozen, with LoRA adapters (--lora-rank) or fully fine-tuned")
     vlm_lr: float = _opt(1.0, "learning-rate multiplier of the pretrained VLM's parameters "
                          "(layers or LoRA adapters, not its LIRA Queries), --vlm lora, full",
-                         low=0)
+                         low=1e-6)
     vlm_checkpoint: str = _opt("docs/tinyvlm-L{layers}.pt", "the pretrained VLM (--vlm frozen, "
                                "lora, full); {layers} is replaced by L")
     # --- evaluation ---------------------------------------------------------------------------
@@ -332,7 +332,7 @@ def next_batch(data: ChunkDataset, tcfg: TrainConfig, sampler: torch.Generator, 
 def make_optimizer(policy: nn.Module, tcfg: TrainConfig, device) -> torch.optim.AdamW:
     """AdamW; weight decay on the parameters of 2+ dims only (not on biases, norms, gates). With
     --vlm-lr s != 1 the pretrained VLM's parameters but its LIRA Queries learn at s x the rate
-    (each group's "lr_scale"; train_step applies it)."""
+    (each group's "lr_scale"; train_step applies it), their decoupled weight decay with it."""
     params = [(n, p) for n, p in policy.named_parameters() if p.requires_grad]  # what --vlm trains
     scaled = lambda n: tcfg.vlm_lr != 1 and n.startswith("vlm.") and not n.startswith("vlm.query.")
     groups = [{"params": [p for n, p in params if (p.dim() >= 2) == matrix and scaled(n) == s],
@@ -351,7 +351,7 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
     "backward" and "optimizer".
     Returns forward's info."""
     for group in opt.param_groups:
-        group["lr"] = lr * group.get("lr_scale", 1.0)
+        group["lr"] = lr * group.get("lr_scale", 1.0)  # a resumed older run has no lr_scale
     loss, info = model(batch)
     if not math.isfinite(info["loss"]):
         raise TrainingFailed(f"the loss is {info['loss']} (action L1 "
@@ -918,15 +918,16 @@ def sim_config(cfg: LiraConfig, tcfg: TrainConfig = None) -> sim.SimConfig:
 
 def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig):
     """(policy, payload) of a run to continue; refused unless it holds a training state and was
-    started with this model, the flags that decide its demos and its --vlm."""
+    started with this model, the flags that decide its demos, its --vlm and --vlm-lr."""
     policy, payload = load_policy(path, cfg)
     if not {"optimizer", "train_config", "sampler_state", "history", "step"} <= set(payload):
         raise ValueError(f"{path}: holds weights but no training state to resume from")
     if tcfg.steps <= int(payload["step"]):
         raise ValueError(f"--steps {tcfg.steps}: {path} has trained {int(payload['step'])} steps "
                          f"already; give more to continue it")
-    differ = [f"--{k.replace('_', '-')} {show(v)}" for k, v in payload["train_config"].items()
-              if k in ("seed", "demos", "demo_noise", "vlm", "vlm_lr") and getattr(tcfg, k) != v]
+    was = {"vlm": "scratch", "vlm_lr": 1.0, **payload["train_config"]}  # defaults of older runs
+    differ = [f"--{k.replace('_', '-')} {show(was[k])}" for k in ("seed", "demos", "demo_noise",
+              "vlm", "vlm_lr") if getattr(tcfg, k) != was[k]]
     if differ:
         raise ValueError(f"{path} was trained with {' '.join(differ)}: resume it with those")
     return policy, payload
