@@ -306,7 +306,7 @@ def compare_runs(base: list, other: list) -> str:
                          for s in common)
     return (f"[paired] nominal success per training seed, --paired -> --against: {per_seed}\n"
             f"[paired] --against - --paired: {100 * diff:+.1f} points, 95% [{100 * lo:+.1f}, "
-            f"{100 * hi:+.1f}] (paired bootstrap over {n} seeds, then episodes)")
+            f"{100 * hi:+.1f}] (paired bootstrap over {n} seed{'s' * (n != 1)}, then episodes)")
 
 
 def study_stats(records: list, names: list) -> dict:
