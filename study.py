@@ -717,9 +717,10 @@ STUDY_FLAGS = {  # study.py's flags that are not config fields
     "profile_demos": dict(type=int, metavar="N", help="episodes that --profile times "
                           "(default 20)"),
     "paired": dict(nargs="+", metavar="RUN", help="compare finished runs instead: the run "
-                   "folders of the baseline (one per training seed), against --against's"),
-    "against": dict(nargs="+", metavar="RUN", help="the run folders compared with --paired's "
-                    "(their metrics.json, paired by training seed and episode seed)"),
+                   "folders of the baseline (one per training seed), against --against's "
+                   "(default: run the study)"),
+    "against": dict(nargs="+", metavar="RUN", help="the run folders compared with --paired's, "
+                    "paired by training seed and episode seed (default none)"),
     "write_cli": dict(metavar="PATH", help="write the flag reference of train.py and study.py "
                       "to PATH (docs/cli.md) and exit (default: run the study)"),
 }
