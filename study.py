@@ -36,7 +36,7 @@ import torch.nn as nn
 
 import sim
 import train
-from lira import LiraConfig, LiraPolicy
+from lira import LiraConfig
 from train import RunOptions, TrainConfig, log, versions, wilson, write_json
 
 
@@ -626,9 +626,7 @@ def profile_training(cfg: LiraConfig, tcfg: TrainConfig, data: train.ChunkDatase
     """Milliseconds per training step, split into data, vision, VLM, decoder, heads+loss,
     backward and optimizer (means: medians would hide the data stalls). The step timed is
     train.train_step, the loop's own, with the loop's optimiser (train.make_optimizer)."""
-    torch.manual_seed(tcfg.seed)
-    policy = LiraPolicy(cfg).to(device)
-    policy.set_normalization(data.d["actions"], data.d["proprio"], data.aux, data.scene)
+    policy = train.make_policy(cfg, tcfg, data.d).to(device)
     sw = Stopwatch()
     for cam in policy.vlm.cameras:
         sw.hook(cam, "vision")
@@ -673,9 +671,7 @@ def run_profile(cfg: LiraConfig, tcfg: TrainConfig, steps: int, n_demos: int) ->
         log(f"  {k:<14} {v:7.2f} ms")
     log(f"  {'total':<14} {prof['ms_per_step']:7.2f} ms/step")
     with tempfile.TemporaryDirectory() as tmp:
-        torch.manual_seed(tcfg.seed)
-        policy = LiraPolicy(cfg).to(device)
-        policy.set_normalization(data.d["actions"], data.d["proprio"], data.aux, data.scene)
+        policy = train.make_policy(cfg, tcfg, data.d).to(device)
         short = replace(tcfg, steps=steps, warmup=1, ckpt_every=steps, log_every=1e9)
         t0 = time.perf_counter()
         train.train(policy, data, cfg, short, device, tmp)

@@ -607,6 +607,18 @@ def load_vlm(policy: LiraPolicy, payload: dict):
                          f"{missing[:2]}, unexpected {unexpected[:2]})")
 
 
+def make_policy(cfg: LiraConfig, tcfg: TrainConfig, demos: dict) -> LiraPolicy:
+    """A fresh policy to train (torch seeded with tcfg.seed): its VLM the pretrained one unless
+    --vlm scratch, normalised with the demos' statistics, its trained parameters per --vlm."""
+    torch.manual_seed(tcfg.seed)
+    policy = LiraPolicy(cfg)
+    if tcfg.vlm != "scratch":
+        load_vlm(policy, vlm_payload(tcfg, cfg))
+    policy.set_normalization(demos["actions"], demos["proprio"], *aux_targets(demos))
+    adapt_vlm(policy, tcfg.vlm)
+    return policy
+
+
 def adapt_vlm(policy: LiraPolicy, mode: str):
     """Which VLM parameters the action stage trains: scratch and full all of them; lora the
     LoRA adapters only (VLA-Adapter's setting, there rank 64 on every linear layer); frozen
@@ -952,13 +964,10 @@ def _run_one(cfg, tcfg, opts, demos, demos_s) -> dict:
     log(f"[demos] {len(demos['lengths'])} successful episodes of {tcfg.demos}, "
         f"{int(demos['lengths'].sum())} frames, mean length {demos['lengths'].mean():.1f}, "
         f"cache {demos['cache']}, {phases['demos_s']:.1f}s")
-    torch.manual_seed(tcfg.seed)
     if resume is None:
-        policy = LiraPolicy(cfg)
-        if tcfg.vlm != "scratch":
-            load_vlm(policy, vlm_payload(tcfg, cfg))
-        policy.set_normalization(demos["actions"], demos["proprio"], *aux_targets(demos))
-    adapt_vlm(policy, tcfg.vlm)
+        policy = make_policy(cfg, tcfg, demos)
+    else:
+        adapt_vlm(policy, tcfg.vlm)
     policy.to(device)
     n_params = lira.count_parameters(policy)
     n_train = sum(p.numel() for p in policy.parameters() if p.requires_grad)
