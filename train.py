@@ -332,7 +332,9 @@ def next_batch(data: ChunkDataset, tcfg: TrainConfig, sampler: torch.Generator, 
 def make_optimizer(policy: nn.Module, tcfg: TrainConfig, device) -> torch.optim.AdamW:
     """AdamW; weight decay on the parameters of 2+ dims only (not on biases, norms, gates). With
     --vlm-lr s != 1 the pretrained VLM's parameters but its LIRA Queries learn at s x the rate
-    (each group's "lr_scale"; train_step applies it), their decoupled weight decay with it."""
+    (each group's "lr_scale"; train_step applies it), their decoupled weight decay with it.
+    The default 1 is the paper's setting, one learning rate for all (1e-4 with LoRA rank 64,
+    its implementation details); s < 1 is ours (docs/pretrained.md)."""
     params = [(n, p) for n, p in policy.named_parameters() if p.requires_grad]  # what --vlm trains
     scaled = lambda n: tcfg.vlm_lr != 1 and n.startswith("vlm.") and not n.startswith("vlm.query.")
     groups = [{"params": [p for n, p in params if (p.dim() >= 2) == matrix and scaled(n) == s],
