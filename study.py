@@ -222,7 +222,8 @@ def study_run(name: str, c: LiraConfig, t: TrainConfig, levels, k: int, n: int) 
     log(f"\n[study] {k + 1}/{n} {name} seed {t.seed}" +
         (" (resuming its checkpoint)" if resume is not None else ""))
     t_run = time.perf_counter()
-    metrics = train.run_one(c, t, RunOptions(resume=resume, perturb="all", levels=levels))
+    metrics = train.run_one(c, t, RunOptions(resume=resume, perturb="all", levels=levels,
+                                             finished_ok=True))
     record = study_record(name, c, t, levels, metrics)
     write_json(record, os.path.join(t.out, "study-record.json"))
     log(f"[study] {k + 1}/{n} {name} seed {t.seed}: run {time.perf_counter() - t_run:.0f}s")

@@ -2663,6 +2663,36 @@ def test_study_side_by_side_skips_a_run_another_process_holds(tmp_path, capsys, 
     assert {(r["config"], r["seed"]) for r in report["runs"]} == {("last-layer", 1)}
 
 
+def test_study_run_cut_off_in_its_evaluation_is_evaluated_on_restart(tmp_path, capsys,
+                                                                     monkeypatch):
+    """Killed after its last checkpoint, before its record: the restart trains no step, only
+    evaluates, and its record equals an uncut run's, training seconds included."""
+    def args(out):
+        return ["--smoke", "--configs", "last-layer", "--other-seeds", "0", "--levels", "1",
+                "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / out)]
+    assert study.main(args("whole")) == 0
+    real = train.evaluate_and_report
+
+    def killed(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(train, "evaluate_and_report", killed)
+    assert study.main(args("cut")) == 130
+    run = tmp_path / "cut" / "last-layer-seed0"
+    assert (run / "checkpoint.pt").exists() and not (run / "study-record.json").exists()
+    seconds = torch.load(run / "checkpoint.pt", weights_only=True)["train_s"]
+    assert seconds > 0
+    monkeypatch.setattr(train, "evaluate_and_report", real)
+    monkeypatch.setattr(train, "train_step", lambda *a, **k: pytest.fail("a step was trained"))
+    capsys.readouterr()
+    assert study.main(args("cut")) == 0
+    assert "resumed from step 6" in capsys.readouterr().out
+    whole, cut = (json.loads((tmp_path / d / "last-layer-seed0" / "study-record.json")
+                             .read_text()) for d in ("whole", "cut"))
+    assert cut["train_s"] >= seconds
+    for k in ("nominal_outcomes", "perturbed_outcomes", "gate", "attention_mass"):
+        assert cut[k] == whole[k], k
+
+
 def test_the_committed_study_report_still_matches_its_settings():
     """docs/study.json was made before key_share existed: its manifest must still match the
     settings its README command gives (uniform sampling), or the study could not be resumed."""

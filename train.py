@@ -371,6 +371,7 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
 def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device, out: str,
           resume: dict = None):
     """Trains in place; returns the loss history [(step, loss, action_l1, aux_l1, lr)]."""
+    t0, seconds_before = time.perf_counter(), train_seconds(resume)
     opt = make_optimizer(policy, tcfg, device)
     sampler = torch.Generator().manual_seed(tcfg.seed * 1000)
     start, history = 0, []
@@ -401,20 +402,27 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
             progress(done - start, tcfg.steps - start, f"step {done}/{tcfg.steps} loss "
                      f"{np.mean([h[1] for h in history[-50:]]):.4f} lr {lr:.2e} {ms:.0f} ms/step")
         if done % tcfg.ckpt_every == 0 or done == tcfg.steps:
-            save_checkpoint(policy, tcfg, opt, sampler, done, history, out)
+            save_checkpoint(policy, tcfg, opt, sampler, done, history, out,
+                            seconds_before + time.perf_counter() - t0)
             last_saved = done
     return history
 
 
-def save_checkpoint(policy, tcfg, opt, sampler, step, history, out):
+def train_seconds(resume: dict = None) -> float:
+    """Training seconds a resumed checkpoint holds (0 for a fresh run or an older checkpoint)."""
+    return float(resume.get("train_s", 0.0)) if resume else 0.0
+
+
+def save_checkpoint(policy, tcfg, opt, sampler, step, history, out, train_s=0.0):
     """OUT/checkpoint.pt: the weights and config (what --eval-only loads), and the training
-    state that --resume continues (optimizer, sampler and torch RNG, step, loss history)."""
+    state that --resume continues (optimizer, sampler and torch RNG, step, loss history, the
+    seconds its steps took)."""
     save_atomic({"format": getattr(policy, "FORMAT", CHECKPOINT_FORMAT),
                  "config": asdict(policy.cfg),
                  "state_dict": policy.state_dict(), "train_config": asdict(tcfg),
                  "optimizer": opt.state_dict(), "step": step, "sampler_state": sampler.get_state(),
                  "torch_rng": torch.get_rng_state(),
-                 "history": torch.tensor(history, dtype=torch.float64)},
+                 "history": torch.tensor(history, dtype=torch.float64), "train_s": train_s},
                 os.path.join(out, "checkpoint.pt"))
 
 
@@ -891,6 +899,7 @@ class RunOptions:
     perturb: str = ""  # "" = nominal only; one of sim.CATEGORIES, "grounding" or "all"
     levels: tuple = (1, 3, 5)  # the perturbation levels evaluated
     pretrain: PretrainConfig | None = None  # set: pretrain the VLM stand-in instead
+    finished_ok: bool = False  # resume may find every step trained: then only evaluate (study)
 
     def __post_init__(self):
         self.levels, valid = tuple(self.levels), (*sim.CATEGORIES, "grounding", "all")
@@ -930,13 +939,15 @@ def sim_config(cfg: LiraConfig, tcfg: TrainConfig = None) -> sim.SimConfig:
     return replace(sim_cfg, max_steps=tcfg.eval_steps) if tcfg and tcfg.eval_steps else sim_cfg
 
 
-def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig):
+def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool = False):
     """(policy, payload) of a run to continue; refused unless it holds a training state and was
-    started with this model, the flags that decide its demos, its --vlm and --vlm-lr."""
+    started with this model, the flags that decide its demos, its --vlm and --vlm-lr. With
+    finished_ok, a checkpoint of all tcfg.steps passes too (a study run cut off in its
+    evaluation: nothing is left to train)."""
     policy, payload = load_policy(path, cfg)
     if not {"optimizer", "train_config", "sampler_state", "history", "step"} <= set(payload):
         raise ValueError(f"{path}: holds weights but no training state to resume from")
-    if tcfg.steps <= int(payload["step"]):
+    if tcfg.steps < int(payload["step"]) + (0 if finished_ok else 1):
         raise ValueError(f"--steps {tcfg.steps}: {path} has trained {int(payload['step'])} steps "
                          f"already; give more to continue it")
     was = {"vlm": "scratch", "vlm_lr": 1.0, **payload["train_config"]}  # defaults of older runs
@@ -960,7 +971,7 @@ def _run_one(cfg, tcfg, opts, demos, demos_s) -> dict:
     device, resume, t0 = pick_device(tcfg.device), None, time.perf_counter()
     if opts.resume is not None:
         policy, resume = load_resume(opts.resume or os.path.join(tcfg.out, "checkpoint.pt"),
-                                     cfg, tcfg)
+                                     cfg, tcfg, opts.finished_ok)
     demos = demos or load_or_collect_demos(sim_config(cfg), tcfg)
     phases = {"demos_s": time.perf_counter() - t0 + demos_s}
     log(f"[demos] {len(demos['lengths'])} successful episodes of {tcfg.demos}, "
@@ -977,7 +988,8 @@ def _run_one(cfg, tcfg, opts, demos, demos_s) -> dict:
         f"parameters {n_params:,} ({n_train:,} trained, --vlm {tcfg.vlm}) device {device}")
     t0 = time.perf_counter()
     history = train(policy, ChunkDataset(demos, cfg), cfg, tcfg, device, tcfg.out, resume)
-    phases["train_s"] = time.perf_counter() - t0
+    # the training seconds of the steps kept, over every resume (older checkpoints: this one's)
+    phases["train_s"] = train_seconds(resume) + time.perf_counter() - t0
     metrics = {"routing": cfg.routing, "radius": cfg.radius, "vlm": tcfg.vlm,
                "parameters": n_params, "trained_parameters": n_train, "train_steps": tcfg.steps,
                "config": asdict(cfg), "train_config": asdict(tcfg), "versions": versions(),
