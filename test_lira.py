@@ -1898,7 +1898,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(trained, capsy
 # ---------------------------------------------------------------------------------------------
 
 CHECKPOINT_KEYS = {"format", "config", "state_dict", "train_config", "optimizer", "step",
-                   "sampler_state", "torch_rng", "history"}
+                   "sampler_state", "torch_rng", "history", "train_s"}
 
 
 def test_checkpoint_round_trip(tmp_path):
