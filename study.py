@@ -10,7 +10,8 @@ its statistics, report and figures; the profiler; the flag reference docs/cli.md
 
 Each run is one `python train.py ...` job (train.run_one), in OUT/NAME-seedK, recorded with the
 command that reproduces it; finished runs (there, or in the report's study.json) are skipped on
-restart, and two studies may run side by side into one folder and one report. The report
+restart, a cut-off run continues from its checkpoint (only its evaluation, if every step was
+trained), and two studies may run side by side into one folder and one report. The report
 (study.json, study.md, study.png, one attention heatmap per configuration) pools each
 configuration over seeds (Wilson 95%) and compares it with one-to-one by a paired bootstrap
 over training seeds and episodes. --profile times demo collection and train.train_step, the
