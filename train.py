@@ -947,8 +947,9 @@ def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool
     policy, payload = load_policy(path, cfg)
     if not {"optimizer", "train_config", "sampler_state", "history", "step"} <= set(payload):
         raise ValueError(f"{path}: holds weights but no training state to resume from")
-    if tcfg.steps < int(payload["step"]) + (0 if finished_ok else 1):
-        raise ValueError(f"--steps {tcfg.steps}: {path} has trained {int(payload['step'])} steps "
+    done = int(payload["step"])
+    if tcfg.steps < done or (tcfg.steps == done and not finished_ok):
+        raise ValueError(f"--steps {tcfg.steps}: {path} has trained {done} steps "
                          f"already; give more to continue it")
     was = {"vlm": "scratch", "vlm_lr": 1.0, **payload["train_config"]}  # defaults of older runs
     differ = [f"--{k.replace('_', '-')} {show(was[k])}" for k in ("seed", "demos", "demo_noise",
