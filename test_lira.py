@@ -2060,7 +2060,8 @@ def test_evaluation_records_how_far_each_failure_got(trained):
     assert sum(expect[st] for st in sim.STAGES[:-1]) == m["n_episodes"] - m["n_success"]
     assert all(e["nearest_cube_at_end"] in sim.COLORS for e in m["episodes"])
     probe = m["grounding_probe"]  # the default aux reading, "each": one estimate per layer
-    assert probe["frames"] == m["n_episodes"] and len(probe["layers"]) == m["config"]["layers"]
+    assert probe["frames"] == m["n_episodes"]
+    assert [l["layer"] for l in probe["layers"]] == list(range(m["config"]["layers"]))
     shares = [l["wrong_cube"] * probe["frames"] for l in probe["layers"]]  # frames, counted
     assert all(abs(s - round(s)) < 1e-9 for s in shares), shares
     probe = m["layer_probe"]  # one ridge probe per VLM layer, 8 scenes: 6 to fit, 2 to test
@@ -2104,6 +2105,9 @@ class _CubeOracle:
 
     def __init__(self, envs, offset, reads=2):
         self.envs, self.offset, self.reads = envs, offset, reads
+        # "each": one estimate per layer; "last": one, of the last of `layers`
+        self.cfg = LiraConfig(layers=reads if reads > 1 else 3,
+                              aux_layers="each" if reads > 1 else "last")
 
     def predict_aux(self, obs):
         rows = []
@@ -2122,6 +2126,10 @@ def test_grounding_probe_scores_the_named_cube_right_and_another_cube_wrong():
     assert all(l["median_cm"] < 1e-3 and l["wrong_cube"] == 0 for l in right["layers"])
     wrong = train.grounding_probe(_CubeOracle(envs, 1), envs, seeds, torch.device("cpu"))
     assert all(l["wrong_cube"] == 1 and l["median_cm"] > 2 for l in wrong["layers"])
+    assert [l["layer"] for l in right["layers"]] == [0, 1]  # 0 = first, as the layer probe
+    last = train.grounding_probe(_CubeOracle(envs, 0, reads=1), envs, seeds, torch.device("cpu"))
+    assert [l["layer"] for l in last["layers"]] == [2]  # aux_layers "last" reads R^(L) only
+    assert train.format_grounding(last).endswith("per layer read: 2: 0.0 cm, 0% wrong")
     for env in envs:
         env.close()
 

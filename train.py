@@ -444,7 +444,8 @@ class PretrainConfig:
     vqa_steps: int = _opt(3000, "pretraining steps", "pretraining", 1)
     vqa_batch: int = _opt(64, "questions per pretraining batch", "pretraining", 1)
     vqa_lr: float = _opt(2e-3, "peak AdamW learning rate of the pretraining", "pretraining")
-    vqa_eval: int = _opt(600, "held-out questions, as many of each type", "pretraining",
+    vqa_eval: int = _opt(600, "held-out questions, n/6 of each type asked (one whose answer "
+                         "hangs on < 2 cm is asked as a where question)", "pretraining",
                          len(sim.QUESTION_TYPES), 20_000)  # 1000 scenes
 
     def __post_init__(self):
@@ -726,8 +727,8 @@ class AttentionProbe:
 def grounding_probe(policy: LiraPolicy, envs: list, seeds: list, device) -> dict:
     """The grounding diagnostic: on the first frame of each held-out episode (before the policy
     acts), where aux_head puts the named cube, per layer read (LiraConfig.aux_layers):
-    {"frames", "layers": [{"median_cm" from the true cube, "wrong_cube": share nearer another
-    cube}]}. Features that picked the wrong cube show here; right features, wrong actions not."""
+    {"frames", "layers": [{"layer" (0 = first), "median_cm" from the true cube, "wrong_cube":
+    share nearer another cube}]}. Features that picked the wrong cube show here; right features, wrong actions not."""
     errors, wrong = [], []
     for w0 in range(0, len(seeds), len(envs)):
         obs, infos, cubes = [], [], []
@@ -742,9 +743,10 @@ def grounding_probe(policy: LiraPolicy, envs: list, seeds: list, device) -> dict
             wrong.append(np.stack([dists[c] for c in dists if c != info["target"]]).min(0)
                          < dists[info["target"]])
     errors, wrong = np.stack(errors), np.stack(wrong)  # (episodes, layers read)
+    read = range(policy.cfg.layers) if policy.cfg.aux_layers == "each" else [policy.cfg.layers - 1]
     return {"frames": len(errors),
-            "layers": [{"median_cm": float(np.median(errors[:, l]) * 100),
-                        "wrong_cube": float(wrong[:, l].mean())} for l in range(errors.shape[1])]}
+            "layers": [{"layer": l, "median_cm": float(np.median(errors[:, j]) * 100),
+                        "wrong_cube": float(wrong[:, j].mean())} for j, l in enumerate(read)]}
 
 
 @torch.no_grad()
@@ -795,8 +797,8 @@ def format_probe(p: dict) -> str:
 
 
 def format_grounding(g: dict) -> str:
-    cells = "  ".join(f"{l + 1}: {m['median_cm']:.1f} cm, {m['wrong_cube']:.0%} wrong"
-                      for l, m in enumerate(g["layers"]))
+    cells = "  ".join(f"{m['layer']}: {m['median_cm']:.1f} cm, {m['wrong_cube']:.0%} wrong"
+                      for m in g["layers"])
     return (f"[grounding] aux_head's named-cube estimate on the first frame of {g['frames']} "
             f"held-out episodes, per layer read: {cells}")
 
