@@ -2,7 +2,7 @@
 its statistics, report and figures; the profiler; the flag reference docs/cli.md.
 
     python study.py --demos 1000 --steps 6000 --key-share 0 --aux-layers last --report docs
-    python study.py ... --report-only           # the same flags less --threads/--workers: the report again
+    python study.py ... --report-only    # the report again: same flags, less --threads, --workers
     python study.py --configs lira one-to-one --seeds 0 1 --other-seeds 0   # a part of it
     python study.py --profile                   # where the time of demos and a training step goes
     python study.py --write-cli docs/cli.md     # every flag of train.py and study.py

@@ -728,7 +728,8 @@ def grounding_probe(policy: LiraPolicy, envs: list, seeds: list, device) -> dict
     """The grounding diagnostic: on the first frame of each held-out episode (before the policy
     acts), where aux_head puts the named cube, per layer read (LiraConfig.aux_layers):
     {"frames", "layers": [{"layer" (0 = first), "median_cm" from the true cube, "wrong_cube":
-    share nearer another cube}]}. Features that picked the wrong cube show here; right features, wrong actions not."""
+    share nearer another cube}]}. Features that picked the wrong cube show here; right
+    features, wrong actions not."""
     errors, wrong = [], []
     for w0 in range(0, len(seeds), len(envs)):
         obs, infos, cubes = [], [], []
@@ -743,7 +744,8 @@ def grounding_probe(policy: LiraPolicy, envs: list, seeds: list, device) -> dict
             wrong.append(np.stack([dists[c] for c in dists if c != info["target"]]).min(0)
                          < dists[info["target"]])
     errors, wrong = np.stack(errors), np.stack(wrong)  # (episodes, layers read)
-    read = range(policy.cfg.layers) if policy.cfg.aux_layers == "each" else [policy.cfg.layers - 1]
+    L, n = policy.cfg.layers, errors.shape[1]
+    read = range(L - n, L)  # predict_aux reads the last n layers: all ("each") or R^(L) ("last")
     return {"frames": len(errors),
             "layers": [{"layer": l, "median_cm": float(np.median(errors[:, j]) * 100),
                         "wrong_cube": float(wrong[:, j].mean())} for j, l in enumerate(read)]}
