@@ -105,7 +105,11 @@ def interrupt_when(cmd, marker, sig, meanwhile=None, timeout=90):
         if meanwhile is not None:
             meanwhile(proc)
         os.killpg(proc.pid, sig)
-        proc.wait(timeout=60)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:  # say where it hung, then the finally kills it
+            pytest.fail(f"still running 60 s after {sig!r}: {''.join(out)[-1500:]} "
+                        f"{''.join(err)[-1500:]}")
         deadline = time.monotonic() + 10
         while True:  # orphaned workers would keep the group alive
             try:
