@@ -76,6 +76,12 @@ def dead_pid() -> int:
     return proc.pid
 
 
+def _default_sigint():
+    """In the child before exec: a shell's background job inherits SIGINT ignored, and Python
+    then never raises KeyboardInterrupt, so the test would wait on a child that cannot hear it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def interrupt_when(cmd, marker, sig, meanwhile=None, timeout=90):
     """Run cmd in a process group of its own. Once a line of its stdout shows marker (a
     substring, or a predicate of the line): the phase the signal is meant for has started, call
@@ -83,7 +89,7 @@ def interrupt_when(cmd, marker, sig, meanwhile=None, timeout=90):
     scheduler's SIGTERM does. Returns (exit code, stdout, stderr) once every process of the
     group is gone; fails if the marker never shows or a process (a demo worker) outlives it."""
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+                            text=True, start_new_session=True, preexec_fn=_default_sigint)
     lines, err = queue.Queue(), []
     readers = [threading.Thread(target=lambda: [*map(lines.put, proc.stdout), lines.put(None)]),
                threading.Thread(target=lambda: err.extend(proc.stderr))]
