@@ -39,11 +39,13 @@ Nothing runs on import; python lira.py prints routing tables, E^p shares, parame
 from __future__ import annotations
 
 import math
+import os
 import re
 import time
 from dataclasses import asdict, dataclass, field, fields
 from typing import Sequence
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -724,6 +726,46 @@ class LiraPolicy(nn.Module):
         pred, _, _ = self._chunk(obs)
         return pred * self.action_std + self.action_mean
 
+    # ----- step-wise use (LeRobot's select_action / reset) -----
+    n_action_steps = 4  # actions executed from each chunk before planning again; load() sets it
+
+    def reset(self, n: int = 1):
+        """At the start of an episode (of n environments stepped in lockstep): drop the plans."""
+        self._queues = [[] for _ in range(n)]
+
+    @torch.no_grad()
+    def select_actions(self, observations: Sequence[dict], slots: Sequence[int] = None):
+        """One action per observation, float32 numpy (n, A) in the env's units. Each environment
+        (slot j, of those reset) has a queue: when it is empty, the chunk predicted from its
+        observation fills it with its first n_action_steps actions (one batched forward for
+        every environment that needs a plan), and each call pops one. sim.rollout uses this."""
+        slots = list(range(len(observations))) if slots is None else list(slots)
+        queues = getattr(self, "_queues", None)
+        if queues is None or len(slots) != len(observations) or not all(0 <= j < len(queues) for j in slots):
+            raise ValueError(f"slots {slots} for {len(observations)} observations: expected one slot "
+                             f"each, below the n of the last reset(n) "
+                             f"({'none yet' if queues is None else len(queues)})")
+        need = [k for k, j in enumerate(slots) if not queues[j]]
+        if need:
+            batch = observation_batch([observations[k] for k in need], self.action_mean.device)
+            chunks = self.predict_chunk(batch).cpu().numpy()  # (len(need), H, A)
+            for k, chunk in zip(need, chunks):
+                queues[slots[k]] = list(chunk[:self.n_action_steps])
+        return np.stack([queues[j].pop(0) for j in slots]).astype(np.float32)  # (n, A)
+
+    def select_action(self, observation: dict):
+        """One env observation (its own dict: "agentview", "wrist" uint8 (S, S, 3), "proprio",
+        "instruction") -> one action (A,). Call reset() at each episode's start."""
+        if getattr(self, "_queues", None) is None:
+            self.reset()
+        return self.select_actions([observation])[0]
+
+    @classmethod
+    def load(cls, path: str, cfg: LiraConfig = None) -> "LiraPolicy":
+        """The trained policy in a checkpoint (torch alone: no sim, no MuJoCo), in eval mode,
+        ready for select_action; with cfg given, one of another config is refused."""
+        return load_checkpoint(path, cfg)[0]
+
     @torch.no_grad()
     def predict_aux(self, obs) -> torch.Tensor:
         """aux_head's estimates in raw units (B, layers read, aux_dim) (train.grounding_probe)."""
@@ -731,6 +773,73 @@ class LiraPolicy(nn.Module):
             raise ValueError("predict_aux: this policy has no aux_head (aux_dim=0)")
         _, aux_input, _ = self._chunk(obs)
         return self.aux_head(aux_input) * self.aux_std + self.aux_mean  # (B, layers read, aux_dim)
+
+
+def observation_batch(observations: Sequence[dict], device="cpu") -> dict:
+    """Env observations (dicts of numpy arrays and an instruction) as one batch."""
+    batch = {k: torch.from_numpy(np.stack([o[k] for o in observations])).to(device)
+             for k in ("agentview", "wrist", "proprio")}  # (B, S, S, 3) uint8 each; (B, P)
+    return {**batch, "instruction": [o["instruction"] for o in observations]}
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints: torch.load(weights_only=True), every failure one line
+# ---------------------------------------------------------------------------------------------
+CHECKPOINT_FORMAT = "lira-policy-v1"
+
+
+def read_checkpoint(path: str, map_location="cpu", fmt: str = CHECKPOINT_FORMAT) -> dict:
+    """torch.load(weights_only=True) with one-line errors for a missing or foreign file."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such checkpoint file")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:
+        raise ValueError(f"{path}: not a lira checkpoint ({type(e).__name__})") from None
+    if not isinstance(payload, dict) or payload.get("format") != fmt:
+        raise ValueError(f"{path}: not a lira checkpoint (expected format {fmt!r})")
+    return payload
+
+
+def load_checkpoint(path: str, cfg: LiraConfig = None):
+    """(policy in eval mode, payload) from a checkpoint; with cfg given, refuse one of another
+    config. Every way a file can fail (missing, foreign, damaged, another version's) is one line."""
+    payload = read_checkpoint(path)
+    saved = payload.get("config")
+    if not isinstance(saved, dict) or not isinstance(payload.get("state_dict"), dict):
+        raise ValueError(f"{path}: the checkpoint has no model config or weights: it is damaged")
+    unknown = sorted(set(saved) - {f.name for f in fields(LiraConfig)})
+    if unknown:
+        raise ValueError(f"{path}: the checkpoint's config has unknown keys {unknown}: written "
+                         f"by another version of lira.py")
+    try:
+        saved = LiraConfig(**saved)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{path}: the checkpoint's config is invalid ({e})") from None
+
+    def show(v):  # as a command line spells it
+        return (" ".join(map(str, v)) or "none") if isinstance(v, tuple) else "''" if v == "" else str(v)
+
+    diff = [f"{f.name}: checkpoint {show(getattr(saved, f.name))}, expected "
+            f"{show(getattr(cfg, f.name))}" for f in fields(LiraConfig)
+            if cfg is not None and getattr(saved, f.name) != getattr(cfg, f.name)]
+    if diff:
+        raise ValueError(f"{path}: checkpoint config does not match: " + "; ".join(diff))
+    policy = LiraPolicy(saved)
+    try:
+        policy.load_state_dict(payload["state_dict"], strict=True)
+    except (RuntimeError, TypeError) as e:  # another version of lira.py wrote it
+        last = (str(e).strip().splitlines() or ["?"])[-1].strip()  # torch names the key there
+        raise ValueError(f"{path}: weights do not fit this LiraPolicy ({last})") from None
+    bad = [k for k, v in policy.state_dict().items()
+           if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise ValueError(f"{path}: non-finite weights in {bad[0]} and {len(bad) - 1} more "
+                         f"tensors: the checkpoint is damaged")
+    steps = (payload.get("train_config") or {}).get("n_action_steps")
+    if isinstance(steps, int) and 1 <= steps <= saved.chunk:
+        policy.n_action_steps = steps  # what its evaluation executed
+    return policy.eval(), payload
 
 
 # ---------------------------------------------------------------------------------------------

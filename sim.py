@@ -30,6 +30,12 @@ Action: float32 (4,) = [dx, dy, dz, grip], each in [-1, 1] (values outside are c
     grip         > 0 closes the fingers, <= 0 opens them
 Control runs at 20 Hz: each step is 25 physics steps of 2 ms.
 
+Spaces, gymnasium-shaped without gymnasium (`Box`, `Text`, `Dict`, each with contains(x)):
+    env.observation_space  Dict(agentview, wrist: Box(0, 255, (S, S, 3), uint8); proprio:
+                           Box(PROPRIO_LOW, PROPRIO_HIGH, (PROPRIO_DIM,), float32), bounds that
+                           hold without proprio noise; instruction: Text(MAX_INSTRUCTION_WORDS))
+    env.action_space       Box(-1, 1, (4,), float32)
+
 Success: the named cube rests on the plate (xy within plate radius - 1 cm of its centre,
 height within 1 cm of resting on it), no finger touches it and it is at rest. Holding it over
 the plate is not success. `terminated = is_success`; `truncated` after `max_steps`.
@@ -55,6 +61,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 
+import filelock
 import mujoco
 import numpy as np
 
@@ -565,10 +572,50 @@ def corrupt(img, s, kind, rng, direction=(0, 1)):
 
 
 # ---------------------------------------------------------------------------------------------
-# The environment
+# The environment and its spaces
 # ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Box:
+    """gymnasium.spaces.Box's fields without gymnasium: `gymnasium.spaces.Box(s.low, s.high,
+    s.shape, s.dtype)` builds the real one from it."""
+    low: object  # scalar or array of `shape`
+    high: object
+    shape: tuple
+    dtype: type
+
+    def contains(self, x) -> bool:
+        x = np.asarray(x)
+        return bool(x.shape == self.shape and x.dtype == self.dtype
+                    and np.all(x >= self.low) and np.all(x <= self.high))
+
+
+@dataclass(frozen=True)
+class Text:
+    """gymnasium.spaces.Text's role: a string of at most max_words words (instruction_words)."""
+    max_words: int
+
+    def contains(self, x) -> bool:
+        return isinstance(x, str) and 0 < len(instruction_words(x)) <= self.max_words
+
+
+class Dict(dict):
+    """gymnasium.spaces.Dict's role: {key: space}; contains(obs) checks every key."""
+
+    def contains(self, x) -> bool:
+        return isinstance(x, dict) and set(x) == set(self) and all(s.contains(x[k]) for k, s in self.items())
+
+
+# Bounds of proprio without proprio noise: the hand stays within the workspace's clip
+# (action_to_ee_target) widened by the mocap lead; the finger gap within its joint range.
+PROPRIO_LOW = np.array([-0.28, -0.28, 0.0, -0.002], np.float32)
+PROPRIO_HIGH = np.array([0.28, 0.28, 0.33, 2 * FINGER_OPEN + 0.002], np.float32)
+
+
 class PickPlaceEnv:
-    """Gymnasium-shaped (without depending on gymnasium): reset(seed, options) and step(action)."""
+    """Gymnasium-shaped (without depending on gymnasium): reset(seed, options) -> (obs, info),
+    step(action) -> (obs, reward, terminated, truncated, info), observation_space and
+    action_space (Box, Text, Dict above). reset(seed=None) continues the env's own seed
+    generator (seeded by the last reset's seed, else from the OS), as gymnasium's envs do."""
 
     def __init__(self, cfg: SimConfig = SimConfig()):
         self.cfg = cfg
@@ -595,6 +642,13 @@ class PickPlaceEnv:
         self._renderer = mujoco.Renderer(m, cfg.image_size, cfg.image_size) if cfg.render else None
         self.target = self.instruction = self.seed = self.perturbation = None  # target None: no episode
         self.t, self._done = 0, True
+        self._seed_rng = None  # draws the seed of a reset(seed=None)
+        image = Box(0, 255, (cfg.image_size, cfg.image_size, 3), np.uint8)
+        self.observation_space = Dict(
+            instruction=Text(MAX_INSTRUCTION_WORDS),
+            proprio=Box(PROPRIO_LOW, PROPRIO_HIGH, (PROPRIO_DIM,), np.float32),
+            **({"agentview": image, "wrist": image} if cfg.render else {}))
+        self.action_space = Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
 
     # ----- reset -----
     def reset(self, seed=None, options=None):
@@ -606,10 +660,14 @@ class PickPlaceEnv:
         unknown = set(options) - {"perturbation", "target"}
         if unknown:
             raise ValueError(f"unknown reset options {sorted(unknown)}: valid keys are 'perturbation', 'target'")
-        if seed is None:
-            seed = int(np.random.default_rng().integers(2**31))
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"seed={seed!r}: expected an integer >= 0, or None for a random one")
+        if seed is None:  # gymnasium's rule: continue the generator the last seed started
+            if self._seed_rng is None:
+                self._seed_rng = np.random.default_rng()
+            seed = int(self._seed_rng.integers(2**31))
+        elif isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed={seed!r}: expected an integer >= 0, or None for the next of the env's own")
+        else:
+            self._seed_rng = np.random.default_rng(int(seed))
         seed = int(seed)
         category, level = None, 0
         if options.get("perturbation") is not None:
@@ -859,12 +917,13 @@ def expert_action(env) -> np.ndarray:
     return np.array([*delta, 1.0 if close else -1.0], dtype=np.float32)
 
 
-def rollout(envs, seeds, act, n_action_steps, options_for=None, record=False, progress=None):
+def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
     """Closed-loop episodes of any policy, one per seed, len(envs) at a time in lockstep.
 
-    act(observations) -> actions (n, >= n_action_steps, ACTION_DIM): a chunk per observation;
-    its first n_action_steps are executed, then the policy is asked again (one batched call
-    for every environment that needs a plan). options_for(seed, env) -> reset options or None.
+    policy: any object with reset(n), called at the start of each wave of n episodes, and
+    select_actions(observations, slots) -> actions (len(slots), ACTION_DIM), one for each live
+    environment (slot j = envs[j]), called every step; `lira.LiraPolicy` keeps one queue of a
+    chunk's first actions per slot there. options_for(seed, env) -> reset options or None.
     Returns {"success_rate", "n_success", "n_episodes", "mean_length", "failures_by_stage",
     "episodes": one dict per seed, "clips": with record, the frames of a success and a
     failure}; progress(done, successes) after each wave.
@@ -876,18 +935,15 @@ def rollout(envs, seeds, act, n_action_steps, options_for=None, record=False, pr
                   for env, s in zip(envs, wave)]
         obs, infos = [o for o, _ in resets], [i for _, i in resets]
         n = len(wave)
-        queues, frames, done, steps, best = [[] for _ in range(n)], [[] for _ in range(n)], \
-            [None] * n, [0] * n, [0] * n
+        frames, done, steps, best = [[] for _ in range(n)], [None] * n, [0] * n, [0] * n
+        policy.reset(n)
         while any(d is None for d in done):
             live = [j for j in range(n) if done[j] is None]
-            need = [j for j in live if not queues[j]]
-            if need:
-                for j, chunk in zip(need, act([obs[j] for j in need])):
-                    queues[j] = list(chunk[:n_action_steps])
-            for j in live:
+            actions = policy.select_actions([obs[j] for j in live], live)
+            for j, action in zip(live, actions):
                 if record:
                     frames[j].append(np.concatenate([obs[j]["agentview"], obs[j]["wrist"]], 1))
-                obs[j], _, terminated, truncated, infos[j] = envs[j].step(queues[j].pop(0))
+                obs[j], _, terminated, truncated, infos[j] = envs[j].step(action)
                 steps[j] += 1
                 best[j] = max(best[j], STAGES.index(infos[j]["stage"]))
                 if terminated or truncated:
@@ -1032,7 +1088,7 @@ def cached_demos(n, seed, cfg, noise, workers, cache_dir, progress=None, log=pri
                 flat[key] = np.array([e[name] for e in episodes])
             write_atomic(path, lambda tmp: _savez(tmp, flat), "the demo cache")
         finally:
-            os.remove(lock)
+            lock.release()
     try:
         demos = read_demo_cache(path)
     except DamagedCache as e:
@@ -1091,6 +1147,10 @@ def read_demo_cache(path):
 
 
 def pid_alive(pid):
+    """Whether a temp file's writer may still run (write_atomic leaves a live writer's file).
+    Windows has no cheap check (os.kill there would send a signal): every writer counts as live."""
+    if os.name != "posix":
+        return True
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -1100,65 +1160,31 @@ def pid_alive(pid):
     return True
 
 
-def process_token(pid=None):
-    """'pid:start': one process, across PID reuse (its start time from /proc; '?' without)."""
-    pid = os.getpid() if pid is None else pid
+def try_lock(path):
+    """An acquired `filelock.FileLock` on `path`, or None when another process holds it. The
+    OS lock dies with its holder (a crash, SIGKILL), so no lock is ever stale; the empty file
+    stays. The demo cache uses it, train.py for its run folders, study.py for its runs."""
+    lock = filelock.FileLock(path, timeout=0)
     try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f"{pid}:{f.read().rsplit(')', 1)[1].split()[19]}"  # field 22, starttime
-    except (OSError, IndexError):
-        return f"{pid}:{'?' if not os.path.isdir('/proc') else ''}"
-
-
-def holder_alive(token):
-    """Whether the process a lock names still runs and is the one that wrote it (a reused PID,
-    or a lock in another format, is stale)."""
-    pid, _, start = token.strip().partition(":")
-    if not pid.isdigit() or not pid_alive(int(pid)):
-        return False
-    return start == "?" or (start != "" and process_token(int(pid)) == token.strip())
-
-
-def try_lock(lock):
-    """Create the file `lock` holding our process token: None if we hold it now, else the PID
-    of the live process that does. A stale lock (holder_alive) is taken over. The token is
-    written to a temp file first and linked into place, so a lock is never seen empty. The
-    demo cache uses it, and train.py for its run folders."""
-    tmp = f"{lock}.{os.getpid()}.tmp"
-    with open(tmp, "w") as f:
-        f.write(process_token())
-    try:
-        while True:
-            try:
-                os.link(tmp, lock)  # atomic: fails if the lock exists
-                return None
-            except FileExistsError:
-                with contextlib.suppress(FileNotFoundError), open(lock) as f:
-                    token = f.read()
-                    if holder_alive(token):
-                        return int(token.partition(":")[0])
-                    os.remove(lock)
-    finally:
-        os.remove(tmp)
+        lock.acquire()
+    except filelock.Timeout:
+        return None
+    return lock
 
 
 def claim_collection(path, log=print):
-    """The lock path.lock when this process should collect the demos, or None once another
-    process has written them."""
-    lock, said = path + ".lock", False
+    """The held lock path.lock when this process should collect the demos, or None once
+    another process has written them (this one waits for it meanwhile)."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    while not os.path.exists(path):
-        pid = try_lock(lock)
-        if pid is None:
-            if not os.path.exists(path):
-                return lock
-            os.remove(lock)  # finished between our check and the claim
-            return None
-        if not said:
-            log(f"[demos] process {pid} is collecting these demos ({path}); waiting for it")
-            said = True
-        time.sleep(2.0)
-    return None
+    lock = try_lock(path + ".lock")
+    if lock is None:
+        log(f"[demos] another process is collecting these demos ({path}); waiting for it")
+        lock = filelock.FileLock(path + ".lock")
+        lock.acquire()  # blocks until the collector ends, however it ends
+    if os.path.exists(path):  # written by the process we waited for
+        lock.release()
+        return None
+    return lock
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1303,13 +1329,14 @@ def _scalar_fields():
 
 
 def build_parser():
-    """python sim.py's flags: the report's own, then SimConfig's scalar fields (e.g. --image_size 96)."""
+    """python sim.py's flags: the report's own, then SimConfig's scalar fields (e.g. --image-size 96)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=50, help="expert episodes per condition (default 50)")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
     parser.add_argument("--out", default="runs/sim", help="where the pictures go (default runs/sim)")
     for f in _scalar_fields():
-        parser.add_argument(f"--{f.name}", type=int if f.type in (int, "int") else float, default=f.default,
+        parser.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, default=f.default,
+                            type=int if f.type in (int, "int") else float,
                             help=f"SimConfig.{f.name} (default {f.default})")
     return parser
 

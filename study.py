@@ -191,9 +191,9 @@ def run_study(cfg: LiraConfig, tcfg: TrainConfig, opts: StudyOptions) -> int:
             continue
         os.makedirs(t.out, exist_ok=True)
         lock = os.path.join(t.out, "study-run.lock")  # two studies side by side: one per run
-        holder = sim.try_lock(lock)
-        if holder is not None:
-            log(f"[study] {k + 1}/{len(plan)} {name} seed {seed}: process {holder} is running "
+        held = sim.try_lock(lock)
+        if held is None:
+            log(f"[study] {k + 1}/{len(plan)} {name} seed {seed}: another process is running "
                 f"it; skipped (its report has it when it ends)")
             continue
         try:
@@ -203,7 +203,7 @@ def run_study(cfg: LiraConfig, tcfg: TrainConfig, opts: StudyOptions) -> int:
                 continue
             record = study_run(name, c, t, opts.levels, k, len(plan))
         finally:
-            os.remove(lock)
+            held.release()
         records.append(record)
         write_study_report(records, report_dir, manifest)
         ran += 1

@@ -927,6 +927,89 @@ def test_every_suite_instruction_fits_the_word_budget():
         assert int((ids != 0).sum()) == len(words), text  # nothing cut
 
 
+# ---------------------------------------------------------------------------------------------
+# Using a trained policy: LiraPolicy.load, select_action and reset
+# ---------------------------------------------------------------------------------------------
+
+def save_policy(path, cfg=None, n_action_steps=None):
+    """A checkpoint as train.py writes its first keys (torch alone), of a fresh policy."""
+    policy = LiraPolicy(cfg or make_cfg())
+    extra = {"train_config": {"n_action_steps": n_action_steps}} if n_action_steps else {}
+    torch.save({"format": lira.CHECKPOINT_FORMAT, "config": dataclasses.asdict(policy.cfg),
+                "state_dict": policy.state_dict(), **extra}, path)
+    return policy
+
+
+def test_a_checkpoint_loads_with_torch_alone(tmp_path):
+    """LiraPolicy.load needs lira.py and torch: sim (and so MuJoCo) is never imported."""
+    path = tmp_path / "checkpoint.pt"
+    save_policy(path, n_action_steps=3)
+    code = ("import sys; import lira; p = lira.LiraPolicy.load(sys.argv[1]); "
+            "print(sorted(m for m in ('mujoco', 'sim', 'train') if m in sys.modules), p.n_action_steps, p.training)")
+    out = subprocess.run([sys.executable, "-c", code, str(path)], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["[]", "3", "False"], out.stdout
+
+
+def env_observation(cfg, seed=0):
+    """An observation dict as PickPlaceEnv gives it, with random pixels."""
+    rng = np.random.default_rng(seed)
+    S = cfg.image_size
+    return {"agentview": rng.integers(0, 256, (S, S, 3), dtype=np.uint8),
+            "wrist": rng.integers(0, 256, (S, S, 3), dtype=np.uint8),
+            "proprio": rng.normal(size=cfg.proprio_dim).astype(np.float32),
+            "instruction": "put the red cube on the plate"}
+
+
+def test_select_action_executes_a_chunk_from_a_queue_then_plans_again(monkeypatch):
+    """LeRobot's contract: one observation in, one action out; the chunk's first
+    n_action_steps are popped in order, then it plans again; reset() drops the plan."""
+    cfg = make_cfg(**SMALL)
+    policy = LiraPolicy(cfg).eval()
+    policy.n_action_steps = 3
+    plans, real = [], policy.predict_chunk
+    monkeypatch.setattr(policy, "predict_chunk", lambda b: plans.append(real(b)) or plans[-1])
+    obs = [env_observation(cfg, seed) for seed in range(7)]
+    policy.reset()
+    actions = [policy.select_action(o) for o in obs]
+    assert len(plans) == 3 and all(a.shape == (cfg.action_dim,) and a.dtype == np.float32 for a in actions)
+    for t, a in enumerate(actions):  # action t: step t % 3 of the plan made at t - t % 3
+        np.testing.assert_allclose(a, plans[t // 3][0, t % 3].numpy(), rtol=1e-6)
+    policy.reset()
+    policy.select_action(obs[0])
+    assert len(plans) == 4  # a fresh episode plans at once
+    # batched, per environment slot: the same actions as one policy per environment
+    policy.reset(2)
+    both = [policy.select_actions([obs[t], obs[t + 1]], [0, 1]) for t in range(0, 4, 2)]
+    alone = []
+    for j in range(2):
+        policy.reset()
+        alone.append([policy.select_action(obs[t + j]) for t in range(0, 4, 2)])
+    np.testing.assert_allclose(np.stack(both), np.stack(alone, 1), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="slots"):
+        policy.select_actions([obs[0]], [2])  # only slots 0..n-1 of reset(n)
+
+
+def readme_block(heading: str) -> str:
+    """The first python block under a README heading."""
+    text = open(os.path.join(ROOT, "README.md")).read()
+    section = text.split(f"## {heading}\n", 1)[1]
+    return section.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def test_the_readme_runs_a_trained_policy(tmp_path, capsys, monkeypatch):
+    """The README's "Use a trained policy" snippet, exactly as written, on a fresh tiny policy
+    in runs/tiny/checkpoint.pt (it fails the episode, but runs it to its end)."""
+    snippet = readme_block("Use a trained policy")
+    assert len([l for l in snippet.splitlines() if l.strip()]) <= 8, snippet
+    (tmp_path / "runs" / "tiny").mkdir(parents=True)
+    save_policy(tmp_path / "runs" / "tiny" / "checkpoint.pt")
+    monkeypatch.chdir(tmp_path)
+    exec(compile(snippet, "README.md", "exec"), {})
+    assert re.fullmatch(r"success False after 120 steps\n", capsys.readouterr().out)
+
+
 # =============================================================================================
 # sim.py
 # =============================================================================================
@@ -1033,6 +1116,39 @@ def test_none_options_mean_nominal():
     assert np.array_equal(obs["proprio"], nominal["proprio"])
     obs, info = env.reset(seed=np.int64(4))  # numpy integers are seeds too
     assert info["seed"] == 4 and np.array_equal(obs["proprio"], nominal["proprio"])
+
+
+def test_observations_and_actions_lie_in_the_stated_spaces():
+    env = sim.PickPlaceEnv(SIM_SMALL)
+    space = env.observation_space
+    assert set(space) == {"agentview", "wrist", "proprio", "instruction"}
+    assert space["agentview"].shape == (32, 32, 3) and space["proprio"].shape == (sim.PROPRIO_DIM,)
+    for seed in (0, 1):
+        obs, _ = env.reset(seed=seed)
+        done = False
+        while not done:
+            assert space.contains(obs), {k: v for k, v in obs.items() if not space[k].contains(v)}
+            action = sim.expert_action(env)
+            assert env.action_space.contains(action), action
+            obs, _, terminated, truncated, _ = env.step(action)
+            done = terminated or truncated
+        assert space.contains(obs)
+    bad = dict(obs, proprio=obs["proprio"].astype(np.float64))
+    assert not space.contains(bad) and not space.contains({**obs, "extra": 1})
+    assert not env.action_space.contains(np.full(4, 2, np.float32))
+    assert set(sim.PickPlaceEnv(SIM_FAST).observation_space) == {"proprio", "instruction"}
+
+
+def test_reset_without_a_seed_continues_the_envs_own_generator():
+    """As in gymnasium: reset(seed=s) seeds it, reset() then draws the next episodes from it."""
+    def seeds(first):
+        env = sim.PickPlaceEnv(SIM_FAST)
+        env.reset(seed=first)
+        return [env.reset()[1]["seed"] for _ in range(3)]
+    assert seeds(5) == seeds(5) and seeds(5) != seeds(6)
+    assert len(set(seeds(5))) == 3
+    fresh = sim.PickPlaceEnv(SIM_FAST)
+    assert isinstance(fresh.reset()[1]["seed"], int)  # never seeded: from the OS, like gymnasium
 
 
 def test_nothing_to_step_or_read_before_reset():
@@ -1495,15 +1611,16 @@ def test_rollout_counts_what_an_oracle_policy_does():
     envs = [sim.PickPlaceEnv(sim.SimConfig(image_size=32, max_steps=80)) for _ in range(2)]
     seeds, experts = [40, 41, 42, 43, 44], {40, 43, 44}
 
-    def act(observations):  # (n, 1, A): each observation's env, found by its hand position
-        chunks = []
-        for o in observations:
-            (env,) = [e for e in envs if np.allclose(e.ee_pos(), o["proprio"][:3], atol=1e-6)]
-            still = np.array([0, 0, 0, -1], np.float32)
-            chunks.append([sim.expert_action(env) if env.seed in experts else still])
-        return np.array(chunks)
+    class Policy:  # the expert on some seeds, still on the others; slot j is envs[j]
+        def reset(self, n):
+            assert n <= len(envs)
 
-    out = sim.rollout(envs, seeds, act, n_action_steps=1)
+        def select_actions(self, observations, slots):
+            still = np.array([0, 0, 0, -1], np.float32)
+            return np.array([sim.expert_action(envs[j]) if envs[j].seed in experts else still
+                             for j in slots])
+
+    out = sim.rollout(envs, seeds, Policy())
     got = {e["seed"]: e["success"] for e in out["episodes"]}
     assert got == {s: s in experts for s in seeds}, got
     assert (out["n_success"], out["n_episodes"], out["success_rate"]) == (3, 5, 3 / 5), out
@@ -1583,67 +1700,53 @@ def test_write_atomic_removes_temp_files_left_by_a_killed_write_only(tmp_path):
     assert path.read_bytes() == b"complete"
 
 
-def refuse_to_wait(monkeypatch):
-    """Make sim's waiting for another demo collector an error (a stale lock must not wait)."""
-    def sleep(seconds):
-        raise AssertionError("waited for a demo lock that no live process holds")
-    monkeypatch.setattr(sim.time, "sleep", sleep)
+def hold_lock(path):
+    """A live child process holding the OS lock on `path` (filelock), until it is killed."""
+    code = (f"import filelock, time; lock = filelock.FileLock({str(path)!r}); lock.acquire(); "
+            f"print('held', flush=True); time.sleep(600)")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
+    return proc
 
 
-def pid1_stale_token() -> str:
-    """PID 1 (alive in any container) with a start time other than its own: a reused PID."""
-    pid, _, start = sim.process_token(1).partition(":")
-    return f"{pid}:{int(start or 0) + 1}"
+def lock_is_free(path) -> bool:
+    """Nobody holds the OS lock on `path` (the empty file may stay: it is not a lock by itself)."""
+    lock = sim.try_lock(str(path))
+    if lock is None:
+        return False
+    lock.release()
+    return True
 
 
-def test_lock_tokens_name_one_process_across_pid_reuse():
-    me = sim.process_token()
-    pid, _, start = me.partition(":")
-    assert int(pid) == os.getpid() and start.isdigit(), me
-    assert sim.holder_alive(me) and sim.holder_alive(sim.process_token(os.getppid()))
-    stale = [f"{dead_pid()}:{start}",  # the writer is gone
-             f"{os.getpid()}:{int(start) + 1}", pid1_stale_token(),  # its PID names another process
-             str(os.getpid()), "1", "", "x:1", "-1:5"]  # not our format
-    assert [t for t in stale if sim.holder_alive(t)] == []
+def test_try_lock_is_an_os_lock_that_dies_with_its_holder(tmp_path):
+    lock = tmp_path / "x.lock"
+    held = sim.try_lock(str(lock))
+    assert held is not None and sim.try_lock(str(lock)) is None  # held (by us): not taken again
+    held.release()
+    assert lock_is_free(lock)
+    proc = hold_lock(lock)  # another live process
+    try:
+        assert sim.try_lock(str(lock)) is None
+    finally:
+        proc.kill(), proc.wait()
+    assert lock_is_free(lock)  # SIGKILL: no stale lock to break
 
 
-def test_try_lock_takes_over_stale_locks_only(tmp_path):
-    lock = str(tmp_path / "x.lock")
-    assert sim.try_lock(lock) is None and open(lock).read() == sim.process_token()
-    assert sim.try_lock(lock) == os.getpid()  # held (by us): not taken again
-    for stale in (f"{dead_pid()}:1", "1", pid1_stale_token()):
-        with open(lock, "w") as f:
-            f.write(stale)
-        assert sim.try_lock(lock) is None, stale
-        assert open(lock).read() == sim.process_token(), stale
-    live = sim.process_token(os.getppid())
-    with open(lock, "w") as f:
-        f.write(live)
-    assert sim.try_lock(lock) == os.getppid() and open(lock).read() == live
-
-
-def test_demo_collection_lock(tmp_path, monkeypatch):
-    """Runs side by side collect the same demos once: a live collector is waited for; a stale
-    lock (its writer dead, or PID 1 now, or a lock in the old format) is taken over at once."""
-    path = str(tmp_path / "demos-x.npz")
-    lock = path + ".lock"
-    sleep = time.sleep
-    refuse_to_wait(monkeypatch)
-    for stale in (f"{dead_pid()}:1", "1", pid1_stale_token()):
-        with open(lock, "w") as f:
-            f.write(stale)
-        assert sim.claim_collection(path, log=lambda msg: None) == lock, stale
-        assert open(lock).read() == sim.process_token(), stale
-        os.remove(lock)
-    live = sim.process_token(os.getppid())  # another live process is collecting
-    with open(lock, "w") as f:
-        f.write(live)
-    said, waits = [], []
-    monkeypatch.setattr(sim.time, "sleep", lambda s: waits.append(s) or sleep(0.05))
-    threading.Timer(0.3, lambda: open(path, "wb").close()).start()  # ... and ends
-    assert sim.claim_collection(path, log=said.append) is None
-    assert waits and open(lock).read() == live, waits  # waited; its lock is not ours to remove
-    assert len(said) == 1 and str(os.getppid()) in said[0], said
+def test_demo_collection_lock(tmp_path):
+    """Runs side by side collect the same demos once: a live collector is waited for; a lock
+    left by a killed one is no lock at all."""
+    path = tmp_path / "demos-x.npz"
+    lock = tmp_path / "demos-x.npz.lock"
+    proc = hold_lock(lock)
+    proc.kill(), proc.wait()
+    claim = sim.claim_collection(str(path), log=lambda msg: pytest.fail(f"waited: {msg}"))
+    assert claim is not None and not lock_is_free(lock)  # ours at once
+    claim.release()
+    proc, said = hold_lock(lock), []  # another live process is collecting ...
+    threading.Timer(0.3, lambda: (path.write_bytes(b"demos"), proc.kill())).start()  # ... and ends
+    assert sim.claim_collection(str(path), log=said.append) is None  # it wrote them: not ours to collect
+    proc.wait()
+    assert len(said) == 1 and "waiting for it" in said[0] and lock_is_free(lock), said
 
 
 # =============================================================================================
@@ -1741,11 +1844,10 @@ def test_damaged_demo_cache_is_rebuilt(tmp_path, capsys, monkeypatch):
     small_run = ["--steps", "2", "--eval-episodes", "1"]
     path = small_cache_path(tmp_path / "cache")
     os.makedirs(tmp_path / "cache")
-    with open(path + ".lock", "w") as f:  # a stale lock in the old format (PID 1): no wait
+    with open(path + ".lock", "w") as f:  # a lock file nobody holds (an older format's): no wait
         f.write("1")
-    refuse_to_wait(monkeypatch)
     assert train.main(small_args(tmp_path, "a", *small_run)) == 0
-    assert "waiting" not in capsys.readouterr().out and not os.path.exists(path + ".lock")
+    assert "waiting" not in capsys.readouterr().out and lock_is_free(path + ".lock")
     (cache,) = (tmp_path / "cache").glob("demos-*.npz")
     assert str(cache) == path
     good = cache.read_bytes()
@@ -1920,7 +2022,7 @@ def test_checkpoint_round_trip(tmp_path):
     opt = train.make_optimizer(policy, tcfg, torch.device("cpu"))
     train.save_checkpoint(policy, tcfg, opt, torch.Generator(), 7, [(7, 1.0, 0.5, 0.5, 1e-3)],
                           str(tmp_path))
-    loaded, payload = train.load_policy(str(tmp_path / "checkpoint.pt"), cfg)
+    loaded, payload = lira.load_checkpoint(str(tmp_path / "checkpoint.pt"), cfg)
     assert set(payload) == CHECKPOINT_KEYS and payload["step"] == 7, sorted(payload)
     batch = fake_batch(cfg, 3)
     assert torch.equal(policy.predict_chunk(batch), loaded.eval().predict_chunk(batch))
@@ -1936,14 +2038,14 @@ def test_load_rejects_foreign_files(tmp_path):
     torch.save({"weights": torch.zeros(2)}, other)
     for path in (junk, other):
         with pytest.raises(ValueError, match="not a lira checkpoint"):
-            train.load_policy(str(path))
+            lira.load_checkpoint(str(path))
     with pytest.raises(FileNotFoundError):
-        train.load_policy(str(tmp_path / "missing.pt"))
+        lira.load_checkpoint(str(tmp_path / "missing.pt"))
     good = tmp_path / "good.pt"
-    train.save_atomic({"format": train.CHECKPOINT_FORMAT, "config": dataclasses.asdict(make_cfg()),
+    train.save_atomic({"format": lira.CHECKPOINT_FORMAT, "config": dataclasses.asdict(make_cfg()),
                        "state_dict": LiraPolicy(make_cfg()).state_dict()}, str(good))
     with pytest.raises(ValueError, match="width: checkpoint 64, expected 32"):
-        train.load_policy(str(good), make_cfg(width=32))
+        lira.load_checkpoint(str(good), make_cfg(width=32))
 
 
 def tamper(payload, how):
@@ -1968,12 +2070,12 @@ def tamper(payload, how):
     ("weights that do not fit", "do not fit"), ("NaN in a weight", "non-finite")])
 def test_tampered_checkpoint_is_a_one_line_error(trained, tmp_path, capsys, how, needle):
     """A checkpoint that still unpickles but is not what lira.py writes: one line naming the
-    file, from load_policy and from --eval-only (exit 2), with nothing written."""
+    file, from load_checkpoint and from --eval-only (exit 2), with nothing written."""
     payload = torch.load(trained / "run" / "checkpoint.pt", weights_only=True)
     path = str(tmp_path / "tampered.pt")
     torch.save(tamper(payload, how), path)
     with pytest.raises(ValueError, match=re.escape(needle)) as e:
-        train.load_policy(path)
+        lira.load_checkpoint(path)
     assert path in str(e.value) and "\n" not in str(e.value), str(e.value)
     assert train.main(["--eval-only", path, "--out", str(tmp_path / "ev")]) == 2
     one_line_error(capsys, path, needle)
@@ -2266,37 +2368,34 @@ def test_train_accepts_combinations_whose_every_flag_is_read(argv):
 
 @pytest.mark.parametrize("mode", ["run", "compare", "eval-only"])
 def test_a_second_run_into_a_folder_in_use_is_refused(trained, tmp_path, capsys, mode):
-    """OUT/.lock names a live process (here our parent): the run is refused before any work,
-    naming the folder and that process, and leaves the lock to its holder."""
-    holder, folder = os.getppid(), tmp_path / "busy"
+    """A live process holds OUT/.lock: the run is refused before any work, naming the folder,
+    and leaves the lock to its holder."""
+    folder = tmp_path / "busy"
     args = small_args(tmp_path, "busy") + (["--compare"] if mode == "compare" else [])
     if mode == "eval-only":
         args = ["--eval-only", str(trained / "run" / "checkpoint.pt"), "--out", str(folder), *EVAL_FLAGS]
         folder = folder / "eval-seed10000000-n2-eval-steps20"
     folder.mkdir(parents=True)
-    token = sim.process_token(holder)
-    (folder / ".lock").write_text(token)
-    assert train.main(args) == 2
-    one_line_error(capsys, str(folder), f"process {holder}")
-    assert sorted(p.name for p in folder.iterdir()) == [".lock"] and (folder / ".lock").read_text() == token
+    holder = hold_lock(folder / ".lock")
+    try:
+        assert train.main(args) == 2
+        one_line_error(capsys, str(folder), "in use by another lira run")
+        assert sorted(p.name for p in folder.iterdir()) == [".lock"] and not lock_is_free(folder / ".lock")
+    finally:
+        holder.kill(), holder.wait()
     assert not (tmp_path / "cache").exists(), "demos were collected before the refusal"
 
 
-def test_a_stale_run_lock_is_taken_over(trained, tmp_path):
-    """A lock whose writer is gone, or whose PID now names another process, does not stop a
-    run: here PID 1 in a token of the old format."""
+def test_a_dead_runs_lock_is_taken_over(trained, tmp_path):
+    """The lock of a run that was killed (SIGKILL: no clean-up ran) does not stop a run."""
     out = tmp_path / "stale"
     out.mkdir()
-    (out / ".lock").write_text("1")
+    holder = hold_lock(out / ".lock")
+    holder.kill(), holder.wait()
     args = SMALL_FLAGS + ["--cache", str(trained / "cache"), "--out", str(out), "--steps", "2",
                           "--eval-episodes", "1"]
     assert train.main(args) == 0
-    assert (out / "metrics.json").exists() and not (out / ".lock").exists()
-    for stale in (f"{dead_pid()}:1", pid1_stale_token()):
-        (out / ".lock").write_text(stale)
-        with train.claim_folder(str(out)):
-            assert (out / ".lock").read_text() == sim.process_token(), stale
-        assert not (out / ".lock").exists()
+    assert (out / "metrics.json").exists() and lock_is_free(out / ".lock")
 
 
 PHASES = {  # phase -> (extra flags, the output line that shows it started, what is on disk)
@@ -2333,19 +2432,20 @@ def test_ctrl_c_and_sigterm_in_every_phase(trained, tmp_path, capsys, phase, sig
     def second_run(proc):
         if phase == "train":
             assert train.main(SMALL_FLAGS + ["--cache", str(cache), "--out", str(out)]) == 2
-            one_line_error(capsys, str(out), f"process {proc.pid}")
+            one_line_error(capsys, str(out), "in use by another lira run")
 
     rc, stdout, err = interrupt_when(cmd, marker, sig, second_run)
     assert rc == code, (rc, err[-2000:])
     assert err.strip().splitlines()[-1].startswith(f"train.py: {word}; {on_disk}"), err[-2000:]
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err[-2000:]
-    assert not (out / ".lock").exists(), "the run folder is still locked"
-    assert not list(cache.glob("*.lock")) and not list(cache.glob("*.tmp")), list(cache.iterdir())
+    assert lock_is_free(out / ".lock"), "the run folder is still locked"
+    assert all(lock_is_free(p) for p in cache.glob("*.lock")) and not list(cache.glob("*.tmp")), \
+        list(cache.iterdir())
     if phase == "demos":
         assert not list(cache.glob("*.npz")), "a partial cache was left"
     if phase == "train":
         assert str(out / "checkpoint.pt") in err, err
-        _, payload = train.load_policy(str(out / "checkpoint.pt"))  # complete and loadable
+        _, payload = lira.load_checkpoint(str(out / "checkpoint.pt"))  # complete and loadable
         assert payload["step"] >= 3 and payload["step"] % 3 == 0, payload["step"]
     if phase == "eval":
         assert not (out / "metrics.json").exists()
@@ -2372,7 +2472,7 @@ def test_full_disk_while_saving_a_checkpoint(trained, capsys, monkeypatch):
     ckpt = str(out / "checkpoint.pt")
     one_line_error(capsys, f"cannot write the checkpoint {ckpt}", "disk is full",
                    f"the last complete checkpoint is intact ({ckpt})")
-    _, payload = train.load_policy(ckpt)
+    _, payload = lira.load_checkpoint(ckpt)
     assert payload["step"] == 3
     assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt"], sorted(out.iterdir())
 
@@ -2405,7 +2505,7 @@ def test_full_disk_while_writing_the_metrics(trained, capsys, monkeypatch):
     one_line_error(capsys, str(out / "metrics.json"), "disk is full",
                    "the last complete checkpoint is intact")
     assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt", "loss.csv", "rollout.gif"]
-    assert train.load_policy(str(out / "checkpoint.pt"))[1]["step"] == 3
+    assert lira.load_checkpoint(str(out / "checkpoint.pt"))[1]["step"] == 3
 
 
 def test_full_disk_while_caching_demos(tmp_path, capsys, monkeypatch):
@@ -2489,7 +2589,7 @@ def test_vlm_modes_train_what_they_say(pretrained_vlm, tmp_path):
             assert train.main(action_args(pretrained_vlm, tmp_path, out, "--vlm", mode,
                                           "--routing", routing, *extra)) == 0
             params[out] = json.loads((tmp_path / out / "metrics.json").read_text())["parameters"]
-        policy, _ = train.load_policy(str(tmp_path / f"{mode}-lira" / "checkpoint.pt"))
+        policy, _ = lira.load_checkpoint(str(tmp_path / f"{mode}-lira" / "checkpoint.pt"))
         vlm = policy.vlm.state_dict()
         same = [torch.equal(vlm[k], v.float()) for k, v in start.items()]
         assert all(same) if mode in ("frozen", "lora") else not all(same), mode
@@ -2668,15 +2768,19 @@ def test_study_side_by_side_skips_a_run_another_process_holds(tmp_path, capsys, 
             "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "study")]
     held, stale = tmp_path / "study" / "last-layer-seed0", tmp_path / "study" / "last-layer-seed1"
     held.mkdir(parents=True), stale.mkdir(parents=True)
-    (held / "study-run.lock").write_text(sim.process_token(os.getppid()))  # alive, and not us
-    (stale / "study-run.lock").write_text(f"{dead_pid()}:1")
+    holder = hold_lock(held / "study-run.lock")  # alive, and not us
+    dead = hold_lock(stale / "study-run.lock")
+    dead.kill(), dead.wait()
     ran = []
     real = study.study_run
     monkeypatch.setattr(study, "study_run", lambda name, c, t, *a: ran.append(t.seed) or real(name, c, t, *a))
     assert study.main(args) == 0
     assert ran == [1], ran
-    assert f"process {os.getppid()} is running it; skipped" in capsys.readouterr().out
-    assert not (stale / "study-run.lock").exists() and (held / "study-run.lock").exists()
+    try:
+        assert "another process is running it; skipped" in capsys.readouterr().out
+        assert lock_is_free(stale / "study-run.lock") and not lock_is_free(held / "study-run.lock")
+    finally:
+        holder.kill(), holder.wait()
     report = json.loads((tmp_path / "study" / "study.json").read_text())
     assert {(r["config"], r["seed"]) for r in report["runs"]} == {("last-layer", 1)}
 

@@ -172,17 +172,17 @@ def load_or_collect_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig) -> dict:
 
 @contextlib.contextmanager
 def claim_folder(path: str):
-    """Hold path/.lock while a run writes into path: a second run into it is refused."""
+    """Hold an OS lock on path/.lock while a run writes into path: a second run into it is
+    refused; the lock dies with its process, however it ends."""
     os.makedirs(path, exist_ok=True)
-    lock = os.path.join(path, ".lock")
-    if (pid := sim.try_lock(lock)) is not None:
-        raise ValueError(f"--out {path} is in use by another lira run (process {pid}): wait for "
-                         f"it to finish or choose another --out")
+    lock = sim.try_lock(os.path.join(path, ".lock"))
+    if lock is None:
+        raise ValueError(f"--out {path} is in use by another lira run: wait for it to finish "
+                         f"or choose another --out")
     try:
         yield
     finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(lock)
+        lock.release()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -247,63 +247,9 @@ def aux_targets(demos: dict):
     return aux.astype(np.float32), scene.astype(np.float32)
 
 
-CHECKPOINT_FORMAT = "lira-policy-v1"
-
-
 def save_atomic(payload: dict, path: str):
     """torch.save through sim.write_atomic: a temp file, then a rename (a crash loses nothing)."""
     sim.write_atomic(path, lambda tmp: torch.save(payload, tmp), "the checkpoint")
-
-
-def read_checkpoint(path: str, map_location="cpu", fmt: str = CHECKPOINT_FORMAT) -> dict:
-    """torch.load(weights_only=True) with one-line errors for a missing or foreign file."""
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such checkpoint file")
-    try:
-        payload = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:
-        raise ValueError(f"{path}: not a lira checkpoint ({type(e).__name__})") from None
-    if not isinstance(payload, dict) or payload.get("format") != fmt:
-        raise ValueError(f"{path}: not a lira checkpoint (expected format {fmt!r})")
-    return payload
-
-
-def last_line(e: Exception) -> str:
-    """The last line of an exception's message (torch's load_state_dict names the key there)."""
-    return (str(e).strip().splitlines() or ["?"])[-1].strip()
-
-
-def load_policy(path: str, cfg: LiraConfig = None):
-    """(policy, payload) from a checkpoint; with cfg given, refuse one of another config.
-    Every way a file can fail (missing, foreign, damaged, another version's) is one line."""
-    payload = read_checkpoint(path)
-    saved = payload.get("config")
-    if not isinstance(saved, dict) or not isinstance(payload.get("state_dict"), dict):
-        raise ValueError(f"{path}: the checkpoint has no model config or weights: it is damaged")
-    unknown = sorted(set(saved) - {f.name for f in fields(LiraConfig)})
-    if unknown:
-        raise ValueError(f"{path}: the checkpoint's config has unknown keys {unknown}: written "
-                         f"by another version of lira.py")
-    try:
-        saved = LiraConfig(**saved)
-    except (ValueError, TypeError) as e:
-        raise ValueError(f"{path}: the checkpoint's config is invalid ({e})") from None
-    diff = [f"{f.name}: checkpoint {show(getattr(saved, f.name))}, expected "
-            f"{show(getattr(cfg, f.name))}" for f in fields(LiraConfig)
-            if cfg is not None and getattr(saved, f.name) != getattr(cfg, f.name)]
-    if diff:
-        raise ValueError(f"{path}: checkpoint config does not match: " + "; ".join(diff))
-    policy = LiraPolicy(saved)
-    try:
-        policy.load_state_dict(payload["state_dict"], strict=True)
-    except (RuntimeError, TypeError) as e:  # another version of lira.py wrote it
-        raise ValueError(f"{path}: weights do not fit this LiraPolicy ({last_line(e)})") from None
-    bad = [k for k, v in policy.state_dict().items()
-           if v.is_floating_point() and not bool(torch.isfinite(v).all())]
-    if bad:
-        raise ValueError(f"{path}: non-finite weights in {bad[0]} and {len(bad) - 1} more "
-                         f"tensors: the checkpoint is damaged")
-    return policy, payload
 
 
 # ---------------------------------------------------------------------------------------------
@@ -417,7 +363,7 @@ def save_checkpoint(policy, tcfg, opt, sampler, step, history, out, train_s=0.0)
     """OUT/checkpoint.pt: the weights and config (what --eval-only loads), and the training
     state that --resume continues (optimizer, sampler and torch RNG, step, loss history, the
     seconds its steps took)."""
-    save_atomic({"format": getattr(policy, "FORMAT", CHECKPOINT_FORMAT),
+    save_atomic({"format": getattr(policy, "FORMAT", lira.CHECKPOINT_FORMAT),
                  "config": asdict(policy.cfg),
                  "state_dict": policy.state_dict(), "train_config": asdict(tcfg),
                  "optimizer": opt.state_dict(), "step": step, "sampler_state": sampler.get_state(),
@@ -546,7 +492,7 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
         torch.manual_seed(tcfg.seed)
         model = LanguageModel(cfg)
         if resume:
-            state = read_checkpoint(ckpt, fmt=LanguageModel.FORMAT)
+            state = lira.read_checkpoint(ckpt, fmt=LanguageModel.FORMAT)
             if state["config"] != asdict(cfg) or state["train_config"]["seed"] != tcfg.seed:
                 raise ValueError(f"{ckpt} was pretrained with other model flags or --seed: "
                                  f"resume it with those")
@@ -590,7 +536,7 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
     """The pretrained VLM that --vlm frozen, lora or full starts from (OUT/vlm.pt of
     --pretrain), refused in one line if its config differs from cfg in a VLM_FIELDS field."""
     path = tcfg.vlm_checkpoint.replace("{layers}", str(cfg.layers))
-    payload = read_checkpoint(path, fmt=VLM_FORMAT)
+    payload = lira.read_checkpoint(path, fmt=VLM_FORMAT)
     diff = [f"{k}: checkpoint {show(payload['config'].get(k))}, policy "
             f"{show(getattr(cfg, k))}" for k in VLM_FIELDS
             if payload["config"].get(k) != getattr(cfg, k)]
@@ -611,7 +557,7 @@ def load_vlm(policy: LiraPolicy, payload: dict):
             {k: v.float() for k, v in payload["state_dict"].items()}, strict=False)
     except RuntimeError as e:  # a shape that differs
         raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM "
-                         f"({last_line(e)})") from None
+                         f"({(str(e).strip().splitlines() or ['?'])[-1].strip()})") from None
     missing = [k for k in missing if not (k.startswith("query.") or ".lora_" in k)]
     if missing or unexpected:
         raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM (missing "
@@ -653,23 +599,14 @@ def wilson(k: int, n: int, z: float = 1.96):
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def obs_batch(observations: list, device) -> dict:
-    """Observations of several environments as one batch."""
-    batch = {k: torch.from_numpy(np.stack([o[k] for o in observations])).to(device)
-             for k in ("agentview", "wrist", "proprio")}
-    return {**batch, "instruction": [o["instruction"] for o in observations]}
-
-
 def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options_for=None,
              record: bool = False, phase: str = "eval") -> dict:
-    """sim.rollout with the policy (a batched forward on every re-plan), and a Wilson interval."""
+    """sim.rollout with the policy's select_actions (a batched forward on every re-plan), and
+    a Wilson interval."""
     policy.eval()
-
-    def act(observations):  # (n, H, A) raw actions, one chunk per observation
-        return policy.predict_chunk(obs_batch(observations, device)).cpu().numpy()
-
+    policy.n_action_steps = tcfg.n_action_steps
     progress = Progress(phase, len(seeds), tcfg.log_every)
-    out = sim.rollout(envs, seeds, act, tcfg.n_action_steps, options_for, record,
+    out = sim.rollout(envs, seeds, policy, options_for, record,
                       lambda done, k: progress(done, extra=f"success {k}/{done}"))
     return {**out, "ci95": wilson(out["n_success"], out["n_episodes"])}
 
@@ -736,7 +673,7 @@ def grounding_probe(policy: LiraPolicy, envs: list, seeds: list, device) -> dict
         for env, seed in zip(envs, seeds[w0:w0 + len(envs)]):
             o, info = env.reset(seed=int(seed))
             obs.append(o), infos.append(info), cubes.append(env.cube_positions())
-        est = policy.predict_aux(obs_batch(obs, device))[..., :3].cpu().numpy()
+        est = policy.predict_aux(lira.observation_batch(obs, device))[..., :3].cpu().numpy()
         for j, info in enumerate(infos):  # est[j]: (layers read, 3), the named cube per layer
             true = np.asarray(info["privileged"][:3])
             errors.append(np.linalg.norm(est[j] - true, axis=-1))
@@ -764,7 +701,7 @@ def layer_probe(policy: LiraPolicy, sim_cfg, device, n: int = 400) -> dict:
         cubes.append(np.stack([p[:2] for p in env.cube_positions().values()]))  # (3, 2)
     env.close()
     policy.eval()
-    feats = torch.cat([policy.features(obs_batch(obs[b:b + 100], device))[1].mean(2).cpu()
+    feats = torch.cat([policy.features(lira.observation_batch(obs[b:b + 100], device))[1].mean(2).cpu()
                        for b in range(0, n, 100)])  # (n, L, D)
     return ridge_probe(feats, np.stack(xy), np.stack(cubes), np.array(named), 3 * n // 4)
 
@@ -948,7 +885,7 @@ def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool
     started with this model, the flags that decide its demos, its --vlm and --vlm-lr. With
     finished_ok, a checkpoint of all tcfg.steps passes too (a study run cut off in its
     evaluation: nothing is left to train)."""
-    policy, payload = load_policy(path, cfg)
+    policy, payload = lira.load_checkpoint(path, cfg)
     if not {"optimizer", "train_config", "sampler_state", "history", "step"} <= set(payload):
         raise ValueError(f"{path}: holds weights but no training state to resume from")
     done = int(payload["step"])
@@ -1057,7 +994,7 @@ def run(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> int:
     if opts.pretrain is not None:
         return pretrain(cfg, tcfg, opts.pretrain, opts.resume is not None)
     if opts.eval_only:
-        policy, payload = load_policy(opts.eval_only)
+        policy, payload = lira.load_checkpoint(opts.eval_only)
         if tcfg.n_action_steps > policy.cfg.chunk:
             raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the "
                              f"checkpoint's chunk length H = {policy.cfg.chunk}")
