@@ -88,7 +88,7 @@ class LiraConfig:
     film: bool = _opt(True, "the instruction modulates the conv stem (FiLM); needs a stem")
     max_words: int = _opt(12, "instruction tokens, padded (sim's longest instruction has 12)")
     words_first: bool = _opt(True, "VLM input [words; cameras; queries], not [cameras; words; ...]")
-    proprio_dim: int = _opt(8, "P, proprio dim (sim.PROPRIO_DIM)")
+    proprio_dim: int = _opt(4, "P, proprio dim (sim.PROPRIO_DIM)")
     # --- VLM stand-in ----------------------------------------------------------------------
     width: int = _opt(64, "D, VLM width")
     layers: int = _opt(4, "L, VLM layers = Parallel Fusion Blocks")

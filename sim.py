@@ -17,9 +17,10 @@ Observation (dict), S = `SimConfig.image_size`:
                                   upright with the same orientation as agentview (image up = far
                                   side of the table, image right = +y)
     instruction  str              e.g. "put the red cube on the plate"
-    proprio      float32 (8,)     [ee_x, ee_y, ee_z (m), ee_vx, ee_vy, ee_vz (m/s),
-                                   finger_gap (m, 0 closed .. 0.076 open),
-                                   grip_command (-1 open, +1 closed; the last one sent)]
+    proprio      float32 (4,)     [ee_x, ee_y, ee_z (m), finger_gap (m, 0 closed .. 0.076 open)]:
+                                  what a robot's state gives (LIBERO's: the end-effector pose and
+                                  the finger positions); no velocity and no last command, which
+                                  would echo the previous action (the copycat shortcut)
 With `SimConfig.render=False` the two image keys are omitted.
 The end effector (ee) is the grasp point between the fingers; world frame: table top at
 z = 0, x towards the agentview camera, y to the right in both images.
@@ -66,7 +67,7 @@ import mujoco
 import numpy as np
 
 ACTION_DIM = 4
-PROPRIO_DIM = 8
+PROPRIO_DIM = 4
 COLORS = ("red", "green", "blue")
 CATEGORIES = ("camera", "robot", "language", "light", "background", "noise", "layout")
 STAGES = ("none", "reached", "grasped", "lifted", "placed")  # reward = index / 4
@@ -841,11 +842,9 @@ class PickPlaceEnv:
 
     # ----- observation -----
     def _proprio(self):
-        d = self.data
-        vel = d.qvel[self.model.jnt_dofadr[self.model.body("hand").jntadr[0]]:][:3]  # free joint: world linear velocity
-        p = np.concatenate([self.ee_pos(), vel, [self.finger_gap(), 1.0 if self._grip_closed else -1.0]]).astype(np.float32)
+        p = np.concatenate([self.ee_pos(), [self.finger_gap()]]).astype(np.float32)  # (PROPRIO_DIM,)
         if self._corruption is not None and self._corruption["proprio_std"] > 0:
-            p[:7] += self._noise_rng.normal(0, self._corruption["proprio_std"], size=7).astype(np.float32)
+            p += self._noise_rng.normal(0, self._corruption["proprio_std"], size=PROPRIO_DIM).astype(np.float32)
         return p
 
     def _render(self, camera):
@@ -1013,7 +1012,7 @@ def collect_demos(n, seed, cfg=SimConfig(), noise=0.0, workers=1, progress=None,
     """n expert episodes; episode j uses seed + j (identical for any number of workers).
 
     Each: {"seed", "instruction", "target", "agentview" uint8 (T,S,S,3), "wrist" uint8 (T,S,S,3)
-    (both omitted with cfg.render=False), "proprio" float32 (T,8), "actions" float32 (T,4) the clean
+    (both omitted with cfg.render=False), "proprio" float32 (T,PROPRIO_DIM), "actions" float32 (T,4) the clean
     expert label at each visited state, "executed" float32 (T,4) what was run (clean xyz + N(0, noise),
     clipped: DART-style, labels stay clean), "privileged" float32 (T,6), "cubes" float32 (T,9) the
     red, green and blue cube centres (m), "success" bool, "length" int}.
@@ -1215,7 +1214,7 @@ def place_words(xy) -> str:
 
 def visual_question(kind, cubes, plate, proprio, instruction, target, rng, margin=0.02):
     """(question, answer) of one QUESTION_TYPES kind about a frame: cubes {colour: xyz}, plate
-    top xyz, proprio (8,), the episode's instruction and named cube. A question whose answer
+    top xyz, proprio (PROPRIO_DIM,), the episode's instruction and named cube. A question whose answer
     would hang on less than `margin` m is replaced by a "where" question."""
     cube = COLORS[rng.integers(3)]
     where = (f"where does the {cube} cube sit", place_words(cubes[cube]))
@@ -1230,8 +1229,9 @@ def visual_question(kind, cubes, plate, proprio, instruction, target, rng, margi
     if kind == "nearest":
         dist = sorted((np.linalg.norm(cubes[c] - proprio[:3]), c) for c in COLORS)
         return ("which cube sits nearest the gripper", dist[0][1]) if dist[1][0] - dist[0][0] > margin / 2 else where
-    if kind == "holding":  # the grip closed on a cube between the fingers (gap > 2 cm: not closed on air)
-        held = proprio[7] > 0 and proprio[6] > 0.02 and min(np.linalg.norm(cubes[c] - proprio[:3]) for c in COLORS) < 0.025
+    if kind == "holding":  # fingers closed on a cube between them: 2 cm < gap < open, a cube at the grasp point
+        held = 0.02 < proprio[3] < 2 * FINGER_OPEN - 0.006 and \
+            min(np.linalg.norm(cubes[c] - proprio[:3]) for c in COLORS) < 0.025
         return "does the gripper hold a cube", "yes" if held else "no"
     if kind == "relation":
         other = [c for c in COLORS if c != cube][rng.integers(2)]
