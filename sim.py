@@ -880,10 +880,37 @@ class PickPlaceEnv:
 # gripper at start) on every step. Acts on privileged state and the true gripper state.
 # ---------------------------------------------------------------------------------------------
 TRAVEL_Z = 0.10  # grasp-point height for moving sideways (held cube clears the others)
+FINGER_HALF_WIDTH = 0.01  # finger pads span +-1 cm along x around the grasp point
+GRIP_MARGIN = 0.003  # slack kept on every gate below (finger compliance, a cube nudged while closing)
+DESCEND_RADIUS = 0.02  # xy error (m) under which the hand goes down to the cube; it keeps centring on the way
+RELEASE_RADIUS = PLATE_RADIUS - 0.01 - CUBE_HALF - GRIP_MARGIN  # 3.2 cm: a cube released there rests inside
+#                                                                 the success circle even if it tips a half side
+
+
+def cube_half_extent(env, color=None) -> float:
+    """Half-size (m) of the cube's footprint along the world axes: CUBE_HALF (|cos yaw| + |sin yaw|),
+    2 cm at yaw 0 up to 2.8 cm at 45 deg."""
+    w, _, _, z = env.data.xquat[env.model.body(f"cube_{color or env.target}").id]
+    yaw = 2 * np.arctan2(z, w)
+    return CUBE_HALF * (abs(np.cos(yaw)) + abs(np.sin(yaw)))
+
+
+def grasp_ready(env, cube, hand) -> bool:
+    """The geometry says the open fingers will take the cube when they close: it fits between them
+    along y (open faces at +-FINGER_OPEN), the pads cover it along x, and the pads reach its
+    middle in height."""
+    half = cube_half_extent(env)
+    e = np.abs(cube[:2] - hand[:2])
+    return bool(e[1] + half < FINGER_OPEN - GRIP_MARGIN and e[0] < half - FINGER_HALF_WIDTH + GRIP_MARGIN
+                and hand[2] - cube[2] < CUBE_HALF / 2)
 
 
 def expert_action(env) -> np.ndarray:
-    """float32 (4,): above the cube, down, close, lift, above the plate, down, open, retreat."""
+    """float32 (4,): above the cube, down, close, lift, above the plate, down, open, retreat.
+
+    Its gates come from the geometry (`grasp_ready`, RELEASE_RADIUS), not from a tolerance of
+    millimetres: a policy that imitates it with a position estimate 1-2 cm off still closes and
+    releases. On the way down it keeps centring, so its own demos stay near the middle."""
     priv = env.privileged_state().astype(np.float64)
     cube, plate = priv[:3], priv[3:]
     hand, gap = env.ee_pos(), env.finger_gap()
@@ -892,21 +919,21 @@ def expert_action(env) -> np.ndarray:
         close = True
         err = np.linalg.norm(plate[:2] - hand[:2])
         place_z = plate[2] + CUBE_HALF + 0.004
-        if err > 0.008:
-            lift_first = hand[2] < TRAVEL_Z - 0.01 and err > 0.02
+        if err > RELEASE_RADIUS:
+            lift_first = hand[2] < TRAVEL_Z - 0.01 and err > RELEASE_RADIUS + 0.01
             goal = np.array([*(hand[:2] if lift_first else plate[:2]), TRAVEL_Z])
         else:
             goal = np.array([*plate[:2], place_z])
-            close = hand[2] - place_z > 0.005  # release once low enough
+            close = hand[2] - place_z > 0.01  # release within 1 cm of resting on the plate
     elif env.on_plate():
         goal = np.array([*hand[:2], TRAVEL_Z + 0.04])  # released: retreat upwards, open
     else:
         err = np.linalg.norm(cube[:2] - hand[:2])
-        at_grasp = err < 0.006 and hand[2] - cube[2] < 0.008
+        at_grasp = grasp_ready(env, cube, hand)
         if env.grip_closed() and at_grasp and gap > 2 * CUBE_HALF - 0.006:
             goal, close = np.array([*cube[:2], cube[2]]), True  # closing: wait for both contacts
-        elif err > 0.01:
-            lift_first = hand[2] < TRAVEL_Z - 0.015 and err > 0.02
+        elif err > DESCEND_RADIUS:
+            lift_first = hand[2] < TRAVEL_Z - 0.015 and err > DESCEND_RADIUS + 0.01
             goal = np.array([*(hand[:2] if lift_first else cube[:2]), TRAVEL_Z])
         else:
             goal = np.array([*cube[:2], cube[2]])
