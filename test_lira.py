@@ -1070,12 +1070,12 @@ def test_observation_contract():
     assert np.allclose(priv[:3], env.cube_positions()[info["target"]])
     p = obs["proprio"]
     assert np.allclose(p[:3], env.ee_pos(), atol=1e-6) and 0.1 < p[2] < 0.2, p
-    assert abs(p[6] - 2 * sim.FINGER_OPEN) < 1e-3 and p[7] == -1.0, p  # starts open
+    assert p.shape == (4,) and abs(p[3] - 2 * sim.FINGER_OPEN) < 1e-3, p  # starts open
     obs, reward, terminated, truncated, info = env.step(np.array([0.0, 0.0, 0.0, 1.0], np.float32))
     assert isinstance(reward, float) and reward in (0.0, 0.25, 0.5, 0.75, 1.0), reward
     assert (terminated, truncated) == (False, False) and info["is_success"] is False
     assert info["stage"] in sim.STAGES and reward == sim.STAGES.index(info["stage"]) / 4
-    assert obs["proprio"][7] == 1.0 and obs["proprio"][6] < 2 * sim.FINGER_OPEN - 0.005, obs["proprio"]
+    assert obs["proprio"][3] < 2 * sim.FINGER_OPEN - 0.005, obs["proprio"]  # closing
     env.close()
     env = sim.PickPlaceEnv(SIM_FAST)
     obs, _ = env.reset(seed=3)
@@ -1442,7 +1442,7 @@ def test_visual_questions_are_answered_from_the_true_state():
     cubes = {"red": np.array([0.08, -0.08, h]), "green": np.array([-0.08, 0.08, h]),
              "blue": np.array([0.0, 0.01, h])}
     plate = np.array([-0.08, -0.08, 0.012])
-    hand = np.array([0.0, 0.01, h, 0, 0, 0, 0.04, 1.0])  # closed on the blue cube
+    hand = np.array([0.0, 0.01, h, 0.04])  # closed on the blue cube
     assert [sim.place_words(cubes[c]) for c in sim.COLORS] == ["front left", "back right",
                                                                 "middle middle"]
     rng = np.random.default_rng(0)
@@ -1465,7 +1465,7 @@ def test_visual_questions_are_answered_from_the_true_state():
     for q, a in expect.items():
         assert seen.get(q) == a, (q, seen.get(q), a)
     opened = hand.copy()
-    opened[7] = -1.0
+    opened[3] = 2 * sim.FINGER_OPEN
     assert sim.visual_question("holding", cubes, plate, opened, "", "red", rng)[1] == "no"
     on = {**cubes, "red": np.array([-0.07, -0.08, 0.012 + h])}
     answers = {sim.visual_question("relation", on, plate, hand, "", "red", np.random.default_rng(k))
@@ -1587,7 +1587,7 @@ def test_expert_retries_after_a_miss():
 def test_expert_starts_from_a_closed_gripper():
     env = sim.PickPlaceEnv(SIM_FAST)
     obs, _ = env.reset(seed=8, options={"perturbation": ("robot", 5)})
-    assert obs["proprio"][6] < 0.005 and obs["proprio"][7] == 1.0, obs["proprio"]
+    assert obs["proprio"][3] < 0.005 and env.grip_closed(), obs["proprio"]  # the gap shows it
     assert run_expert(env, 8, {"perturbation": ("robot", 5)})[0]
 
 
