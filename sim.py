@@ -1214,17 +1214,29 @@ def claim_collection(path, log=print):
 
 
 # ---------------------------------------------------------------------------------------------
-# Visual questions: what the VLM stand-in is pretrained on (train.py --pretrain). Text about a
-# frame of an expert episode, answered from its true state; never an action. Its words are the
-# training instructions' plus QUESTION_WORDS, so the language suite's words stay unseen.
+# Grounding questions: what the VLM stand-in is pretrained on (train.py --pretrain). "Where
+# is it?" about a frame of an expert episode, answered in centimetres from its true state;
+# never an action. Its words are the training instructions' plus QUESTION_WORDS, so the
+# language suite's words stay unseen.
 # ---------------------------------------------------------------------------------------------
 VQA_SEED = 2_147_400_000  # scene seeds from here: above every demo seed (train.MAX_SEED) and eval seed
 VQA_HELD_OUT = 50_000  # held-out questions ask about scenes VQA_SEED + VQA_HELD_OUT + j (j < 1000)
 VQA_PROBE, VQA_PROBE_MAX = 60_000, 20_000  # train.layer_probe's scenes: VQA_SEED + VQA_PROBE + j
-QUESTION_TYPES = ("where", "colour", "nearest", "holding", "relation", "instruction")
-QUESTION_WORDS = ("where does sit sits which leftmost rightmost frontmost backmost nearest gripper hold a yes no "
-                  "behind from left right front back middle").split()
-PLACE_CUT_M = 0.04  # |x| or |y| beyond this: front/back, left/right; else middle
+QUESTION_TYPES = ("instruction", "cube", "plate")  # what a question asks the place of
+QUESTION_WORDS = ("where", "does", "sit")
+BIN_M = 0.01  # an answer is one bin per axis, 1 cm wide
+BINS = 33  # bins b = 0..32 per axis, centred at -0.16 + b * BIN_M: the region (+-0.12 m) and a margin
+
+
+def position_bins(xy) -> np.ndarray:
+    """int (..., 2): the bin of each coordinate of xy (..., 2) in m, clipped to 0..BINS-1."""
+    b = np.round((np.asarray(xy, np.float64) + (BINS - 1) / 2 * BIN_M) / BIN_M)
+    return np.clip(b, 0, BINS - 1).astype(np.int64)
+
+
+def bin_centres(bins) -> np.ndarray:
+    """float (..., 2) in m: the centre of each bin, position_bins' inverse to within 0.5 cm."""
+    return np.asarray(bins, np.float64) * BIN_M - (BINS - 1) / 2 * BIN_M
 
 
 def held_out_words() -> list:
@@ -1233,61 +1245,32 @@ def held_out_words() -> list:
     return sorted({w for t in all_instructions() for w in instruction_words(t)} - train)
 
 
-def place_words(xy) -> str:
-    """Where on the table: "<front|middle|back> <left|middle|right>" (x towards agentview, y right)."""
-    row = "front" if xy[0] > PLACE_CUT_M else "back" if xy[0] < -PLACE_CUT_M else "middle"
-    return row + " " + ("right" if xy[1] > PLACE_CUT_M else "left" if xy[1] < -PLACE_CUT_M else "middle")
-
-
-def visual_question(kind, cubes, plate, proprio, instruction, target, rng, margin=0.02):
-    """(question, answer) of one QUESTION_TYPES kind about a frame: cubes {colour: xyz}, plate
-    top xyz, proprio (PROPRIO_DIM,), the episode's instruction and named cube. A question whose answer
-    would hang on less than `margin` m is replaced by a "where" question."""
-    cube = COLORS[rng.integers(3)]
-    where = (f"where does the {cube} cube sit", place_words(cubes[cube]))
-    if kind == "where":
-        return where if rng.random() < 0.75 else ("where does the plate sit", place_words(plate))
-    if kind == "colour":
-        axis, word, sign = [(1, "leftmost", -1), (1, "rightmost", 1), (0, "frontmost", 1),
-                            (0, "backmost", -1)][rng.integers(4)]
-        order = sorted(COLORS, key=lambda c: -sign * cubes[c][axis])
-        ok = abs(cubes[order[0]][axis] - cubes[order[1]][axis]) > margin
-        return (f"which cube sits {word}", order[0]) if ok else where
-    if kind == "nearest":
-        dist = sorted((np.linalg.norm(cubes[c] - proprio[:3]), c) for c in COLORS)
-        return ("which cube sits nearest the gripper", dist[0][1]) if dist[1][0] - dist[0][0] > margin / 2 else where
-    if kind == "holding":  # fingers closed on a cube between them: 2 cm < gap < open, a cube at the grasp point
-        held = 0.02 < proprio[3] < 2 * FINGER_OPEN - 0.006 and \
-            min(np.linalg.norm(cubes[c] - proprio[:3]) for c in COLORS) < 0.025
-        return "does the gripper hold a cube", "yes" if held else "no"
-    if kind == "relation":
-        other = [c for c in COLORS if c != cube][rng.integers(2)]
-        choice = rng.integers(3)
-        if choice == 2:  # on the plate: within its rim, resting at or above its surface
-            on = np.linalg.norm(cubes[cube][:2] - plate[:2]) < PLATE_RADIUS and cubes[cube][2] > CUBE_HALF + 0.005
-            return f"does the {cube} cube sit on the plate", "yes" if on else "no"
-        axis, word = (1, "left from the") if choice == 0 else (0, "behind the")
-        delta = cubes[other][axis] - cubes[cube][axis]  # > 0: cube is left of / behind other
-        return (f"does the {cube} cube sit {word} {other} cube", "yes" if delta > 0 else "no") \
-            if abs(delta) > margin else where
+def grounding_question(kind, cubes, plate, instruction, target, rng):
+    """(question, xy (2,) m) of one QUESTION_TYPES kind about a frame: cubes {colour: xyz},
+    plate top xyz, the episode's instruction and the cube it names. "instruction" asks with
+    the instruction alone (the words the action stage reads), answered by the named cube's
+    place, so nothing but grounding the colour word in the images answers it."""
     if kind == "instruction":
-        return f"{instruction} which cube", target
+        return instruction, np.asarray(cubes[target][:2])
+    if kind == "cube":
+        cube = COLORS[rng.integers(3)]
+        return f"where does the {cube} cube sit", np.asarray(cubes[cube][:2])
+    if kind == "plate":
+        return "where does the plate sit", np.asarray(plate[:2])
     raise ValueError(f"kind={kind!r}: expected one of {QUESTION_TYPES}")
 
 
 def frame_questions(demos, frames, rng, kinds=None):
-    """[(kind, question, answer)] for frame indices of a cached_demos dict: a kind drawn
-    uniformly per frame (or kinds[j]), asked about that frame."""
+    """[(kind, question, xy)] for frame indices of a cached_demos dict: a kind drawn per frame
+    (instruction 1/2, cube 3/8, plate 1/8; or kinds[j]), asked about that frame."""
     episode = np.repeat(np.arange(len(demos["lengths"])), demos["lengths"])
     out = []
     for j, f in enumerate(frames):
-        kind = QUESTION_TYPES[rng.integers(len(QUESTION_TYPES))] if kinds is None else kinds[j]
+        kind = QUESTION_TYPES[rng.choice(3, p=(0.5, 0.375, 0.125))] if kinds is None else kinds[j]
         cubes = dict(zip(COLORS, demos["cubes"][f].reshape(3, 3).astype(np.float64)))
-        e = episode[f]
-        instruction = str(demos["instructions"][e])
-        target = instruction_target(instruction)
-        out.append((kind, *visual_question(kind, cubes, demos["privileged"][f, 3:6], demos["proprio"][f],
-                                           instruction, target, rng)))
+        instruction = str(demos["instructions"][episode[f]])
+        out.append((kind, *grounding_question(kind, cubes, demos["privileged"][f, 3:6], instruction,
+                                              instruction_target(instruction), rng)))
     return out
 
 

@@ -358,9 +358,14 @@ def read_study_report(report_dir: str, manifest: dict) -> list:
             report = json.load(f)
     except (OSError, ValueError) as e:
         raise ValueError(f"{path}: not a study report ({type(e).__name__}); move it away") from None
-    if report.get("manifest") != manifest:
-        raise ValueError(f"{path} holds a study made with other settings; use another --report "
-                         f"or the same flags")
+    old = report.get("manifest") or {}
+    if old != manifest:
+        diff = sorted(k for part in ("model", "train") for k in set(manifest[part]) | set(old.get(part, {}))
+                      if old.get(part, {}).get(k) != manifest[part].get(k))
+        diff += ["levels"] if old.get("levels") != manifest["levels"] else []
+        at = f"; its runs used commit {report['commit'][:12]}: re-run it there" if report.get("commit") else ""
+        raise ValueError(f"{path} holds a study made with other settings ({', '.join(diff)}){at}; "
+                         f"use another --report or the same flags")
     return report["runs"]
 
 
@@ -376,7 +381,9 @@ def write_study_report(records: list, report_dir: str, manifest: dict) -> str:
     names = [n for n in order if any(r["config"] == n for r in records)]
     stats = study_stats(records, names)
     by_distance = attention_by_distance(records)
-    write_json({"manifest": manifest, "runs": records, "stats": stats,
+    commits = sorted({r.get("versions", {}).get("commit", "unknown") for r in records})
+    write_json({"commit": commits[0] if len(commits) == 1 else commits,  # what its runs used
+                "manifest": manifest, "runs": records, "stats": stats,
                 "attention_by_distance": by_distance, "versions": versions()},
                os.path.join(report_dir, "study.json"))
     draw_study_png(stats, os.path.join(report_dir, "study.png"))

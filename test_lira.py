@@ -832,21 +832,21 @@ def test_the_seed_decides_the_initial_weights():
 # ---------------------------------------------------------------------------------------------
 
 def test_tiny_parameter_count_by_hand():
-    """The tiny preset, counted by hand (D=64, L=4, M=8, H=8, A=4, d=64, P=8, 64 px, 32 px
+    """The tiny preset, counted by hand (D=64, L=4, M=8, H=8, A=4, d=64, P=4, 64 px, 32 px
     patches, stem (16, 32), K=16 keypoints, 12 words, MLPs 128, aux 12 per layer, scene 24):
       per camera: conv 3->16 3x3 448, conv 16->32 3x3 4,640, FiLM 64->32 2,080, patchify
         8x8 32->64 131,136, pos 4x64 256, keypoint conv 528, kp_embed 1,024, kp_proj 192,
         temperature 1 = 140,305; two cameras 280,610
       words: (103 words + 12 positions) x 64 = 7,360; LIRA queries 8 x 64 = 512
       VLM layer: 2 LayerNorms 256, qkv 12,480, proj 4,160, MLP 8,320 + 8,256 = 33,472; x4 133,888
-      decoder: X^(0) 512, phi_p 576, per PFB 2 LayerNorms 256 + Bridge (q 4,160, kv_self,
+      decoder: X^(0) 512, phi_p 320, per PFB 2 LayerNorms 256 + Bridge (q 4,160, kv_self,
         kv_query, kv_task 8,320 each, 2 LayerNorms 256, g 1, proj 4,160 = 33,537) + FFN 16,576
-        = 50,369, x4 201,476; ln_out 128, head 260 -> 202,952
+        = 50,369, x4 201,476; ln_out 128, head 260 -> 202,696
       aux heads: 4 x (64 x 12 + 12) = 3,120; scene (2 x 16 x 2 = 64) x 24 + 24 = 1,560 -> 4,680
-    total 630,002, for one-to-one and LIRA alike: routing adds no parameters."""
+    total 629,746, for one-to-one and LIRA alike: routing adds no parameters."""
     assert len(lira.VOCAB) == 103
     expect = {"vision": 280_610, "words": 7_360, "LIRA queries": 512, "VLM layers": 133_888,
-              "action decoder": 202_952, "aux heads": 4_680, "total": 630_002}
+              "action decoder": 202_696, "aux heads": 4_680, "total": 629_746}
     for routing in ("one-to-one", "lira", "global", "last-layer"):
         cfg = make_cfg(routing=routing)
         table = lira.parameter_table(cfg)
@@ -1149,6 +1149,13 @@ def test_reset_without_a_seed_continues_the_envs_own_generator():
     assert len(set(seeds(5))) == 3
     fresh = sim.PickPlaceEnv(SIM_FAST)
     assert isinstance(fresh.reset()[1]["seed"], int)  # never seeded: from the OS, like gymnasium
+
+
+def test_sim_flags_use_dashes_like_train_py():
+    args = sim.build_parser().parse_args(["--image-size", "32", "--max-steps", "50", "--episodes", "3"])
+    assert (args.image_size, args.max_steps, args.episodes) == (32, 50, 3)
+    with pytest.raises(SystemExit):
+        sim.build_parser().parse_args(["--image_size", "32"])
 
 
 def test_nothing_to_step_or_read_before_reset():
@@ -1652,7 +1659,7 @@ def test_collect_demos_is_the_same_for_any_number_of_workers():
     e = a[0]
     T = e["length"]
     assert e["agentview"].shape == (T, 32, 32, 3) and e["wrist"].dtype == np.uint8
-    assert e["proprio"].shape == (T, 8) and e["actions"].shape == (T, 4) and e["executed"].shape == (T, 4)
+    assert e["proprio"].shape == (T, sim.PROPRIO_DIM) and e["actions"].shape == (T, 4) and e["executed"].shape == (T, 4)
     assert e["privileged"].shape == (T, 6) and e["actions"].dtype == np.float32
     assert not np.array_equal(e["actions"], e["executed"]) and np.array_equal(e["actions"][:, 3], e["executed"][:, 3])
     assert all(ep["success"] for ep in a)
@@ -1716,6 +1723,13 @@ def lock_is_free(path) -> bool:
         return False
     lock.release()
     return True
+
+
+def unlocked_files(folder) -> list:
+    """The names in folder but its lock files, each of which nobody may hold."""
+    locks = [p for p in folder.iterdir() if p.name.endswith(".lock")]
+    assert all(lock_is_free(p) for p in locks), locks
+    return sorted(p.name for p in folder.iterdir() if p not in locks)
 
 
 def test_try_lock_is_an_os_lock_that_dies_with_its_holder(tmp_path):
@@ -1911,7 +1925,7 @@ def test_smoke_run_writes_every_artifact(trained):
     out = trained / "run"
     for name in ("checkpoint.pt", "metrics.json", "loss.csv", "rollout.gif"):
         assert (out / name).stat().st_size > 0, name
-    assert not (out / ".lock").exists(), "the run left its folder locked"
+    assert lock_is_free(out / ".lock"), "the run left its folder locked"
     m = json.loads((out / "metrics.json").read_text())
     episodes = m["episodes"]
     assert m["n_episodes"] == len(episodes) == 2, (m["n_episodes"], len(episodes))
@@ -1962,13 +1976,13 @@ def test_first_losses_and_demos_are_pinned(trained):
     """The SMALL run's first five losses (seed 0, one torch thread), pinned: a change in the
     demos, the sampler, the model's initialisation (the vocabulary's size included), the
     optimiser or the schedule moves these numbers."""
-    before = [7.161703586578369, 6.909228801727295, 10.084678649902344, 6.868701934814453,
-              8.10539436340332]
+    before = [7.490652084350586, 7.24778938293457, 7.2662553787231445, 6.458339691162109,
+              8.428950309753418]
     got = [loss for _, loss in read_losses(trained / "run")[:5]]
     assert got == pytest.approx(before, rel=1e-5), (got, before)
     m = json.loads((trained / "run" / "metrics.json").read_text())
     with np.load(m["demo_cache"]) as d:
-        assert d["lengths"].tolist() == [44, 40, 50] and d["seeds"].tolist() == [0, 1, 2]
+        assert d["lengths"].tolist() == [35, 37, 30] and d["seeds"].tolist() == [0, 1, 2]
 
 
 def test_another_seed_gives_other_demos_initial_weights_and_loss_curve(trained, monkeypatch):
@@ -1982,7 +1996,7 @@ def test_another_seed_gives_other_demos_initial_weights_and_loss_curve(trained, 
         assert da["actions"].shape != db["actions"].shape or not np.array_equal(da["actions"], db["actions"])
     assert not same_weights(trained / "run.initial.pt", trained / "seed1.initial.pt")
     got = [loss for _, loss in read_losses(trained / "seed1")]
-    assert got == pytest.approx([6.722826957702637, 8.931007385253906, 8.478439331054688], rel=1e-5), got
+    assert got == pytest.approx([6.403657913208008, 8.361503601074219, 8.165602684020996], rel=1e-5), got
     assert got != [loss for _, loss in read_losses(trained / "run")[:3]]
 
 
@@ -2152,7 +2166,7 @@ def test_eval_only_writes_beside_the_run_never_over_it(trained, capsys):
         train.TrainConfig(out="o"), train.RunOptions(perturb="all"))
     assert f"[eval] results in {folder}" in capsys.readouterr().out
     assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
-    assert sorted(p.name for p in folder.iterdir()) == ["metrics.json", "rollout.gif"]
+    assert unlocked_files(folder) == ["metrics.json", "rollout.gif"]
     a, b = (json.loads((d / "metrics.json").read_text()) for d in (run, folder))
     assert a["episodes"] == b["episodes"] and a["success_rate"] == b["success_rate"]
     assert b["checkpoint"] == str(run / "checkpoint.pt") and b["train_steps"] == 10
@@ -2272,7 +2286,7 @@ def test_compare_gives_both_routings_the_same_aux_setup(trained):
     for key in ("aux_dim", "scene_dim", "aux_weight", "queries", "layers"):
         assert rows[0]["config"][key] == rows[1]["config"][key], key
     assert rows[0]["demo_cache"] == rows[1]["demo_cache"]  # the same demos, so the same targets
-    assert not (trained / "cmp" / ".lock").exists()
+    assert lock_is_free(trained / "cmp" / ".lock")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -2474,7 +2488,7 @@ def test_full_disk_while_saving_a_checkpoint(trained, capsys, monkeypatch):
                    f"the last complete checkpoint is intact ({ckpt})")
     _, payload = lira.load_checkpoint(ckpt)
     assert payload["step"] == 3
-    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt"], sorted(out.iterdir())
+    assert unlocked_files(out) == ["checkpoint.pt"], sorted(out.iterdir())
 
 
 def test_full_disk_while_writing_the_metrics(trained, capsys, monkeypatch):
@@ -2504,7 +2518,7 @@ def test_full_disk_while_writing_the_metrics(trained, capsys, monkeypatch):
     monkeypatch.undo()
     one_line_error(capsys, str(out / "metrics.json"), "disk is full",
                    "the last complete checkpoint is intact")
-    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt", "loss.csv", "rollout.gif"]
+    assert unlocked_files(out) == ["checkpoint.pt", "loss.csv", "rollout.gif"]
     assert lira.load_checkpoint(str(out / "checkpoint.pt"))[1]["step"] == 3
 
 
@@ -2514,8 +2528,8 @@ def test_full_disk_while_caching_demos(tmp_path, capsys, monkeypatch):
     path = small_cache_path(tmp_path / "cache")
     one_line_error(capsys, f"cannot write the demo cache {path}", "disk is full",
                    "no checkpoint had been written yet")
-    assert list((tmp_path / "cache").iterdir()) == [], "a partial cache, temp file or lock was left"
-    assert not (tmp_path / "run" / ".lock").exists()
+    assert unlocked_files(tmp_path / "cache") == [], "a partial cache, temp file or held lock was left"
+    assert lock_is_free(tmp_path / "run" / ".lock")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -2689,7 +2703,7 @@ def test_ctrl_c_in_pretraining_then_resume(pretrained_vlm, tmp_path):
     rc, _, err = interrupt_when(cmd, lambda line: bool(re.match(
         r"\[train\] .* step ([4-9]|\d\d+)/", line)), signal.SIGINT)
     assert rc == 130 and "add --resume to continue" in err, err[-2000:]
-    assert not (out / ".lock").exists()
+    assert lock_is_free(out / ".lock")
     step = torch.load(out / "checkpoint.pt", weights_only=True)["step"]
     args = pretrain_args(pretrained_vlm, "x", "--vqa-steps", str(step + 3), "--resume")
     args[args.index("--out") + 1] = str(out)
@@ -2815,33 +2829,25 @@ def test_study_run_cut_off_in_its_evaluation_is_evaluated_on_restart(tmp_path, c
         assert cut[k] == whole[k], k
 
 
-def test_the_committed_study_report_still_matches_its_settings():
-    """docs/study.json was made before key_share existed: its manifest must still match the
-    settings its README command gives (uniform sampling), or the study could not be resumed."""
-    path = os.path.join(ROOT, "docs", "study.json")
-    if not os.path.exists(path):
-        pytest.skip("no committed study report")
-    with open(path) as f:
+COMMITTED_STUDIES = ("study.json", "study-pretrained/study.json", "study-frozen/study.json")
+
+
+@pytest.mark.parametrize("name", COMMITTED_STUDIES)
+def test_a_committed_study_names_the_commit_that_reproduces_it(name):
+    """Each committed report records its commit, and its page says how to re-run it there:
+    today's task differs (proprio (4,), the expert's gates), so today's code refuses to extend
+    it, in one line that names what differs and that commit."""
+    with open(os.path.join(ROOT, "docs", name)) as f:
         report = json.load(f)
-    command = report["runs"][0]["command"].split()
-    args = train.build_parser().parse_args(command[2:])
-    train.refuse_ignored(args, train.mode_rules(args))
-    cfg, tcfg = train.configs_from_args(args)
-    m = study.study_manifest(cfg, dataclasses.replace(tcfg, out="x", seed=0), args.levels)
-    assert m == report["manifest"]
-
-
-def test_report_only_rewrites_the_committed_report(tmp_path):
-    """study.py --report-only on a copy of docs/study.json writes the committed docs/study.md."""
-    if not os.path.exists(os.path.join(ROOT, "docs", "study.json")):
-        pytest.skip("no committed study report")
-    (tmp_path / "rep").mkdir()
-    shutil.copy(os.path.join(ROOT, "docs", "study.json"), tmp_path / "rep")
-    assert study.main(["--demos", "1000", "--steps", "6000", "--key-share", "0", "--aux-layers",
-                       "last", "--out", str(tmp_path / "runs"), "--report", str(tmp_path / "rep"),
-                       "--report-only"]) == 0
-    with open(os.path.join(ROOT, "docs", "study.md")) as f:
-        assert (tmp_path / "rep" / "study.md").read_text() == f.read()
+    assert re.fullmatch(r"[0-9a-f]{40}", report["commit"]), report["commit"]
+    page = "study-verdict.md" if name == "study.json" else "study-pretrained.md"
+    text = open(os.path.join(ROOT, "docs", page)).read()
+    assert f"git checkout {report['commit'][:12]}" in text, page
+    cfg = LiraConfig.tiny()
+    manifest = json.loads(json.dumps({**report["manifest"], "model": {**report["manifest"]["model"],
+                                                                        "proprio_dim": cfg.proprio_dim}}))
+    with pytest.raises(ValueError, match=rf"proprio_dim\).*commit {report['commit'][:12]}"):
+        study.read_study_report(os.path.dirname(os.path.join(ROOT, "docs", name)), manifest)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -28,6 +28,7 @@ import math
 import os
 import platform
 import signal
+import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -376,22 +377,21 @@ def save_checkpoint(policy, tcfg, opt, sampler, step, history, out, train_s=0.0)
 # The pretrained VLM stand-in: visual questions, next-token prediction, then --vlm
 # ---------------------------------------------------------------------------------------------
 
-VLM_FORMAT = "lira-vlm-v1"
+VLM_FORMAT = "lira-vlm-v2"  # v2: grounding answers in centimetres, the LIRA Queries included
 # what the pretrained VLM decides; a policy that loads it must agree on each
 VLM_FIELDS = ("image_size", "n_cameras", "patch_size", "stem_channels", "keypoints", "film",
-              "max_words", "words_first", "width", "layers", "heads", "mlp_hidden")
+              "max_words", "words_first", "width", "layers", "heads", "mlp_hidden", "queries")
 
 
 @dataclass
 class PretrainConfig:
-    """python train.py --pretrain: TinyVLM answers visual questions (sim.visual_question)."""
+    """python train.py --pretrain: TinyVLM says where things are (sim.grounding_question)."""
     vqa_scenes: int = _opt(300, "expert episodes (scene seeds sim.VQA_SEED + j) asked about",
                            "pretraining", 1, sim.VQA_HELD_OUT)
     vqa_steps: int = _opt(3000, "pretraining steps", "pretraining", 1)
     vqa_batch: int = _opt(64, "questions per pretraining batch", "pretraining", 1)
     vqa_lr: float = _opt(2e-3, "peak AdamW learning rate of the pretraining", "pretraining")
-    vqa_eval: int = _opt(600, "held-out questions, n/6 of each type asked (one whose answer "
-                         "hangs on < 2 cm is asked as a where question)", "pretraining",
+    vqa_eval: int = _opt(600, "held-out questions, n/3 of each type", "pretraining",
                          len(sim.QUESTION_TYPES), 20_000)  # 1000 scenes
 
     def __post_init__(self):
@@ -401,12 +401,14 @@ class PretrainConfig:
 
 
 def vqa_words() -> int:
-    """Tokens the longest question and its answer need (the instruction question's)."""
-    return max(len(sim.instruction_words(t)) for t in sim.all_instructions(0)) + 3
+    """Tokens the longest question needs (a training instruction, asked alone)."""
+    return max(max(len(sim.instruction_words(t)) for t in sim.all_instructions(0)),
+               len(sim.instruction_words("where does the green cube sit")))
 
 
 class QuestionSet:
-    """Frames of expert episodes and questions about them, drawn afresh for every batch."""
+    """Frames of expert episodes and grounding questions about them, drawn afresh for every
+    batch; the answer of each is the bins (sim.position_bins) of a place, one per axis."""
 
     def __init__(self, demos: dict, cfg: LiraConfig):
         self.d, self.cfg, self.n = demos, cfg, int(demos["lengths"].sum())
@@ -418,71 +420,90 @@ class QuestionSet:
 
     def batch(self, sample) -> dict:
         frames, questions = sample
-        words = lira.tokenize([f"{q} {a}" for _, q, a in questions], self.cfg.max_words)
-        targets = torch.full_like(words, -100)  # -100: no loss; else the next token's id
-        for b, (_, q, a) in enumerate(questions):
-            n_q, n_a = len(sim.instruction_words(q)), len(a.split())
-            targets[b, n_q - 1:n_q + n_a - 1] = words[b, n_q:n_q + n_a]  # predict the answer
+        xy = np.stack([a for _, _, a in questions])  # (B, 2) m
         return {"agentview": torch.from_numpy(self.d["agentview"][frames]),  # (B, S, S, 3)
-                "wrist": torch.from_numpy(self.d["wrist"][frames]), "words": words,
-                "targets": targets}  # (B, max_words) each
+                "wrist": torch.from_numpy(self.d["wrist"][frames]),
+                "words": lira.tokenize([q for _, q, _ in questions], self.cfg.max_words),
+                "targets": torch.from_numpy(sim.position_bins(xy))}  # (B, 2) bin ids
 
 
-class LanguageModel(nn.Module):
-    """TinyVLM with a language-model head tied to its word embeddings (a final LayerNorm, then
-    the embedding matrix): next-token prediction on the answer tokens. Cameras first (Prismatic
-    order), so every word sees both images under causal attention."""
+class GroundingModel(nn.Module):
+    """TinyVLM answering where a place is, from its LIRA Queries: at every layer l the mean of
+    R^(l) goes through a linear head to 2 x BINS logits (x and y, 1 cm bins), and the L cross
+    entropies are added. Our choice: PaliGemma writes a place as location tokens of its
+    vocabulary; we keep the vocabulary the action stage reads and put the bins in a head that
+    the action stage drops. Reading the queries of every layer makes each R^(l) hold the
+    answer, whatever the routing reads later. Cameras first (Prismatic order)."""
     FORMAT = VLM_FORMAT + "-training"
 
     def __init__(self, cfg: LiraConfig):
         super().__init__()
-        self.cfg, self.vlm, self.norm = cfg, lira.TinyVLM(cfg), nn.LayerNorm(cfg.width)
+        self.cfg, self.vlm = cfg, lira.TinyVLM(cfg)
+        self.head = lira.LayerwiseLinear(cfg.layers, cfg.width, 2 * sim.BINS)
         self.apply(LiraPolicy._init_weights)
 
     def logits(self, batch):
+        """(B, L, 2, BINS): every layer's answer."""
         hidden, _, _ = self.vlm([batch["agentview"], batch["wrist"]], batch["words"])
-        start = self.cfg.n_task - self.cfg.max_words  # the words follow the camera tokens
-        h = hidden[-1][:, start:start + self.cfg.max_words]  # (B, max_words, D)
-        return nn.functional.linear(self.norm(h), self.vlm.word_embed.weight)  # (B, max_words, V)
+        pooled = torch.stack([h[:, -self.cfg.queries:].mean(1) for h in hidden[1:]], 1)  # (B, L, D)
+        return self.head(pooled).unflatten(-1, (2, sim.BINS))  # (B, L, 2, BINS)
 
     def forward(self, batch):
-        logits, targets = self.logits(batch), batch["targets"]
-        loss = nn.functional.cross_entropy(logits.flatten(0, 1), targets.flatten())
+        logits, targets = self.logits(batch), batch["targets"]  # (B, L, 2, BINS), (B, 2)
+        B, L = logits.shape[:2]
+        t = targets[:, None].expand(B, L, 2)  # (B, L, 2)
+        loss = nn.functional.cross_entropy(logits.flatten(0, 2), t.flatten(), reduction="none")
+        loss = loss.view(B, L, 2).mean((0, 2)).sum()  # one cross entropy per layer, added
         return loss, {"loss": loss.item()}
 
 
 @torch.no_grad()
-def question_accuracy(model: LanguageModel, demos: dict, n: int, seed: int, device) -> dict:
-    """Held-out accuracy per question type: n questions (n / 6 of each kind asked; a kind whose
-    answer would hang on < 2 cm becomes a where question) on frames of held-out scenes. An
-    answer counts when every token is the argmax (greedy decoding, exactly). With each type's
-    most common answer, the accuracy of always giving it (the prior)."""
+def question_accuracy(model: GroundingModel, demos: dict, n: int, seed: int, device) -> dict:
+    """Held-out answers per question type, n questions (n / 3 of each) on frames of held-out
+    scenes, read per layer: the median error of the answered bin's centre (cm), the share
+    within 1 cm and, for "instruction" and "cube", the share answered nearer another cube
+    (wrong_cube). prior_cm: the median error of always answering the table's centre."""
     model.eval()
     rng = np.random.default_rng([seed, 31337])
     frames = rng.integers(int(demos["lengths"].sum()), size=n)
     kinds = [sim.QUESTION_TYPES[j % len(sim.QUESTION_TYPES)] for j in range(n)]
-    qs = [("where" if q.startswith("where") else k, q, a)
-          for k, q, a in sim.frame_questions(demos, frames, rng, kinds)]
-    data, right = QuestionSet(demos, model.cfg), []
+    qs = sim.frame_questions(demos, frames, rng, kinds)
+    data, answers = QuestionSet(demos, model.cfg), []
     for b in range(0, n, 100):
         batch = {k: v.to(device) for k, v in data.batch((frames[b:b + 100], qs[b:b + 100])).items()}
-        logits, t = model.logits(batch), batch["targets"]
-        right += ((logits.argmax(-1) == t) | (t == -100)).all(1).tolist()
+        answers.append(model.logits(batch).argmax(-1).cpu().numpy())  # (b, L, 2)
     model.train()
+    pred = sim.bin_centres(np.concatenate(answers))  # (n, L, 2) m
+    truth = np.stack([a for _, _, a in qs])  # (n, 2)
+    err = np.linalg.norm(pred - truth[:, None], axis=-1) * 100  # (n, L) cm
+    cubes = demos["cubes"][frames].reshape(n, 3, 3)[..., :2]  # (n, 3, 2)
+    nearest = np.linalg.norm(pred[:, :, None] - cubes[:, None], axis=-1).argmin(-1)  # (n, L)
+    own = np.linalg.norm(cubes - truth[:, None], axis=-1).argmin(-1)  # (n,) the cube asked about
     table = {}
     for kind in sim.QUESTION_TYPES:
-        ok = [r for r, (k, _, _) in zip(right, qs) if k == kind]
-        answers = [a for k, _, a in qs if k == kind]
-        prior = max(answers.count(a) for a in set(answers)) / len(answers)
-        table[kind] = {"n": len(ok), "accuracy": sum(ok) / len(ok),
-                       "ci95": wilson(sum(ok), len(ok)), "prior": prior}
-    table["all"] = {"n": n, "accuracy": sum(right) / n, "ci95": wilson(sum(right), n)}
+        rows = np.array([k == kind for k, _, _ in qs])
+        table[kind] = {"n": int(rows.sum()), "prior_cm": float(np.median(np.linalg.norm(
+            truth[rows], axis=1)) * 100), "layers": [
+            {"median_cm": float(np.median(err[rows, l])), "within_1cm": float((err[rows, l] <= 1).mean()),
+             **({"wrong_cube": float((nearest[rows, l] != own[rows]).mean())} if kind != "plate" else {})}
+            for l in range(err.shape[1])]}
     return table
 
 
+def format_answers(acc: dict) -> str:
+    lines = []
+    for kind, t in acc.items():
+        cells = "  ".join(f"{l}: {m['median_cm']:.1f} cm" + (f", {m['wrong_cube']:.0%} wrong"
+                                                             if "wrong_cube" in m else "")
+                          for l, m in enumerate(t["layers"]))
+        lines.append(f"  {kind:<12} n={t['n']:<4} prior {t['prior_cm']:.1f} cm   {cells}")
+    return "\n".join(lines)
+
+
 def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: bool) -> int:
-    """python train.py --pretrain: visual questions on sim.VQA_SEED scenes -> OUT/vlm.pt (the
-    VLM's weights in float16, its config and held-out accuracy) and OUT/vqa.json."""
+    """python train.py --pretrain: grounding questions on sim.VQA_SEED scenes -> OUT/vlm.pt
+    (the VLM's weights in float16, LIRA Queries included, its config, its held-out answers
+    and the per-layer probe) and OUT/vqa.json."""
     if tcfg.threads:
         torch.set_num_threads(tcfg.threads)
     with claim_folder(tcfg.out):
@@ -490,9 +511,9 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
         step_cfg = replace(tcfg, steps=pcfg.vqa_steps, lr=pcfg.vqa_lr, batch_size=pcfg.vqa_batch)
         ckpt, state = os.path.join(tcfg.out, "checkpoint.pt"), None
         torch.manual_seed(tcfg.seed)
-        model = LanguageModel(cfg)
+        model = GroundingModel(cfg)
         if resume:
-            state = lira.read_checkpoint(ckpt, fmt=LanguageModel.FORMAT)
+            state = lira.read_checkpoint(ckpt, fmt=GroundingModel.FORMAT)
             if state["config"] != asdict(cfg) or state["train_config"]["seed"] != tcfg.seed:
                 raise ValueError(f"{ckpt} was pretrained with other model flags or --seed: "
                                  f"resume it with those")
@@ -512,20 +533,20 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
         history = train(model.to(device), QuestionSet(scenes, cfg), cfg, step_cfg, device,
                         tcfg.out, state)
         acc = question_accuracy(model, held, pcfg.vqa_eval, tcfg.seed, device)
-        lines = [f"  {k:<12} {100 * v['accuracy']:5.1f}% [{100 * v['ci95'][0]:.1f}, "
-                 f"{100 * v['ci95'][1]:.1f}]  n={v['n']}" + (
-                     f"  prior {100 * v['prior']:.0f}%" if "prior" in v else "")
-                 for k, v in acc.items()]
-        log("[pretrain] held-out accuracy per question type:\n" + "\n".join(lines))
-        weights = {k: v.half() for k, v in model.vlm.state_dict().items()
-                   if not k.startswith("query.")}  # the policy brings its own LIRA Queries
-        head = {k: v.half() for k, v in model.norm.state_dict().items()}  # the LM head's norm
+        log("[pretrain] held-out answers per question type, the median error of each layer's "
+            "answer (and how often nearer another cube):\n" + format_answers(acc))
+        probe_policy = LiraPolicy(cfg).to(device)
+        probe_policy.vlm.load_state_dict(model.vlm.state_dict())
+        probe = layer_probe(probe_policy, sim_config(cfg), device, 400)
+        log(format_probe(probe))
+        weights = {k: v.half() for k, v in model.vlm.state_dict().items()}  # LIRA Queries included
+        head = {k: v.half() for k, v in model.head.state_dict().items()}  # the answers' head
         save_atomic({"format": VLM_FORMAT, "config": asdict(cfg), "state_dict": weights,
-                     "head": head, "accuracy": acc, "pretrain_config": asdict(pcfg),
-                     "seed": tcfg.seed},
+                     "head": head, "accuracy": acc, "probe": probe,
+                     "pretrain_config": asdict(pcfg), "seed": tcfg.seed},
                     os.path.join(tcfg.out, "vlm.pt"))
         write_loss_curve(history, tcfg.out)
-        write_json({"accuracy": acc, "pretrain_config": asdict(pcfg), "config": asdict(cfg),
+        write_json({"accuracy": acc, "probe": probe, "pretrain_config": asdict(pcfg), "config": asdict(cfg),
                     "seed": tcfg.seed, "train_s": time.perf_counter() - t0,
                     "versions": versions()}, os.path.join(tcfg.out, "vqa.json"))
         log(f"[pretrain] {tcfg.out}/vlm.pt written ({time.perf_counter() - t0:.0f}s of training)")
@@ -550,7 +571,7 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
 
 
 def load_vlm(policy: LiraPolicy, payload: dict):
-    """Its weights into policy.vlm. The LIRA Queries and any LoRA adapters keep their
+    """Its weights, the LIRA Queries included, into policy.vlm. LoRA adapters keep their
     initialisation (LoRA's B = 0: the pretrained function, unchanged, at the start)."""
     try:
         missing, unexpected = policy.vlm.load_state_dict(
@@ -558,7 +579,7 @@ def load_vlm(policy: LiraPolicy, payload: dict):
     except RuntimeError as e:  # a shape that differs
         raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM "
                          f"({(str(e).strip().splitlines() or ['?'])[-1].strip()})") from None
-    missing = [k for k in missing if not (k.startswith("query.") or ".lora_" in k)]
+    missing = [k for k in missing if ".lora_" not in k]
     if missing or unexpected:
         raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM (missing "
                          f"{missing[:2]}, unexpected {unexpected[:2]})")
@@ -811,9 +832,25 @@ def write_gif(clips: dict, out: str, scale: int = 3):
                        duration=50, loop=0)
 
 
+def code_commit() -> str:
+    """The git commit of this checkout ("+dirty" with uncommitted changes to tracked files),
+    or "unknown" outside a git checkout: what a run's results were produced by."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
+                              text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    if head.returncode != 0:
+        return "unknown"
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
 def versions() -> dict:
     import mujoco
-    return {"python": platform.python_version(), "torch": torch.__version__,
+    return {"commit": code_commit(), "python": platform.python_version(), "torch": torch.__version__,
             "mujoco": mujoco.__version__, "numpy": np.__version__, "platform": platform.platform()}
 
 
@@ -1185,9 +1222,8 @@ def parse(args):
     if pcfg is not None:
         tcfg = replace(tcfg, out=args.out or f"runs/vlm-L{cfg.layers}")
         if cfg.words_first or cfg.max_words < vqa_words():
-            raise ValueError(f"--pretrain: expected --no-words-first (the answer must see the "
-                             f"images under causal attention) and --max-words >= {vqa_words()}"
-                             f" (the longest question and answer)")
+            raise ValueError(f"--pretrain: expected --no-words-first (Prismatic's order, cameras "
+                             f"first) and --max-words >= {vqa_words()} (the longest question)")
     check_machine(tcfg, cache=not opts.eval_only)
     if not opts.eval_only and pcfg is None:  # an evaluation takes its model from the checkpoint
         check_run(cfg, tcfg)
