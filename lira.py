@@ -846,8 +846,10 @@ def load_checkpoint(path: str, cfg: LiraConfig = None):
 # Infrastructure: tokenizer, parameter counts, and python lira.py
 # ---------------------------------------------------------------------------------------------
 
-# A small fixed word-level vocabulary (lower case; the last line: the questions of the VLM's
-# pretraining, sim.QUESTION_WORDS). Words outside it map to <unk>.
+# A small fixed word-level vocabulary (lower case). The last line holds question words: the
+# pretraining asks with sim.QUESTION_WORDS ("where does ... sit"); the others stay so that the
+# vocabulary's size, and so every run's initialisation, stays as measured. Words outside it
+# map to <unk>.
 VOCAB = (
     "<pad> <unk> "
     "the a an this that it its of on onto in into to at and then with from over top up down "

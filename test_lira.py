@@ -1437,59 +1437,41 @@ def test_held_out_language_is_never_used_for_training():
 
 def fake_scenes(states, instruction="put the red cube on the plate"):
     """A cached_demos-shaped dict of one episode whose frames are the given (cubes {colour:
-    xyz}, plate xyz, proprio (8,)) states, for sim.frame_questions."""
+    xyz}, plate xyz, proprio) states, for sim.frame_questions."""
     return {"lengths": np.array([len(states)]), "instructions": np.array([instruction]),
             "cubes": np.stack([np.concatenate([c[k] for k in sim.COLORS]) for c, _, _ in states]),
             "privileged": np.stack([np.concatenate([c["red"], p]) for c, p, _ in states]),
             "proprio": np.stack([q for _, _, q in states]).astype(np.float32)}
 
 
-def test_visual_questions_are_answered_from_the_true_state():
+def test_grounding_questions_are_answered_in_centimetre_bins_from_the_true_state():
     h = sim.CUBE_HALF
     cubes = {"red": np.array([0.08, -0.08, h]), "green": np.array([-0.08, 0.08, h]),
-             "blue": np.array([0.0, 0.01, h])}
-    plate = np.array([-0.08, -0.08, 0.012])
-    hand = np.array([0.0, 0.01, h, 0.04])  # closed on the blue cube
-    assert [sim.place_words(cubes[c]) for c in sim.COLORS] == ["front left", "back right",
-                                                                "middle middle"]
+             "blue": np.array([0.0, 0.013, h])}
+    plate = np.array([-0.08, -0.07, 0.012])
     rng = np.random.default_rng(0)
     seen = {}
-    for _ in range(3000):
-        kind = sim.QUESTION_TYPES[rng.integers(6)]
-        q, a = sim.visual_question(kind, cubes, plate, hand, "put the red cube on the plate",
-                                   "red", rng)
-        seen[q] = a
-    expect = {"where does the red cube sit": "front left", "where does the plate sit":
-              "back left", "which cube sits leftmost": "red", "which cube sits rightmost":
-              "green", "which cube sits frontmost": "red", "which cube sits backmost": "green",
-              "which cube sits nearest the gripper": "blue", "does the gripper hold a cube": "yes",
-              "does the red cube sit left from the green cube": "yes",
-              "does the green cube sit left from the red cube": "no",
-              "does the red cube sit behind the green cube": "no",
-              "does the green cube sit behind the red cube": "yes",
-              "does the red cube sit on the plate": "no",
-              "put the red cube on the plate which cube": "red"}
-    for q, a in expect.items():
-        assert seen.get(q) == a, (q, seen.get(q), a)
-    opened = hand.copy()
-    opened[3] = 2 * sim.FINGER_OPEN
-    assert sim.visual_question("holding", cubes, plate, opened, "", "red", rng)[1] == "no"
-    on = {**cubes, "red": np.array([-0.07, -0.08, 0.012 + h])}
-    answers = {sim.visual_question("relation", on, plate, hand, "", "red", np.random.default_rng(k))
-               for k in range(60)}
-    assert ("does the red cube sit on the plate", "yes") in answers
-    # an answer that would hang on less than the margin is not asked: a where question instead
-    close = {**cubes, "green": np.array([0.075, 0.06, h])}  # as far front as red, within 2 cm
-    for k in range(40):
-        q, _ = sim.visual_question("colour", close, plate, hand, "", "red", np.random.default_rng(k))
-        assert q not in ("which cube sits frontmost", "which cube sits backmost") or "backmost" in q
+    for _ in range(300):
+        kind = sim.QUESTION_TYPES[rng.integers(3)]
+        q, xy = sim.grounding_question(kind, cubes, plate, "put the red cube on the plate", "red", rng)
+        seen[q] = tuple(xy)
+    assert seen == {"put the red cube on the plate": (0.08, -0.08), "where does the red cube sit":
+                    (0.08, -0.08), "where does the green cube sit": (-0.08, 0.08),
+                    "where does the blue cube sit": (0.0, 0.013), "where does the plate sit": (-0.08, -0.07)}
+    # 1 cm bins over [-0.16, 0.16] m: the centre of an answer's bin is within 0.5 cm of it
+    xy = np.random.default_rng(1).uniform(-0.16, 0.16, (1000, 2))
+    bins = sim.position_bins(xy)
+    assert bins.min() >= 0 and bins.max() == sim.BINS - 1 and sim.BINS * sim.BIN_M > 0.32
+    assert np.abs(sim.bin_centres(bins) - xy).max() <= sim.BIN_M / 2 + 1e-9
+    assert sim.position_bins([[-1.0, 1.0]]).tolist() == [[0, sim.BINS - 1]]  # clipped
+    assert sim.position_bins([[0.0, 0.0]]).tolist() == [[16, 16]]
     with pytest.raises(ValueError, match="kind="):
-        sim.visual_question("count", cubes, plate, hand, "", "red", rng)
+        sim.grounding_question("count", cubes, plate, "", "red", rng)
 
 
 def test_pretraining_text_uses_training_words_only():
-    """The language suite stays zero-shot: no word it holds out appears in any question or
-    answer, every word is in the tokenizer's VOCAB, and every text fits train.vqa_words()."""
+    """The language suite stays zero-shot: no word it holds out appears in any question, every
+    word is in the tokenizer's VOCAB, and every question fits train.vqa_words()."""
     rng = np.random.default_rng(1)
     states = [({c: np.array([*rng.uniform(-0.12, 0.12, 2), rng.uniform(0.02, 0.1)])
                 for c in sim.COLORS}, np.array([*rng.uniform(-0.12, 0.12, 2), 0.012]),
@@ -1501,9 +1483,9 @@ def test_pretraining_text_uses_training_words_only():
     words, kinds = set(), set()
     for instruction in sim.all_instructions(0):
         demos = fake_scenes(states, instruction)
-        for kind, q, a in sim.frame_questions(demos, np.arange(50), rng):
-            text = sim.instruction_words(f"{q} {a}")
-            assert len(text) <= train.vqa_words(), (q, a)
+        for kind, q, xy in sim.frame_questions(demos, np.arange(50), rng):
+            text = sim.instruction_words(q)
+            assert len(text) <= train.vqa_words() and np.shape(xy) == (2,), (q, xy)
             words |= set(text)
             kinds.add(kind)
     assert kinds == set(sim.QUESTION_TYPES)
@@ -2557,9 +2539,11 @@ def pretrained_vlm(tmp_path_factory):
 
 def test_pretraining_is_deterministic_resumable_and_reports_every_question_type(pretrained_vlm):
     tmp = pretrained_vlm
-    acc = json.loads((tmp / "vlm" / "vqa.json").read_text())["accuracy"]
-    assert set(acc) == {*sim.QUESTION_TYPES, "all"} and acc["all"]["n"] == 12
-    assert sum(acc[k]["n"] for k in sim.QUESTION_TYPES) == 12
+    report = json.loads((tmp / "vlm" / "vqa.json").read_text())
+    acc = report["accuracy"]
+    assert set(acc) == set(sim.QUESTION_TYPES) and sum(acc[k]["n"] for k in acc) == 12
+    assert all(len(acc[k]["layers"]) == 4 and acc[k]["prior_cm"] > 0 for k in acc)
+    assert len(report["probe"]["layers"]) == 4
     assert train.main(pretrain_args(tmp, "again")) == 0
     assert train.main(pretrain_args(tmp, "half", "--vqa-steps", "3")) == 0
     assert train.main(pretrain_args(tmp, "half", "--resume")) == 0  # 3 -> 6 steps
@@ -2570,20 +2554,24 @@ def test_pretraining_is_deterministic_resumable_and_reports_every_question_type(
                    for k, v in vlm["vlm"]["state_dict"].items()), r
         assert read_losses(tmp / r) == read_losses(tmp / "vlm"), r
     assert vlm["vlm"]["state_dict"]["layers.0.attn.qkv.weight"].dtype == torch.float16
-    assert not any(k.startswith("query.") for k in vlm["vlm"]["state_dict"])
+    assert "query.tokens" in vlm["vlm"]["state_dict"]  # the LIRA Queries are pretrained too
 
 
-def test_the_loss_is_on_the_answer_tokens_only():
-    cfg = LiraConfig.tiny(film=False, words_first=False, max_words=14)
-    demos = {"agentview": np.zeros((1, 64, 64, 3), np.uint8), "wrist": np.zeros((1, 64, 64, 3),
-                                                                               np.uint8)}
-    b = train.QuestionSet({**demos, "lengths": np.array([1])}, cfg).batch(
-        (np.array([0]), [("where", "where does the red cube sit", "front left")]))
-    ids = [lira.VOCAB_INDEX[w] for w in "where does the red cube sit front left".split()]
-    assert b["words"][0, :8].tolist() == ids and b["words"][0, 8:].eq(0).all()
-    expect = [-100] * 14
-    expect[5], expect[6] = ids[6], ids[7]  # "sit" predicts "front", "front" predicts "left"
-    assert b["targets"][0].tolist() == expect
+def test_the_answer_is_the_bins_of_the_place_asked_about_at_every_layer():
+    cfg = LiraConfig.tiny(**SMALL, film=False, words_first=False)
+    demos = {"agentview": np.zeros((1, 32, 32, 3), np.uint8), "wrist": np.zeros((1, 32, 32, 3), np.uint8),
+             "lengths": np.array([1])}
+    b = train.QuestionSet(demos, cfg).batch((np.array([0]), [("cube", "where does the red cube sit",
+                                                              np.array([0.05, -0.1]))]))
+    ids = [lira.VOCAB_INDEX[w] for w in "where does the red cube sit".split()]
+    assert b["words"][0, :6].tolist() == ids and b["words"][0, 6:].eq(0).all()
+    assert b["targets"].tolist() == [[21, 6]]  # (0.05 + 0.16) / 0.01, (-0.1 + 0.16) / 0.01
+    model = train.GroundingModel(cfg)
+    logits = model.logits(b)
+    assert logits.shape == (1, cfg.layers, 2, sim.BINS)
+    loss, _ = model(b)  # the L per-layer cross entropies, added
+    ce = [torch.nn.functional.cross_entropy(logits[0, l], b["targets"][0]) for l in range(cfg.layers)]
+    assert torch.allclose(loss, sum(ce), atol=1e-5)
 
 
 def action_args(pretrained_vlm, tmp_path, out, *extra):
@@ -2593,7 +2581,8 @@ def action_args(pretrained_vlm, tmp_path, out, *extra):
 
 
 def test_vlm_modes_train_what_they_say(pretrained_vlm, tmp_path):
-    """frozen: the VLM's weights stay the pretrained ones (its LIRA Queries train); lora: they
+    """frozen: the VLM's weights stay the pretrained ones (its LIRA Queries, loaded from the
+    pretraining too, train); lora: they
     stay too and the adapters train; full: they train. Routing adds no parameters in any."""
     start = torch.load(pretrained_vlm / "vlm" / "vlm.pt", weights_only=True)["state_dict"]
     params = {}
@@ -2605,7 +2594,7 @@ def test_vlm_modes_train_what_they_say(pretrained_vlm, tmp_path):
             params[out] = json.loads((tmp_path / out / "metrics.json").read_text())["parameters"]
         policy, _ = lira.load_checkpoint(str(tmp_path / f"{mode}-lira" / "checkpoint.pt"))
         vlm = policy.vlm.state_dict()
-        same = [torch.equal(vlm[k], v.float()) for k, v in start.items()]
+        same = [torch.equal(vlm[k], v.float()) for k, v in start.items() if not k.startswith("query.")]
         assert all(same) if mode in ("frozen", "lora") else not all(same), mode
         fresh = LiraPolicy(policy.cfg)
         assert not torch.equal(policy.vlm.query.tokens, fresh.vlm.query.tokens)
@@ -2713,23 +2702,23 @@ def test_ctrl_c_in_pretraining_then_resume(pretrained_vlm, tmp_path):
 
 @pytest.mark.parametrize("layers", [4, 8])
 def test_committed_vlm_checkpoint_fits_today_and_answers_held_out_questions(tmp_path, layers):
-    """docs/tinyvlm-L{layers}.pt: at most 2 MB, loads strictly into today's TinyVLM, and
-    answers 240 held-out questions as well as it did when it was written (within 8 points)."""
+    """docs/tinyvlm-L{layers}.pt: at most 2 MB, loads strictly into today's TinyVLM (its LIRA
+    Queries included), and places the named cube of 240 held-out questions as well as it did
+    when it was written (its best layer's median error within 0.5 cm of the recorded one)."""
     path = os.path.join(ROOT, "docs", f"tinyvlm-L{layers}.pt")
     assert os.path.getsize(path) <= 2 * 2**20
-    payload = torch.load(path, weights_only=True)
+    payload = lira.read_checkpoint(path, fmt=train.VLM_FORMAT)
     cfg = LiraConfig(**{**payload["config"], "stem_channels": tuple(payload["config"][
         "stem_channels"])})
-    model = train.LanguageModel(cfg)
-    model.vlm.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()} | {
-        "query.tokens": model.vlm.query.tokens}, strict=True)
-    model.norm.load_state_dict({k: v.float() for k, v in payload["head"].items()})
+    model = train.GroundingModel(cfg)
+    model.vlm.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()}, strict=True)
+    model.head.load_state_dict({k: v.float() for k, v in payload["head"].items()})
     held = sim.cached_demos(12, sim.VQA_SEED + sim.VQA_HELD_OUT, train.sim_config(cfg), 0.3, 1,
                             str(tmp_path / "cache"), None, lambda m: None)
     acc = train.question_accuracy(model, held, 240, 1, torch.device("cpu"))
-    recorded = payload["accuracy"]["all"]["accuracy"]
-    assert acc["all"]["n"] == 240 and acc["all"]["accuracy"] >= recorded - 0.08, (acc, recorded)
-    assert acc["instruction"]["accuracy"] >= 0.9, acc["instruction"]
+    best = min(m["median_cm"] for m in acc["instruction"]["layers"])
+    recorded = min(m["median_cm"] for m in payload["accuracy"]["instruction"]["layers"])
+    assert acc["instruction"]["n"] == 80 and best <= recorded + 0.5, (best, recorded)
 
 
 # =============================================================================================
