@@ -2518,7 +2518,7 @@ def test_full_disk_while_caching_demos(tmp_path, capsys, monkeypatch):
 # The pretrained VLM stand-in: --pretrain, then --vlm frozen | lora | full
 # ---------------------------------------------------------------------------------------------
 
-PT_MODEL = ["--no-film", "--no-words-first", "--max-words", "14"]
+PT_MODEL = ["--no-film", "--no-words-first"]
 PT_FLAGS = flags(**SMALL) + PT_MODEL + flags(vqa_scenes=3, vqa_steps=6, vqa_batch=4,
                                              vqa_eval=12, workers=1, warmup=2, ckpt_every=3,
                                              log_every=100)
@@ -2673,7 +2673,7 @@ def test_a_vlm_of_another_vocabulary_is_refused_in_one_line(pretrained_vlm, tmp_
 
 
 @pytest.mark.parametrize("extra,needle", [
-    (["--words-first"], "--no-words-first"), (["--max-words", "13"], "--max-words"),
+    (["--words-first"], "--no-words-first"), (["--max-words", "10"], "--max-words"),
     (["--steps", "5"], "--steps"), (["--vlm", "frozen"], "--vlm"),
     (["--vqa-steps", "0"], "vqa_steps"), (["--vqa-scenes", "50001"], "vqa_scenes"),
     (["--vqa-lr", "0"], "vqa_lr"),
