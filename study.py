@@ -817,6 +817,7 @@ def parse(args):
 
 
 def main(argv=None) -> int:
+    train.code_commit()  # the code this study's runs are made of, read before they start
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help (0), or a flag argparse refused (2, said in one line)

@@ -22,6 +22,7 @@ import argparse
 import contextlib
 import csv
 import errno
+import functools
 import glob
 import json
 import math
@@ -832,9 +833,11 @@ def write_gif(clips: dict, out: str, scale: int = 3):
                        duration=50, loop=0)
 
 
+@functools.lru_cache(maxsize=None)
 def code_commit() -> str:
     """The git commit of this checkout ("+dirty" with uncommitted changes to tracked files),
-    or "unknown" outside a git checkout: what a run's results were produced by."""
+    or "unknown" outside a git checkout: what a run's results were produced by. Read once, when
+    main() starts, so that a commit made while the run goes on is not taken for its code."""
     here = os.path.dirname(os.path.abspath(__file__))
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
@@ -1297,6 +1300,7 @@ def interrupted_state(out: str, eval_only: bool) -> str:
 
 
 def main(argv=None) -> int:
+    code_commit()  # the code this run is made of, before anything can change it
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help (0), or a flag argparse refused (2, said in one line)
