@@ -636,6 +636,7 @@ class LiraPolicy(nn.Module):
         self.cfg = cfg
         self.vlm = TinyVLM(cfg)
         self.decoder = ActionDecoder(cfg)
+        self._queues = None  # select_actions' plans, one list per environment (reset)
         # Auxiliary heads, a training signal only (docs/recipe.md): aux_head regresses the named
         # cube and plate from each layer's pooled queries ("each": a probe per layer, so every
         # layer is supervised alike whatever the routing) or R^(L) ("last"); scene_head every
@@ -740,7 +741,7 @@ class LiraPolicy(nn.Module):
         observation fills it with its first n_action_steps actions (one batched forward for
         every environment that needs a plan), and each call pops one. sim.rollout uses this."""
         slots = list(range(len(observations))) if slots is None else list(slots)
-        queues = getattr(self, "_queues", None)
+        queues = self._queues
         if queues is None or len(slots) != len(observations) or not all(0 <= j < len(queues) for j in slots):
             raise ValueError(f"slots {slots} for {len(observations)} observations: expected one slot "
                              f"each, below the n of the last reset(n) "
@@ -756,7 +757,7 @@ class LiraPolicy(nn.Module):
     def select_action(self, observation: dict):
         """One env observation (its own dict: "agentview", "wrist" uint8 (S, S, 3), "proprio",
         "instruction") -> one action (A,). Call reset() at each episode's start."""
-        if getattr(self, "_queues", None) is None:
+        if self._queues is None:
             self.reset()
         return self.select_actions([observation])[0]
 

@@ -148,6 +148,13 @@ def study_manifest(cfg: LiraConfig, tcfg: TrainConfig, levels) -> dict:
     return json.loads(json.dumps({"model": model, "train": shared, "levels": list(levels)}))
 
 
+def manifest_diff(old: dict, new: dict) -> str:
+    """The settings two study manifests disagree on, comma-separated."""
+    diff = sorted(k for part in ("model", "train") for k in set(new[part]) | set(old.get(part, {}))
+                  if old.get(part, {}).get(k) != new[part].get(k))
+    return ", ".join(diff + (["levels"] if old.get("levels") != new["levels"] else []))
+
+
 def run_study(cfg: LiraConfig, tcfg: TrainConfig, opts: StudyOptions) -> int:
     """Runs the plan (runs finished here or recorded in the report are skipped), writing the
     report after each run; with opts.report_only, only the report."""
@@ -162,10 +169,7 @@ def run_study(cfg: LiraConfig, tcfg: TrainConfig, opts: StudyOptions) -> int:
         with open(path) as f:
             old = json.load(f)
         if old != manifest:
-            diff = sorted(k for part in ("model", "train") for k in manifest[part]
-                          if old.get(part, {}).get(k) != manifest[part][k])
-            diff += ["levels"] if old.get("levels") != manifest["levels"] else []
-            raise ValueError(f"{root} holds a study made with other settings ({', '.join(diff)}); "
+            raise ValueError(f"{root} holds a study made with other settings ({manifest_diff(old, manifest)}); "
                              f"use another --out or the same flags")
     else:
         write_json(manifest, path)
@@ -360,11 +364,8 @@ def read_study_report(report_dir: str, manifest: dict) -> list:
         raise ValueError(f"{path}: not a study report ({type(e).__name__}); move it away") from None
     old = report.get("manifest") or {}
     if old != manifest:
-        diff = sorted(k for part in ("model", "train") for k in set(manifest[part]) | set(old.get(part, {}))
-                      if old.get(part, {}).get(k) != manifest[part].get(k))
-        diff += ["levels"] if old.get("levels") != manifest["levels"] else []
         at = f"; its runs used commit {report['commit'][:12]}: re-run it there" if report.get("commit") else ""
-        raise ValueError(f"{path} holds a study made with other settings ({', '.join(diff)}){at}; "
+        raise ValueError(f"{path} holds a study made with other settings ({manifest_diff(old, manifest)}){at}; "
                          f"use another --report or the same flags")
     return report["runs"]
 
