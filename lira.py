@@ -1,12 +1,24 @@
 """LIRA: Local cross-layer Information Routing for vision-language-Action decoding.
 
-A reference implementation of the LIRA paper ("LIRA: Local Cross-Layer Information Routing for
-Vision-Language-Action Decoding"), read top to bottom next to the paper, in its order:
-configuration (LiraConfig, TOPOLOGIES); Sec. 3.1, the depth-aligned interface (TinyVLM,
-LiraQuery, split_features; gather_queries for HF VLMs); Sec. 3.2, local cross-layer routing
-(route_window: Eq. 1; BridgeAttention, ParallelFusionBlock: Eq. 2; ActionDecoder); Sec. 3.3,
-action prediction (the output head; l1_chunk_loss: Eq. 3); the policy (LiraPolicy); then
-tokenize, parameter_table and python lira.py.
+A reference implementation of the paper, to be read beside it. The method comes first, in the
+paper's order: Sec. 3.1 the depth-aligned interface (LiraQuery, split_features, gather_queries),
+Sec. 3.2 local cross-layer routing (route_window: Eq. 1; BridgeAttention, ParallelFusionBlock,
+ActionDecoder: Eq. 2), Sec. 3.3 action prediction (l1_chunk_loss: Eq. 3). Then the policy that
+joins a VLM to the decoder, the small VLM that stands in for the paper's (not the paper's), the
+checkpoint format, and, last, the training aids of the tiny recipe (not the paper's either).
+
+    camera images, instruction words           M learnable LIRA Query tokens
+               \\                                /
+        VLM input [task tokens (N); queries (M)] -> VLM layers 0 .. L-1
+                                 |  split each layer's hidden state
+              T^(l) (B, N, D): task tokens      R^(l) (B, M, D): LIRA Queries, every layer l
+                     |                              |
+                     |      route_window: R~^(i) = [R^(l) : |l - i| <= r], clipped   (Eq. 1)
+                     |                              |  (B, W*M, D)
+                     v                              v         proprio -> phi_p -> E^p (B, 1, D)
+    X^(0) --> PFB 0 --> PFB 1 --> ... --> PFB L-1 --> LayerNorm, Linear --> a^ (B, H, A)
+              PFB i: Bridge Attention of X to X, [R~^(i); E^p], T^(i); an FFN    (Eq. 2)
+                                          L1 to the expert's chunk a (B, H, A)   (Eq. 3)
 
 Symbols (used in every shape comment):
     B  batch                     L  VLM layers (= number of PFBs)
@@ -19,21 +31,8 @@ Symbols (used in every shape comment):
 Index convention: the paper indexes layers 1..L; the code indexes PFBs and VLM layers 0..L-1, so
 PFB i is matched to VLM layer i, i.e. to HF ``hidden_states[i + 1]`` (0 is the embedding output).
 
-Training: Eq. 3 alone with aux_dim = scene_dim = 0 (paper_sized); the tiny preset, its VLM trained
-from scratch, adds two auxiliary L1 terms the paper does not have (docs/recipe.md says why).
-
-Shape trace of LiraConfig.paper_sized() (D=896, L=24, M=64, H=8, A=7, d=512, N = 2 cameras x
-16^2 patches + 32 words = 544; test_paper_sized_preset_shapes checks it):
-    VLM input              (B, 544 + 64, 896): the task tokens, then the M LIRA Query tokens
-    hidden states          25 x (B, 608, 896): the embeddings, then one per VLM layer
-    split_features         T^(l) (B, 544, 896) per layer; R stacked (B, 24, 64, 896)
-    PFB i, Action Queries  X (B, 8, 512) attend to 8 self keys, W*64 routed query keys R~^(i)
-                           + 1 proprio key E^p (PFB 0: layers [0, 1], 128 + 1; PFB 5: [4, 5, 6],
-                           192 + 1; PFB 23: [22, 23], 128 + 1), and 544 task keys T^(i)
-    output head            (B, 8, 512) -> (B, 8, 7)
-
-route_window, gather_queries and l1_chunk_loss depend on torch alone: paste them elsewhere.
-Nothing runs on import; python lira.py prints routing tables, E^p shares, parameters, timings.
+route_window, gather_queries and l1_chunk_loss need torch alone: paste them elsewhere. Nothing
+runs on import; ``python lira.py`` prints the routing tables and the parameter counts.
 """
 
 from __future__ import annotations
@@ -41,8 +40,7 @@ from __future__ import annotations
 import math
 import os
 import re
-import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Sequence
 
 import numpy as np
@@ -55,20 +53,17 @@ import torch.nn.functional as F
 # Configuration
 # ---------------------------------------------------------------------------------------------
 
-# Routing topologies as data: the window widths of Table 7 and the query-budget control of
-# Table 5, each (layers before, layers after) the matched layer (None: cfg.radius both sides).
-# Even widths put the extra layer on the deeper side (our choice); all are clipped as Eq. 1.
-TOPOLOGIES = {
-    "one-to-one": (0, 0),  # VLA-Adapter: the matched layer only
-    "lira": None,  # Eq. 1: {l : |l - i| <= r}, r = cfg.radius
-    "two-layer": (0, 1),  # {i, i+1}
-    "four-layer": (1, 2),  # {i-1, ..., i+2}
-    "global": "all",  # every VLM layer feeds every PFB
-    "last-layer": "last",  # every PFB gets the last layer's queries
+# Routings as data: PFB i's window, the (centre, r) route_window takes, given L and cfg.radius.
+# Table 7's widths and Table 5's query-budget control; even widths put the extra layer on the
+# deeper side (our choice). route_window clips every window as Eq. 1 does.
+ROUTINGS = {
+    "one-to-one": lambda i, L, r: (i, 0),  # VLA-Adapter: the matched layer only
+    "lira": lambda i, L, r: (i, r),  # Eq. 1: {l : |l - i| <= r}
+    "two-layer": lambda i, L, r: (i, (0, 1)),  # {i, i+1}
+    "four-layer": lambda i, L, r: (i, (1, 2)),  # {i-1, ..., i+2}
+    "global": lambda i, L, r: (i, L - 1),  # every layer feeds every PFB
+    "last-layer": lambda i, L, r: (L - 1, 0),  # every PFB reads the last layer's M queries
 }
-BRIDGE_FORMS = ("separate", "joint")  # Bridge Attention: see BridgeAttention
-CONDITIONS = ("both", "task", "query")  # what a PFB attends to besides itself (Fig. 3 ablation)
-AUX_READS = ("each", "last")  # what aux_head reads (LiraConfig.aux_layers)
 
 
 def _opt(default, help: str):
@@ -79,71 +74,60 @@ def _opt(default, help: str):
 @dataclass
 class LiraConfig:
     """The model. Class defaults are the tiny preset; paper_sized() gives the paper's sizes."""
-    # --- observations --------------------------------------------------------------------
+    # --- observations: two cameras (agentview, wrist), the instruction, proprio ---------------
     image_size: int = _opt(64, "camera image side in pixels (both cameras, square)")
-    n_cameras: int = _opt(2, "cameras: third-person (agentview) and gripper (wrist); must be 2")
     patch_size: int = _opt(32, "pixels per patch side: (image_size / patch_size)^2 patches each")
     stem_channels: tuple = _opt((16, 32), "channels of the stride-2 conv stem; none = ViT patchify")
     keypoints: int = _opt(16, "spatial-softmax keypoint tokens per camera (0 = none)")
-    film: bool = _opt(True, "the instruction modulates the conv stem (FiLM); needs a stem")
     max_words: int = _opt(12, "instruction tokens, padded (sim's longest instruction has 12)")
-    words_first: bool = _opt(True, "VLM input [words; cameras; queries], not [cameras; words; ...]")
     proprio_dim: int = _opt(4, "P, proprio dim (sim.PROPRIO_DIM)")
-    # --- VLM stand-in ----------------------------------------------------------------------
+    # --- the VLM stand-in -----------------------------------------------------------------------
     width: int = _opt(64, "D, VLM width")
     layers: int = _opt(4, "L, VLM layers = Parallel Fusion Blocks")
     heads: int = _opt(4, "VLM attention heads")
     mlp_hidden: int = _opt(128, "VLM MLP hidden width")
     lora_rank: int = _opt(0, "LoRA rank on the linear maps of every VLM layer (0 = none)")
     queries: int = _opt(8, "M, LIRA Query tokens")
-    # --- action decoder ----------------------------------------------------------------------
+    # --- the action decoder and its routing (Sec. 3.2) ------------------------------------------
     chunk: int = _opt(8, "H, actions predicted per call")
     action_dim: int = _opt(4, "A, action dim (sim.ACTION_DIM)")
     decoder_width: int = _opt(64, "d, decoder width")
     decoder_heads: int = _opt(4, "decoder attention heads")
     decoder_mlp_hidden: int = _opt(128, "decoder FFN hidden width")
-    # --- routing (Sec. 3.2) ------------------------------------------------------------------
-    routing: str = _opt("lira", "the layers each PFB reads: " + ", ".join(TOPOLOGIES))
+    routing: str = _opt("lira", "the layers each PFB reads: " + ", ".join(ROUTINGS))
     radius: int = _opt(1, "r of Eq. 1 (routing lira only)")
     bridge: str = _opt("separate", "Bridge Attention: separate softmaxes or one joint softmax")
-    condition: str = _opt("both", "what a PFB reads: both, task (T, E^p) or query ([R~; E^p])")
-    # --- auxiliary heads (not in the paper; a training signal only; 0 = off) -------------------
-    aux_dim: int = _opt(12, "aux_head target size: the named cube and plate (train.aux_targets)")
-    scene_dim: int = _opt(24, "scene_head target size: every object, from the keypoints")
+    # --- training aids of the tiny recipe, not the paper's (the end of this file) ---------------
+    film: bool = _opt(True, "the instruction modulates the conv stem (FiLM); needs a stem")
+    words_first: bool = _opt(True, "VLM input [words; cameras; queries], not [cameras; words; ...]")
+    aux_dim: int = _opt(12, "aux_head target size: the named cube and plate (0 = off)")
+    scene_dim: int = _opt(24, "scene_head target size: every object, from the keypoints (0 = off)")
     aux_weight: float = _opt(1.0, "weight of the auxiliary L1 terms in the loss")
-    aux_layers: str = _opt("each", "aux_head reads each layer's queries (one probe each) or last")
 
     def __post_init__(self):
         c = self.stem_channels
-        if isinstance(c, (str, bytes)) or not hasattr(c, "__iter__") or any(
-                isinstance(k, bool) or not isinstance(k, int) or k < 1 for k in c):
+        if not isinstance(c, (tuple, list)) or any(type(k) is not int or k < 1 for k in c):
             raise ValueError(f"stem_channels={c!r}: expected positive integers, e.g. (16, 32)")
         self.stem_channels = tuple(c)
         for f in fields(self):
-            v = getattr(self, f.name)
-            if f.type == "int" and (isinstance(v, bool) or not isinstance(v, int)):
-                raise ValueError(f"{f.name}={v!r}: expected an integer")
-            lo = 0 if f.name in ("radius", "keypoints", "aux_dim", "scene_dim", "lora_rank") else 1
-            if f.type == "int" and v < lo:
-                raise ValueError(f"{f.name}={v}: expected an integer >= {lo}")
-        for name, allowed in (("routing", TOPOLOGIES), ("bridge", BRIDGE_FORMS),
-                              ("condition", CONDITIONS), ("aux_layers", AUX_READS)):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name}={getattr(self, name)!r}: expected one of {list(allowed)}")
-        w = self.aux_weight
+            v, lo = getattr(self, f.name), 0 if f.name in ZERO_OK else 1
+            if f.type == "int" and (type(v) is not int or v < lo):
+                raise ValueError(f"{f.name}={v!r}: expected an integer >= {lo}")
         for bad, message in (
-                (self.n_cameras != 2, f"n_cameras={self.n_cameras}: expected 2 (sim.py renders "
-                                      f"agentview and wrist)"),
-                (isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w)
-                 or w < 0, f"aux_weight={w!r}: expected a finite number >= 0"),
+                (self.routing not in ROUTINGS, f"routing={self.routing!r}: expected one of "
+                                               f"{list(ROUTINGS)}"),
+                (self.bridge not in BRIDGE_FORMS, f"bridge={self.bridge!r}: expected one of "
+                                                  f"{list(BRIDGE_FORMS)}"),
+                (type(self.aux_weight) not in (int, float) or not 0 <= self.aux_weight < math.inf,
+                 f"aux_weight={self.aux_weight!r}: expected a finite number >= 0"),
                 (self.image_size % self.patch_size, f"image_size={self.image_size} is not a "
                  f"multiple of patch_size={self.patch_size}: change one of them"),
                 (self.patch_size % 2 ** len(self.stem_channels), f"patch_size={self.patch_size}"
                  f" must be a multiple of the stem's downsampling 2^{len(self.stem_channels)}"),
                 (self.width % self.heads or self.decoder_width % self.decoder_heads,
                  "width must be divisible by heads and decoder_width by decoder_heads"),
-                (self.scene_dim and not self.keypoints, "scene_dim > 0 reads the keypoints: set "
-                 "keypoints > 0 or scene_dim=0"),
+                (self.scene_dim and not self.keypoints, "scene_dim > 0 reads the keypoints: "
+                 "set keypoints > 0 or scene_dim=0"),
                 ((self.film or self.keypoints) and not self.stem_channels, "film and keypoints "
                  "act on conv-stem features: set stem_channels or film=False, keypoints=0")):
             if bad:
@@ -151,7 +135,7 @@ class LiraConfig:
 
     @classmethod
     def tiny(cls, **overrides) -> "LiraConfig":
-        """Trains on a laptop CPU in minutes: 64 px, D=64, L=4, M=8, auxiliary heads on."""
+        """Trains on a laptop CPU in minutes: 64 px, D=64, L=4, M=8, with the training aids."""
         return cls(**overrides)
 
     @classmethod
@@ -161,8 +145,8 @@ class LiraConfig:
         The paper (Sec. 4.1): M=64, r=1, two cameras, a PFB per VLM layer. Qwen2.5-0.5B's config:
         D=896, L=24, 14 heads, MLP 4864 (its SwiGLU and 2 KV heads not reproduced). VLA-Adapter's
         code: H=8, A=7, P=8 (LIBERO), 224 px in 14 px patches, 8 decoder heads. Ours: d=512, FFN
-        2048, 32 words. It keeps this file's decoder choices, so it is not VLA-Adapter's
-        decoder: docs/vla-adapter.md lists every difference."""
+        2048, 32 words. No training aid. docs/vla-adapter.md lists every difference from
+        VLA-Adapter's decoder."""
         sizes = dict(image_size=224, patch_size=14, stem_channels=(), keypoints=0, film=False,
                      words_first=False, max_words=32, width=896, layers=24, heads=14,
                      mlp_hidden=4864, queries=64, chunk=8, action_dim=7, proprio_dim=8,
@@ -175,126 +159,17 @@ class LiraConfig:
         return self.image_size // self.patch_size
 
     @property
-    def n_task(self) -> int:  # N: task tokens per sample
-        return self.n_cameras * (self.grid ** 2 + self.keypoints) + self.max_words
+    def n_task(self) -> int:  # N: task tokens per sample, two cameras and the words
+        return 2 * (self.grid ** 2 + self.keypoints) + self.max_words
+
+
+ZERO_OK = ("radius", "keypoints", "aux_dim", "scene_dim", "lora_rank")  # int fields that may be 0
+BRIDGE_FORMS = ("separate", "joint")  # Bridge Attention: see BridgeAttention
 
 
 # ---------------------------------------------------------------------------------------------
-# Sec. 3.1: the VLM, its LIRA Query tokens, and the features T^(l), R^(l)
+# Sec. 3.1: the depth-aligned interface: LIRA Query tokens and the features T^(l), R^(l)
 # ---------------------------------------------------------------------------------------------
-
-# The paper's VLM is a Prismatic-style ViT + Qwen2.5-0.5B. None can be downloaded here, so a small
-# VLM of the same shape (tokens in, L+1 hidden states out, HF convention) is trained with the
-# policy, or pretrained first (train.py --pretrain). `attention` also serves Bridge Attention.
-
-def attention(q, k, v, mask=None):
-    """Batch-first attention: q (B, h, Sq, hs), k/v (B, h, Sk, hs), bool mask (True: attend)."""
-    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-
-
-class LoRALinear(nn.Linear):
-    """nn.Linear plus an optional low-rank update (LoRA): y = W x + b + B A x, scale 1 (our
-    choice). B starts at zero: a pretrained W unchanged; rank 0 is nn.Linear exactly."""
-
-    def __init__(self, n_in: int, n_out: int, rank: int = 0):
-        super().__init__(n_in, n_out)
-        self.lora_a = nn.Parameter(torch.randn(rank, n_in) / math.sqrt(n_in)) if rank else None
-        self.lora_b = nn.Parameter(torch.zeros(n_out, rank)) if rank else None
-
-    def forward(self, x):
-        y = super().forward(x)
-        return y if self.lora_a is None else y + (x @ self.lora_a.T) @ self.lora_b.T
-
-
-class SelfAttention(nn.Module):
-    def __init__(self, dim: int, heads: int, rank: int = 0):
-        super().__init__()
-        self.heads = heads
-        self.qkv = LoRALinear(dim, 3 * dim, rank)
-        self.proj = LoRALinear(dim, dim, rank)
-
-    def forward(self, x, mask=None):
-        B, S, C = x.shape
-        q, k, v = self.qkv(x).split(C, dim=2)
-        q, k, v = (t.view(B, S, self.heads, C // self.heads).transpose(1, 2) for t in (q, k, v))
-        y = attention(q, k, v, mask)  # (B, heads, S, hs)
-        return self.proj(y.transpose(1, 2).reshape(B, S, C))  # (B, S, C)
-
-
-class MLP(nn.Module):
-    def __init__(self, dim: int, hidden: int, rank: int = 0):
-        super().__init__()
-        self.fc = LoRALinear(dim, hidden, rank)
-        self.proj = LoRALinear(hidden, dim, rank)
-
-    def forward(self, x):
-        return self.proj(F.gelu(self.fc(x)))
-
-
-class VLMLayer(nn.Module):
-    """One pre-norm transformer layer of the VLM stand-in."""
-
-    def __init__(self, cfg: LiraConfig):
-        super().__init__()
-        self.ln1, self.ln2 = nn.LayerNorm(cfg.width), nn.LayerNorm(cfg.width)
-        self.attn = SelfAttention(cfg.width, cfg.heads, cfg.lora_rank)
-        self.mlp = MLP(cfg.width, cfg.mlp_hidden, cfg.lora_rank)
-
-    def forward(self, x, mask):
-        x = x + self.attn(self.ln1(x), mask)
-        x = x + self.mlp(self.ln2(x))
-        return x
-
-
-def images_to_float(images: torch.Tensor) -> torch.Tensor:
-    """The one place images change type: uint8 (B, px, px, 3) -> float (B, 3, px, px) in [-1, 1]."""
-    if images.dtype != torch.uint8 or images.dim() != 4 or images.shape[-1] != 3:
-        raise ValueError(f"images: expected uint8 (B, px, px, 3), got {images.dtype} "
-                         f"{tuple(images.shape)}")
-    return images.permute(0, 3, 1, 2).float().div(127.5).sub(1.0)  # (B, 3, px, px)
-
-
-class VisionEncoder(nn.Module):
-    """One camera -> task tokens: a conv stem (FiLM-modulated by the instruction), patch tokens,
-    then K spatial-softmax keypoint tokens (the expected (x, y) of K maps: sub-patch positions
-    of small objects). stem_channels=() and keypoints=0 give a plain ViT patch embedding.
-    forward(img (B, 3, px, px), text_summary (B, D)) -> (B, grid^2 + K, D), keypoints (B, K, 2)."""
-
-    def __init__(self, cfg: LiraConfig):
-        super().__init__()
-        chans = (3,) + cfg.stem_channels
-        self.stem = nn.ModuleList(nn.Conv2d(c_in, c_out, 3, stride=2, padding=1)
-                                  for c_in, c_out in zip(chans[:-1], chans[1:]))
-        self.film = nn.Linear(cfg.width, 2 * chans[1]) if cfg.film else None
-        k = cfg.patch_size // 2 ** len(cfg.stem_channels)
-        self.patchify = nn.Conv2d(chans[-1], cfg.width, k, stride=k)
-        self.pos = nn.Parameter(torch.randn(cfg.grid ** 2, cfg.width) * 0.02)
-        self.keypoints = nn.Conv2d(chans[-1], cfg.keypoints, 1) if cfg.keypoints else None
-        if self.keypoints is not None:
-            self.kp_embed = nn.Parameter(torch.randn(cfg.keypoints, cfg.width) * 0.02)
-            self.kp_proj = nn.Linear(2, cfg.width)
-            # starts sharp: under a flat softmax the gradient that moves a keypoint is ~1/(h*w)
-            self.kp_log_temp = nn.Parameter(torch.tensor(math.log(10.0)))
-
-    def forward(self, img, text_summary):
-        x = img  # (B, 3, px, px)
-        for j, conv in enumerate(self.stem):
-            x = F.relu(conv(x))  # (B, C, px/2^(j+1), px/2^(j+1))
-            if j == 0 and self.film is not None:
-                gamma, beta = self.film(text_summary)[:, :, None, None].chunk(2, dim=1)
-                x = x * (1 + gamma) + beta  # (B, C, s, s)
-        tokens = self.patchify(x).flatten(2).transpose(1, 2) + self.pos  # (B, grid^2, D)
-        if self.keypoints is None:
-            return tokens, None
-        B, _, h, w = x.shape
-        logits = self.keypoints(x).flatten(2) * self.kp_log_temp.exp()  # (B, K, h*w)
-        heat = logits.softmax(dim=-1)
-        grid_y, grid_x = torch.meshgrid(torch.linspace(-1, 1, h, device=x.device),
-                                        torch.linspace(-1, 1, w, device=x.device), indexing="ij")
-        coords = torch.stack([grid_x.flatten(), grid_y.flatten()], dim=-1)  # (h*w, 2)
-        kp = heat @ coords  # (B, K, 2): expected image coordinates
-        return torch.cat([tokens, self.kp_proj(kp) + self.kp_embed], dim=1), kp  # (B, grid^2+K, D)
-
 
 class LiraQuery(nn.Module):
     """M learnable LIRA Query tokens appended to the VLM input (Sec. 3.1)."""
@@ -305,52 +180,6 @@ class LiraQuery(nn.Module):
 
     def forward(self, B: int):
         return self.tokens.expand(B, -1, -1)  # (B, M, D)
-
-
-class TinyVLM(nn.Module):
-    """Prismatic-style stand-in: [word; camera; LIRA Query tokens] -> L layers (tiny default).
-
-    Causal attention with padded words masked, as in the Qwen2.5 it stands for: the queries,
-    last, see everything. cfg.words_first puts the words first, so camera tokens can attend to
-    them (our choice for a VLM trained from scratch). No final norm: all L+1 states are alike.
-    forward -> (hidden: L+1 states (B, N+M, D), index 0 = embeddings, as HF returns them;
-    task_valid (B, N), False at padded words; keypoints, per camera)."""
-
-    def __init__(self, cfg: LiraConfig):
-        super().__init__()
-        self.cfg = cfg
-        self.cameras = nn.ModuleList(VisionEncoder(cfg) for _ in range(cfg.n_cameras))
-        self.word_embed = nn.Embedding(len(VOCAB), cfg.width)
-        self.word_pos = nn.Parameter(torch.randn(cfg.max_words, cfg.width) * 0.02)
-        self.query = LiraQuery(cfg)
-        self.layers = nn.ModuleList(VLMLayer(cfg) for _ in range(cfg.layers))
-
-    def forward(self, images: Sequence[torch.Tensor], words: torch.Tensor):
-        B = words.shape[0]
-        word_valid = words != 0  # (B, max_words)
-        w = self.word_embed(words)  # (B, max_words, D)
-        summary = (w * word_valid[..., None]).sum(1) / word_valid.sum(1, keepdim=True).clamp(min=1)
-        cams = [enc(images_to_float(img), summary) for enc, img in zip(self.cameras, images)]
-        image_tokens = [c for c, _ in cams]
-        image_valid = torch.ones(B, sum(c.shape[1] for c in image_tokens), dtype=torch.bool,
-                                 device=words.device)  # (B, cams*(grid^2+K))
-        parts = [(w + self.word_pos, word_valid), (torch.cat(image_tokens, 1), image_valid)]
-        parts = parts if self.cfg.words_first else parts[::-1]  # words first, or cameras first
-        task_valid = torch.cat([v for _, v in parts], dim=1)  # (B, N)
-        x = torch.cat([t for t, _ in parts] + [self.query(B)], dim=1)  # (B, S = N+M, D)
-        S = x.shape[1]
-        queries_valid = torch.ones(B, self.cfg.queries, dtype=torch.bool, device=x.device)
-        valid = torch.cat([task_valid, queries_valid], dim=1)  # (B, S)
-        causal = torch.ones(S, S, dtype=torch.bool, device=x.device).tril()
-        # every position may attend to itself, so that no softmax row is all masked (an empty
-        # instruction, words first); padded positions are never keys for anything else
-        mask = (causal[None, None] & valid[:, None, None, :]) | torch.eye(
-            S, dtype=torch.bool, device=x.device)  # (B, 1, S, S)
-        hidden = [x]
-        for layer in self.layers:
-            x = layer(x, mask)
-            hidden.append(x)
-        return tuple(hidden), task_valid, [kp for _, kp in cams]
 
 
 def split_features(hidden_state: torch.Tensor, M: int):
@@ -402,7 +231,9 @@ def route_window(layers, i, r=1):
     i:      0-based PFB index, any integer-like value (e.g. numpy.int64).
     r:      radius, an integer >= 0 (0 = VLA-Adapter's one-to-one), or (before, after).
     returns (B, W*M, D), W = |W_r(i)|: 3M inside, 2M at the ends for r = 1. A stacked,
-    contiguous input gives a view (no copy).
+    contiguous input gives a view (no copy). The order of the routed layers matters only to a
+    head that gives its keys positions (RoPE, learned position embeddings); plain attention,
+    as in BridgeAttention, is invariant to it.
     """
     import operator
 
@@ -433,28 +264,19 @@ def route_window(layers, i, r=1):
     return layers[:, lo:hi + 1].reshape(B, (hi - lo + 1) * M, D)  # (B, W, M, D) -> (B, W*M, D)
 
 
-def pfb_window(cfg: LiraConfig, i: int):
-    """(centre, r) such that route_window(R, centre, r) is PFB i's routed R~^(i) under
-    cfg.routing. Every topology is a window: last-layer is radius 0 around layer L-1."""
-    topo = TOPOLOGIES[cfg.routing]
-    if topo is None:
-        return i, cfg.radius
-    if topo == "all":
-        return i, cfg.layers - 1
-    if topo == "last":
-        return cfg.layers - 1, 0
-    return i, topo
+def routing_windows(cfg: LiraConfig) -> list:
+    """Per PFB i, the (centre, r) such that route_window(R, centre, r) is its R~^(i)."""
+    return [ROUTINGS[cfg.routing](i, cfg.layers, cfg.radius) for i in range(cfg.layers)]
 
 
 def routing_table(cfg: LiraConfig) -> list:
-    """[(PFB i, routed layers, query tokens, keys attended)] for printing and tests."""
+    """[(PFB i, routed layers, query tokens, keys attended)]: X, [R~; E^p] and T."""
     ids = torch.arange(cfg.layers).view(1, cfg.layers, 1, 1)  # (1, L, 1, 1): each entry its layer
     rows = []
-    for i in range(cfg.layers):
-        layers = route_window(ids, *pfb_window(cfg, i)).flatten().tolist()
-        n_query = len(layers) * cfg.queries if cfg.condition != "task" else 0
-        n_task = cfg.n_task if cfg.condition != "query" else 0
-        rows.append((i, layers, n_query, cfg.chunk + (n_query + 1) + n_task))  # X + [R~; E^p] + T
+    for i, (centre, r) in enumerate(routing_windows(cfg)):
+        layers = route_window(ids, centre, r).flatten().tolist()
+        n_query = len(layers) * cfg.queries
+        rows.append((i, layers, n_query, cfg.chunk + n_query + 1 + cfg.n_task))
     return rows
 
 
@@ -468,23 +290,28 @@ def proprio_share(cfg: LiraConfig) -> list:
 # Sec. 3.2, Eq. 2: Bridge Attention, the Parallel Fusion Blocks and the decoder
 # ---------------------------------------------------------------------------------------------
 
+def attention(q, k, v, mask=None):
+    """Batch-first attention: q (B, h, Sq, hs), k/v (B, h, Sk, hs), bool mask (True: attend)."""
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+
+
 class BridgeAttention(nn.Module):
     """Action Queries X attend to themselves, to [R~^(i); E^p], and to T^(i) behind tanh(g).
 
     The paper names only self- and cross-attention (Sec. 3.1); the three key sets and the gate
     g (0 at init) come from VLA-Adapter. cfg.bridge picks the form, with the same parameters:
     "separate" (default, our choice): y = W_o[attn(X,X) + attn(X,[R~;E^p]) + tanh(g) attn(X,T)],
-        so the gate shuts T out at init and a wider window does not dilute X or T (only E^p).
-    "joint" (VLA-Adapter's code): one softmax over [X; R~; E^p; T], tanh(g) scaling T's logits.
+        so the gate shuts T out at init and a wider window dilutes only E^p, not X or T.
+    "joint" (VLA-Adapter's code): one softmax over [X; R~; E^p; T], tanh(g) scaling T's logits,
+        so every key set competes.
     Ours in both: padded words are masked out of T, and the conditioning features get a
-    LayerNorm (VLM layers differ in scale). cfg.condition drops R~ ("task") or T ("query").
-    With record = True, routed_weights keeps the attention over [R~; E^p] (B, heads, H, W*M+1).
+    LayerNorm (VLM layers differ in scale).
     """
 
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         d, D = cfg.decoder_width, cfg.width
-        self.heads, self.form, self.condition = cfg.decoder_heads, cfg.bridge, cfg.condition
+        self.heads, self.form = cfg.decoder_heads, cfg.bridge
         self.q = nn.Linear(d, d)
         self.kv_self = nn.Linear(d, 2 * d)
         self.kv_query = nn.Linear(D, 2 * d)
@@ -492,51 +319,41 @@ class BridgeAttention(nn.Module):
         self.ln_query, self.ln_task = nn.LayerNorm(D), nn.LayerNorm(D)
         self.gate = nn.Parameter(torch.zeros(1))  # g
         self.proj = nn.Linear(d, d)
-        self.record, self.routed_weights = False, None
 
-    def _heads(self, t):
+    def split_heads(self, t):
         B, S, C = t.shape
         return t.view(B, S, self.heads, C // self.heads).transpose(1, 2)  # (B, heads, S, hs)
 
+    def keys(self, x, task, cond):
+        """q, then (k, v) of X, of [R~; E^p] and of T, each (B, heads, S, hs)."""
+        q = self.split_heads(self.q(x))  # (B, heads, H, hs)
+        kv = [self.kv_self(x), self.kv_query(self.ln_query(cond)), self.kv_task(self.ln_task(task))]
+        return q, [tuple(self.split_heads(t) for t in y.chunk(2, dim=-1)) for y in kv]
+
     def forward(self, x, task, cond, task_valid):
-        # x (B, H, d); task T^(i) (B, N, D); cond [R~^(i); E^p] (B, W*M+1, D), or E^p alone
-        # (B, 1, D) with condition="task"; task_valid (B, N)
+        # x (B, H, d); task T^(i) (B, N, D); cond [R~^(i); E^p] (B, W*M+1, D); task_valid (B, N)
         B, H, d = x.shape
-        q = self._heads(self.q(x))  # (B, heads, H, hs)
-        k_s, v_s = (self._heads(t) for t in self.kv_self(x).chunk(2, dim=-1))  # (B, heads, H, hs)
-        k_c, v_c = (self._heads(t) for t in self.kv_query(self.ln_query(cond)).chunk(2, dim=-1))
-        use_task = self.condition != "query"
-        if use_task:
-            k_t, v_t = (self._heads(t) for t in self.kv_task(self.ln_task(task)).chunk(2, dim=-1))
-            task_mask = task_valid[:, None, None, :]  # (B, 1, 1, N)
-        gate = torch.tanh(self.gate)
+        q, ((k_s, v_s), (k_c, v_c), (k_t, v_t)) = self.keys(x, task, cond)
+        task_mask, gate = task_valid[:, None, None, :], torch.tanh(self.gate)  # (B, 1, 1, N)
         if self.form == "separate":
-            y = attention(q, k_s, v_s) + attention(q, k_c, v_c)  # (B, heads, H, hs)
-            if use_task:
-                y = y + gate * attention(q, k_t, v_t, task_mask)
-            if self.record:
-                self.routed_weights = attention_weights(q, k_c).detach()  # (B, heads, H, W*M+1)
+            y = attention(q, k_s, v_s) + attention(q, k_c, v_c) + gate * attention(
+                q, k_t, v_t, task_mask)  # (B, heads, H, hs)
         else:  # joint: scaling the task keys by tanh(g) scales their logits q.k by tanh(g)
-            keys, values = [k_s, k_c], [v_s, v_c]
-            mask = [torch.ones(B, 1, 1, H + k_c.shape[2], dtype=torch.bool, device=x.device)]
-            if use_task:
-                keys.append(gate * k_t), values.append(v_t)
-                mask.append(task_mask.expand(B, 1, 1, -1))
-            k, v = torch.cat(keys, 2), torch.cat(values, 2)  # (B, heads, S, hs): S keys in all
-            mask = torch.cat(mask, 3)  # (B, 1, 1, S)
+            k = torch.cat([k_s, k_c, gate * k_t], 2)  # (B, heads, S, hs), S = H + W*M+1 + N
+            v = torch.cat([v_s, v_c, v_t], 2)
+            mask = F.pad(task_mask, (H + k_c.shape[2], 0), value=True)  # (B, 1, 1, S)
             y = attention(q, k, v, mask)  # (B, heads, H, hs)
-            if self.record:
-                w = attention_weights(q, k, mask)  # (B, heads, H, S)
-                self.routed_weights = w[..., H:H + k_c.shape[2]].detach()  # (B, heads, H, W*M+1)
         return self.proj(y.transpose(1, 2).reshape(B, H, d))  # (B, H, d)
 
 
-def attention_weights(q, k, mask=None):
-    """softmax(q k^T / sqrt(hs)) of ``attention``, for diagnostics: (B, h, Sq, Sk)."""
-    logits = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])  # (B, h, Sq, Sk)
-    if mask is not None:
-        logits = logits.masked_fill(~mask, float("-inf"))
-    return logits.softmax(dim=-1)
+class MLP(nn.Module):
+    def __init__(self, dim: int, hidden: int, rank: int = 0):
+        super().__init__()
+        self.fc = LoRALinear(dim, hidden, rank)
+        self.proj = LoRALinear(hidden, dim, rank)
+
+    def forward(self, x):
+        return self.proj(F.gelu(self.fc(x)))
 
 
 class ParallelFusionBlock(nn.Module):
@@ -557,19 +374,18 @@ class ParallelFusionBlock(nn.Module):
 class ActionDecoder(nn.Module):
     """Action Queries X^(0) -> L PFBs (Eq. 2) -> output head (Sec. 3.3) -> (B, H, A).
 
-    PFB i gets the depth-aligned T^(i) and R~^(i) = route_window(R, *pfb_window(cfg, i)).
-    X^(0) has one distinct learned row per chunk step (our choice; VLA-Adapter's head starts
-    from H equal rows). The output head of Sec. 3.3 is the last line of forward: a LayerNorm,
-    then a linear map d -> A.
+    windows: per PFB i the (centre, r) of its route_window (routing_windows(cfg)); T^(i) stays
+    depth-aligned whatever the windows. X^(0) has one distinct learned row per chunk step (our
+    choice; VLA-Adapter's head starts from H equal rows). The output head of Sec. 3.3 is the
+    last line of forward: a LayerNorm, then a linear map d -> A.
     """
 
-    def __init__(self, cfg: LiraConfig):
+    def __init__(self, cfg: LiraConfig, windows: Sequence):
         super().__init__()
-        self.windows = [pfb_window(cfg, i) for i in range(cfg.layers)]  # (centre, r) per PFB
-        self.use_queries = cfg.condition != "task"
+        self.windows = list(windows)
         self.action_queries = nn.Parameter(torch.randn(cfg.chunk, cfg.decoder_width) * 0.02)
         self.proprio = nn.Linear(cfg.proprio_dim, cfg.width)  # phi_p
-        self.blocks = nn.ModuleList(ParallelFusionBlock(cfg) for _ in range(cfg.layers))
+        self.blocks = nn.ModuleList(ParallelFusionBlock(cfg) for _ in self.windows)
         self.ln_out = nn.LayerNorm(cfg.decoder_width)
         self.head = nn.Linear(cfg.decoder_width, cfg.action_dim)
 
@@ -579,11 +395,9 @@ class ActionDecoder(nn.Module):
         e_p = self.proprio(proprio)[:, None]  # (B, 1, D)
         x = self.action_queries.expand(B, -1, -1)  # (B, H, d)
         for i, (block, (centre, r)) in enumerate(zip(self.blocks, self.windows)):
-            cond = e_p
-            if self.use_queries:
-                routed = route_window(query_feats, centre, r)  # (B, W*M, D), Eq. 1
-                cond = torch.cat([routed, e_p], dim=1)  # (B, W*M+1, D)
-            x = block(x, task_feats[i], cond, task_valid)  # Eq. 2: T^(i) stays depth-aligned
+            routed = route_window(query_feats, centre, r)  # (B, W*M, D): Eq. 1
+            cond = torch.cat([routed, e_p], dim=1)  # (B, W*M+1, D)
+            x = block(x, task_feats[i], cond, task_valid)  # Eq. 2
         return self.head(self.ln_out(x))  # (B, H, d) -> (B, H, A)
 
 
@@ -607,71 +421,47 @@ def l1_chunk_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------------------------
-# The policy: VLM + decoder, normalisation, training and inference
+# The policy: VLM + decoder, normalisation, training (Eq. 3) and step-wise inference
 # ---------------------------------------------------------------------------------------------
 
-class LayerwiseLinear(nn.Module):
-    """L independent linear maps, one per layer read: (B, L, n_in) -> (B, L, n_out)."""
-
-    def __init__(self, n_layers: int, n_in: int, n_out: int):
-        super().__init__()
-        self.weight = nn.Parameter(torch.randn(n_layers, n_in, n_out) * 0.02)
-        self.bias = nn.Parameter(torch.zeros(n_layers, n_out))
-
-    def forward(self, x):
-        return torch.einsum("bli,lio->blo", x, self.weight) + self.bias  # (B, L, n_out)
-
-
 class LiraPolicy(nn.Module):
-    """TinyVLM + ActionDecoder, with normalisation statistics stored as buffers.
+    """TinyVLM + ActionDecoder, with the normalisation statistics as buffers.
 
     batch keys: "agentview", "wrist" uint8 (B, px, px, 3); "proprio" (B, P); "words" (B,
-    max_words) from tokenize, or "instruction" (B str); for training "actions" (B, H, A) raw,
-    "aux_target", "scene_target". Actions and proprio are z-scored with the training data's
-    statistics and Eq. 3 is applied to z-scored actions (our choice; VLA-Adapter maps each
-    dimension's q01 and q99 to -1 and 1)."""
+    max_words) from tokenize, or "instruction" (B str); for training "actions" (B, H, A) raw.
+    Actions and proprio are z-scored with the training data's statistics and Eq. 3 is applied
+    to z-scored actions (our choice; VLA-Adapter maps each dimension's q01 and q99 to -1, 1).
+    Step-wise use as in LeRobot: reset(), then select_action(obs) once per env step.
+    """
+
+    n_action_steps = 4  # actions executed from each chunk before planning again; load() sets it
 
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.cfg = cfg
         self.vlm = TinyVLM(cfg)
-        self.decoder = ActionDecoder(cfg)
-        self._queues = None  # select_actions' plans, one list per environment (reset)
-        # Auxiliary heads, a training signal only (docs/recipe.md): aux_head regresses the named
-        # cube and plate from each layer's pooled queries ("each": a probe per layer, so every
-        # layer is supervised alike whatever the routing) or R^(L) ("last"); scene_head every
-        # object from the keypoints.
-        if not cfg.aux_dim:
-            self.aux_head = None
-        elif cfg.aux_layers == "each":
-            self.aux_head = LayerwiseLinear(cfg.layers, cfg.width, cfg.aux_dim)
-        else:
-            self.aux_head = nn.Linear(cfg.width, cfg.aux_dim)
-        self.scene_head = (nn.Linear(cfg.n_cameras * cfg.keypoints * 2, cfg.scene_dim)
-                           if cfg.scene_dim else None)
-        for name, dim in (("action", cfg.action_dim), ("proprio", cfg.proprio_dim),
-                          ("aux", cfg.aux_dim), ("scene", cfg.scene_dim)):
+        self.decoder = ActionDecoder(cfg, routing_windows(cfg))
+        self.add_heads(cfg)
+        for name, dim in (("action", cfg.action_dim), ("proprio", cfg.proprio_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
-        self.apply(self._init_weights)
+        self.apply(init_weights)
         for cam in self.vlm.cameras:  # FiLM starts as the identity modulation
             if cam.film is not None:
-                nn.init.zeros_(cam.film.weight)
-                nn.init.zeros_(cam.film.bias)
+                nn.init.zeros_(cam.film.weight), nn.init.zeros_(cam.film.bias)
+        self._queues = None  # select_actions' plans, one list per environment (reset)
 
-    @staticmethod
-    def _init_weights(m):
-        if isinstance(m, nn.Linear):
-            nn.init.normal_(m.weight, std=0.02)
-            nn.init.zeros_(m.bias)
-        elif isinstance(m, nn.Embedding):
-            nn.init.normal_(m.weight, std=0.02)
+    def add_heads(self, cfg: LiraConfig):
+        """Modules beside the policy, created before the shared initialisation: none here
+        (AidedPolicy, at the end of this file, adds its auxiliary heads)."""
+        if cfg.aux_dim or cfg.scene_dim:
+            raise ValueError("aux_dim or scene_dim > 0 turns on an auxiliary head: build the "
+                             "policy with make_policy(cfg) (AidedPolicy), or set both to 0")
 
-    def set_normalization(self, actions, proprio, aux_target=None, scene_target=None):
-        """Fit mean/std from training data: actions (..., A), proprio (..., P) and the auxiliary
-        targets. std is clamped at 1e-2, so a constant dimension does not blow up."""
-        for name, x in (("action", actions), ("proprio", proprio), ("aux", aux_target),
-                        ("scene", scene_target)):
+    def set_normalization(self, actions, proprio, **targets):
+        """Fit mean/std from training data: actions (..., A), proprio (..., P), and any other
+        NAME_mean/NAME_std buffer's data passed as NAME=. std is clamped at 1e-2."""
+        for name, x in (("action", actions), ("proprio", proprio), *targets.items()):
             mean, std = getattr(self, f"{name}_mean"), getattr(self, f"{name}_std")
             if x is not None and mean.numel():
                 x = torch.as_tensor(x, dtype=torch.float32).reshape(-1, mean.numel())  # (n, dim)
@@ -684,51 +474,25 @@ class LiraPolicy(nn.Module):
         words = words.to(self.action_mean.device)
         hidden, task_valid, keypoints = self.vlm([batch["agentview"], batch["wrist"]], words)
         split = [split_features(h, self.cfg.queries) for h in hidden[1:]]  # drop embeddings
-        task_feats = [t for t, _ in split]
         query_feats = torch.stack([r for _, r in split], dim=1)  # (B, L, M, D)
-        return task_feats, query_feats, task_valid, keypoints
+        return [t for t, _ in split], query_feats, task_valid, keypoints
 
-    def _chunk(self, batch):
-        """(normalised chunk (B, H, A), aux_head's input (B, L or 1, D), keypoints)."""
-        task_feats, query_feats, task_valid, keypoints = self.features(batch)
+    def chunk(self, batch):
+        """The normalised action chunk (B, H, A), and the features it was decoded from."""
+        task_feats, query_feats, task_valid, keypoints = feats = self.features(batch)
         proprio = (batch["proprio"] - self.proprio_mean) / self.proprio_std  # (B, P)
-        pred = self.decoder(task_feats, query_feats, proprio, task_valid)  # (B, H, A)
-        read = query_feats if self.cfg.aux_layers == "each" else query_feats[:, -1:]
-        return pred, read.mean(2), keypoints  # each read layer's queries pooled: (B, L or 1, D)
+        return self.decoder(task_feats, query_feats, proprio, task_valid), feats  # (B, H, A)
 
     def forward(self, batch):
-        """Training: (loss, info). loss = Eq. 3, plus aux_weight x the auxiliary L1 terms of the
-        heads that are on (aux_dim, scene_dim > 0) when the batch carries their targets."""
-        pred, aux_input, keypoints = self._chunk(batch)
-        target = (batch["actions"] - self.action_mean) / self.action_std  # (B, H, A)
-        action_loss = l1_chunk_loss(pred, target)
-        info = {"action_l1": action_loss.item()}
-        terms = []
-        if self.aux_head is not None and "aux_target" in batch:
-            aux = self.aux_head(aux_input)  # (B, layers read, aux_dim): one estimate each
-            aux_target = (batch["aux_target"] - self.aux_mean) / self.aux_std  # (B, aux_dim)
-            # one L1 per layer read, added: every layer gets what "last" gives R^(L)
-            terms.append((aux - aux_target[:, None]).abs().mean(dim=(0, 2)).sum())
-        if self.scene_head is not None and "scene_target" in batch:
-            kp = torch.cat([k.flatten(1) for k in keypoints], dim=1)  # (B, cams*K*2)
-            scene_target = (batch["scene_target"] - self.scene_mean) / self.scene_std
-            terms.append((self.scene_head(kp) - scene_target).abs().mean())  # (B, scene_dim)
-        loss = action_loss
-        if terms:
-            aux_loss = sum(terms[1:], terms[0])
-            info["aux_l1"] = aux_loss.item()
-            loss = loss + self.cfg.aux_weight * aux_loss
-        info["loss"] = loss.item()
-        return loss, info
+        """Training: (loss, info), loss = Eq. 3 on the z-scored chunk."""
+        pred, _ = self.chunk(batch)
+        loss = l1_chunk_loss(pred, (batch["actions"] - self.action_mean) / self.action_std)
+        return loss, {"action_l1": loss.item(), "loss": loss.item()}
 
     @torch.no_grad()
     def predict_chunk(self, obs) -> torch.Tensor:
         """Inference: obs (batched, see the class docstring) -> actions (B, H, A) in raw units."""
-        pred, _, _ = self._chunk(obs)
-        return pred * self.action_std + self.action_mean
-
-    # ----- step-wise use (LeRobot's select_action / reset) -----
-    n_action_steps = 4  # actions executed from each chunk before planning again; load() sets it
+        return self.chunk(obs)[0] * self.action_std + self.action_mean
 
     def reset(self, n: int = 1):
         """At the start of an episode (of n environments stepped in lockstep): drop the plans."""
@@ -740,11 +504,11 @@ class LiraPolicy(nn.Module):
         (slot j, of those reset) has a queue: when it is empty, the chunk predicted from its
         observation fills it with its first n_action_steps actions (one batched forward for
         every environment that needs a plan), and each call pops one. sim.rollout uses this."""
-        slots = list(range(len(observations))) if slots is None else list(slots)
-        queues = self._queues
-        if queues is None or len(slots) != len(observations) or not all(0 <= j < len(queues) for j in slots):
-            raise ValueError(f"slots {slots} for {len(observations)} observations: expected one slot "
-                             f"each, below the n of the last reset(n) "
+        slots, queues = list(range(len(observations)) if slots is None else slots), self._queues
+        if queues is None or len(slots) != len(observations) or not all(
+                0 <= j < len(queues) for j in slots):
+            raise ValueError(f"slots {slots} for {len(observations)} observations: expected one "
+                             f"slot each, below the n of the last reset(n) "
                              f"({'none yet' if queues is None else len(queues)})")
         need = [k for k, j in enumerate(slots) if not queues[j]]
         if need:
@@ -767,13 +531,12 @@ class LiraPolicy(nn.Module):
         ready for select_action; with cfg given, one of another config is refused."""
         return load_checkpoint(path, cfg)[0]
 
-    @torch.no_grad()
-    def predict_aux(self, obs) -> torch.Tensor:
-        """aux_head's estimates in raw units (B, layers read, aux_dim) (train.grounding_probe)."""
-        if self.aux_head is None:
-            raise ValueError("predict_aux: this policy has no aux_head (aux_dim=0)")
-        _, aux_input, _ = self._chunk(obs)
-        return self.aux_head(aux_input) * self.aux_std + self.aux_mean  # (B, layers read, aux_dim)
+
+def init_weights(m: nn.Module):
+    if isinstance(m, (nn.Linear, nn.Embedding)):
+        nn.init.normal_(m.weight, std=0.02)
+    if isinstance(m, nn.Linear):
+        nn.init.zeros_(m.bias)
 
 
 def observation_batch(observations: Sequence[dict], device="cpu") -> dict:
@@ -781,6 +544,175 @@ def observation_batch(observations: Sequence[dict], device="cpu") -> dict:
     batch = {k: torch.from_numpy(np.stack([o[k] for o in observations])).to(device)
              for k in ("agentview", "wrist", "proprio")}  # (B, S, S, 3) uint8 each; (B, P)
     return {**batch, "instruction": [o["instruction"] for o in observations]}
+
+
+# ---------------------------------------------------------------------------------------------
+# The VLM stand-in (not the paper's): tokens in, L+1 hidden states out, as an HF VLM
+# ---------------------------------------------------------------------------------------------
+
+# The paper's VLM is a Prismatic-style ViT + Qwen2.5-0.5B. None can be downloaded here, so a small
+# VLM of the same interface is trained with the policy, or pretrained first (pretrain.py).
+
+class LoRALinear(nn.Linear):
+    """nn.Linear plus an optional low-rank update (LoRA): y = W x + b + B A x, scale 1 (our
+    choice). B starts at zero: a pretrained W unchanged; rank 0 is nn.Linear exactly."""
+
+    def __init__(self, n_in: int, n_out: int, rank: int = 0):
+        super().__init__(n_in, n_out)
+        self.lora_a = nn.Parameter(torch.randn(rank, n_in) / math.sqrt(n_in)) if rank else None
+        self.lora_b = nn.Parameter(torch.zeros(n_out, rank)) if rank else None
+
+    def forward(self, x):
+        y = super().forward(x)
+        return y if self.lora_a is None else y + (x @ self.lora_a.T) @ self.lora_b.T
+
+
+class SelfAttention(nn.Module):
+    def __init__(self, dim: int, heads: int, rank: int = 0):
+        super().__init__()
+        self.heads = heads
+        self.qkv = LoRALinear(dim, 3 * dim, rank)
+        self.proj = LoRALinear(dim, dim, rank)
+
+    def forward(self, x, mask=None):
+        B, S, C = x.shape
+        q, k, v = self.qkv(x).split(C, dim=2)
+        q, k, v = (t.view(B, S, self.heads, C // self.heads).transpose(1, 2) for t in (q, k, v))
+        y = attention(q, k, v, mask)  # (B, heads, S, hs)
+        return self.proj(y.transpose(1, 2).reshape(B, S, C))  # (B, S, C)
+
+
+class VLMLayer(nn.Module):
+    """One pre-norm transformer layer."""
+
+    def __init__(self, cfg: LiraConfig):
+        super().__init__()
+        self.ln1, self.ln2 = nn.LayerNorm(cfg.width), nn.LayerNorm(cfg.width)
+        self.attn = SelfAttention(cfg.width, cfg.heads, cfg.lora_rank)
+        self.mlp = MLP(cfg.width, cfg.mlp_hidden, cfg.lora_rank)
+
+    def forward(self, x, mask):
+        x = x + self.attn(self.ln1(x), mask)
+        return x + self.mlp(self.ln2(x))
+
+
+def images_to_float(images: torch.Tensor) -> torch.Tensor:
+    """The one place images change type: uint8 (B, px, px, 3) -> float (B, 3, px, px) in [-1, 1]."""
+    if images.dtype != torch.uint8 or images.dim() != 4 or images.shape[-1] != 3:
+        raise ValueError(f"images: expected uint8 (B, px, px, 3), got {images.dtype} "
+                         f"{tuple(images.shape)}")
+    return images.permute(0, 3, 1, 2).float().div(127.5).sub(1.0)  # (B, 3, px, px)
+
+
+class VisionEncoder(nn.Module):
+    """One camera -> task tokens: a conv stem (FiLM-modulated by the instruction: an aid), patch
+    tokens, then K spatial-softmax keypoint tokens (the expected (x, y) of K maps: sub-patch
+    positions of small objects). stem_channels=() and keypoints=0 give a plain ViT patchify.
+    forward(img (B, 3, px, px), text_summary (B, D)) -> (B, grid^2 + K, D), keypoints (B, K, 2)."""
+
+    def __init__(self, cfg: LiraConfig):
+        super().__init__()
+        chans = (3,) + cfg.stem_channels
+        self.stem = nn.ModuleList(nn.Conv2d(c_in, c_out, 3, stride=2, padding=1)
+                                  for c_in, c_out in zip(chans[:-1], chans[1:]))
+        self.film = nn.Linear(cfg.width, 2 * chans[1]) if cfg.film else None
+        k = cfg.patch_size // 2 ** len(cfg.stem_channels)
+        self.patchify = nn.Conv2d(chans[-1], cfg.width, k, stride=k)
+        self.pos = nn.Parameter(torch.randn(cfg.grid ** 2, cfg.width) * 0.02)
+        self.keypoints = nn.Conv2d(chans[-1], cfg.keypoints, 1) if cfg.keypoints else None
+        if self.keypoints is not None:
+            self.kp_embed = nn.Parameter(torch.randn(cfg.keypoints, cfg.width) * 0.02)
+            self.kp_proj = nn.Linear(2, cfg.width)
+            # starts sharp: under a flat softmax the gradient that moves a keypoint is ~1/(h*w)
+            self.kp_log_temp = nn.Parameter(torch.tensor(math.log(10.0)))
+
+    def forward(self, img, text_summary):
+        x = img  # (B, 3, px, px)
+        for j, conv in enumerate(self.stem):
+            x = F.relu(conv(x))  # (B, C, px/2^(j+1), px/2^(j+1))
+            if j == 0 and self.film is not None:
+                gamma, beta = self.film(text_summary)[:, :, None, None].chunk(2, dim=1)
+                x = x * (1 + gamma) + beta  # (B, C, s, s)
+        tokens = self.patchify(x).flatten(2).transpose(1, 2) + self.pos  # (B, grid^2, D)
+        if self.keypoints is None:
+            return tokens, None
+        B, _, h, w = x.shape
+        heat = (self.keypoints(x).flatten(2) * self.kp_log_temp.exp()).softmax(-1)  # (B, K, h*w)
+        grid_y, grid_x = torch.meshgrid(torch.linspace(-1, 1, h, device=x.device),
+                                        torch.linspace(-1, 1, w, device=x.device), indexing="ij")
+        coords = torch.stack([grid_x.flatten(), grid_y.flatten()], dim=-1)  # (h*w, 2)
+        kp = heat @ coords  # (B, K, 2): expected image coordinates
+        return torch.cat([tokens, self.kp_proj(kp) + self.kp_embed], dim=1), kp  # (B, grid^2+K, D)
+
+
+class TinyVLM(nn.Module):
+    """Prismatic-style stand-in: [cameras; words; LIRA Query tokens] -> L layers.
+
+    Causal attention with padded words masked, as in the Qwen2.5 it stands for: the queries,
+    last, see everything. cfg.words_first (an aid) puts the words first, so that camera tokens
+    attend to them. No final norm: all L+1 states are alike.
+    forward -> (hidden: L+1 states (B, N+M, D), index 0 = embeddings, as HF returns them;
+    task_valid (B, N), False at padded words; keypoints, per camera)."""
+
+    def __init__(self, cfg: LiraConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.cameras = nn.ModuleList(VisionEncoder(cfg) for _ in range(2))  # agentview, wrist
+        self.word_embed = nn.Embedding(len(VOCAB), cfg.width)
+        self.word_pos = nn.Parameter(torch.randn(cfg.max_words, cfg.width) * 0.02)
+        self.query = LiraQuery(cfg)
+        self.layers = nn.ModuleList(VLMLayer(cfg) for _ in range(cfg.layers))
+
+    def forward(self, images: Sequence[torch.Tensor], words: torch.Tensor):
+        B = words.shape[0]
+        word_valid = words != 0  # (B, max_words)
+        w = self.word_embed(words)  # (B, max_words, D)
+        summary = (w * word_valid[..., None]).sum(1) / word_valid.sum(1, keepdim=True).clamp(min=1)
+        cams = [enc(images_to_float(img), summary) for enc, img in zip(self.cameras, images)]
+        image_tokens = torch.cat([c for c, _ in cams], 1)  # (B, 2*(grid^2+K), D)
+        image_valid = torch.ones(image_tokens.shape[:2], dtype=torch.bool, device=w.device)
+        parts = [(w + self.word_pos, word_valid), (image_tokens, image_valid)]
+        parts = parts if self.cfg.words_first else parts[::-1]
+        task_valid = torch.cat([v for _, v in parts], dim=1)  # (B, N)
+        x = torch.cat([t for t, _ in parts] + [self.query(B)], dim=1)  # (B, S = N+M, D)
+        S = x.shape[1]
+        valid = F.pad(task_valid, (0, self.cfg.queries), value=True)  # (B, S)
+        causal = torch.ones(S, S, dtype=torch.bool, device=x.device).tril()
+        # every position may attend to itself, so that no softmax row is all masked (an empty
+        # instruction, words first); padded positions are never keys for anything else
+        mask = (causal[None, None] & valid[:, None, None, :]) | torch.eye(
+            S, dtype=torch.bool, device=x.device)  # (B, 1, S, S)
+        hidden = [x]
+        for layer in self.layers:
+            hidden.append(layer(hidden[-1], mask))
+        return tuple(hidden), task_valid, [kp for _, kp in cams]
+
+
+# A small fixed word-level vocabulary (lower case); words outside it map to <unk>. The last line
+# holds question words: pretrain.py asks "where does ... sit"; the others stay so that the
+# vocabulary's size, and so every run's initialisation, stays as measured.
+VOCAB = (
+    "<pad> <unk> "
+    "the a an this that it its of on onto in into to at and then with from over top up down "
+    "put place pick lift move set drop grab take bring carry transfer stack leave lay "
+    "red green blue yellow orange purple white black gray grey pink brown "
+    "cube block box plate dish tray table object one thing item "
+    "please could would you can kindly i want need like me robot now carefully gently "
+    "left right front back near far big small other first "
+    "where does sit sits which leftmost rightmost frontmost backmost nearest gripper hold yes no "
+    "behind middle"
+).split()
+VOCAB_INDEX = {w: k for k, w in enumerate(VOCAB)}  # word -> id, built once
+
+
+def tokenize(texts: Sequence[str], max_words: int) -> torch.Tensor:
+    """Word-level tokenizer over VOCAB: lower case, punctuation dropped, unknown words -> <unk>,
+    truncated / padded with <pad> (id 0) to max_words. Returns (B, max_words) int64."""
+    out = torch.zeros(len(texts), max_words, dtype=torch.long)
+    for b, text in enumerate(texts):
+        words = re.findall(r"[a-z]+", text.lower())[:max_words]
+        out[b, :len(words)] = torch.tensor([VOCAB_INDEX.get(w, 1) for w in words], dtype=torch.long)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -819,14 +751,14 @@ def load_checkpoint(path: str, cfg: LiraConfig = None):
         raise ValueError(f"{path}: the checkpoint's config is invalid ({e})") from None
 
     def show(v):  # as a command line spells it
-        return (" ".join(map(str, v)) or "none") if isinstance(v, tuple) else "''" if v == "" else str(v)
+        return (" ".join(map(str, v)) or "none") if isinstance(v, tuple) else str(v) or "''"
 
     diff = [f"{f.name}: checkpoint {show(getattr(saved, f.name))}, expected "
             f"{show(getattr(cfg, f.name))}" for f in fields(LiraConfig)
             if cfg is not None and getattr(saved, f.name) != getattr(cfg, f.name)]
     if diff:
         raise ValueError(f"{path}: checkpoint config does not match: " + "; ".join(diff))
-    policy = LiraPolicy(saved)
+    policy = make_policy(saved)
     try:
         policy.load_state_dict(payload["state_dict"], strict=True)
     except (RuntimeError, TypeError) as e:  # another version of lira.py wrote it
@@ -844,36 +776,78 @@ def load_checkpoint(path: str, cfg: LiraConfig = None):
 
 
 # ---------------------------------------------------------------------------------------------
-# Infrastructure: tokenizer, parameter counts, and python lira.py
+# Training aids of the tiny recipe: not the paper's
 # ---------------------------------------------------------------------------------------------
 
-# A small fixed word-level vocabulary (lower case). The last line holds question words: the
-# pretraining asks with sim.QUESTION_WORDS ("where does ... sit"); the others stay so that the
-# vocabulary's size, and so every run's initialisation, stays as measured. Words outside it
-# map to <unk>.
-VOCAB = (
-    "<pad> <unk> "
-    "the a an this that it its of on onto in into to at and then with from over top up down "
-    "put place pick lift move set drop grab take bring carry transfer stack leave lay "
-    "red green blue yellow orange purple white black gray grey pink brown "
-    "cube block box plate dish tray table object one thing item "
-    "please could would you can kindly i want need like me robot now carefully gently "
-    "left right front back near far big small other first "
-    "where does sit sits which leftmost rightmost frontmost backmost nearest gripper hold yes no "
-    "behind middle"
-).split()
-VOCAB_INDEX = {w: k for k, w in enumerate(VOCAB)}  # word -> id, built once
+# With its VLM trained from scratch on 500 demos, Eq. 3 alone does not teach the tiny policy to
+# ground the instruction (docs/recipe.md measures it, rung by rung). The default recipe adds
+# what is below, and in TinyVLM FiLM and words first (cfg.film, cfg.words_first); train.py adds
+# key-frame oversampling. paper_sized() turns every one of them off.
+
+class LayerwiseLinear(nn.Module):
+    """L independent linear maps, one per layer read: (B, L, n_in) -> (B, L, n_out)."""
+
+    def __init__(self, n_layers: int, n_in: int, n_out: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.randn(n_layers, n_in, n_out) * 0.02)
+        self.bias = nn.Parameter(torch.zeros(n_layers, n_out))
+
+    def forward(self, x):
+        return torch.einsum("bli,lio->blo", x, self.weight) + self.bias  # (B, L, n_out)
 
 
-def tokenize(texts: Sequence[str], max_words: int) -> torch.Tensor:
-    """Word-level tokenizer over VOCAB: lower case, punctuation dropped, unknown words -> <unk>,
-    truncated / padded with <pad> (id 0) to max_words. Returns (B, max_words) int64."""
-    out = torch.zeros(len(texts), max_words, dtype=torch.long)
-    for b, text in enumerate(texts):
-        words = re.findall(r"[a-z]+", text.lower())[:max_words]
-        out[b, :len(words)] = torch.tensor([VOCAB_INDEX.get(w, 1) for w in words], dtype=torch.long)
-    return out
+class AidedPolicy(LiraPolicy):
+    """LiraPolicy plus two auxiliary L1 heads, a training signal only (the policy never acts on
+    them): aux_head regresses the named cube and the plate from each layer's pooled LIRA Queries
+    (one probe per layer, so every layer is supervised alike whatever the routing), scene_head
+    every object from the keypoints. Their targets come from train.aux_targets; the batch then
+    carries "aux_target" (B, aux_dim) and "scene_target" (B, scene_dim)."""
 
+    def add_heads(self, cfg: LiraConfig):
+        self.aux_head = LayerwiseLinear(cfg.layers, cfg.width, cfg.aux_dim) if cfg.aux_dim else None
+        self.scene_head = nn.Linear(4 * cfg.keypoints, cfg.scene_dim) if cfg.scene_dim else None
+        for name, dim in (("aux", cfg.aux_dim), ("scene", cfg.scene_dim)):
+            self.register_buffer(f"{name}_mean", torch.zeros(dim))
+            self.register_buffer(f"{name}_std", torch.ones(dim))
+
+    def forward(self, batch):
+        """(loss, info): Eq. 3 plus aux_weight x the L1 terms of the heads whose targets the
+        batch carries."""
+        pred, (_, query_feats, _, keypoints) = self.chunk(batch)
+        loss = l1_chunk_loss(pred, (batch["actions"] - self.action_mean) / self.action_std)
+        info, terms = {"action_l1": loss.item()}, []
+        if self.aux_head is not None and "aux_target" in batch:
+            aux = self.aux_head(query_feats.mean(2))  # (B, L, aux_dim): one estimate per layer
+            target = (batch["aux_target"] - self.aux_mean) / self.aux_std  # (B, aux_dim)
+            terms.append((aux - target[:, None]).abs().mean(dim=(0, 2)).sum())  # L1s, added
+        if self.scene_head is not None and "scene_target" in batch:
+            kp = torch.cat([k.flatten(1) for k in keypoints], dim=1)  # (B, 2*K*2)
+            target = (batch["scene_target"] - self.scene_mean) / self.scene_std
+            terms.append((self.scene_head(kp) - target).abs().mean())  # (B, scene_dim)
+        if terms:
+            aux_loss = sum(terms[1:], terms[0])
+            info["aux_l1"] = aux_loss.item()
+            loss = loss + self.cfg.aux_weight * aux_loss
+        info["loss"] = loss.item()
+        return loss, info
+
+    @torch.no_grad()
+    def predict_aux(self, obs) -> torch.Tensor:
+        """aux_head's estimates in raw units (B, L, aux_dim), one per layer."""
+        if self.aux_head is None:
+            raise ValueError("predict_aux: this policy has no aux_head (aux_dim=0)")
+        query_feats = self.features(obs)[1]  # (B, L, M, D)
+        return self.aux_head(query_feats.mean(2)) * self.aux_std + self.aux_mean
+
+
+def make_policy(cfg: LiraConfig) -> LiraPolicy:
+    """The paper's LiraPolicy, or AidedPolicy where cfg turns an auxiliary head on."""
+    return (AidedPolicy if cfg.aux_dim or cfg.scene_dim else LiraPolicy)(cfg)
+
+
+# ---------------------------------------------------------------------------------------------
+# python lira.py: what each PFB reads, and what LIRA costs in parameters
+# ---------------------------------------------------------------------------------------------
 
 def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
@@ -882,80 +856,47 @@ def count_parameters(module: nn.Module) -> int:
 def parameter_table(cfg: LiraConfig) -> dict:
     """Parameters per part, counted on the meta device (no memory, works for the paper size)."""
     with torch.device("meta"):
-        policy = LiraPolicy(cfg)
+        policy = make_policy(cfg)
     vlm = policy.vlm
     parts = {"vision": [vlm.cameras], "words": [vlm.word_embed], "LIRA queries": [vlm.query],
              "VLM layers": [vlm.layers], "action decoder": [policy.decoder],
-             "aux heads": [m for m in (policy.aux_head, policy.scene_head) if m is not None]}
-    table = {k: sum(count_parameters(m) for m in v) for k, v in parts.items()}
+             "aux heads": [getattr(policy, k, None) for k in ("aux_head", "scene_head")]}
+    table = {k: sum(count_parameters(m) for m in v if m is not None) for k, v in parts.items()}
     table["words"] += vlm.word_pos.numel()
     table["total"] = count_parameters(policy)
     return table
 
 
-def benchmark_decoder(cfg: LiraConfig, batch: int, repeats: int, seed: int = 0) -> float:
-    """Median seconds of one decoder forward on random conditioning features (no VLM)."""
-    torch.manual_seed(seed)
-    dec = ActionDecoder(cfg).eval()
-    inputs = ([torch.randn(batch, cfg.n_task, cfg.width) for _ in range(cfg.layers)],
-              torch.randn(batch, cfg.layers, cfg.queries, cfg.width),
-              torch.randn(batch, cfg.proprio_dim), torch.ones(batch, cfg.n_task, dtype=torch.bool))
-    times = []
-    with torch.inference_mode():
-        for k in range(repeats + 1):  # the first call warms up, untimed
-            t0 = time.perf_counter()
-            dec(*inputs)
-            times += [time.perf_counter() - t0] * (k > 0)
-    return sorted(times)[len(times) // 2]
-
-
-def _report(name: str, cfg: LiraConfig, batch: int, repeats: int):
-    print(f"\n=== preset {name}: D={cfg.width} L={cfg.layers} M={cfg.queries} N={cfg.n_task} "
+def report(name: str, cfg: LiraConfig):
+    print(f"\n=== {name}: D={cfg.width} L={cfg.layers} M={cfg.queries} N={cfg.n_task} "
           f"H={cfg.chunk} A={cfg.action_dim} d={cfg.decoder_width} ===")
-    variant = {r: LiraConfig(**{**asdict(cfg), "routing": r}) for r in TOPOLOGIES}
-    base = variant["one-to-one"]
-    for label, c in (("one-to-one (VLA-Adapter)", base), (f"lira r={cfg.radius}", cfg),
-                     ("last-layer (query-budget control)", variant["last-layer"])):
+    base = replace(cfg, routing="one-to-one")
+    for label, c in (("one-to-one (VLA-Adapter)", base), (f"lira r={cfg.radius} (Eq. 1)", cfg)):
         rows = routing_table(c)
-        print(f"\nrouting: {label}\n  {'PFB':>4}  {'VLM layers':<14} {'query tokens':>12}  "
-              f"{'keys attended':>13}")
+        print(f"\n{label}\n  {'PFB':>4}  {'VLM layers':<14} {'query tokens':>12}  "
+              f"{'keys attended':>13}  {'E^p share':>9}")
         for row in (rows if len(rows) <= 8 else rows[:3] + [None] + rows[-3:]):
-            print(f"  {'...':>4}" if row is None else
-                  f"  {row[0]:>4}  {str(row[1]):<14} {row[2]:>12}  {row[3]:>13}")
-    cols = sorted({0, cfg.layers // 2, cfg.layers - 1})
-    print("\n  E^p's share of the routed softmax [R~; E^p] under uniform attention, 1/(W*M+1):\n"
-          f"    {'routing':<14}" + "".join(f"{'PFB ' + str(i):>10}" for i in cols))
-    for routing, c in variant.items():
-        label = f"lira r={c.radius}" if routing == "lira" else routing
-        print(f"    {label:<14}" + "".join(f"{proprio_share(c)[i]:>10.4f}" for i in cols))
+            print(f"  {'...':>4}" if row is None else f"  {row[0]:>4}  {str(row[1]):<14} "
+                  f"{row[2]:>12}  {row[3]:>13}  {1 / (row[2] + 1):>9.4f}")
     tables = [parameter_table(base), parameter_table(cfg)]
     print(f"\n  {'parameters':<16} {'one-to-one':>14} {'lira':>14}")
     for part in tables[1]:
         print(f"  {part:<16} {tables[0][part]:>14,} {tables[1][part]:>14,}")
-    keys = [sum(r[3] for r in routing_table(c)) for c in (base, cfg)]
-    t = [benchmark_decoder(c, batch, repeats) for c in (base, cfg)]
-    print(f"\n  decoder forward, batch {batch}, median of {repeats} (threads="
-          f"{torch.get_num_threads()}):\n    one-to-one {t[0] * 1e3:9.2f} ms   lira "
-          f"{t[1] * 1e3:9.2f} ms   ratio {t[1] / t[0]:.3f}   key ratio {keys[1] / keys[0]:.3f}")
+    same = "the same: LIRA adds no parameter" if tables[0] == tables[1] else "DIFFERENT"
+    print(f"  {same}. E^p share: 1/(W*M+1) of the routed softmax under uniform attention.")
 
 
 def main(argv=None):
     import argparse
-    p = argparse.ArgumentParser(description="LIRA routing tables, E^p shares, parameter counts "
-                                            "and decoder timing, per preset")
+    p = argparse.ArgumentParser(description="What each PFB reads under one-to-one and LIRA "
+                                "routing, and the parameters of each, per preset. Decoder "
+                                "timings: python study.py --profile.")
     p.add_argument("--preset", choices=["tiny", "paper_sized", "both"], default="both",
                    help="the preset to report (default both)")
-    p.add_argument("--repeats", type=int, default=21, help="timed decoder forwards (default 21; "
-                   "the paper-sized preset a quarter)")
-    p.add_argument("--batch", type=int, help="batch of the timed forward (default 32 tiny, 8 "
-                   "paper_sized)")
     args = p.parse_args(argv)
-    if args.repeats < 1 or (args.batch is not None and args.batch < 1):
-        p.error(f"--repeats {args.repeats} --batch {args.batch}: expected positive integers")
-    for name, cfg, batch, repeats in (("tiny", LiraConfig.tiny(), 32, args.repeats), (
-            "paper_sized", LiraConfig.paper_sized(), 8, max(3, args.repeats // 4))):
+    for name in ("tiny", "paper_sized"):
         if args.preset in (name, "both"):
-            _report(name, cfg, args.batch or batch, repeats)
+            report(name, getattr(LiraConfig, name)())
 
 
 if __name__ == "__main__":

@@ -150,7 +150,6 @@ def interrupt_when(cmd, marker, sig, meanwhile=None, timeout=90):
     ({"patch_size": 15}, "patch_size"),
     ({"width": 62}, "divisible"),
     ({"bridge": "fused"}, "bridge"),
-    ({"condition": "none"}, "condition"),
 ])
 def test_config_validation(kw, needle):
     with pytest.raises(ValueError, match=needle):
@@ -161,9 +160,9 @@ def test_paper_sized_preset_shapes():
     cfg = LiraConfig.paper_sized()
     assert (cfg.width, cfg.layers, cfg.queries, cfg.chunk, cfg.action_dim, cfg.proprio_dim) == (
         896, 24, 64, 8, 7, 8)
-    assert cfg.image_size == 224 and cfg.n_cameras == 2
+    assert cfg.image_size == 224
     with torch.device("meta"):
-        policy = LiraPolicy(cfg)
+        policy = lira.make_policy(cfg)
         B = 2
         task = [torch.empty(B, cfg.n_task, cfg.width) for _ in range(cfg.layers)]
         query = torch.empty(B, cfg.layers, cfg.queries, cfg.width)
@@ -196,7 +195,7 @@ def test_word_order_decides_whether_camera_tokens_see_the_instruction(words_firs
     with torch.no_grad():
         (ha, va, _), (hb, _, _) = vlm([img, img], a), vlm([img, img], b)
         h0, _, _ = vlm([img, img], lira.tokenize([""], cfg.max_words))
-    n_cam = cfg.n_cameras * (cfg.grid ** 2 + cfg.keypoints)
+    n_cam = 2 * (cfg.grid ** 2 + cfg.keypoints)
     cams = slice(cfg.max_words, cfg.n_task) if words_first else slice(0, n_cam)
     moved = (ha[-1][:, cams] - hb[-1][:, cams]).abs().max().item()
     assert (moved > 1e-4) == words_first, moved
@@ -255,7 +254,7 @@ def test_gather_queries_rejects_bad_masks():
 def test_gather_queries_agrees_with_split_features_on_tiny_vlm():
     """TinyVLM puts the queries last with nothing after them, so both selections agree there."""
     cfg = make_cfg()
-    policy = LiraPolicy(cfg).eval()
+    policy = lira.make_policy(cfg).eval()
     batch = fake_batch(cfg, 2)
     with torch.no_grad():
         _, query_feats, _, _ = policy.features(batch)
@@ -360,7 +359,7 @@ def test_last_layer_topology():
     L, M = cfg.layers, cfg.queries
     assert [lira.routing_table(cfg)[i][1] for i in range(L)] == [[L - 1]] * L
     assert [nq for _, _, nq, _ in lira.routing_table(cfg)] == [M] * L
-    dec = lira.ActionDecoder(cfg).eval()
+    dec = lira.ActionDecoder(cfg, lira.routing_windows(cfg)).eval()
     seen = []
     for block in dec.blocks:
         block.bridge.ln_query.register_forward_hook(lambda m, inp, out: seen.append(inp[0]))
@@ -369,18 +368,17 @@ def test_last_layer_topology():
         dec(task, query, proprio, valid)
     assert [c.shape[1] for c in seen] == [M + 1] * L
     assert all(torch.equal(c[:, :M], query[:, L - 1]) for c in seen)
-    shapes = {k: v.shape for k, v in LiraPolicy(cfg).state_dict().items()}
-    assert shapes == {k: v.shape for k, v in LiraPolicy(make_cfg()).state_dict().items()}
+    shapes = {k: v.shape for k, v in lira.make_policy(cfg).state_dict().items()}
+    assert shapes == {k: v.shape for k, v in lira.make_policy(make_cfg()).state_dict().items()}
 
 
 def test_proprio_share_paper_size():
     """1/(W*M+1), the numbers python lira.py prints: 0.0154, 0.0052, 0.0007 at the paper size."""
-    share = {r: lira.proprio_share(LiraConfig.paper_sized(routing=r)) for r in lira.TOPOLOGIES}
+    share = {r: lira.proprio_share(LiraConfig.paper_sized(routing=r)) for r in lira.ROUTINGS}
     assert [round(share[r][12], 4) for r in ("one-to-one", "lira", "global")] == [
         0.0154, 0.0052, 0.0007], share
     assert share["lira"][0] == share["lira"][23] == 1 / 129
     assert share["last-layer"] == [1 / 65] * 24
-    assert lira.proprio_share(LiraConfig.paper_sized(condition="task")) == [1.0] * 24  # E^p alone
 
 
 # ---------------------------------------------------------------------------------------------
@@ -435,7 +433,7 @@ def bridge_reference(bridge, x, task, cond, valid, form):
 
 
 def test_bridge_forms_have_the_same_parameters():
-    sep, joint = LiraPolicy(make_cfg(bridge="separate")), LiraPolicy(make_cfg(bridge="joint"))
+    sep, joint = lira.make_policy(make_cfg(bridge="separate")), lira.make_policy(make_cfg(bridge="joint"))
     assert lira.count_parameters(sep) == lira.count_parameters(joint)
     assert {k: v.shape for k, v in sep.state_dict().items()} == {
         k: v.shape for k, v in joint.state_dict().items()}
@@ -488,8 +486,8 @@ def test_attention_mass_by_hand():
 
 @pytest.mark.parametrize("form", ["separate", "joint"])
 def test_attention_mass_of_recorded_weights(form):
-    """record=True keeps the softmax over [R~; E^p] that the reference computes from the
-    block's own q and k (joint: that slice of the one softmax over [X; R~; E^p; T])."""
+    """train.routed_weights recomputes the softmax over [R~; E^p] that the reference computes
+    from the block's own q and k (joint: that slice of the one softmax over [X; R~; E^p; T])."""
     cfg = make_cfg(bridge=form)
     torch.manual_seed(0)
     bridge = lira.BridgeAttention(cfg)
@@ -497,12 +495,10 @@ def test_attention_mass_of_recorded_weights(form):
         for layer in (bridge.q, bridge.kv_self, bridge.kv_query, bridge.kv_task):
             layer.weight.normal_(std=0.3)
         bridge.gate.fill_(0.8)
-    bridge.record = True
     inputs = bridge_inputs(cfg)  # cond: 2 layers' M queries + E^p
     with torch.no_grad():
-        bridge(*inputs)
+        got = train.routed_weights(bridge, *inputs)
         _, ref = bridge_reference(bridge, *inputs, form)
-    got = bridge.routed_weights
     assert got.shape == ref.shape == (2, cfg.decoder_heads, cfg.chunk, 2 * cfg.queries + 1)
     spread = (ref.max(-1).values / ref.min(-1).values).min().item()
     assert spread > 2, spread  # not uniform: a wrong slice or key set would differ
@@ -521,12 +517,12 @@ def test_proprio_share_is_what_uniform_attention_gives():
     with torch.no_grad():
         bridge.q.weight.zero_()
         bridge.q.bias.zero_()
-    bridge.record = True
     W, M = 3, cfg.queries
     x, task, cond = torch.randn(2, cfg.chunk, cfg.decoder_width), torch.randn(2, 5, cfg.width), \
         torch.randn(2, W * M + 1, cfg.width)
-    bridge(x, task, cond, torch.ones(2, 5, dtype=torch.bool))
-    mass = train.attention_mass(bridge.routed_weights, [0, 1, 2], M)
+    with torch.no_grad():
+        weights = train.routed_weights(bridge, x, task, cond, torch.ones(2, 5, dtype=torch.bool))
+    mass = train.attention_mass(weights, [0, 1, 2], M)
     assert mass["proprio"] == pytest.approx(lira.proprio_share(cfg)[1]), mass
     assert mass["proprio"] == pytest.approx(1 / (W * M + 1))
 
@@ -555,7 +551,7 @@ def open_gates(decoder, value=0.5):
 def test_decoder_receives_routed_tokens():
     """What a PFB actually gets: 3M query tokens plus the proprio token inside, 2M at the ends."""
     cfg = make_cfg()
-    policy = LiraPolicy(cfg)
+    policy = lira.make_policy(cfg)
     seen = []
     for block in policy.decoder.blocks:
         block.bridge.kv_query.register_forward_hook(lambda m, inp, out: seen.append(inp[0].shape[1]))
@@ -567,7 +563,7 @@ def test_decoder_receives_routed_tokens():
 def test_r0_is_vla_adapter_mapping():
     """r = 0: PFB i is conditioned on hidden_states[i + 1] (HF convention, index 0 = embeddings)."""
     cfg = make_cfg(routing="lira", radius=0)
-    policy = LiraPolicy(cfg).eval()
+    policy = lira.make_policy(cfg).eval()
     batch = fake_batch(cfg, 2)
     words = lira.tokenize(batch["instruction"], cfg.max_words)
     hidden, _, _ = policy.vlm([batch["agentview"], batch["wrist"]], words)
@@ -589,7 +585,7 @@ def test_routed_layer_order_does_not_matter(bridge, monkeypatch):
     """Eq. 1's ascending order has no effect: the routed keys carry no position."""
     cfg = make_cfg(bridge=bridge)
     torch.manual_seed(0)
-    dec = open_gates(lira.ActionDecoder(cfg).eval())
+    dec = open_gates(lira.ActionDecoder(cfg, lira.routing_windows(cfg)).eval())
     inputs = random_decoder_inputs(cfg)
     with torch.no_grad():
         ascending = dec(*inputs)
@@ -611,35 +607,12 @@ def test_routed_layer_order_does_not_matter(bridge, monkeypatch):
     assert diff < 1e-5, diff
 
 
-@pytest.mark.parametrize("bridge", ["separate", "joint"])
-def test_condition_task_ignores_queries_and_query_ignores_task(bridge):
-    """The conditioning-source ablation (paper Fig. 3): condition="task" reads no R, "query"
-    reads no T; each still reads the other source."""
-    def shift(inputs, source):  # perturb the task features T or the query features R
-        task, query, proprio, valid = inputs  # (a constant shift would vanish in the LayerNorm)
-        g = torch.Generator().manual_seed(1)
-        if source == "T":
-            return [t + torch.randn(t.shape, generator=g) for t in task], query, proprio, valid
-        return task, query + torch.randn(query.shape, generator=g), proprio, valid
-
-    for condition, unused, used in (("task", "R", "T"), ("query", "T", "R")):
-        cfg = make_cfg(bridge=bridge, condition=condition)
-        torch.manual_seed(0)
-        dec = open_gates(lira.ActionDecoder(cfg).eval())
-        inputs = random_decoder_inputs(cfg)
-        with torch.no_grad():
-            base = dec(*inputs)
-            same, differs = dec(*shift(inputs, unused)), dec(*shift(inputs, used))
-        assert torch.equal(base, same), (condition, (base - same).abs().max().item())
-        assert (base - differs).abs().max() > 1e-4, condition
-
-
 def test_action_queries_distinct_and_chunk_varies():
     """X^(0) is all that tells the H chunk steps apart: its distinct rows give actions that
     differ by far more than float noise, and rows made equal give equal actions."""
     cfg = make_cfg()
     torch.manual_seed(0)
-    policy = LiraPolicy(cfg).eval()
+    policy = lira.make_policy(cfg).eval()
     batch = fake_batch(cfg, 2)
     out = policy.predict_chunk(batch)
     assert out.shape == (2, cfg.chunk, cfg.action_dim)
@@ -698,7 +671,7 @@ def test_copyable_core_runs_with_torch_alone():
 def test_gradients_reach_every_parameter():
     cfg = make_cfg()
     torch.manual_seed(0)
-    policy = LiraPolicy(cfg)
+    policy = lira.make_policy(cfg)
     # The gate starts at 0 and FiLM at zero, which blocks the gradient of what lies behind them;
     # open them so that every parameter's path is exercised.
     with torch.no_grad():
@@ -715,7 +688,7 @@ def test_gradients_reach_every_parameter():
 def test_gate_gets_gradient_at_init():
     cfg = make_cfg()
     torch.manual_seed(0)
-    policy = LiraPolicy(cfg)
+    policy = lira.make_policy(cfg)
     loss, _ = policy(fake_batch(cfg, 4))
     loss.backward()
     grads = [b.bridge.gate.grad.abs().item() for b in policy.decoder.blocks]
@@ -727,7 +700,7 @@ def test_aux_terms_train_the_vlm_never_the_decoder():
     its keypoints), never the decoder: its gradient is Eq. 3's alone."""
     def grads(aux_weight):
         torch.manual_seed(0)
-        policy = LiraPolicy(make_cfg(aux_weight=aux_weight))
+        policy = lira.make_policy(make_cfg(aux_weight=aux_weight))
         loss, _ = policy(fake_batch(policy.cfg, 4))
         loss.backward()
         return {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
@@ -744,17 +717,16 @@ def test_aux_terms_train_the_vlm_never_the_decoder():
         "aux_weight 0 still trains the aux heads"
 
 
-@pytest.mark.parametrize("aux_layers", lira.AUX_READS)
-def test_aux_signal_is_the_same_for_every_routing(aux_layers):
+def test_aux_signal_is_the_same_for_every_routing():
     """The auxiliary heads read only VLM features (queries or task tokens, and the keypoints):
     with the same weights and batch, every topology gets the same aux targets and loss."""
     torch.manual_seed(0)
-    cfg = small_cfg(layers=4, aux_layers=aux_layers)
-    ref = LiraPolicy(cfg)
+    cfg = small_cfg(layers=4)
+    ref = lira.make_policy(cfg)
     batch = fake_batch(cfg, 3)
     losses = {}
-    for routing in lira.TOPOLOGIES:
-        p = LiraPolicy(LiraConfig(**{**vars(cfg), "routing": routing}))
+    for routing in lira.ROUTINGS:
+        p = lira.make_policy(LiraConfig(**{**vars(cfg), "routing": routing}))
         p.load_state_dict(ref.state_dict(), strict=True)
         _, info = p(batch)
         losses[routing] = info["aux_l1"]
@@ -762,14 +734,13 @@ def test_aux_signal_is_the_same_for_every_routing(aux_layers):
     assert len(set(losses.values())) == 1, losses
 
 
-def test_each_aux_reading_supervises_every_layer_at_the_weight_last_gives_the_last():
-    """aux_layers='each': one head per layer, and the aux loss is the sum of the per-layer L1s,
-    so every layer's queries get the supervision that 'last' gives R^(L)."""
+def test_aux_head_supervises_every_layer_with_its_own_probe():
+    """One linear head per layer, and the aux loss is the sum of the per-layer L1s, so every
+    layer's queries get the supervision a head on R^(L) alone would give the last."""
     torch.manual_seed(0)
-    kw = dict(SMALL, layers=3, scene_dim=0)
-    each = LiraPolicy(LiraConfig.tiny(aux_layers="each", **kw))
+    each = lira.make_policy(LiraConfig.tiny(**SMALL, layers=3, scene_dim=0))
     batch = fake_batch(each.cfg, 4)
-    _, aux_input, _ = each._chunk(batch)
+    aux_input = each.features(batch)[1].mean(2)  # (B, L, D): each layer's pooled queries
     assert aux_input.shape == (4, 3, 32) and each.aux_head.weight.shape == (3, 32, 12)
     est = each.aux_head(aux_input).detach()  # (B, L, aux_dim)
     for l in range(3):  # layer l's estimate uses its own head only
@@ -779,18 +750,11 @@ def test_each_aux_reading_supervises_every_layer_at_the_weight_last_gives_the_la
     per_layer = [(est[:, l] - target).abs().mean() for l in range(3)]
     _, info = each(batch)
     assert info["aux_l1"] == pytest.approx(float(sum(per_layer)), rel=1e-5)
-    # "last" with layer L's head is exactly the last term of that sum
-    last = LiraPolicy(LiraConfig.tiny(aux_layers="last", **kw))
-    state = {k: v for k, v in each.state_dict().items() if not k.startswith("aux_head.")}
-    state["aux_head.weight"] = each.aux_head.weight[-1].T.detach().clone()
-    state["aux_head.bias"] = each.aux_head.bias[-1].detach().clone()
-    last.load_state_dict(state, strict=True)
-    assert last(batch)[1]["aux_l1"] == pytest.approx(float(per_layer[-1]), rel=1e-5)
 
 
 def overfit(cfg, steps, seed=0):
     torch.manual_seed(seed)
-    policy = LiraPolicy(cfg)
+    policy = lira.make_policy(cfg)
     batch = fake_batch(cfg, 4)
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-3, weight_decay=0.0)
     losses = []
@@ -817,7 +781,7 @@ def test_the_seed_decides_the_initial_weights():
     (the rest start at constants: biases, norms, the gate, FiLM, the buffers)."""
     def init(seed):
         torch.manual_seed(seed)
-        return LiraPolicy(make_cfg()).state_dict()
+        return lira.make_policy(make_cfg()).state_dict()
 
     a, b, c = init(0), init(0), init(1)
     assert [k for k in a if not torch.equal(a[k], b[k])] == []
@@ -851,7 +815,7 @@ def test_tiny_parameter_count_by_hand():
         cfg = make_cfg(routing=routing)
         table = lira.parameter_table(cfg)
         assert table == expect, (routing, table)
-        assert lira.count_parameters(LiraPolicy(cfg)) == expect["total"]
+        assert lira.count_parameters(lira.make_policy(cfg)) == expect["total"]
     assert sum(v for k, v in expect.items() if k != "total") == expect["total"]
 
 
@@ -861,12 +825,12 @@ def test_lora_starts_as_the_plain_layer_and_adds_only_its_adapters():
     weights compute without them, and its parameters differ by the adapters alone, for every
     routing."""
     torch.manual_seed(0)
-    plain = LiraPolicy(small_cfg())
+    plain = lira.make_policy(small_cfg())
     torch.manual_seed(0)
-    again = LiraPolicy(small_cfg(lora_rank=0))
+    again = lira.make_policy(small_cfg(lora_rank=0))
     assert all(torch.equal(a, b) for a, b in zip(plain.state_dict().values(),
                                                  again.state_dict().values()))
-    lora = LiraPolicy(small_cfg(lora_rank=3))
+    lora = lira.make_policy(small_cfg(lora_rank=3))
     missing, unexpected = lora.load_state_dict(plain.state_dict(), strict=False)
     assert not unexpected and missing and all(".lora_" in k for k in missing)
     assert len(missing) == 2 * 4 * small_cfg().layers  # qkv, proj, fc, proj of every layer
@@ -875,14 +839,14 @@ def test_lora_starts_as_the_plain_layer_and_adds_only_its_adapters():
     assert torch.allclose(plain.predict_chunk(batch), lora.predict_chunk(batch), atol=1e-6)
     D, hid, L = small_cfg().width, small_cfg().mlp_hidden, small_cfg().layers
     per_layer = 3 * ((D + 3 * D) + (D + D) + (D + hid) + (hid + D))  # r (n_in + n_out) each
-    counts = {r: lira.count_parameters(LiraPolicy(small_cfg(lora_rank=3, routing=r)))
+    counts = {r: lira.count_parameters(lira.make_policy(small_cfg(lora_rank=3, routing=r)))
               for r in ("one-to-one", "lira", "global")}
     assert set(counts.values()) == {lira.count_parameters(plain) + L * per_layer}, counts
 
 
 def test_parameter_parity_at_the_paper_size():
     """Parity holds at the paper's sizes too (counted on the meta device)."""
-    tables = {r: lira.parameter_table(LiraConfig.paper_sized(routing=r)) for r in lira.TOPOLOGIES}
+    tables = {r: lira.parameter_table(LiraConfig.paper_sized(routing=r)) for r in lira.ROUTINGS}
     assert len({t["total"] for t in tables.values()}) == 1, tables
     assert tables["lira"]["aux heads"] == 0
     # one PFB per layer: the decoder grows with L, the routing does not change it
@@ -894,13 +858,13 @@ def test_parameter_parity_and_strict_load():
     for routing, radius in (("one-to-one", 1), ("lira", 1), ("lira", 2), ("global", 1),
                             ("two-layer", 1), ("four-layer", 1)):
         torch.manual_seed(0)
-        p = LiraPolicy(make_cfg(routing=routing, radius=radius))
+        p = lira.make_policy(make_cfg(routing=routing, radius=radius))
         shapes[(routing, radius)] = {k: tuple(v.shape) for k, v in p.state_dict().items()}
     ref = shapes[("one-to-one", 1)]
     for key, s in shapes.items():
         assert s == ref, key
-    base = LiraPolicy(make_cfg(routing="one-to-one"))
-    target = LiraPolicy(make_cfg(routing="lira"))
+    base = lira.make_policy(make_cfg(routing="one-to-one"))
+    target = lira.make_policy(make_cfg(routing="lira"))
     target.load_state_dict(base.state_dict(), strict=True)
     assert lira.count_parameters(base) == lira.count_parameters(target)
 
@@ -913,7 +877,7 @@ def test_unknown_word_does_not_crash():
     cfg = make_cfg()
     batch = fake_batch(cfg, 2)
     batch["instruction"] = ["zorblax quux", ""]
-    assert torch.isfinite(LiraPolicy(cfg).predict_chunk(batch)).all()
+    assert torch.isfinite(lira.make_policy(cfg).predict_chunk(batch)).all()
 
 
 def test_every_suite_instruction_fits_the_word_budget():
@@ -933,7 +897,7 @@ def test_every_suite_instruction_fits_the_word_budget():
 
 def save_policy(path, cfg=None, n_action_steps=None):
     """A checkpoint as train.py writes its first keys (torch alone), of a fresh policy."""
-    policy = LiraPolicy(cfg or make_cfg())
+    policy = lira.make_policy(cfg or make_cfg())
     extra = {"train_config": {"n_action_steps": n_action_steps}} if n_action_steps else {}
     torch.save({"format": lira.CHECKPOINT_FORMAT, "config": dataclasses.asdict(policy.cfg),
                 "state_dict": policy.state_dict(), **extra}, path)
@@ -966,7 +930,7 @@ def test_select_action_executes_a_chunk_from_a_queue_then_plans_again(monkeypatc
     """LeRobot's contract: one observation in, one action out; the chunk's first
     n_action_steps are popped in order, then it plans again; reset() drops the plan."""
     cfg = make_cfg(**SMALL)
-    policy = LiraPolicy(cfg).eval()
+    policy = lira.make_policy(cfg).eval()
     policy.n_action_steps = 3
     plans, real = [], policy.predict_chunk
     monkeypatch.setattr(policy, "predict_chunk", lambda b: plans.append(real(b)) or plans[-1])
@@ -1936,8 +1900,8 @@ def test_the_loop_learns_and_its_seed_decides_the_batches(trained, tmp_path):
 
     def run(seed, steps):
         torch.manual_seed(0)
-        policy = LiraPolicy(cfg)
-        policy.set_normalization(demos["actions"], demos["proprio"], *train.aux_targets(demos))
+        policy = lira.make_policy(cfg)
+        train.fit_normalization(policy, demos)
         with torch.no_grad():
             before = policy(every_frame)[1]["action_l1"]
         tcfg = train.TrainConfig(seed=seed, steps=steps, batch_size=8, warmup=2, ckpt_every=steps,
@@ -1983,7 +1947,7 @@ def test_another_seed_gives_other_demos_initial_weights_and_loss_curve(trained, 
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(trained, capsys, monkeypatch):
-    real = LiraPolicy.forward
+    real = lira.AidedPolicy.forward  # the tiny default has the aids
     calls = {"n": 0}
 
     def nan_at_step_5(self, batch):
@@ -1993,7 +1957,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(trained, capsy
             loss = loss * float("nan")
             info = {**info, "loss": float("nan")}
         return loss, info
-    monkeypatch.setattr(LiraPolicy, "forward", nan_at_step_5)
+    monkeypatch.setattr(lira.AidedPolicy, "forward", nan_at_step_5)
     assert train.main(small_args(trained, "nan")) == 1
     one_line_error(capsys, "step 5", "step 3")
     payload = torch.load(trained / "nan" / "checkpoint.pt", weights_only=True)
@@ -2012,7 +1976,7 @@ CHECKPOINT_KEYS = {"format", "config", "state_dict", "train_config", "optimizer"
 def test_checkpoint_round_trip(tmp_path):
     cfg = make_cfg()
     torch.manual_seed(0)
-    policy = LiraPolicy(cfg).eval()
+    policy = lira.make_policy(cfg).eval()
     policy.set_normalization(torch.randn(100, cfg.action_dim) * 3, torch.randn(100, cfg.proprio_dim))
     tcfg = train.TrainConfig(out=str(tmp_path))
     opt = train.make_optimizer(policy, tcfg, torch.device("cpu"))
@@ -2039,7 +2003,7 @@ def test_load_rejects_foreign_files(tmp_path):
         lira.load_checkpoint(str(tmp_path / "missing.pt"))
     good = tmp_path / "good.pt"
     train.save_atomic({"format": lira.CHECKPOINT_FORMAT, "config": dataclasses.asdict(make_cfg()),
-                       "state_dict": LiraPolicy(make_cfg()).state_dict()}, str(good))
+                       "state_dict": lira.make_policy(make_cfg()).state_dict()}, str(good))
     with pytest.raises(ValueError, match="width: checkpoint 64, expected 32"):
         lira.load_checkpoint(str(good), make_cfg(width=32))
 
@@ -2178,11 +2142,11 @@ def test_evaluation_records_how_far_each_failure_got(trained):
 
 
 def test_attention_probe_shares():
-    """AttentionProbe's per-PFB shares are attention_mass of every recorded routed softmax of
+    """AttentionProbe's per-PFB shares are attention_mass of every routed softmax of
     the forwards it saw (here two, of 3 and 1 frames), with tanh(g) of each gate."""
     cfg = small_cfg(layers=5)
     torch.manual_seed(0)
-    policy = LiraPolicy(cfg).eval()
+    policy = lira.make_policy(cfg).eval()
     with torch.no_grad():  # uneven attention, and gates that differ per PFB
         for i, block in enumerate(policy.decoder.blocks):
             block.bridge.q.weight.normal_(std=0.5)
@@ -2192,7 +2156,7 @@ def test_attention_probe_shares():
     seen = {i: [] for i in range(cfg.layers)}
     for i, block in enumerate(policy.decoder.blocks):
         block.bridge.register_forward_hook(
-            lambda m, inp, out, i=i: seen[i].append(m.routed_weights.clone()))
+            lambda m, inp, out, i=i: seen[i].append(train.routed_weights(m, *inp)))
     policy.predict_chunk(fake_batch(cfg, 3))
     policy.predict_chunk(fake_batch(cfg, 1, seed=1))
     att = probe.close()
@@ -2204,7 +2168,7 @@ def test_attention_probe_shares():
         assert list(m["layers"].values()) == pytest.approx(list(ref["layers"].values()), abs=1e-9), (i, m, ref)
         assert m["proprio"] == pytest.approx(ref["proprio"], abs=1e-9), (i, m, ref)
         assert m["gate"] == pytest.approx(np.tanh(0.1 * (i + 1))), (i, m["gate"])
-    assert not any(b.bridge.record for b in policy.decoder.blocks)
+    assert all(len(b.bridge._forward_hooks) == 1 for b in policy.decoder.blocks)  # the probe's gone
 
 
 class _CubeOracle:
@@ -2213,9 +2177,7 @@ class _CubeOracle:
 
     def __init__(self, envs, offset, reads=2):
         self.envs, self.offset, self.reads = envs, offset, reads
-        # "each": one estimate per layer; "last": one, of the last of `layers`
-        self.cfg = LiraConfig(layers=reads if reads > 1 else 3,
-                              aux_layers="each" if reads > 1 else "last")
+        self.cfg = LiraConfig(layers=reads)
 
     def predict_aux(self, obs):
         rows = []
@@ -2235,9 +2197,7 @@ def test_grounding_probe_scores_the_named_cube_right_and_another_cube_wrong():
     wrong = train.grounding_probe(_CubeOracle(envs, 1), envs, seeds, torch.device("cpu"))
     assert all(l["wrong_cube"] == 1 and l["median_cm"] > 2 for l in wrong["layers"])
     assert [l["layer"] for l in right["layers"]] == [0, 1]  # 0 = first, as the layer probe
-    last = train.grounding_probe(_CubeOracle(envs, 0, reads=1), envs, seeds, torch.device("cpu"))
-    assert [l["layer"] for l in last["layers"]] == [2]  # aux_layers "last" reads R^(L) only
-    assert train.format_grounding(last).endswith("per layer read: 2: 0.0 cm, 0% wrong")
+    assert train.format_grounding(right).endswith("per layer: 0: 0.0 cm, 0% wrong  1: 0.0 cm, 0% wrong")
     for env in envs:
         env.close()
 
@@ -2287,8 +2247,6 @@ def test_compare_gives_both_routings_the_same_aux_setup(trained):
     (["--mlp-hidden", "-1"], "mlp_hidden"),
     (["--aux-dim", "-1"], "aux_dim"),
     (["--stem-channels", "0"], "stem_channels"),
-    (["--n-cameras", "3"], "n_cameras"),
-    (["--n-cameras", "1"], "n_cameras"),
     (["--threads", "-1"], "threads"),
     (["--threads", str((os.cpu_count() or 1) + 1)], "threads"),
     (["--eval-episodes", "0"], "eval_episodes"),
@@ -2596,7 +2554,7 @@ def test_vlm_modes_train_what_they_say(pretrained_vlm, tmp_path):
         vlm = policy.vlm.state_dict()
         same = [torch.equal(vlm[k], v.float()) for k, v in start.items() if not k.startswith("query.")]
         assert all(same) if mode in ("frozen", "lora") else not all(same), mode
-        fresh = LiraPolicy(policy.cfg)
+        fresh = lira.make_policy(policy.cfg)
         assert not torch.equal(policy.vlm.query.tokens, fresh.vlm.query.tokens)
         if mode == "lora":
             assert all(v.abs().sum() > 0 for k, v in vlm.items() if k.endswith("lora_b"))
@@ -2609,7 +2567,7 @@ def test_vlm_lr_scales_the_pretrained_vlm_and_nothing_else():
     queries, the decoder and the projector move by the same amount either way."""
     cfg = small_cfg(aux_dim=0, scene_dim=0)
     torch.manual_seed(0)
-    start = LiraPolicy(cfg)
+    start = lira.make_policy(cfg)
     start.set_normalization(torch.randn(100, cfg.action_dim), torch.randn(100, cfg.proprio_dim))
     steps = {}
     for scale in (1.0, 0.1):
@@ -2708,8 +2666,7 @@ def test_committed_vlm_checkpoint_fits_today_and_answers_held_out_questions(tmp_
     path = os.path.join(ROOT, "docs", f"tinyvlm-L{layers}.pt")
     assert os.path.getsize(path) <= 2 * 2**20
     payload = lira.read_checkpoint(path, fmt=train.VLM_FORMAT)
-    cfg = LiraConfig(**{**payload["config"], "stem_channels": tuple(payload["config"][
-        "stem_channels"])})
+    cfg = LiraConfig(**{k: payload["config"][k] for k in train.VLM_FIELDS})  # what it fixes
     model = train.GroundingModel(cfg)
     model.vlm.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()}, strict=True)
     model.head.load_state_dict({k: v.float() for k, v in payload["head"].items()})

@@ -380,7 +380,7 @@ def save_checkpoint(policy, tcfg, opt, sampler, step, history, out, train_s=0.0)
 
 VLM_FORMAT = "lira-vlm-v2"  # v2: grounding answers in centimetres, the LIRA Queries included
 # what the pretrained VLM decides; a policy that loads it must agree on each
-VLM_FIELDS = ("image_size", "n_cameras", "patch_size", "stem_channels", "keypoints", "film",
+VLM_FIELDS = ("image_size", "patch_size", "stem_channels", "keypoints", "film",
               "max_words", "words_first", "width", "layers", "heads", "mlp_hidden", "queries")
 
 
@@ -441,7 +441,7 @@ class GroundingModel(nn.Module):
         super().__init__()
         self.cfg, self.vlm = cfg, lira.TinyVLM(cfg)
         self.head = lira.LayerwiseLinear(cfg.layers, cfg.width, 2 * sim.BINS)
-        self.apply(LiraPolicy._init_weights)
+        self.apply(lira.init_weights)
 
     def logits(self, batch):
         """(B, L, 2, BINS): every layer's answer."""
@@ -536,7 +536,7 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
         acc = question_accuracy(model, held, pcfg.vqa_eval, tcfg.seed, device)
         log("[pretrain] held-out answers per question type, the median error of each layer's "
             "answer (and how often nearer another cube):\n" + format_answers(acc))
-        probe_policy = LiraPolicy(cfg).to(device)
+        probe_policy = lira.make_policy(cfg).to(device)
         probe_policy.vlm.load_state_dict(model.vlm.state_dict())
         probe = layer_probe(probe_policy, sim_config(cfg), device, 400)
         log(format_probe(probe))
@@ -590,12 +590,20 @@ def make_policy(cfg: LiraConfig, tcfg: TrainConfig, demos: dict) -> LiraPolicy:
     """A fresh policy to train (torch seeded with tcfg.seed): its VLM the pretrained one unless
     --vlm scratch, normalised with the demos' statistics, its trained parameters per --vlm."""
     torch.manual_seed(tcfg.seed)
-    policy = LiraPolicy(cfg)
+    policy = lira.make_policy(cfg)
     if tcfg.vlm != "scratch":
         load_vlm(policy, vlm_payload(tcfg, cfg))
-    policy.set_normalization(demos["actions"], demos["proprio"], *aux_targets(demos))
+    fit_normalization(policy, demos)
     adapt_vlm(policy, tcfg.vlm)
     return policy
+
+
+def fit_normalization(policy: LiraPolicy, demos: dict):
+    """The policy's mean/std buffers from the demos: actions, proprio and, for an AidedPolicy,
+    its heads' targets."""
+    aids = isinstance(policy, lira.AidedPolicy)
+    targets = dict(zip(("aux", "scene"), aux_targets(demos))) if aids else {}
+    policy.set_normalization(demos["actions"], demos["proprio"], **targets)
 
 
 def adapt_vlm(policy: LiraPolicy, mode: str):
@@ -647,21 +655,35 @@ def attention_mass(weights: torch.Tensor, layers, M: int) -> dict:
             "proprio": float(per_key[-1]), "total": float(per_key.sum())}
 
 
+def routed_weights(bridge: lira.BridgeAttention, x, task, cond, task_valid) -> torch.Tensor:
+    """The attention of Bridge Attention's Action Queries over [R~; E^p], recomputed from its
+    inputs: (B, heads, H, W*M+1). In the joint form, the slice of the one softmax over
+    [X; R~; E^p; T] that falls on [R~; E^p]."""
+    q, ((k_s, _), (k_c, _), (k_t, _)) = bridge.keys(x, task, cond)
+    scale = 1 / math.sqrt(q.shape[-1])
+    if bridge.form == "separate":
+        return (q @ k_c.transpose(-2, -1) * scale).softmax(-1)  # (B, heads, H, W*M+1)
+    k = torch.cat([k_s, k_c, torch.tanh(bridge.gate) * k_t], 2)  # (B, heads, S, hs)
+    logits = q @ k.transpose(-2, -1) * scale  # (B, heads, H, S)
+    H, n_c = k_s.shape[2], k_c.shape[2]
+    logits[..., H + n_c:] = logits[..., H + n_c:].masked_fill(~task_valid[:, None, None], -math.inf)
+    return logits.softmax(-1)[..., H:H + n_c]  # (B, heads, H, W*M+1)
+
+
 class AttentionProbe:
-    """The attention-mass diagnostic: while open, every Bridge Attention forward adds its
-    routed-branch weights (summed over batch, heads and Action Queries) to a running total;
+    """The attention-mass diagnostic: while open, a forward hook on every Bridge Attention adds
+    its routed-branch weights (summed over batch, heads and Action Queries) to a running total;
     close() returns, per PFB i, attention_mass of the mean: the share of the branch that
     falls on each source layer and on E^p, with tanh(g), over `frames` observations."""
 
     def __init__(self, policy: LiraPolicy):
         self.policy, self.sums, self.frames, self.handles = policy, {}, 0, []
         for i, block in enumerate(policy.decoder.blocks):
-            block.bridge.record = True
             self.handles.append(block.bridge.register_forward_hook(self._hook(i)))
 
     def _hook(self, i):
         def hook(module, inputs, output):
-            w = module.routed_weights  # (B, heads, H, W*M+1)
+            w = routed_weights(module, *inputs)  # (B, heads, H, W*M+1)
             self.sums[i] = self.sums.get(i, 0) + w.double().sum(dim=(0, 1, 2))  # (W*M+1,)
             if i == 0:
                 self.frames += w.shape[0]
@@ -674,8 +696,7 @@ class AttentionProbe:
             h.remove()
         pfbs = []
         for i, block in enumerate(self.policy.decoder.blocks):
-            block.bridge.record, block.bridge.routed_weights = False, None
-            layers = lira.routing_table(cfg)[i][1] if cfg.condition != "task" else []
+            layers = lira.routing_table(cfg)[i][1]
             mean = self.sums[i] / (self.frames * self.heads_queries)  # (W*M+1,)
             mass = attention_mass(mean.view(1, 1, 1, -1), layers, cfg.queries)
             mass["gate"] = float(torch.tanh(block.bridge.gate).item())
@@ -685,7 +706,7 @@ class AttentionProbe:
 
 def grounding_probe(policy: LiraPolicy, envs: list, seeds: list, device) -> dict:
     """The grounding diagnostic: on the first frame of each held-out episode (before the policy
-    acts), where aux_head puts the named cube, per layer read (LiraConfig.aux_layers):
+    acts), where aux_head puts the named cube, per layer:
     {"frames", "layers": [{"layer" (0 = first), "median_cm" from the true cube, "wrong_cube":
     share nearer another cube}]}. Features that picked the wrong cube show here; right
     features, wrong actions not."""
@@ -696,18 +717,16 @@ def grounding_probe(policy: LiraPolicy, envs: list, seeds: list, device) -> dict
             o, info = env.reset(seed=int(seed))
             obs.append(o), infos.append(info), cubes.append(env.cube_positions())
         est = policy.predict_aux(lira.observation_batch(obs, device))[..., :3].cpu().numpy()
-        for j, info in enumerate(infos):  # est[j]: (layers read, 3), the named cube per layer
+        for j, info in enumerate(infos):  # est[j]: (L, 3), the named cube per layer
             true = np.asarray(info["privileged"][:3])
             errors.append(np.linalg.norm(est[j] - true, axis=-1))
             dists = {c: np.linalg.norm(est[j] - p, axis=-1) for c, p in cubes[j].items()}
             wrong.append(np.stack([dists[c] for c in dists if c != info["target"]]).min(0)
                          < dists[info["target"]])
     errors, wrong = np.stack(errors), np.stack(wrong)  # (episodes, layers read)
-    L, n = policy.cfg.layers, errors.shape[1]
-    read = range(L - n, L)  # predict_aux reads the last n layers: all ("each") or R^(L) ("last")
     return {"frames": len(errors),
-            "layers": [{"layer": l, "median_cm": float(np.median(errors[:, j]) * 100),
-                        "wrong_cube": float(wrong[:, j].mean())} for j, l in enumerate(read)]}
+            "layers": [{"layer": l, "median_cm": float(np.median(errors[:, l]) * 100),
+                        "wrong_cube": float(wrong[:, l].mean())} for l in range(errors.shape[1])]}
 
 
 @torch.no_grad()
@@ -761,7 +780,7 @@ def format_grounding(g: dict) -> str:
     cells = "  ".join(f"{m['layer']}: {m['median_cm']:.1f} cm, {m['wrong_cube']:.0%} wrong"
                       for m in g["layers"])
     return (f"[grounding] aux_head's named-cube estimate on the first frame of {g['frames']} "
-            f"held-out episodes, per layer read: {cells}")
+            f"held-out episodes, per layer: {cells}")
 
 
 def format_attention(att: dict) -> str:
@@ -996,7 +1015,7 @@ def evaluate_and_report(policy, cfg, tcfg, opts: RunOptions, device, phases: dic
     log(f"[eval] failures by the furthest stage reached (and where the hand ended): {fails}")
     out["attention"] = probe.close()  # on the nominal held-out frames the policy re-planned on
     log(format_attention(out["attention"]))
-    if policy.aux_head is not None:
+    if getattr(policy, "aux_head", None) is not None:
         out["grounding_probe"] = grounding_probe(policy, envs, seeds, device)
         log(format_grounding(out["grounding_probe"]))
     if tcfg.probe_scenes:
