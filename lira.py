@@ -1,38 +1,33 @@
 """LIRA: Local cross-layer Information Routing for vision-language-Action decoding.
 
-A reference implementation of the paper, to be read beside it. The method comes first, in the
-paper's order: Sec. 3.1 the depth-aligned interface (LiraQuery, split_features, gather_queries),
-Sec. 3.2 local cross-layer routing (route_window: Eq. 1; BridgeAttention, ParallelFusionBlock,
-ActionDecoder: Eq. 2), Sec. 3.3 action prediction (l1_chunk_loss: Eq. 3). Then the policy that
-joins a VLM to the decoder, the small VLM that stands in for the paper's (not the paper's), the
-checkpoint format, and, last, the training aids of the tiny recipe (not the paper's either).
+The paper's method first, in its order: Sec. 3.1 the depth-aligned interface, Sec. 3.2 local
+cross-layer routing (Eq. 1, 2), Sec. 3.3 action prediction (Eq. 3). Then the policy, the small
+VLM that stands in for the paper's (not the paper's: FiLM and words first there are training
+aids of the tiny recipe, as are the auxiliary heads of train.AidedPolicy), and checkpoints.
 
-    camera images, instruction words           M learnable LIRA Query tokens
-               \\                                /
-        VLM input [task tokens (N); queries (M)] -> VLM layers 0 .. L-1
-                                 |  split each layer's hidden state
-              T^(l) (B, N, D): task tokens      R^(l) (B, M, D): LIRA Queries, every layer l
-                     |                              |
-                     |      route_window: R~^(i) = [R^(l) : |l - i| <= r], clipped   (Eq. 1)
-                     |                              |  (B, W*M, D)
-                     v                              v         proprio -> phi_p -> E^p (B, 1, D)
-    X^(0) --> PFB 0 --> PFB 1 --> ... --> PFB L-1 --> LayerNorm, Linear --> a^ (B, H, A)
-              PFB i: Bridge Attention of X to X, [R~^(i); E^p], T^(i); an FFN    (Eq. 2)
-                                          L1 to the expert's chunk a (B, H, A)   (Eq. 3)
+  camera images + instruction words      M learnable LIRA Query tokens (LiraQuery)
+                 \\                          /
+      VLM input [task tokens (N); queries (M)]  ->  VLM layers 0 .. L-1
+                                |  split each layer's hidden state (split_features)
+          T^(l) (B, N, D): task tokens      R^(l) (B, M, D): LIRA Queries, every layer l
+                 |                             |
+                 |     route_window (Eq. 1): R~^(i) = [R^(l) : |l - i| <= r], clipped, (B, W*M, D)
+                 v                             v            proprio -> phi_p -> E^p (B, 1, D)
+  X^(0) -> PFB 0 -> PFB 1 -> ... -> PFB L-1 -> LayerNorm, Linear -> chunk a^ (B, H, A)
+           PFB i (Eq. 2): Bridge Attention of X to X, [R~^(i); E^p] and T^(i); an FFN
+                                   Eq. 3: L1 between a^ and the expert's chunk a
 
 Symbols (used in every shape comment):
     B  batch                     L  VLM layers (= number of PFBs)
     M  LIRA Query tokens         N  task tokens (image patches + keypoints + words)
     H  action chunk length       A  action dim          P  proprio dim
     D  VLM width                 d  decoder width       W  routed layers |W_r(i)|
-    S  sequence length           T  task-token features T^(i): (B, N, D)
-    R  LIRA Query features R^(l): (B, M, D), stacked over layers (B, L, M, D)
+    S  sequence length           T^(i) (B, N, D), R (B, L, M, D): the features above
 
-Index convention: the paper indexes layers 1..L; the code indexes PFBs and VLM layers 0..L-1, so
-PFB i is matched to VLM layer i, i.e. to HF ``hidden_states[i + 1]`` (0 is the embedding output).
-
-route_window, gather_queries and l1_chunk_loss need torch alone: paste them elsewhere. Nothing
-runs on import; ``python lira.py`` prints the routing tables and the parameter counts.
+Index convention: the paper indexes layers 1..L, the code 0..L-1: PFB i reads VLM layer i,
+i.e. HF ``hidden_states[i + 1]`` (0 is the embedding output). route_window, gather_queries and
+l1_chunk_loss need torch alone: paste them elsewhere. ``python lira.py`` prints what each PFB
+reads and the parameter counts.
 """
 
 from __future__ import annotations
@@ -48,14 +43,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+# --- Configuration ---------------------------------------------------------------------------
 
-# ---------------------------------------------------------------------------------------------
-# Configuration
-# ---------------------------------------------------------------------------------------------
-
-# Routings as data: PFB i's window, the (centre, r) route_window takes, given L and cfg.radius.
-# Table 7's widths and Table 5's query-budget control; even widths put the extra layer on the
-# deeper side (our choice). route_window clips every window as Eq. 1 does.
+# Routings as data: PFB i's window, the (centre, r) of route_window, given L and cfg.radius
+# (Table 7's widths, Table 5's query-budget control). Even widths put the extra layer deeper.
 ROUTINGS = {
     "one-to-one": lambda i, L, r: (i, 0),  # VLA-Adapter: the matched layer only
     "lira": lambda i, L, r: (i, r),  # Eq. 1: {l : |l - i| <= r}
@@ -64,6 +55,7 @@ ROUTINGS = {
     "global": lambda i, L, r: (i, L - 1),  # every layer feeds every PFB
     "last-layer": lambda i, L, r: (L - 1, 0),  # every PFB reads the last layer's M queries
 }
+BRIDGE_FORMS = ("separate", "joint")  # see BridgeAttention
 
 
 def _opt(default, help: str):
@@ -81,14 +73,14 @@ class LiraConfig:
     keypoints: int = _opt(16, "spatial-softmax keypoint tokens per camera (0 = none)")
     max_words: int = _opt(12, "instruction tokens, padded (sim's longest instruction has 12)")
     proprio_dim: int = _opt(4, "P, proprio dim (sim.PROPRIO_DIM)")
-    # --- the VLM stand-in -----------------------------------------------------------------------
+    # --- the VLM ------------------------------------------------------------------------------
     width: int = _opt(64, "D, VLM width")
     layers: int = _opt(4, "L, VLM layers = Parallel Fusion Blocks")
     heads: int = _opt(4, "VLM attention heads")
     mlp_hidden: int = _opt(128, "VLM MLP hidden width")
     lora_rank: int = _opt(0, "LoRA rank on the linear maps of every VLM layer (0 = none)")
     queries: int = _opt(8, "M, LIRA Query tokens")
-    # --- the action decoder and its routing (Sec. 3.2) ------------------------------------------
+    # --- the action decoder and its routing (Sec. 3.2) ----------------------------------------
     chunk: int = _opt(8, "H, actions predicted per call")
     action_dim: int = _opt(4, "A, action dim (sim.ACTION_DIM)")
     decoder_width: int = _opt(64, "d, decoder width")
@@ -97,12 +89,9 @@ class LiraConfig:
     routing: str = _opt("lira", "the layers each PFB reads: " + ", ".join(ROUTINGS))
     radius: int = _opt(1, "r of Eq. 1 (routing lira only)")
     bridge: str = _opt("separate", "Bridge Attention: separate softmaxes or one joint softmax")
-    # --- training aids of the tiny recipe, not the paper's (the end of this file) ---------------
+    # --- training aids of the tiny recipe in the VLM stand-in, not the paper's ----------------
     film: bool = _opt(True, "the instruction modulates the conv stem (FiLM); needs a stem")
     words_first: bool = _opt(True, "VLM input [words; cameras; queries], not [cameras; words; ...]")
-    aux_dim: int = _opt(12, "aux_head target size: the named cube and plate (0 = off)")
-    scene_dim: int = _opt(24, "scene_head target size: every object, from the keypoints (0 = off)")
-    aux_weight: float = _opt(1.0, "weight of the auxiliary L1 terms in the loss")
 
     def __post_init__(self):
         c = self.stem_channels
@@ -110,48 +99,37 @@ class LiraConfig:
             raise ValueError(f"stem_channels={c!r}: expected positive integers, e.g. (16, 32)")
         self.stem_channels = tuple(c)
         for f in fields(self):
-            v, lo = getattr(self, f.name), 0 if f.name in ZERO_OK else 1
+            v, lo = getattr(self, f.name), int(f.name not in ZERO_OK)
             if f.type == "int" and (type(v) is not int or v < lo):
                 raise ValueError(f"{f.name}={v!r}: expected an integer >= {lo}")
-        for bad, message in (
-                (self.routing not in ROUTINGS, f"routing={self.routing!r}: expected one of "
-                                               f"{list(ROUTINGS)}"),
-                (self.bridge not in BRIDGE_FORMS, f"bridge={self.bridge!r}: expected one of "
-                                                  f"{list(BRIDGE_FORMS)}"),
-                (type(self.aux_weight) not in (int, float) or not 0 <= self.aux_weight < math.inf,
-                 f"aux_weight={self.aux_weight!r}: expected a finite number >= 0"),
-                (self.image_size % self.patch_size, f"image_size={self.image_size} is not a "
-                 f"multiple of patch_size={self.patch_size}: change one of them"),
-                (self.patch_size % 2 ** len(self.stem_channels), f"patch_size={self.patch_size}"
-                 f" must be a multiple of the stem's downsampling 2^{len(self.stem_channels)}"),
+        for bad, msg in (
+                (self.routing not in ROUTINGS, f"routing={self.routing!r}: expected one of {list(ROUTINGS)}"),
+                (self.bridge not in BRIDGE_FORMS, f"bridge={self.bridge!r}: expected one of {BRIDGE_FORMS}"),
+                (self.image_size % self.patch_size, f"image_size={self.image_size}: expected a "
+                 f"multiple of patch_size={self.patch_size}"),
+                (self.patch_size % 2 ** len(c), f"patch_size={self.patch_size}: expected a multiple "
+                 f"of the stem's downsampling 2^{len(c)}"),
                 (self.width % self.heads or self.decoder_width % self.decoder_heads,
                  "width must be divisible by heads and decoder_width by decoder_heads"),
-                (self.scene_dim and not self.keypoints, "scene_dim > 0 reads the keypoints: "
-                 "set keypoints > 0 or scene_dim=0"),
-                ((self.film or self.keypoints) and not self.stem_channels, "film and keypoints "
-                 "act on conv-stem features: set stem_channels or film=False, keypoints=0")):
+                ((self.film or self.keypoints) and not c, "film and keypoints act on the conv stem: "
+                 "set stem_channels, or film=False and keypoints=0")):
             if bad:
-                raise ValueError(message)
+                raise ValueError(msg)
 
     @classmethod
     def tiny(cls, **overrides) -> "LiraConfig":
-        """Trains on a laptop CPU in minutes: 64 px, D=64, L=4, M=8, with the training aids."""
+        """Trains on a laptop CPU in minutes: 64 px, D=64, L=4, M=8, FiLM and words first."""
         return cls(**overrides)
 
     @classmethod
     def paper_sized(cls, **overrides) -> "LiraConfig":
-        """The paper's sizes on this file's architecture, for shapes and parameter counts.
-
-        The paper (Sec. 4.1): M=64, r=1, two cameras, a PFB per VLM layer. Qwen2.5-0.5B's config:
-        D=896, L=24, 14 heads, MLP 4864 (its SwiGLU and 2 KV heads not reproduced). VLA-Adapter's
-        code: H=8, A=7, P=8 (LIBERO), 224 px in 14 px patches, 8 decoder heads. Ours: d=512, FFN
-        2048, 32 words. No training aid. docs/vla-adapter.md lists every difference from
-        VLA-Adapter's decoder."""
+        """The paper's sizes, no aid: M=64, r=1 (Sec. 4.1); Qwen2.5-0.5B's D=896, L=24, 14 heads,
+        MLP 4864 (not its SwiGLU or 2 KV heads); VLA-Adapter's H=8, A=7, P=8, 224 px in 14 px
+        patches, 8 decoder heads; ours d=512, FFN 2048, 32 words (docs/vla-adapter.md)."""
         sizes = dict(image_size=224, patch_size=14, stem_channels=(), keypoints=0, film=False,
                      words_first=False, max_words=32, width=896, layers=24, heads=14,
                      mlp_hidden=4864, queries=64, chunk=8, action_dim=7, proprio_dim=8,
-                     decoder_width=512, decoder_heads=8, decoder_mlp_hidden=2048, aux_dim=0,
-                     scene_dim=0)
+                     decoder_width=512, decoder_heads=8, decoder_mlp_hidden=2048)
         return cls(**{**sizes, **overrides})
 
     @property
@@ -163,13 +141,10 @@ class LiraConfig:
         return 2 * (self.grid ** 2 + self.keypoints) + self.max_words
 
 
-ZERO_OK = ("radius", "keypoints", "aux_dim", "scene_dim", "lora_rank")  # int fields that may be 0
-BRIDGE_FORMS = ("separate", "joint")  # Bridge Attention: see BridgeAttention
+ZERO_OK = ("radius", "keypoints", "lora_rank")  # int fields that may be 0
 
 
-# ---------------------------------------------------------------------------------------------
-# Sec. 3.1: the depth-aligned interface: LIRA Query tokens and the features T^(l), R^(l)
-# ---------------------------------------------------------------------------------------------
+# --- Sec. 3.1: the depth-aligned interface: LIRA Query tokens, T^(l) and R^(l) ----------------
 
 class LiraQuery(nn.Module):
     """M learnable LIRA Query tokens appended to the VLM input (Sec. 3.1)."""
@@ -184,8 +159,7 @@ class LiraQuery(nn.Module):
 
 def split_features(hidden_state: torch.Tensor, M: int):
     """One layer's hidden state (B, N+M, D) -> task-token features T (B, N, D) and LIRA Query
-    features R (B, M, D). TinyVLM puts the M queries last and pads nothing after them; with an
-    HF VLM, select them with gather_queries instead."""
+    features R (B, M, D). TinyVLM puts the M queries last; with an HF VLM use gather_queries."""
     if isinstance(M, bool) or not isinstance(M, int) or not 0 < M < hidden_state.shape[1]:
         raise ValueError(f"M={M!r}: expected an integer in [1, {hidden_state.shape[1] - 1}] "
                          f"(the query tokens of a (B, N+M, D) hidden state)")
@@ -218,9 +192,7 @@ def gather_queries(hidden_states, query_mask: torch.Tensor) -> torch.Tensor:
     return torch.stack([h[rows, pos] for h in hs], dim=1)  # (B, L, M, D)
 
 
-# ---------------------------------------------------------------------------------------------
-# Sec. 3.2, Eq. 1: the routing window (route_window is copyable: torch only)
-# ---------------------------------------------------------------------------------------------
+# --- Sec. 3.2, Eq. 1: the routing window (route_window is copyable: torch only) ---------------
 
 def route_window(layers, i, r=1):
     """Eq. 1: the LIRA Query features of the layers {l : |l - i| <= r}, clipped to [0, L-1],
@@ -232,8 +204,8 @@ def route_window(layers, i, r=1):
     r:      radius, an integer >= 0 (0 = VLA-Adapter's one-to-one), or (before, after).
     returns (B, W*M, D), W = |W_r(i)|: 3M inside, 2M at the ends for r = 1. A stacked,
     contiguous input gives a view (no copy). The order of the routed layers matters only to a
-    head that gives its keys positions (RoPE, learned position embeddings); plain attention,
-    as in BridgeAttention, is invariant to it.
+    head that gives its keys positions (RoPE, learned position embeddings); attention without
+    positions, as in BridgeAttention, gives the same output for any order.
     """
     import operator
 
@@ -269,26 +241,7 @@ def routing_windows(cfg: LiraConfig) -> list:
     return [ROUTINGS[cfg.routing](i, cfg.layers, cfg.radius) for i in range(cfg.layers)]
 
 
-def routing_table(cfg: LiraConfig) -> list:
-    """[(PFB i, routed layers, query tokens, keys attended)]: X, [R~; E^p] and T."""
-    ids = torch.arange(cfg.layers).view(1, cfg.layers, 1, 1)  # (1, L, 1, 1): each entry its layer
-    rows = []
-    for i, (centre, r) in enumerate(routing_windows(cfg)):
-        layers = route_window(ids, centre, r).flatten().tolist()
-        n_query = len(layers) * cfg.queries
-        rows.append((i, layers, n_query, cfg.chunk + n_query + 1 + cfg.n_task))
-    return rows
-
-
-def proprio_share(cfg: LiraConfig) -> list:
-    """Per PFB, E^p's share of the routed softmax [R~^(i); E^p] under uniform attention, 1/(W*M+1):
-    a wider window dilutes it (paper size: 1/65 one-to-one, 1/193 LIRA inside, 1/1537 global)."""
-    return [1.0 / (n_query + 1) for _, _, n_query, _ in routing_table(cfg)]
-
-
-# ---------------------------------------------------------------------------------------------
-# Sec. 3.2, Eq. 2: Bridge Attention, the Parallel Fusion Blocks and the decoder
-# ---------------------------------------------------------------------------------------------
+# --- Sec. 3.2, Eq. 2: Bridge Attention, the Parallel Fusion Blocks, the decoder ---------------
 
 def attention(q, k, v, mask=None):
     """Batch-first attention: q (B, h, Sq, hs), k/v (B, h, Sk, hs), bool mask (True: attend)."""
@@ -298,14 +251,13 @@ def attention(q, k, v, mask=None):
 class BridgeAttention(nn.Module):
     """Action Queries X attend to themselves, to [R~^(i); E^p], and to T^(i) behind tanh(g).
 
-    The paper names only self- and cross-attention (Sec. 3.1); the three key sets and the gate
-    g (0 at init) come from VLA-Adapter. cfg.bridge picks the form, with the same parameters:
-    "separate" (default, our choice): y = W_o[attn(X,X) + attn(X,[R~;E^p]) + tanh(g) attn(X,T)],
-        so the gate shuts T out at init and a wider window dilutes only E^p, not X or T.
-    "joint" (VLA-Adapter's code): one softmax over [X; R~; E^p; T], tanh(g) scaling T's logits,
-        so every key set competes.
-    Ours in both: padded words are masked out of T, and the conditioning features get a
-    LayerNorm (VLM layers differ in scale).
+    The paper names self- and cross-attention only (Sec. 3.1); the three key sets and the gate
+    g (0 at init) are VLA-Adapter's. cfg.bridge picks the form, with the same parameters:
+    "separate" (default, ours): y = W_o[attn(X,X) + attn(X,[R~;E^p]) + tanh(g) attn(X,T)]: the
+        gate shuts T out at init, and a wider window dilutes E^p only, not X or T.
+    "joint" (VLA-Adapter's code): one softmax over [X; R~; E^p; T], tanh(g) scaling T's logits:
+        every key set competes.
+    Ours in both: padded words are masked out of T; a LayerNorm on each conditioning input.
     """
 
     def __init__(self, cfg: LiraConfig):
@@ -320,15 +272,13 @@ class BridgeAttention(nn.Module):
         self.gate = nn.Parameter(torch.zeros(1))  # g
         self.proj = nn.Linear(d, d)
 
-    def split_heads(self, t):
-        B, S, C = t.shape
-        return t.view(B, S, self.heads, C // self.heads).transpose(1, 2)  # (B, heads, S, hs)
-
     def keys(self, x, task, cond):
-        """q, then (k, v) of X, of [R~; E^p] and of T, each (B, heads, S, hs)."""
-        q = self.split_heads(self.q(x))  # (B, heads, H, hs)
-        kv = [self.kv_self(x), self.kv_query(self.ln_query(cond)), self.kv_task(self.ln_task(task))]
-        return q, [tuple(self.split_heads(t) for t in y.chunk(2, dim=-1)) for y in kv]
+        """q (B, heads, H, hs), then the (k, v) of X, of [R~; E^p] and of T, (B, heads, S, hs)."""
+        def split(t):
+            B, S, C = t.shape
+            return t.view(B, S, self.heads, C // self.heads).transpose(1, 2)  # (B, heads, S, hs)
+        kv = (self.kv_self(x), self.kv_query(self.ln_query(cond)), self.kv_task(self.ln_task(task)))
+        return split(self.q(x)), [tuple(split(t) for t in y.chunk(2, dim=-1)) for y in kv]
 
     def forward(self, x, task, cond, task_valid):
         # x (B, H, d); task T^(i) (B, N, D); cond [R~^(i); E^p] (B, W*M+1, D); task_valid (B, N)
@@ -340,17 +290,15 @@ class BridgeAttention(nn.Module):
                 q, k_t, v_t, task_mask)  # (B, heads, H, hs)
         else:  # joint: scaling the task keys by tanh(g) scales their logits q.k by tanh(g)
             k = torch.cat([k_s, k_c, gate * k_t], 2)  # (B, heads, S, hs), S = H + W*M+1 + N
-            v = torch.cat([v_s, v_c, v_t], 2)
             mask = F.pad(task_mask, (H + k_c.shape[2], 0), value=True)  # (B, 1, 1, S)
-            y = attention(q, k, v, mask)  # (B, heads, H, hs)
+            y = attention(q, k, torch.cat([v_s, v_c, v_t], 2), mask)  # (B, heads, H, hs)
         return self.proj(y.transpose(1, 2).reshape(B, H, d))  # (B, H, d)
 
 
 class MLP(nn.Module):
     def __init__(self, dim: int, hidden: int, rank: int = 0):
         super().__init__()
-        self.fc = LoRALinear(dim, hidden, rank)
-        self.proj = LoRALinear(hidden, dim, rank)
+        self.fc, self.proj = LoRALinear(dim, hidden, rank), LoRALinear(hidden, dim, rank)
 
     def forward(self, x):
         return self.proj(F.gelu(self.fc(x)))
@@ -367,17 +315,15 @@ class ParallelFusionBlock(nn.Module):
 
     def forward(self, x, task, cond, task_valid):
         x = x + self.bridge(self.ln1(x), task, cond, task_valid)
-        x = x + self.ffn(self.ln2(x))
-        return x
+        return x + self.ffn(self.ln2(x))
 
 
 class ActionDecoder(nn.Module):
     """Action Queries X^(0) -> L PFBs (Eq. 2) -> output head (Sec. 3.3) -> (B, H, A).
 
-    windows: per PFB i the (centre, r) of its route_window (routing_windows(cfg)); T^(i) stays
-    depth-aligned whatever the windows. X^(0) has one distinct learned row per chunk step (our
-    choice; VLA-Adapter's head starts from H equal rows). The output head of Sec. 3.3 is the
-    last line of forward: a LayerNorm, then a linear map d -> A.
+    windows: per PFB the (centre, r) of its route_window (routing_windows); T^(i) stays
+    depth-aligned whatever they are. X^(0) has a distinct learned row per chunk step (ours;
+    VLA-Adapter's starts from H equal rows). The head: a LayerNorm, then a linear map d -> A.
     """
 
     def __init__(self, cfg: LiraConfig, windows: Sequence):
@@ -401,9 +347,7 @@ class ActionDecoder(nn.Module):
         return self.head(self.ln_out(x))  # (B, H, d) -> (B, H, A)
 
 
-# ---------------------------------------------------------------------------------------------
-# Sec. 3.3, Eq. 3: the L1 chunk loss (copyable: torch only)
-# ---------------------------------------------------------------------------------------------
+# --- Sec. 3.3, Eq. 3: the L1 chunk loss (copyable: torch only) --------------------------------
 
 def l1_chunk_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Eq. 3: E_D[(1/H) sum_h ||a^_{t+h} - a_{t+h}||_1].
@@ -420,18 +364,16 @@ def l1_chunk_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pred - target).abs().sum(dim=-1).mean()
 
 
-# ---------------------------------------------------------------------------------------------
-# The policy: VLM + decoder, normalisation, training (Eq. 3) and step-wise inference
-# ---------------------------------------------------------------------------------------------
+# --- The policy: VLM + decoder, normalisation, Eq. 3, step-wise inference ---------------------
 
 class LiraPolicy(nn.Module):
     """TinyVLM + ActionDecoder, with the normalisation statistics as buffers.
 
-    batch keys: "agentview", "wrist" uint8 (B, px, px, 3); "proprio" (B, P); "words" (B,
-    max_words) from tokenize, or "instruction" (B str); for training "actions" (B, H, A) raw.
-    Actions and proprio are z-scored with the training data's statistics and Eq. 3 is applied
-    to z-scored actions (our choice; VLA-Adapter maps each dimension's q01 and q99 to -1, 1).
-    Step-wise use as in LeRobot: reset(), then select_action(obs) once per env step.
+    batch: "agentview", "wrist" uint8 (B, px, px, 3); "proprio" (B, P); "words" (B, max_words)
+    from tokenize, or "instruction" (B str); to train, "actions" (B, H, A). Actions and proprio
+    are z-scored with the training data's statistics, Eq. 3 applies to z-scored actions (ours;
+    VLA-Adapter maps each dimension's q01, q99 to -1, 1). Step-wise use as in LeRobot: reset(),
+    then select_action(obs) once per env step.
     """
 
     n_action_steps = 4  # actions executed from each chunk before planning again; load() sets it
@@ -452,15 +394,11 @@ class LiraPolicy(nn.Module):
         self._queues = None  # select_actions' plans, one list per environment (reset)
 
     def add_heads(self, cfg: LiraConfig):
-        """Modules beside the policy, created before the shared initialisation: none here
-        (AidedPolicy, at the end of this file, adds its auxiliary heads)."""
-        if cfg.aux_dim or cfg.scene_dim:
-            raise ValueError("aux_dim or scene_dim > 0 turns on an auxiliary head: build the "
-                             "policy with make_policy(cfg) (AidedPolicy), or set both to 0")
+        """Modules made before the shared initialisation: none (train.AidedPolicy adds its aids)."""
 
     def set_normalization(self, actions, proprio, **targets):
-        """Fit mean/std from training data: actions (..., A), proprio (..., P), and any other
-        NAME_mean/NAME_std buffer's data passed as NAME=. std is clamped at 1e-2."""
+        """mean/std from training data: actions (..., A), proprio (..., P), and NAME= the data
+        of any other NAME_mean buffer. std is clamped at 1e-2."""
         for name, x in (("action", actions), ("proprio", proprio), *targets.items()):
             mean, std = getattr(self, f"{name}_mean"), getattr(self, f"{name}_std")
             if x is not None and mean.numel():
@@ -479,19 +417,19 @@ class LiraPolicy(nn.Module):
 
     def chunk(self, batch):
         """The normalised action chunk (B, H, A), and the features it was decoded from."""
-        task_feats, query_feats, task_valid, keypoints = feats = self.features(batch)
+        task_feats, query_feats, task_valid, _ = feats = self.features(batch)
         proprio = (batch["proprio"] - self.proprio_mean) / self.proprio_std  # (B, P)
         return self.decoder(task_feats, query_feats, proprio, task_valid), feats  # (B, H, A)
 
     def forward(self, batch):
         """Training: (loss, info), loss = Eq. 3 on the z-scored chunk."""
-        pred, _ = self.chunk(batch)
-        loss = l1_chunk_loss(pred, (batch["actions"] - self.action_mean) / self.action_std)
+        loss = l1_chunk_loss(self.chunk(batch)[0], (batch["actions"] - self.action_mean)
+                             / self.action_std)
         return loss, {"action_l1": loss.item(), "loss": loss.item()}
 
     @torch.no_grad()
     def predict_chunk(self, obs) -> torch.Tensor:
-        """Inference: obs (batched, see the class docstring) -> actions (B, H, A) in raw units."""
+        """Inference: a batch (see above) -> actions (B, H, A) in raw units."""
         return self.chunk(obs)[0] * self.action_std + self.action_mean
 
     def reset(self, n: int = 1):
@@ -500,10 +438,9 @@ class LiraPolicy(nn.Module):
 
     @torch.no_grad()
     def select_actions(self, observations: Sequence[dict], slots: Sequence[int] = None):
-        """One action per observation, float32 numpy (n, A) in the env's units. Each environment
-        (slot j, of those reset) has a queue: when it is empty, the chunk predicted from its
-        observation fills it with its first n_action_steps actions (one batched forward for
-        every environment that needs a plan), and each call pops one. sim.rollout uses this."""
+        """One action per observation, float32 (n, A) in the env's units. Environment slot j (of
+        the last reset(n)) has a queue: once empty, the chunk predicted from its observation
+        refills it with n_action_steps actions (one forward for every slot that needs a plan)."""
         slots, queues = list(range(len(observations)) if slots is None else slots), self._queues
         if queues is None or len(slots) != len(observations) or not all(
                 0 <= j < len(queues) for j in slots):
@@ -513,22 +450,20 @@ class LiraPolicy(nn.Module):
         need = [k for k, j in enumerate(slots) if not queues[j]]
         if need:
             batch = observation_batch([observations[k] for k in need], self.action_mean.device)
-            chunks = self.predict_chunk(batch).cpu().numpy()  # (len(need), H, A)
-            for k, chunk in zip(need, chunks):
+            for k, chunk in zip(need, self.predict_chunk(batch).cpu().numpy()):  # (H, A) each
                 queues[slots[k]] = list(chunk[:self.n_action_steps])
         return np.stack([queues[j].pop(0) for j in slots]).astype(np.float32)  # (n, A)
 
     def select_action(self, observation: dict):
-        """One env observation (its own dict: "agentview", "wrist" uint8 (S, S, 3), "proprio",
-        "instruction") -> one action (A,). Call reset() at each episode's start."""
+        """One env observation dict -> one action (A,). Call reset() at each episode's start."""
         if self._queues is None:
             self.reset()
         return self.select_actions([observation])[0]
 
     @classmethod
     def load(cls, path: str, cfg: LiraConfig = None) -> "LiraPolicy":
-        """The trained policy in a checkpoint (torch alone: no sim, no MuJoCo), in eval mode,
-        ready for select_action; with cfg given, one of another config is refused."""
+        """The trained policy of a checkpoint, in eval mode (torch alone: no sim, no MuJoCo);
+        with cfg given, one of another config is refused."""
         return load_checkpoint(path, cfg)[0]
 
 
@@ -546,16 +481,13 @@ def observation_batch(observations: Sequence[dict], device="cpu") -> dict:
     return {**batch, "instruction": [o["instruction"] for o in observations]}
 
 
-# ---------------------------------------------------------------------------------------------
-# The VLM stand-in (not the paper's): tokens in, L+1 hidden states out, as an HF VLM
-# ---------------------------------------------------------------------------------------------
-
-# The paper's VLM is a Prismatic-style ViT + Qwen2.5-0.5B. None can be downloaded here, so a small
-# VLM of the same interface is trained with the policy, or pretrained first (pretrain.py).
+# --- The VLM stand-in (not the paper's): tokens in, L+1 hidden states out, as in HF -----------
+# The paper's VLM (a Prismatic-style ViT + Qwen2.5-0.5B) cannot be downloaded here: this one
+# has its interface, and is trained with the policy or pretrained first (pretrain.py).
 
 class LoRALinear(nn.Linear):
-    """nn.Linear plus an optional low-rank update (LoRA): y = W x + b + B A x, scale 1 (our
-    choice). B starts at zero: a pretrained W unchanged; rank 0 is nn.Linear exactly."""
+    """nn.Linear plus an optional update B A x (LoRA, scale 1: ours). B starts at zero, so a
+    pretrained W is unchanged at the start; rank 0 is nn.Linear exactly."""
 
     def __init__(self, n_in: int, n_out: int, rank: int = 0):
         super().__init__(n_in, n_out)
@@ -571,8 +503,7 @@ class SelfAttention(nn.Module):
     def __init__(self, dim: int, heads: int, rank: int = 0):
         super().__init__()
         self.heads = heads
-        self.qkv = LoRALinear(dim, 3 * dim, rank)
-        self.proj = LoRALinear(dim, dim, rank)
+        self.qkv, self.proj = LoRALinear(dim, 3 * dim, rank), LoRALinear(dim, dim, rank)
 
     def forward(self, x, mask=None):
         B, S, C = x.shape
@@ -605,9 +536,9 @@ def images_to_float(images: torch.Tensor) -> torch.Tensor:
 
 
 class VisionEncoder(nn.Module):
-    """One camera -> task tokens: a conv stem (FiLM-modulated by the instruction: an aid), patch
+    """One camera -> tokens: a conv stem (FiLM-modulated by the instruction, an aid), patch
     tokens, then K spatial-softmax keypoint tokens (the expected (x, y) of K maps: sub-patch
-    positions of small objects). stem_channels=() and keypoints=0 give a plain ViT patchify.
+    positions of small objects). stem_channels=() and keypoints=0: a plain ViT patchify.
     forward(img (B, 3, px, px), text_summary (B, D)) -> (B, grid^2 + K, D), keypoints (B, K, 2)."""
 
     def __init__(self, cfg: LiraConfig):
@@ -636,21 +567,18 @@ class VisionEncoder(nn.Module):
         tokens = self.patchify(x).flatten(2).transpose(1, 2) + self.pos  # (B, grid^2, D)
         if self.keypoints is None:
             return tokens, None
-        B, _, h, w = x.shape
+        h, w = x.shape[2:]
         heat = (self.keypoints(x).flatten(2) * self.kp_log_temp.exp()).softmax(-1)  # (B, K, h*w)
-        grid_y, grid_x = torch.meshgrid(torch.linspace(-1, 1, h, device=x.device),
-                                        torch.linspace(-1, 1, w, device=x.device), indexing="ij")
-        coords = torch.stack([grid_x.flatten(), grid_y.flatten()], dim=-1)  # (h*w, 2)
-        kp = heat @ coords  # (B, K, 2): expected image coordinates
+        gy, gx = torch.meshgrid(torch.linspace(-1, 1, h, device=x.device),
+                                torch.linspace(-1, 1, w, device=x.device), indexing="ij")
+        kp = heat @ torch.stack([gx.flatten(), gy.flatten()], -1)  # (B, K, 2): expected (x, y)
         return torch.cat([tokens, self.kp_proj(kp) + self.kp_embed], dim=1), kp  # (B, grid^2+K, D)
 
 
 class TinyVLM(nn.Module):
-    """Prismatic-style stand-in: [cameras; words; LIRA Query tokens] -> L layers.
-
-    Causal attention with padded words masked, as in the Qwen2.5 it stands for: the queries,
-    last, see everything. cfg.words_first (an aid) puts the words first, so that camera tokens
-    attend to them. No final norm: all L+1 states are alike.
+    """[cameras; words; LIRA Query tokens] -> L layers; cfg.words_first (an aid) puts the words
+    first, so that the camera tokens attend to them. Causal attention with padded words masked,
+    as in Qwen2.5: the queries, last, see everything. No final norm: all L+1 states are alike.
     forward -> (hidden: L+1 states (B, N+M, D), index 0 = embeddings, as HF returns them;
     task_valid (B, N), False at padded words; keypoints, per camera)."""
 
@@ -678,7 +606,7 @@ class TinyVLM(nn.Module):
         S = x.shape[1]
         valid = F.pad(task_valid, (0, self.cfg.queries), value=True)  # (B, S)
         causal = torch.ones(S, S, dtype=torch.bool, device=x.device).tril()
-        # every position may attend to itself, so that no softmax row is all masked (an empty
+        # each position attends to itself, so that no softmax row is all masked (an empty
         # instruction, words first); padded positions are never keys for anything else
         mask = (causal[None, None] & valid[:, None, None, :]) | torch.eye(
             S, dtype=torch.bool, device=x.device)  # (B, 1, S, S)
@@ -688,9 +616,9 @@ class TinyVLM(nn.Module):
         return tuple(hidden), task_valid, [kp for _, kp in cams]
 
 
-# A small fixed word-level vocabulary (lower case); words outside it map to <unk>. The last line
-# holds question words: pretrain.py asks "where does ... sit"; the others stay so that the
-# vocabulary's size, and so every run's initialisation, stays as measured.
+# A fixed lower-case word vocabulary; other words map to <unk>. The last line holds question
+# words (pretrain.py asks "where does ... sit"); the rest stay so that its size, and so every
+# run's initialisation, stays as measured.
 VOCAB = (
     "<pad> <unk> "
     "the a an this that it its of on onto in into to at and then with from over top up down "
@@ -706,8 +634,8 @@ VOCAB_INDEX = {w: k for k, w in enumerate(VOCAB)}  # word -> id, built once
 
 
 def tokenize(texts: Sequence[str], max_words: int) -> torch.Tensor:
-    """Word-level tokenizer over VOCAB: lower case, punctuation dropped, unknown words -> <unk>,
-    truncated / padded with <pad> (id 0) to max_words. Returns (B, max_words) int64."""
+    """Lower case, punctuation dropped, words over VOCAB (unknown -> <unk>), truncated or padded
+    with <pad> (id 0) to max_words: (B, max_words) int64."""
     out = torch.zeros(len(texts), max_words, dtype=torch.long)
     for b, text in enumerate(texts):
         words = re.findall(r"[a-z]+", text.lower())[:max_words]
@@ -715,9 +643,7 @@ def tokenize(texts: Sequence[str], max_words: int) -> torch.Tensor:
     return out
 
 
-# ---------------------------------------------------------------------------------------------
-# Checkpoints: torch.load(weights_only=True), every failure one line
-# ---------------------------------------------------------------------------------------------
+# --- Checkpoints: torch.load(weights_only=True), every failure one line -----------------------
 CHECKPOINT_FORMAT = "lira-policy-v1"
 
 
@@ -735,32 +661,29 @@ def read_checkpoint(path: str, map_location="cpu", fmt: str = CHECKPOINT_FORMAT)
 
 
 def load_checkpoint(path: str, cfg: LiraConfig = None):
-    """(policy in eval mode, payload) from a checkpoint; with cfg given, refuse one of another
-    config. Every way a file can fail (missing, foreign, damaged, another version's) is one line."""
-    payload = read_checkpoint(path)
+    """(policy in eval mode, payload); with cfg given, one of another config is refused. A
+    missing, foreign, damaged or other version's file fails in one line."""
+    payload, names = read_checkpoint(path), [f.name for f in fields(LiraConfig)]
     saved = payload.get("config")
     if not isinstance(saved, dict) or not isinstance(payload.get("state_dict"), dict):
         raise ValueError(f"{path}: the checkpoint has no model config or weights: it is damaged")
-    unknown = sorted(set(saved) - {f.name for f in fields(LiraConfig)})
-    if unknown:
-        raise ValueError(f"{path}: the checkpoint's config has unknown keys {unknown}: written "
-                         f"by another version of lira.py")
+    if set(saved) - set(names):
+        raise ValueError(f"{path}: the checkpoint's config has unknown keys "
+                         f"{sorted(set(saved) - set(names))}: written by another version of lira.py")
     try:
         saved = LiraConfig(**saved)
     except (ValueError, TypeError) as e:
         raise ValueError(f"{path}: the checkpoint's config is invalid ({e})") from None
-
-    def show(v):  # as a command line spells it
-        return (" ".join(map(str, v)) or "none") if isinstance(v, tuple) else str(v) or "''"
-
-    diff = [f"{f.name}: checkpoint {show(getattr(saved, f.name))}, expected "
-            f"{show(getattr(cfg, f.name))}" for f in fields(LiraConfig)
-            if cfg is not None and getattr(saved, f.name) != getattr(cfg, f.name)]
+    show = lambda v: (" ".join(map(str, v)) or "none") if isinstance(v, tuple) else str(v) or "''"
+    diff = [f"{k}: checkpoint {show(getattr(saved, k))}, expected {show(getattr(cfg, k))}"
+            for k in names if cfg is not None and getattr(saved, k) != getattr(cfg, k)]
     if diff:
         raise ValueError(f"{path}: checkpoint config does not match: " + "; ".join(diff))
-    policy = make_policy(saved)
+    policy = LiraPolicy(saved)
+    state = {k: v for k, v in payload["state_dict"].items()  # less what only training read
+             if k.split(".")[0] not in payload.get("training_only", ())}
     try:
-        policy.load_state_dict(payload["state_dict"], strict=True)
+        policy.load_state_dict(state, strict=True)
     except (RuntimeError, TypeError) as e:  # another version of lira.py wrote it
         last = (str(e).strip().splitlines() or ["?"])[-1].strip()  # torch names the key there
         raise ValueError(f"{path}: weights do not fit this LiraPolicy ({last})") from None
@@ -775,79 +698,21 @@ def load_checkpoint(path: str, cfg: LiraConfig = None):
     return policy.eval(), payload
 
 
-# ---------------------------------------------------------------------------------------------
-# Training aids of the tiny recipe: not the paper's
-# ---------------------------------------------------------------------------------------------
+# --- python lira.py: what each PFB reads, and what LIRA costs in parameters -------------------
 
-# With its VLM trained from scratch on 500 demos, Eq. 3 alone does not teach the tiny policy to
-# ground the instruction (docs/recipe.md measures it, rung by rung). The default recipe adds
-# what is below, and in TinyVLM FiLM and words first (cfg.film, cfg.words_first); train.py adds
-# key-frame oversampling. paper_sized() turns every one of them off.
-
-class LayerwiseLinear(nn.Module):
-    """L independent linear maps, one per layer read: (B, L, n_in) -> (B, L, n_out)."""
-
-    def __init__(self, n_layers: int, n_in: int, n_out: int):
-        super().__init__()
-        self.weight = nn.Parameter(torch.randn(n_layers, n_in, n_out) * 0.02)
-        self.bias = nn.Parameter(torch.zeros(n_layers, n_out))
-
-    def forward(self, x):
-        return torch.einsum("bli,lio->blo", x, self.weight) + self.bias  # (B, L, n_out)
+def routing_table(cfg: LiraConfig) -> list:
+    """[(PFB i, routed layers, query tokens, keys attended: X, [R~; E^p] and T)]."""
+    ids = torch.arange(cfg.layers).view(1, cfg.layers, 1, 1)  # (1, L, 1, 1): each entry its layer
+    layers = [route_window(ids, c, r).flatten().tolist() for c, r in routing_windows(cfg)]
+    return [(i, ls, len(ls) * cfg.queries, cfg.chunk + len(ls) * cfg.queries + 1 + cfg.n_task)
+            for i, ls in enumerate(layers)]
 
 
-class AidedPolicy(LiraPolicy):
-    """LiraPolicy plus two auxiliary L1 heads, a training signal only (the policy never acts on
-    them): aux_head regresses the named cube and the plate from each layer's pooled LIRA Queries
-    (one probe per layer, so every layer is supervised alike whatever the routing), scene_head
-    every object from the keypoints. Their targets come from train.aux_targets; the batch then
-    carries "aux_target" (B, aux_dim) and "scene_target" (B, scene_dim)."""
+def proprio_share(cfg: LiraConfig) -> list:
+    """Per PFB, E^p's share of the routed softmax [R~^(i); E^p] under uniform attention, 1/(W*M+1):
+    a wider window dilutes it (paper size: 1/65 one-to-one, 1/193 LIRA inside, 1/1537 global)."""
+    return [1.0 / (n_query + 1) for _, _, n_query, _ in routing_table(cfg)]
 
-    def add_heads(self, cfg: LiraConfig):
-        self.aux_head = LayerwiseLinear(cfg.layers, cfg.width, cfg.aux_dim) if cfg.aux_dim else None
-        self.scene_head = nn.Linear(4 * cfg.keypoints, cfg.scene_dim) if cfg.scene_dim else None
-        for name, dim in (("aux", cfg.aux_dim), ("scene", cfg.scene_dim)):
-            self.register_buffer(f"{name}_mean", torch.zeros(dim))
-            self.register_buffer(f"{name}_std", torch.ones(dim))
-
-    def forward(self, batch):
-        """(loss, info): Eq. 3 plus aux_weight x the L1 terms of the heads whose targets the
-        batch carries."""
-        pred, (_, query_feats, _, keypoints) = self.chunk(batch)
-        loss = l1_chunk_loss(pred, (batch["actions"] - self.action_mean) / self.action_std)
-        info, terms = {"action_l1": loss.item()}, []
-        if self.aux_head is not None and "aux_target" in batch:
-            aux = self.aux_head(query_feats.mean(2))  # (B, L, aux_dim): one estimate per layer
-            target = (batch["aux_target"] - self.aux_mean) / self.aux_std  # (B, aux_dim)
-            terms.append((aux - target[:, None]).abs().mean(dim=(0, 2)).sum())  # L1s, added
-        if self.scene_head is not None and "scene_target" in batch:
-            kp = torch.cat([k.flatten(1) for k in keypoints], dim=1)  # (B, 2*K*2)
-            target = (batch["scene_target"] - self.scene_mean) / self.scene_std
-            terms.append((self.scene_head(kp) - target).abs().mean())  # (B, scene_dim)
-        if terms:
-            aux_loss = sum(terms[1:], terms[0])
-            info["aux_l1"] = aux_loss.item()
-            loss = loss + self.cfg.aux_weight * aux_loss
-        info["loss"] = loss.item()
-        return loss, info
-
-    @torch.no_grad()
-    def predict_aux(self, obs) -> torch.Tensor:
-        """aux_head's estimates in raw units (B, L, aux_dim), one per layer."""
-        if self.aux_head is None:
-            raise ValueError("predict_aux: this policy has no aux_head (aux_dim=0)")
-        query_feats = self.features(obs)[1]  # (B, L, M, D)
-        return self.aux_head(query_feats.mean(2)) * self.aux_std + self.aux_mean
-
-
-def make_policy(cfg: LiraConfig) -> LiraPolicy:
-    """The paper's LiraPolicy, or AidedPolicy where cfg turns an auxiliary head on."""
-    return (AidedPolicy if cfg.aux_dim or cfg.scene_dim else LiraPolicy)(cfg)
-
-
-# ---------------------------------------------------------------------------------------------
-# python lira.py: what each PFB reads, and what LIRA costs in parameters
-# ---------------------------------------------------------------------------------------------
 
 def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
@@ -856,15 +721,12 @@ def count_parameters(module: nn.Module) -> int:
 def parameter_table(cfg: LiraConfig) -> dict:
     """Parameters per part, counted on the meta device (no memory, works for the paper size)."""
     with torch.device("meta"):
-        policy = make_policy(cfg)
-    vlm = policy.vlm
-    parts = {"vision": [vlm.cameras], "words": [vlm.word_embed], "LIRA queries": [vlm.query],
-             "VLM layers": [vlm.layers], "action decoder": [policy.decoder],
-             "aux heads": [getattr(policy, k, None) for k in ("aux_head", "scene_head")]}
-    table = {k: sum(count_parameters(m) for m in v if m is not None) for k, v in parts.items()}
-    table["words"] += vlm.word_pos.numel()
-    table["total"] = count_parameters(policy)
-    return table
+        p = LiraPolicy(cfg)
+    parts = {"vision": [p.vlm.cameras], "words": [p.vlm.word_embed], "LIRA queries": [p.vlm.query],
+             "VLM layers": [p.vlm.layers], "action decoder": [p.decoder]}
+    table = {k: sum(count_parameters(m) for m in v) for k, v in parts.items()}
+    table["words"] += p.vlm.word_pos.numel()
+    return {**table, "total": count_parameters(p)}
 
 
 def report(name: str, cfg: LiraConfig):
@@ -882,20 +744,19 @@ def report(name: str, cfg: LiraConfig):
     print(f"\n  {'parameters':<16} {'one-to-one':>14} {'lira':>14}")
     for part in tables[1]:
         print(f"  {part:<16} {tables[0][part]:>14,} {tables[1][part]:>14,}")
-    same = "the same: LIRA adds no parameter" if tables[0] == tables[1] else "DIFFERENT"
-    print(f"  {same}. E^p share: 1/(W*M+1) of the routed softmax under uniform attention.")
+    print("  LIRA adds " + ("no parameter" if tables[0] == tables[1] else "PARAMETERS") + "; E^p "
+          "share: 1/(W*M+1), E^p's part of the routed softmax under uniform attention")
 
 
 def main(argv=None):
     import argparse
     p = argparse.ArgumentParser(description="What each PFB reads under one-to-one and LIRA "
-                                "routing, and the parameters of each, per preset. Decoder "
-                                "timings: python study.py --profile.")
+                                "routing, and the parameters of each (decoder timings: python "
+                                "study.py --profile).")
     p.add_argument("--preset", choices=["tiny", "paper_sized", "both"], default="both",
                    help="the preset to report (default both)")
-    args = p.parse_args(argv)
     for name in ("tiny", "paper_sized"):
-        if args.preset in (name, "both"):
+        if p.parse_args(argv).preset in (name, "both"):
             report(name, getattr(LiraConfig, name)())
 
 

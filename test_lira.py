@@ -54,6 +54,12 @@ def small_cfg(**kw):
     return LiraConfig.tiny(**{**SMALL, **kw})
 
 
+def make_policy(cfg, **aids):
+    """The policy train.py trains: with the tiny recipe's auxiliary heads unless aids turn them
+    off (aux_dim=0, scene_dim=0)."""
+    return train.build_policy(cfg, train.TrainConfig(**aids))
+
+
 def fake_batch(cfg, B, seed=0):
     g = torch.Generator().manual_seed(seed)
     S = cfg.image_size
@@ -64,8 +70,8 @@ def fake_batch(cfg, B, seed=0):
         "instruction": [f"put the {colors[b % 3]} cube on the plate" for b in range(B)],
         "proprio": torch.randn(B, cfg.proprio_dim, generator=g),
         "actions": torch.randn(B, cfg.chunk, cfg.action_dim, generator=g),
-        "aux_target": torch.randn(B, cfg.aux_dim, generator=g),
-        "scene_target": torch.randn(B, cfg.scene_dim, generator=g),
+        "aux_target": torch.randn(B, train.TrainConfig.aux_dim, generator=g),
+        "scene_target": torch.randn(B, train.TrainConfig.scene_dim, generator=g),
     }
 
 
@@ -162,7 +168,7 @@ def test_paper_sized_preset_shapes():
         896, 24, 64, 8, 7, 8)
     assert cfg.image_size == 224
     with torch.device("meta"):
-        policy = lira.make_policy(cfg)
+        policy = make_policy(cfg)
         B = 2
         task = [torch.empty(B, cfg.n_task, cfg.width) for _ in range(cfg.layers)]
         query = torch.empty(B, cfg.layers, cfg.queries, cfg.width)
@@ -254,7 +260,7 @@ def test_gather_queries_rejects_bad_masks():
 def test_gather_queries_agrees_with_split_features_on_tiny_vlm():
     """TinyVLM puts the queries last with nothing after them, so both selections agree there."""
     cfg = make_cfg()
-    policy = lira.make_policy(cfg).eval()
+    policy = make_policy(cfg).eval()
     batch = fake_batch(cfg, 2)
     with torch.no_grad():
         _, query_feats, _, _ = policy.features(batch)
@@ -368,8 +374,8 @@ def test_last_layer_topology():
         dec(task, query, proprio, valid)
     assert [c.shape[1] for c in seen] == [M + 1] * L
     assert all(torch.equal(c[:, :M], query[:, L - 1]) for c in seen)
-    shapes = {k: v.shape for k, v in lira.make_policy(cfg).state_dict().items()}
-    assert shapes == {k: v.shape for k, v in lira.make_policy(make_cfg()).state_dict().items()}
+    shapes = {k: v.shape for k, v in make_policy(cfg).state_dict().items()}
+    assert shapes == {k: v.shape for k, v in make_policy(make_cfg()).state_dict().items()}
 
 
 def test_proprio_share_paper_size():
@@ -433,7 +439,7 @@ def bridge_reference(bridge, x, task, cond, valid, form):
 
 
 def test_bridge_forms_have_the_same_parameters():
-    sep, joint = lira.make_policy(make_cfg(bridge="separate")), lira.make_policy(make_cfg(bridge="joint"))
+    sep, joint = make_policy(make_cfg(bridge="separate")), make_policy(make_cfg(bridge="joint"))
     assert lira.count_parameters(sep) == lira.count_parameters(joint)
     assert {k: v.shape for k, v in sep.state_dict().items()} == {
         k: v.shape for k, v in joint.state_dict().items()}
@@ -551,7 +557,7 @@ def open_gates(decoder, value=0.5):
 def test_decoder_receives_routed_tokens():
     """What a PFB actually gets: 3M query tokens plus the proprio token inside, 2M at the ends."""
     cfg = make_cfg()
-    policy = lira.make_policy(cfg)
+    policy = make_policy(cfg)
     seen = []
     for block in policy.decoder.blocks:
         block.bridge.kv_query.register_forward_hook(lambda m, inp, out: seen.append(inp[0].shape[1]))
@@ -563,7 +569,7 @@ def test_decoder_receives_routed_tokens():
 def test_r0_is_vla_adapter_mapping():
     """r = 0: PFB i is conditioned on hidden_states[i + 1] (HF convention, index 0 = embeddings)."""
     cfg = make_cfg(routing="lira", radius=0)
-    policy = lira.make_policy(cfg).eval()
+    policy = make_policy(cfg).eval()
     batch = fake_batch(cfg, 2)
     words = lira.tokenize(batch["instruction"], cfg.max_words)
     hidden, _, _ = policy.vlm([batch["agentview"], batch["wrist"]], words)
@@ -612,7 +618,7 @@ def test_action_queries_distinct_and_chunk_varies():
     differ by far more than float noise, and rows made equal give equal actions."""
     cfg = make_cfg()
     torch.manual_seed(0)
-    policy = lira.make_policy(cfg).eval()
+    policy = make_policy(cfg).eval()
     batch = fake_batch(cfg, 2)
     out = policy.predict_chunk(batch)
     assert out.shape == (2, cfg.chunk, cfg.action_dim)
@@ -671,7 +677,7 @@ def test_copyable_core_runs_with_torch_alone():
 def test_gradients_reach_every_parameter():
     cfg = make_cfg()
     torch.manual_seed(0)
-    policy = lira.make_policy(cfg)
+    policy = make_policy(cfg)
     # The gate starts at 0 and FiLM at zero, which blocks the gradient of what lies behind them;
     # open them so that every parameter's path is exercised.
     with torch.no_grad():
@@ -688,7 +694,7 @@ def test_gradients_reach_every_parameter():
 def test_gate_gets_gradient_at_init():
     cfg = make_cfg()
     torch.manual_seed(0)
-    policy = lira.make_policy(cfg)
+    policy = make_policy(cfg)
     loss, _ = policy(fake_batch(cfg, 4))
     loss.backward()
     grads = [b.bridge.gate.grad.abs().item() for b in policy.decoder.blocks]
@@ -700,7 +706,7 @@ def test_aux_terms_train_the_vlm_never_the_decoder():
     its keypoints), never the decoder: its gradient is Eq. 3's alone."""
     def grads(aux_weight):
         torch.manual_seed(0)
-        policy = lira.make_policy(make_cfg(aux_weight=aux_weight))
+        policy = make_policy(make_cfg(), aux_weight=aux_weight)
         loss, _ = policy(fake_batch(policy.cfg, 4))
         loss.backward()
         return {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
@@ -722,15 +728,14 @@ def test_aux_signal_is_the_same_for_every_routing():
     with the same weights and batch, every topology gets the same aux targets and loss."""
     torch.manual_seed(0)
     cfg = small_cfg(layers=4)
-    ref = lira.make_policy(cfg)
+    ref = make_policy(cfg)
     batch = fake_batch(cfg, 3)
     losses = {}
     for routing in lira.ROUTINGS:
-        p = lira.make_policy(LiraConfig(**{**vars(cfg), "routing": routing}))
+        p = make_policy(LiraConfig(**{**vars(cfg), "routing": routing}))
         p.load_state_dict(ref.state_dict(), strict=True)
         _, info = p(batch)
         losses[routing] = info["aux_l1"]
-        assert p.cfg.aux_weight == cfg.aux_weight
     assert len(set(losses.values())) == 1, losses
 
 
@@ -738,7 +743,7 @@ def test_aux_head_supervises_every_layer_with_its_own_probe():
     """One linear head per layer, and the aux loss is the sum of the per-layer L1s, so every
     layer's queries get the supervision a head on R^(L) alone would give the last."""
     torch.manual_seed(0)
-    each = lira.make_policy(LiraConfig.tiny(**SMALL, layers=3, scene_dim=0))
+    each = make_policy(LiraConfig.tiny(**SMALL, layers=3), scene_dim=0)
     batch = fake_batch(each.cfg, 4)
     aux_input = each.features(batch)[1].mean(2)  # (B, L, D): each layer's pooled queries
     assert aux_input.shape == (4, 3, 32) and each.aux_head.weight.shape == (3, 32, 12)
@@ -754,7 +759,7 @@ def test_aux_head_supervises_every_layer_with_its_own_probe():
 
 def overfit(cfg, steps, seed=0):
     torch.manual_seed(seed)
-    policy = lira.make_policy(cfg)
+    policy = make_policy(cfg)
     batch = fake_batch(cfg, 4)
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-3, weight_decay=0.0)
     losses = []
@@ -781,7 +786,7 @@ def test_the_seed_decides_the_initial_weights():
     (the rest start at constants: biases, norms, the gate, FiLM, the buffers)."""
     def init(seed):
         torch.manual_seed(seed)
-        return lira.make_policy(make_cfg()).state_dict()
+        return make_policy(make_cfg()).state_dict()
 
     a, b, c = init(0), init(0), init(1)
     assert [k for k in a if not torch.equal(a[k], b[k])] == []
@@ -806,16 +811,16 @@ def test_tiny_parameter_count_by_hand():
       decoder: X^(0) 512, phi_p 320, per PFB 2 LayerNorms 256 + Bridge (q 4,160, kv_self,
         kv_query, kv_task 8,320 each, 2 LayerNorms 256, g 1, proj 4,160 = 33,537) + FFN 16,576
         = 50,369, x4 201,476; ln_out 128, head 260 -> 202,696
-      aux heads: 4 x (64 x 12 + 12) = 3,120; scene (2 x 16 x 2 = 64) x 24 + 24 = 1,560 -> 4,680
-    total 629,746, for one-to-one and LIRA alike: routing adds no parameters."""
+    total 625,066, for one-to-one and LIRA alike: routing adds no parameters. train.py's aux
+    heads add 4 x (64 x 12 + 12) = 3,120 and scene (2 x 16 x 2 = 64) x 24 + 24 = 1,560: 629,746."""
     assert len(lira.VOCAB) == 103
     expect = {"vision": 280_610, "words": 7_360, "LIRA queries": 512, "VLM layers": 133_888,
-              "action decoder": 202_696, "aux heads": 4_680, "total": 629_746}
+              "action decoder": 202_696, "total": 625_066}
     for routing in ("one-to-one", "lira", "global", "last-layer"):
         cfg = make_cfg(routing=routing)
         table = lira.parameter_table(cfg)
         assert table == expect, (routing, table)
-        assert lira.count_parameters(lira.make_policy(cfg)) == expect["total"]
+        assert lira.count_parameters(make_policy(cfg)) == 629_746
     assert sum(v for k, v in expect.items() if k != "total") == expect["total"]
 
 
@@ -825,12 +830,12 @@ def test_lora_starts_as_the_plain_layer_and_adds_only_its_adapters():
     weights compute without them, and its parameters differ by the adapters alone, for every
     routing."""
     torch.manual_seed(0)
-    plain = lira.make_policy(small_cfg())
+    plain = make_policy(small_cfg())
     torch.manual_seed(0)
-    again = lira.make_policy(small_cfg(lora_rank=0))
+    again = make_policy(small_cfg(lora_rank=0))
     assert all(torch.equal(a, b) for a, b in zip(plain.state_dict().values(),
                                                  again.state_dict().values()))
-    lora = lira.make_policy(small_cfg(lora_rank=3))
+    lora = make_policy(small_cfg(lora_rank=3))
     missing, unexpected = lora.load_state_dict(plain.state_dict(), strict=False)
     assert not unexpected and missing and all(".lora_" in k for k in missing)
     assert len(missing) == 2 * 4 * small_cfg().layers  # qkv, proj, fc, proj of every layer
@@ -839,7 +844,7 @@ def test_lora_starts_as_the_plain_layer_and_adds_only_its_adapters():
     assert torch.allclose(plain.predict_chunk(batch), lora.predict_chunk(batch), atol=1e-6)
     D, hid, L = small_cfg().width, small_cfg().mlp_hidden, small_cfg().layers
     per_layer = 3 * ((D + 3 * D) + (D + D) + (D + hid) + (hid + D))  # r (n_in + n_out) each
-    counts = {r: lira.count_parameters(lira.make_policy(small_cfg(lora_rank=3, routing=r)))
+    counts = {r: lira.count_parameters(make_policy(small_cfg(lora_rank=3, routing=r)))
               for r in ("one-to-one", "lira", "global")}
     assert set(counts.values()) == {lira.count_parameters(plain) + L * per_layer}, counts
 
@@ -848,7 +853,6 @@ def test_parameter_parity_at_the_paper_size():
     """Parity holds at the paper's sizes too (counted on the meta device)."""
     tables = {r: lira.parameter_table(LiraConfig.paper_sized(routing=r)) for r in lira.ROUTINGS}
     assert len({t["total"] for t in tables.values()}) == 1, tables
-    assert tables["lira"]["aux heads"] == 0
     # one PFB per layer: the decoder grows with L, the routing does not change it
     assert tables["lira"]["action decoder"] == tables["one-to-one"]["action decoder"]
 
@@ -858,13 +862,13 @@ def test_parameter_parity_and_strict_load():
     for routing, radius in (("one-to-one", 1), ("lira", 1), ("lira", 2), ("global", 1),
                             ("two-layer", 1), ("four-layer", 1)):
         torch.manual_seed(0)
-        p = lira.make_policy(make_cfg(routing=routing, radius=radius))
+        p = make_policy(make_cfg(routing=routing, radius=radius))
         shapes[(routing, radius)] = {k: tuple(v.shape) for k, v in p.state_dict().items()}
     ref = shapes[("one-to-one", 1)]
     for key, s in shapes.items():
         assert s == ref, key
-    base = lira.make_policy(make_cfg(routing="one-to-one"))
-    target = lira.make_policy(make_cfg(routing="lira"))
+    base = make_policy(make_cfg(routing="one-to-one"))
+    target = make_policy(make_cfg(routing="lira"))
     target.load_state_dict(base.state_dict(), strict=True)
     assert lira.count_parameters(base) == lira.count_parameters(target)
 
@@ -877,7 +881,7 @@ def test_unknown_word_does_not_crash():
     cfg = make_cfg()
     batch = fake_batch(cfg, 2)
     batch["instruction"] = ["zorblax quux", ""]
-    assert torch.isfinite(lira.make_policy(cfg).predict_chunk(batch)).all()
+    assert torch.isfinite(make_policy(cfg).predict_chunk(batch)).all()
 
 
 def test_every_suite_instruction_fits_the_word_budget():
@@ -896,11 +900,13 @@ def test_every_suite_instruction_fits_the_word_budget():
 # ---------------------------------------------------------------------------------------------
 
 def save_policy(path, cfg=None, n_action_steps=None):
-    """A checkpoint as train.py writes its first keys (torch alone), of a fresh policy."""
-    policy = lira.make_policy(cfg or make_cfg())
+    """A checkpoint as train.py writes its first keys (torch alone), of a fresh policy with the
+    tiny recipe's auxiliary heads (training only: LiraPolicy.load leaves them out)."""
+    policy = make_policy(cfg or make_cfg())
     extra = {"train_config": {"n_action_steps": n_action_steps}} if n_action_steps else {}
     torch.save({"format": lira.CHECKPOINT_FORMAT, "config": dataclasses.asdict(policy.cfg),
-                "state_dict": policy.state_dict(), **extra}, path)
+                "state_dict": policy.state_dict(), "training_only": list(policy.TRAINING_ONLY),
+                **extra}, path)
     return policy
 
 
@@ -930,7 +936,7 @@ def test_select_action_executes_a_chunk_from_a_queue_then_plans_again(monkeypatc
     """LeRobot's contract: one observation in, one action out; the chunk's first
     n_action_steps are popped in order, then it plans again; reset() drops the plan."""
     cfg = make_cfg(**SMALL)
-    policy = lira.make_policy(cfg).eval()
+    policy = make_policy(cfg).eval()
     policy.n_action_steps = 3
     plans, real = [], policy.predict_chunk
     monkeypatch.setattr(policy, "predict_chunk", lambda b: plans.append(real(b)) or plans[-1])
@@ -1900,7 +1906,7 @@ def test_the_loop_learns_and_its_seed_decides_the_batches(trained, tmp_path):
 
     def run(seed, steps):
         torch.manual_seed(0)
-        policy = lira.make_policy(cfg)
+        policy = make_policy(cfg)
         train.fit_normalization(policy, demos)
         with torch.no_grad():
             before = policy(every_frame)[1]["action_l1"]
@@ -1947,7 +1953,7 @@ def test_another_seed_gives_other_demos_initial_weights_and_loss_curve(trained, 
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(trained, capsys, monkeypatch):
-    real = lira.AidedPolicy.forward  # the tiny default has the aids
+    real = train.AidedPolicy.forward  # the tiny default has the aids
     calls = {"n": 0}
 
     def nan_at_step_5(self, batch):
@@ -1957,7 +1963,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(trained, capsy
             loss = loss * float("nan")
             info = {**info, "loss": float("nan")}
         return loss, info
-    monkeypatch.setattr(lira.AidedPolicy, "forward", nan_at_step_5)
+    monkeypatch.setattr(train.AidedPolicy, "forward", nan_at_step_5)
     assert train.main(small_args(trained, "nan")) == 1
     one_line_error(capsys, "step 5", "step 3")
     payload = torch.load(trained / "nan" / "checkpoint.pt", weights_only=True)
@@ -1970,13 +1976,13 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(trained, capsy
 # ---------------------------------------------------------------------------------------------
 
 CHECKPOINT_KEYS = {"format", "config", "state_dict", "train_config", "optimizer", "step",
-                   "sampler_state", "torch_rng", "history", "train_s"}
+                   "sampler_state", "torch_rng", "history", "train_s", "training_only"}
 
 
 def test_checkpoint_round_trip(tmp_path):
     cfg = make_cfg()
     torch.manual_seed(0)
-    policy = lira.make_policy(cfg).eval()
+    policy = make_policy(cfg).eval()
     policy.set_normalization(torch.randn(100, cfg.action_dim) * 3, torch.randn(100, cfg.proprio_dim))
     tcfg = train.TrainConfig(out=str(tmp_path))
     opt = train.make_optimizer(policy, tcfg, torch.device("cpu"))
@@ -2003,7 +2009,7 @@ def test_load_rejects_foreign_files(tmp_path):
         lira.load_checkpoint(str(tmp_path / "missing.pt"))
     good = tmp_path / "good.pt"
     train.save_atomic({"format": lira.CHECKPOINT_FORMAT, "config": dataclasses.asdict(make_cfg()),
-                       "state_dict": lira.make_policy(make_cfg()).state_dict()}, str(good))
+                       "state_dict": LiraPolicy(make_cfg()).state_dict()}, str(good))
     with pytest.raises(ValueError, match="width: checkpoint 64, expected 32"):
         lira.load_checkpoint(str(good), make_cfg(width=32))
 
@@ -2146,7 +2152,7 @@ def test_attention_probe_shares():
     the forwards it saw (here two, of 3 and 1 frames), with tanh(g) of each gate."""
     cfg = small_cfg(layers=5)
     torch.manual_seed(0)
-    policy = lira.make_policy(cfg).eval()
+    policy = make_policy(cfg).eval()
     with torch.no_grad():  # uneven attention, and gates that differ per PFB
         for i, block in enumerate(policy.decoder.blocks):
             block.bridge.q.weight.normal_(std=0.5)
@@ -2225,7 +2231,9 @@ def test_compare_gives_both_routings_the_same_aux_setup(trained):
                                  "--eval-episodes", "1")) == 0
     rows = json.loads((trained / "cmp" / "compare.json").read_text())
     assert [r["routing"] for r in rows] == ["one-to-one", "lira"]
-    for key in ("aux_dim", "scene_dim", "aux_weight", "queries", "layers"):
+    for key in ("aux_dim", "scene_dim", "aux_weight"):
+        assert rows[0]["train_config"][key] == rows[1]["train_config"][key], key
+    for key in ("queries", "layers"):
         assert rows[0]["config"][key] == rows[1]["config"][key], key
     assert rows[0]["demo_cache"] == rows[1]["demo_cache"]  # the same demos, so the same targets
     assert lock_is_free(trained / "cmp" / ".lock")
@@ -2554,7 +2562,7 @@ def test_vlm_modes_train_what_they_say(pretrained_vlm, tmp_path):
         vlm = policy.vlm.state_dict()
         same = [torch.equal(vlm[k], v.float()) for k, v in start.items() if not k.startswith("query.")]
         assert all(same) if mode in ("frozen", "lora") else not all(same), mode
-        fresh = lira.make_policy(policy.cfg)
+        fresh = make_policy(policy.cfg)
         assert not torch.equal(policy.vlm.query.tokens, fresh.vlm.query.tokens)
         if mode == "lora":
             assert all(v.abs().sum() > 0 for k, v in vlm.items() if k.endswith("lora_b"))
@@ -2565,9 +2573,9 @@ def test_vlm_lr_scales_the_pretrained_vlm_and_nothing_else():
     """--vlm-lr s: one step moves every VLM weight but the LIRA Queries by s x what it moves
     at s = 1 (Adam's first step is lr x sign(g), so the ratio is exact up to rounding); the
     queries, the decoder and the projector move by the same amount either way."""
-    cfg = small_cfg(aux_dim=0, scene_dim=0)
+    cfg = small_cfg()
     torch.manual_seed(0)
-    start = lira.make_policy(cfg)
+    start = LiraPolicy(cfg)
     start.set_normalization(torch.randn(100, cfg.action_dim), torch.randn(100, cfg.proprio_dim))
     steps = {}
     for scale in (1.0, 0.1):

@@ -85,6 +85,10 @@ class TrainConfig:
     weight_decay: float = _opt(0.01, "AdamW weight decay of the matrices", low=0)
     warmup: int = _opt(200, "linear warm-up steps, then cosine decay to lr/10", low=0)
     grad_clip: float = _opt(1.0, "gradient-norm clip (0 = off)", low=0)
+    aux_dim: int = _opt(12, "aux_head target size: the named cube and plate (0 = off; an aid)", low=0)
+    scene_dim: int = _opt(24, "scene_head target size: every object, from the keypoints (0 = off)",
+                          low=0)
+    aux_weight: float = _opt(1.0, "weight of the auxiliary L1 terms in the loss", low=0)
     key_share: float = _opt(0.25, "share of each batch from the episodes' openings (0 = uniform)")
     key_frames: int = _opt(4, "opening frames per episode that key frames come from", low=1)
     ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
@@ -249,6 +253,91 @@ def aux_targets(demos: dict):
     return aux.astype(np.float32), scene.astype(np.float32)
 
 
+# ---------------------------------------------------------------------------------------------
+# The tiny recipe's training aids (not the paper's): two auxiliary heads
+# ---------------------------------------------------------------------------------------------
+# With its VLM trained from scratch on 500 demos, Eq. 3 alone does not teach the tiny policy to
+# ground the instruction (docs/recipe.md measures it, rung by rung). The default recipe adds the
+# heads below, key-frame batches (ChunkDataset.sample), and FiLM and words first in the VLM
+# stand-in (LiraConfig.film, words_first). --aux-dim 0 --scene-dim 0 --key-share 0 is Eq. 3 alone.
+
+class LayerwiseLinear(nn.Module):
+    """L independent linear maps, one per layer: (B, L, n_in) -> (B, L, n_out)."""
+
+    def __init__(self, n_layers: int, n_in: int, n_out: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.randn(n_layers, n_in, n_out) * 0.02)
+        self.bias = nn.Parameter(torch.zeros(n_layers, n_out))
+
+    def forward(self, x):
+        return torch.einsum("bli,lio->blo", x, self.weight) + self.bias  # (B, L, n_out)
+
+
+class AidedPolicy(LiraPolicy):
+    """LiraPolicy plus two auxiliary L1 heads, a training signal only (it never acts on them):
+    aux_head regresses the named cube and the plate from each layer's pooled LIRA Queries (one
+    probe per layer: every layer supervised alike, whatever the routing), scene_head every
+    object from the keypoints; their targets come from aux_targets. A checkpoint lists them as
+    training_only: lira.load_checkpoint gives the LiraPolicy without them."""
+    TRAINING_ONLY = ("aux_head", "scene_head", "aux_mean", "aux_std", "scene_mean", "scene_std")
+
+    def __init__(self, cfg: LiraConfig, tcfg: "TrainConfig"):
+        self.aids = (tcfg.aux_dim, tcfg.scene_dim, tcfg.aux_weight)
+        super().__init__(cfg)
+
+    def add_heads(self, cfg: LiraConfig):  # before LiraPolicy's initialisation, as it always was
+        aux_dim, scene_dim, _ = self.aids
+        self.aux_head = LayerwiseLinear(cfg.layers, cfg.width, aux_dim) if aux_dim else None
+        self.scene_head = nn.Linear(4 * cfg.keypoints, scene_dim) if scene_dim else None
+        for name, dim in (("aux", aux_dim), ("scene", scene_dim)):
+            self.register_buffer(f"{name}_mean", torch.zeros(dim))
+            self.register_buffer(f"{name}_std", torch.ones(dim))
+
+    def forward(self, batch):
+        """(loss, info): Eq. 3, plus aux_weight x the L1 of each head whose target is given."""
+        pred, (_, query_feats, _, keypoints) = self.chunk(batch)
+        loss = lira.l1_chunk_loss(pred, (batch["actions"] - self.action_mean) / self.action_std)
+        info, terms = {"action_l1": loss.item()}, []
+        if self.aux_head is not None and "aux_target" in batch:
+            aux = self.aux_head(query_feats.mean(2))  # (B, L, aux_dim): one estimate per layer
+            target = (batch["aux_target"] - self.aux_mean) / self.aux_std  # (B, aux_dim)
+            terms.append((aux - target[:, None]).abs().mean(dim=(0, 2)).sum())  # L1s, added
+        if self.scene_head is not None and "scene_target" in batch:
+            kp = torch.cat([k.flatten(1) for k in keypoints], dim=1)  # (B, 2*K*2)
+            target = (batch["scene_target"] - self.scene_mean) / self.scene_std
+            terms.append((self.scene_head(kp) - target).abs().mean())  # (B, scene_dim)
+        if terms:
+            aux_loss = sum(terms[1:], terms[0])
+            info["aux_l1"] = aux_loss.item()
+            loss = loss + self.aids[2] * aux_loss
+        return loss, {**info, "loss": loss.item()}
+
+    @torch.no_grad()
+    def predict_aux(self, obs) -> torch.Tensor:
+        """aux_head's estimates in raw units (B, L, aux_dim), one per layer."""
+        if self.aux_head is None:
+            raise ValueError("predict_aux: this policy has no aux_head (aux_dim=0)")
+        pooled = self.features(obs)[1].mean(2)  # (B, L, D)
+        return self.aux_head(pooled) * self.aux_std + self.aux_mean
+
+
+def build_policy(cfg: LiraConfig, tcfg: "TrainConfig") -> LiraPolicy:
+    """The paper's LiraPolicy, or AidedPolicy where tcfg turns an auxiliary head on."""
+    return AidedPolicy(cfg, tcfg) if tcfg.aux_dim or tcfg.scene_dim else LiraPolicy(cfg)
+
+
+def load_policy(path: str, cfg: LiraConfig = None):
+    """(policy, payload) of a checkpoint, as it trained: with its auxiliary heads, if any."""
+    policy, payload = lira.load_checkpoint(path, cfg)
+    tcfg = replace(TrainConfig(), **{k: v for k, v in (payload.get("train_config") or {}).items()
+                                     if k in ("aux_dim", "scene_dim", "aux_weight")})
+    if isinstance(payload.get("training_only"), list) and (tcfg.aux_dim or tcfg.scene_dim):
+        aided = AidedPolicy(policy.cfg, tcfg)
+        aided.load_state_dict(payload["state_dict"], strict=True)
+        aided.n_action_steps, policy = policy.n_action_steps, aided.eval()
+    return policy, payload
+
+
 def save_atomic(payload: dict, path: str):
     """torch.save through sim.write_atomic: a temp file, then a rename (a crash loses nothing)."""
     sim.write_atomic(path, lambda tmp: torch.save(payload, tmp), "the checkpoint")
@@ -367,6 +456,7 @@ def save_checkpoint(policy, tcfg, opt, sampler, step, history, out, train_s=0.0)
     seconds its steps took)."""
     save_atomic({"format": getattr(policy, "FORMAT", lira.CHECKPOINT_FORMAT),
                  "config": asdict(policy.cfg),
+                 "training_only": list(getattr(policy, "TRAINING_ONLY", ())),
                  "state_dict": policy.state_dict(), "train_config": asdict(tcfg),
                  "optimizer": opt.state_dict(), "step": step, "sampler_state": sampler.get_state(),
                  "torch_rng": torch.get_rng_state(),
@@ -440,7 +530,7 @@ class GroundingModel(nn.Module):
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.cfg, self.vlm = cfg, lira.TinyVLM(cfg)
-        self.head = lira.LayerwiseLinear(cfg.layers, cfg.width, 2 * sim.BINS)
+        self.head = LayerwiseLinear(cfg.layers, cfg.width, 2 * sim.BINS)
         self.apply(lira.init_weights)
 
     def logits(self, batch):
@@ -536,7 +626,7 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
         acc = question_accuracy(model, held, pcfg.vqa_eval, tcfg.seed, device)
         log("[pretrain] held-out answers per question type, the median error of each layer's "
             "answer (and how often nearer another cube):\n" + format_answers(acc))
-        probe_policy = lira.make_policy(cfg).to(device)
+        probe_policy = LiraPolicy(cfg).to(device)
         probe_policy.vlm.load_state_dict(model.vlm.state_dict())
         probe = layer_probe(probe_policy, sim_config(cfg), device, 400)
         log(format_probe(probe))
@@ -590,7 +680,7 @@ def make_policy(cfg: LiraConfig, tcfg: TrainConfig, demos: dict) -> LiraPolicy:
     """A fresh policy to train (torch seeded with tcfg.seed): its VLM the pretrained one unless
     --vlm scratch, normalised with the demos' statistics, its trained parameters per --vlm."""
     torch.manual_seed(tcfg.seed)
-    policy = lira.make_policy(cfg)
+    policy = build_policy(cfg, tcfg)
     if tcfg.vlm != "scratch":
         load_vlm(policy, vlm_payload(tcfg, cfg))
     fit_normalization(policy, demos)
@@ -601,7 +691,7 @@ def make_policy(cfg: LiraConfig, tcfg: TrainConfig, demos: dict) -> LiraPolicy:
 def fit_normalization(policy: LiraPolicy, demos: dict):
     """The policy's mean/std buffers from the demos: actions, proprio and, for an AidedPolicy,
     its heads' targets."""
-    aids = isinstance(policy, lira.AidedPolicy)
+    aids = isinstance(policy, AidedPolicy)
     targets = dict(zip(("aux", "scene"), aux_targets(demos))) if aids else {}
     policy.set_normalization(demos["actions"], demos["proprio"], **targets)
 
@@ -944,7 +1034,7 @@ def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool
     started with this model, the flags that decide its demos, its --vlm and --vlm-lr. With
     finished_ok, a checkpoint of all tcfg.steps passes too (a study run cut off in its
     evaluation: nothing is left to train)."""
-    policy, payload = lira.load_checkpoint(path, cfg)
+    policy, payload = load_policy(path, cfg)
     if not {"optimizer", "train_config", "sampler_state", "history", "step"} <= set(payload):
         raise ValueError(f"{path}: holds weights but no training state to resume from")
     done = int(payload["step"])
@@ -953,7 +1043,7 @@ def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool
                          f"already; give more to continue it")
     was = {"vlm": "scratch", "vlm_lr": 1.0, **payload["train_config"]}  # defaults of older runs
     differ = [f"--{k.replace('_', '-')} {show(was[k])}" for k in ("seed", "demos", "demo_noise",
-              "vlm", "vlm_lr") if getattr(tcfg, k) != was[k]]
+              "vlm", "vlm_lr", "aux_dim", "scene_dim") if getattr(tcfg, k) != was.get(k)]
     if differ:
         raise ValueError(f"{path} was trained with {' '.join(differ)}: resume it with those")
     return policy, payload
@@ -1053,7 +1143,7 @@ def run(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> int:
     if opts.pretrain is not None:
         return pretrain(cfg, tcfg, opts.pretrain, opts.resume is not None)
     if opts.eval_only:
-        policy, payload = lira.load_checkpoint(opts.eval_only)
+        policy, payload = load_policy(opts.eval_only)
         if tcfg.n_action_steps > policy.cfg.chunk:
             raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the "
                              f"checkpoint's chunk length H = {policy.cfg.chunk}")
@@ -1266,6 +1356,8 @@ def check_run(cfg: LiraConfig, tcfg: TrainConfig):
     if tcfg.vlm_lr != 1 and tcfg.vlm not in ("lora", "full"):
         raise ValueError(f"--vlm-lr {tcfg.vlm_lr} with --vlm {tcfg.vlm}: it scales the rate of "
                          f"a pretrained VLM that trains, so it goes with --vlm lora or full")
+    if tcfg.scene_dim and not cfg.keypoints:
+        raise ValueError("--scene-dim > 0 reads the keypoints: set --keypoints > 0 or --scene-dim 0")
     if tcfg.vlm != "scratch":
         vlm_payload(tcfg, cfg)  # refused now, before any demo, if it does not fit
     if (cfg.action_dim, cfg.proprio_dim) != (sim.ACTION_DIM, sim.PROPRIO_DIM):
