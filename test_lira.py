@@ -1988,7 +1988,7 @@ def test_checkpoint_round_trip(tmp_path):
     opt = train.make_optimizer(policy, tcfg, torch.device("cpu"))
     train.save_checkpoint(policy, tcfg, opt, torch.Generator(), 7, [(7, 1.0, 0.5, 0.5, 1e-3)],
                           str(tmp_path))
-    loaded, payload = lira.load_checkpoint(str(tmp_path / "checkpoint.pt"), cfg)
+    loaded, payload = train.load_policy(str(tmp_path / "checkpoint.pt"), cfg)
     assert set(payload) == CHECKPOINT_KEYS and payload["step"] == 7, sorted(payload)
     batch = fake_batch(cfg, 3)
     assert torch.equal(policy.predict_chunk(batch), loaded.eval().predict_chunk(batch))
@@ -2087,7 +2087,7 @@ def test_resume_refused_before_any_work(trained, tmp_path, capsys, case):
     if case == "no training state":
         payload = torch.load(ckpt, weights_only=True)
         ckpt = str(tmp_path / "weights-only.pt")
-        torch.save({k: payload[k] for k in ("format", "config", "state_dict")}, ckpt)
+        torch.save({k: payload[k] for k in ("format", "config", "state_dict", "training_only")}, ckpt)
     assert train.main(small_args(tmp_path, "resumed", "--resume", ckpt, *extra)) == 2
     one_line_error(capsys, needle, ckpt)
     assert not (tmp_path / "cache").exists(), "demos were collected before the refusal"
