@@ -5,32 +5,26 @@ evaluate LIRA.
 The scene: a grey table, a floating two-finger gripper, three coloured 4 cm cubes (red, green,
 blue; 50 g; yaw within +-45 deg) and a white plate, at random non-overlapping positions. The
 instruction names one cube ("put the red cube on the plate"), so a policy that ignores
-language succeeds about a third of the time at most.
+language succeeds about a third of the time at most. There is no arm: the gripper is a free
+body welded to a mocap target, which keeps the task about perception and grounding rather
+than kinematics. World frame: table top at z = 0, x towards the agentview camera, y to the
+right in both images. The end effector (ee) is the grasp point between the fingers.
 
-There is no arm: the gripper is a free body welded to a mocap target, which keeps this file
-small and the task about perception and grounding rather than kinematics.
-
-Observation (dict), S = `SimConfig.image_size`:
-    agentview    uint8 (S, S, 3)  third-person camera, upright (row 0 = top of the picture),
-                                  looking down steeply from the front of the table
-    wrist        uint8 (S, S, 3)  camera inside the hand looking down between the fingers,
-                                  upright with the same orientation as agentview (image up = far
-                                  side of the table, image right = +y)
+Observation (dict), S = `SimConfig.image_size`; `SimConfig.render=False` omits the images:
+    agentview    uint8 (S, S, 3)  third-person camera looking down steeply from the front of
+                                  the table, upright (row 0 = top of the picture)
+    wrist        uint8 (S, S, 3)  in the hand, looking down between the fingers, upright as
+                                  agentview is (image up = far side of the table, right = +y)
     instruction  str              e.g. "put the red cube on the plate"
     proprio      float32 (4,)     [ee_x, ee_y, ee_z (m), finger_gap (m, 0 closed .. 0.076 open)]:
-                                  what a robot's state gives (LIBERO's: the end-effector pose and
-                                  the finger positions); no velocity and no last command, which
-                                  would echo the previous action (the copycat shortcut)
-With `SimConfig.render=False` the two image keys are omitted.
-The end effector (ee) is the grasp point between the fingers; world frame: table top at
-z = 0, x towards the agentview camera, y to the right in both images.
-
+                                  a robot's state (LIBERO's: ee pose, finger positions); no
+                                  velocity or last command, which would echo the previous
+                                  action (the copycat shortcut)
 Action: float32 (4,) = [dx, dy, dz, grip], each in [-1, 1] (values outside are clipped).
-    dx, dy, dz   end-effector motion, `SimConfig.max_delta_m` (2 cm) per step at full action
+    dx, dy, dz   ee motion, `SimConfig.max_delta_m` (2 cm) per step at full action
                  (LIBERO-style deltas; converted in `action_to_ee_target` only)
     grip         > 0 closes the fingers, <= 0 opens them
 Control runs at 20 Hz: each step is 25 physics steps of 2 ms.
-
 Spaces, gymnasium-shaped without gymnasium (`Box`, `Text`, `Dict`, each with contains(x)):
     env.observation_space  Dict(agentview, wrist: Box(0, 255, (S, S, 3), uint8); proprio:
                            Box(PROPRIO_LOW, PROPRIO_HIGH, (PROPRIO_DIM,), float32), bounds that
@@ -38,16 +32,16 @@ Spaces, gymnasium-shaped without gymnasium (`Box`, `Text`, `Dict`, each with con
     env.action_space       Box(-1, 1, (4,), float32)
 
 Success: the named cube rests on the plate (xy within plate radius - 1 cm of its centre,
-height within 1 cm of resting on it), no finger touches it and it is at rest. Holding it over
-the plate is not success. `terminated = is_success`; `truncated` after `max_steps`.
-Reward is staged for debugging: 0 none, 0.25 reached, 0.5 grasped, 0.75 lifted, 1 placed.
+height within 1 cm of resting on it), no finger touches it and it is at rest; holding it over
+the plate is not success. `terminated = is_success`; `truncated` after `max_steps`. Reward,
+staged for debugging, is STAGES.index(stage) / 4: none, reached, grasped, lifted, placed.
 """
 
 import os
 import sys
 
 # Headless by default; never override what the user set.
-if sys.platform.startswith("linux") and "DISPLAY" not in os.environ and "MUJOCO_GL" not in os.environ:
+if sys.platform.startswith("linux") and not {"DISPLAY", "MUJOCO_GL"} & set(os.environ):
     os.environ["MUJOCO_GL"] = "egl"
 
 import argparse
@@ -73,15 +67,11 @@ CATEGORIES = ("camera", "robot", "language", "light", "background", "noise", "la
 STAGES = ("none", "reached", "grasped", "lifted", "placed")  # reward = index / 4
 
 TRAIN_TEMPLATES = (
-    "put the {color} cube on the plate",
-    "place the {color} cube onto the plate",
-    "pick up the {color} cube and put it on the plate",
-    "move the {color} cube onto the plate",
-)
-# Every instruction the suite can produce (`all_instructions`) has at most this many words; the
-# policy's word budget must be at least this, so that the language category measures the policy
-# rather than a truncating tokenizer. 12 because every word is a VLM token, and because the tiny
-# policy trained with a 20-word budget learned far worse in this project's runs (README, Results).
+    "put the {color} cube on the plate", "place the {color} cube onto the plate",
+    "pick up the {color} cube and put it on the plate", "move the {color} cube onto the plate")
+# The most words of any instruction the suite writes (`all_instructions`); the policy's budget must
+# be at least this, or the language category would measure a truncating tokenizer. Every word is a
+# VLM token, and a 20-word budget made the tiny policy learn far worse (README, Results).
 MAX_INSTRUCTION_WORDS = 12
 
 # Geometry (m, kg). The cube "radius" is its half diagonal, used for spacing.
@@ -91,36 +81,45 @@ CUBE_RADIUS = CUBE_HALF * np.sqrt(2.0)
 PLATE_RADIUS = 0.065
 PLATE_HALF_HEIGHT = 0.006
 FINGER_OPEN = 0.038  # per finger; open gap 7.6 cm fits a 45-deg cube (5.7 cm) with margin
-RGBA = {
-    "red": (0.90, 0.08, 0.08, 1), "green": (0.08, 0.75, 0.12, 1), "blue": (0.10, 0.22, 0.95, 1),
-    # new-colour distractors (layout category only)
-    "yellow": (0.95, 0.85, 0.10, 1), "purple": (0.55, 0.12, 0.75, 1), "orange": (1.0, 0.50, 0.05, 1),
-}
-DISTRACTOR_COLORS = ("yellow", "purple", "orange")
+RGBA = {"red": (0.90, 0.08, 0.08, 1), "green": (0.08, 0.75, 0.12, 1), "blue": (0.10, 0.22, 0.95, 1),
+        "yellow": (0.95, 0.85, 0.10, 1), "purple": (0.55, 0.12, 0.75, 1),
+        "orange": (1.0, 0.50, 0.05, 1)}
+DISTRACTOR_COLORS = ("yellow", "purple", "orange")  # new colours, in the layout category only
 TABLE_GREY = (0.5, 0.5, 0.5, 1)
 
+
+def _is_int(x) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+
+def _check(ok, message):
+    if not ok:
+        raise ValueError(message)
+
+
+def _levels(keys, *rows) -> tuple:
+    """A category's levels: a header of keys, then one row of values per level."""
+    return tuple(dict(zip(keys, row, strict=True)) for row in rows)
+
+
 # ---------------------------------------------------------------------------------------------
-# The perturbation suite: one literal table. A (lo, hi) pair of numbers is sampled uniformly, a
-# tuple of strings is a choice of one, anything else is used as is. Signs and directions are
-# drawn by the category's apply function. Training never uses any of these.
+# The perturbation suite: one literal table, five levels per category. A (lo, hi) pair of numbers
+# is sampled uniformly, a tuple of strings is a choice of one, anything else is used as is. Signs
+# and directions are drawn by the category's apply function. Training never uses any of these.
 # ---------------------------------------------------------------------------------------------
+NOISE_KINDS = ("gaussian", "blur", "motion", "fog", "salt_pepper", "contrast")
 PERTURBATIONS = {
     # third-person camera only: orbit about the look-at point (offsets with random sign)
-    "camera": (
-        {"azimuth_deg": (5, 10), "elevation_deg": (2, 5), "distance_scale": (0.95, 1.05), "fovy_deg": (1, 3)},
-        {"azimuth_deg": (10, 25), "elevation_deg": (5, 8), "distance_scale": (0.9, 1.1), "fovy_deg": (3, 5)},
-        {"azimuth_deg": (25, 40), "elevation_deg": (8, 12), "distance_scale": (0.85, 1.2), "fovy_deg": (5, 7)},
-        {"azimuth_deg": (40, 55), "elevation_deg": (12, 16), "distance_scale": (0.8, 1.35), "fovy_deg": (7, 9)},
-        {"azimuth_deg": (55, 75), "elevation_deg": (16, 20), "distance_scale": (0.75, 1.5), "fovy_deg": (9, 12)},
-    ),
+    "camera": _levels(("azimuth_deg", "elevation_deg", "distance_scale", "fovy_deg"),
+                      ((5, 10), (2, 5), (0.95, 1.05), (1, 3)),
+                      ((10, 25), (5, 8), (0.9, 1.1), (3, 5)),
+                      ((25, 40), (8, 12), (0.85, 1.2), (5, 7)),
+                      ((40, 55), (12, 16), (0.8, 1.35), (7, 9)),
+                      ((55, 75), (16, 20), (0.75, 1.5), (9, 12))),
     # initial end-effector offset in a random direction; finger closure at start (0 open, 1 closed)
-    "robot": (
-        {"offset_m": (0.02, 0.03), "grip_start": 0.0},
-        {"offset_m": (0.05, 0.06), "grip_start": 0.0},
-        {"offset_m": (0.08, 0.09), "grip_start": 0.0},
-        {"offset_m": (0.11, 0.12), "grip_start": 0.5},
-        {"offset_m": (0.14, 0.15), "grip_start": 1.0},
-    ),
+    "robot": _levels(("offset_m", "grip_start"),
+                     ((0.02, 0.03), 0.0), ((0.05, 0.06), 0.0), ((0.08, 0.09), 0.0),
+                     ((0.11, 0.12), 0.5), ((0.14, 0.15), 1.0)),
     # held-out phrasings; {other1}/{other2} are the two cubes not named
     "language": (
         {"template": ("transfer the {color} cube to the plate",
@@ -135,57 +134,42 @@ PERTURBATIONS = {
                       "i would like the {color} cube to end up on the plate"), "color_words": None},
         {"template": ("onto the round white plate, place the small {color} cube",
                       "the plate is empty; the {color} cube belongs on it",
-                      "of the cubes, take the {color} one to the plate"),
-         "color_words": None},
+                      "of the cubes, take the {color} one to the plate"), "color_words": None},
         {"template": ("leave {other1} and {other2}; the {color} cube goes on the plate",
                       "okay, not the {other1} one: the {color} cube goes on the plate",
                       "the {other1} and {other2} cubes stay; the plate needs the {color} cube"),
          "color_words": None},
     ),
     # directional light intensity, tilt of its direction, colour tint, headlight ambient
-    "light": (
-        {"intensity": (0.8, 1.2), "tilt_deg": (5, 15), "tint": (0.0, 0.08), "ambient": (0.9, 1.1)},
-        {"intensity": (0.65, 1.45), "tilt_deg": (15, 25), "tint": (0.04, 0.16), "ambient": (0.75, 1.3)},
-        {"intensity": (0.5, 1.75), "tilt_deg": (25, 35), "tint": (0.1, 0.24), "ambient": (0.6, 1.5)},
-        {"intensity": (0.35, 2.1), "tilt_deg": (35, 45), "tint": (0.15, 0.32), "ambient": (0.45, 1.75)},
-        {"intensity": (0.25, 2.5), "tilt_deg": (45, 60), "tint": (0.2, 0.4), "ambient": (0.3, 2.0)},
-    ),
+    "light": _levels(("intensity", "tilt_deg", "tint", "ambient"),
+                     ((0.8, 1.2), (5, 15), (0.0, 0.08), (0.9, 1.1)),
+                     ((0.65, 1.45), (15, 25), (0.04, 0.16), (0.75, 1.3)),
+                     ((0.5, 1.75), (25, 35), (0.1, 0.24), (0.6, 1.5)),
+                     ((0.35, 2.1), (35, 45), (0.15, 0.32), (0.45, 1.75)),
+                     ((0.25, 2.5), (45, 60), (0.2, 0.4), (0.3, 2.0))),
     # table / floor materials ("shift": nominal grey moved by `shift` in a random rgb direction)
     "background": (
         {"table": "shift", "shift": (0.08, 0.15), "floor": "nominal"},
         {"table": ("flat_wood", "flat_slate", "flat_cream", "flat_olive"), "floor": "nominal"},
         {"table": ("checker_wood", "speckle_slate", "grid_cream"), "floor": "nominal"},
-        {"table": ("checker_wood", "speckle_slate", "grid_cream"), "floor": ("checker_dark", "speckle_sand")},
+        {"table": ("checker_wood", "speckle_slate", "grid_cream"),
+         "floor": ("checker_dark", "speckle_sand")},
         {"table": ("checker_red_green", "checker_blue_white", "speckle_red"),
          "floor": ("checker_red_green", "checker_blue_white")},
     ),
-    # one corruption of the third-person image per episode (its severity listed per kind);
+    # one corruption of the third-person image per episode, at this level's severity for its kind;
     # gaussian std and brightness in 0..255 units, blur and motion in pixels at 64 px
-    "noise": (
-        {"kind": ("gaussian", "blur", "motion", "fog", "salt_pepper", "contrast"), "gaussian_std": 5,
-         "blur_sigma": 0.5, "motion_px": 2, "fog": 0.15, "salt_pepper": 0.01, "contrast": 0.85,
-         "brightness": 10, "proprio_std": 0.0},
-        {"kind": ("gaussian", "blur", "motion", "fog", "salt_pepper", "contrast"), "gaussian_std": 10,
-         "blur_sigma": 0.8, "motion_px": 3, "fog": 0.25, "salt_pepper": 0.02, "contrast": 0.7,
-         "brightness": 20, "proprio_std": 0.0},
-        {"kind": ("gaussian", "blur", "motion", "fog", "salt_pepper", "contrast"), "gaussian_std": 16,
-         "blur_sigma": 1.1, "motion_px": 4, "fog": 0.35, "salt_pepper": 0.04, "contrast": 0.55,
-         "brightness": 30, "proprio_std": 0.0},
-        {"kind": ("gaussian", "blur", "motion", "fog", "salt_pepper", "contrast"), "gaussian_std": 24,
-         "blur_sigma": 1.5, "motion_px": 6, "fog": 0.5, "salt_pepper": 0.07, "contrast": 0.45,
-         "brightness": 40, "proprio_std": 0.005},
-        {"kind": ("gaussian", "blur", "motion", "fog", "salt_pepper", "contrast"), "gaussian_std": 34,
-         "blur_sigma": 2.0, "motion_px": 8, "fog": 0.65, "salt_pepper": 0.1, "contrast": 0.35,
-         "brightness": 50, "proprio_std": 0.01},
-    ),
+    "noise": _levels(("kind", "gaussian_std", "blur_sigma", "motion_px", "fog", "salt_pepper",
+                      "contrast", "brightness", "proprio_std"),
+                     (NOISE_KINDS, 5, 0.5, 2, 0.15, 0.01, 0.85, 10, 0.0),
+                     (NOISE_KINDS, 10, 0.8, 3, 0.25, 0.02, 0.7, 20, 0.0),
+                     (NOISE_KINDS, 16, 1.1, 4, 0.35, 0.04, 0.55, 30, 0.0),
+                     (NOISE_KINDS, 24, 1.5, 6, 0.5, 0.07, 0.45, 40, 0.005),
+                     (NOISE_KINDS, 34, 2.0, 8, 0.65, 0.1, 0.35, 50, 0.01)),
     # distractors of new colours, a same-colour cylinder, spacing, positions outside the region
-    "layout": (
-        {"distractors": 1, "same_color_shape": False, "tight": False, "outside": False},
-        {"distractors": 0, "same_color_shape": True, "tight": False, "outside": False},
-        {"distractors": 2, "same_color_shape": False, "tight": True, "outside": False},
-        {"distractors": 0, "same_color_shape": False, "tight": False, "outside": True},
-        {"distractors": 3, "same_color_shape": False, "tight": True, "outside": True},
-    ),
+    "layout": _levels(("distractors", "same_color_shape", "tight", "outside"),
+                      (1, False, False, False), (0, True, False, False), (2, False, True, False),
+                      (0, False, False, True), (3, False, True, True)),
 }
 
 
@@ -198,7 +182,8 @@ def _format_instruction(template, target, color_words=None):
     """The one place a template becomes an instruction: {color} names the target (through
     `color_words` if given), {other1}/{other2} the other two cubes in COLORS order."""
     others = [c for c in COLORS if c != target]
-    return template.format(color=(color_words or {}).get(target, target), other1=others[0], other2=others[1])
+    color = (color_words or {}).get(target, target)
+    return template.format(color=color, other1=others[0], other2=others[1])
 
 
 def all_instructions(level=None) -> list:
@@ -206,10 +191,11 @@ def all_instructions(level=None) -> list:
     the perturbation's, None all six; each template for each target colour."""
     if level is None:
         return [text for lv in range(6) for text in all_instructions(lv)]
-    if isinstance(level, bool) or not isinstance(level, (int, np.integer)) or not 0 <= level <= 5:
-        raise ValueError(f"level={level!r}: expected an integer 0..5 (0 = the training templates) or None for all")
-    row = PERTURBATIONS["language"][level - 1] if level else {"template": TRAIN_TEMPLATES, "color_words": None}
-    return [_format_instruction(t, c, row["color_words"]) for t in row["template"] for c in COLORS]
+    _check(_is_int(level) and 0 <= level <= 5, f"level={level!r}: expected an integer 0..5 "
+           "(0 = the training templates) or None for all")
+    row = PERTURBATIONS["language"][level - 1] if level else {"template": TRAIN_TEMPLATES}
+    return [_format_instruction(t, c, row.get("color_words"))
+            for t in row["template"] for c in COLORS]
 
 
 @dataclass(frozen=True)
@@ -239,69 +225,60 @@ class SimConfig:
 
     def __post_init__(self):
         for name in ("image_size", "max_steps", "control_hz"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-                raise ValueError(f"{name}={value!r}: expected an integer")
+            _check(_is_int(v := getattr(self, name)), f"{name}={v!r}: expected an integer")
         for name in ("home", "camera_lookat"):
-            if np.shape(getattr(self, name)) != (3,):
-                raise ValueError(f"{name}={getattr(self, name)!r}: expected an (x, y, z) triple in m")
-        if not 16 <= self.image_size <= 512:
-            raise ValueError(f"image_size={self.image_size}: use 16..512 pixels")
-        if self.max_steps < 1:
-            raise ValueError(f"max_steps={self.max_steps}: use at least 1")
-        if not self.timestep > 0:
-            raise ValueError(f"timestep={self.timestep}: expected a physics step > 0 s, e.g. 0.002")
+            _check(np.shape(v := getattr(self, name)) == (3,),
+                   f"{name}={v!r}: expected an (x, y, z) triple in m")
+
+        _check(16 <= self.image_size <= 512, f"image_size={self.image_size}: use 16..512 pixels")
+        _check(self.max_steps >= 1, f"max_steps={self.max_steps}: use at least 1")
+        _check(self.timestep > 0,
+               f"timestep={self.timestep}: expected a physics step > 0 s, e.g. 0.002")
         substeps = 1.0 / (self.control_hz * self.timestep) if self.control_hz > 0 else 0
-        if self.control_hz <= 0 or abs(substeps - round(substeps)) > 1e-6:
-            raise ValueError(f"control_hz={self.control_hz} with timestep={self.timestep}: "
-                             "1 / (control_hz * timestep) must be a whole number of physics steps, e.g. 20 Hz")
-        if not 0 < self.max_delta_m <= self.max_lead_m:
-            raise ValueError(f"max_delta_m={self.max_delta_m}: use 0 < max_delta_m <= max_lead_m={self.max_lead_m}")
-        if not 0.05 <= self.region_m < self.outside_region_m <= 0.22:
-            raise ValueError(f"region_m={self.region_m}, outside_region_m={self.outside_region_m}: "
-                             "use 0.05 <= region_m < outside_region_m <= 0.22 (the table is 0.26 x 0.34 m half size)")
-        if not 10 < self.camera_elevation_deg < 89:
-            raise ValueError(f"camera_elevation_deg={self.camera_elevation_deg}: use 10..89 (looking down)")
-        if not self.camera_distance > 0:
-            raise ValueError(f"camera_distance={self.camera_distance}: expected > 0 m")
+        _check(self.control_hz > 0 and abs(substeps - round(substeps)) <= 1e-6,
+               f"control_hz={self.control_hz} with timestep={self.timestep}: 1 / (control_hz * "
+               "timestep) must be a whole number of physics steps, e.g. 20 Hz")
+        _check(0 < self.max_delta_m <= self.max_lead_m, f"max_delta_m={self.max_delta_m}: use "
+               f"0 < max_delta_m <= max_lead_m={self.max_lead_m}")
+        _check(0.05 <= self.region_m < self.outside_region_m <= 0.22,
+               f"region_m={self.region_m}, outside_region_m={self.outside_region_m}: use 0.05 <= "
+               "region_m < outside_region_m <= 0.22 (the table is 0.26 x 0.34 m half size)")
+        _check(10 < self.camera_elevation_deg < 89,
+               f"camera_elevation_deg={self.camera_elevation_deg}: use 10..89 (looking down)")
+        _check(self.camera_distance > 0, f"camera_distance={self.camera_distance}: expected > 0 m")
         for name in ("camera_fovy_deg", "wrist_fovy_deg"):
-            if not 0 < getattr(self, name) < 180:
-                raise ValueError(f"{name}={getattr(self, name)}: expected a field of view strictly between 0 and 180 deg")
+            _check(0 < (v := getattr(self, name)) < 180,
+                   f"{name}={v}: expected a field of view strictly between 0 and 180 deg")
         for name in ("gap_m", "home_jitter_m"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name}={getattr(self, name)}: expected >= 0 m")
+            _check((v := getattr(self, name)) >= 0, f"{name}={v}: expected >= 0 m")
 
     @property
     def substeps(self) -> int:
-        return int(round(1.0 / (self.control_hz * self.timestep)))
+        return int(np.rint(1.0 / (self.control_hz * self.timestep)))
 
 
 def action_to_ee_target(mocap_pos, ee_pos, action, cfg):
-    """The one place where an action becomes a motion target.
-
-    Returns (target xyz for the mocap body, grip closed bool). The target accumulates the deltas
-    (so a zero action holds position, even under load), stays within `max_lead_m` of the hand (so a
-    blocked hand cannot wind up a large force) and inside the workspace.
-    """
+    """The one place where an action becomes a motion target: (mocap xyz, grip closed bool).
+    The target accumulates the deltas (a zero action holds position, even under load), stays
+    within `max_lead_m` of the hand (a blocked hand cannot wind up a large force) and inside the
+    workspace, whose floor keeps the fingertips just above the table."""
     target = mocap_pos + cfg.max_delta_m * action[:3]
     lead = target - ee_pos
     dist = np.linalg.norm(lead)
     if dist > cfg.max_lead_m:
         target = ee_pos + lead * (cfg.max_lead_m / dist)
-    lo = np.array([-0.25, -0.25, 0.012])  # the fingertips stop just above the table
-    hi = np.array([0.25, 0.25, 0.30])
-    return np.clip(target, lo, hi), bool(action[3] > 0)
+    return np.clip(target, [-0.25, -0.25, 0.012], [0.25, 0.25, 0.30]), bool(action[3] > 0)
 
 
 def _orbit_camera(lookat, distance, azimuth_deg, elevation_deg):
     """Camera position and quaternion looking at `lookat` (MuJoCo cameras look along -z, up +y)."""
     az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
-    pos = np.asarray(lookat, float) + distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    direction = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    pos = np.asarray(lookat, float) + distance * direction
     forward = (np.asarray(lookat) - pos) / distance
     right = np.cross(forward, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right)
-    up = np.cross(right, forward)
-    rot = np.stack([right, up, -forward], axis=1)  # columns = camera axes in world
+    rot = np.stack([right, np.cross(right, forward), -forward], axis=1)  # columns: camera axes
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, rot.flatten())
     return pos, quat
@@ -314,8 +291,8 @@ def _scene_xml(cfg):
     s = cfg.image_size
     cubes = "\n".join(
         f'    <body name="cube_{c}" pos="0 0 -0.3"><freejoint/>'
-        f'<geom name="cube_{c}" type="box" size="{CUBE_HALF} {CUBE_HALF} {CUBE_HALF}" mass="{CUBE_MASS}" '
-        f'rgba="{" ".join(map(str, RGBA[c]))}" class="grippy"/></body>'
+        f'<geom name="cube_{c}" type="box" size="{CUBE_HALF} {CUBE_HALF} {CUBE_HALF}" '
+        f'mass="{CUBE_MASS}" rgba="{" ".join(map(str, RGBA[c]))}" class="grippy"/></body>'
         for c in COLORS + DISTRACTOR_COLORS)
     return f"""
 <mujoco model="lira_pick_place">
@@ -394,8 +371,7 @@ def _scene_xml(cfg):
 
 
 # ---------------------------------------------------------------------------------------------
-# Scene sampling. A scene is a plain dict; perturbations edit it (or the model) before it is
-# written into the simulation.
+# Scene sampling: a scene is a plain dict, which perturbations edit before it is written.
 # ---------------------------------------------------------------------------------------------
 def _place(rng, radii, outside, inner, outer, gap, tries=2000):
     """Non-overlapping xy centres for discs of `radii`; those flagged `outside` lie beyond the
@@ -419,12 +395,12 @@ def _place(rng, radii, outside, inner, outer, gap, tries=2000):
 
 def _layout(rng, cfg, n_distractors=0, same_color_shape=False, tight=False, outside=False):
     """Positions and yaws: plate, the three cubes, then any distractors (as names)."""
-    names = ["plate", *[f"cube_{c}" for c in COLORS], *[f"cube_{c}" for c in DISTRACTOR_COLORS[:n_distractors]]]
-    if same_color_shape:
-        names.append("cylinder")
+    cubes = [f"cube_{c}" for c in COLORS]
+    names = ["plate", *cubes, *[f"cube_{c}" for c in DISTRACTOR_COLORS[:n_distractors]]]
+    names += ["cylinder"] if same_color_shape else []
     radii = [PLATE_RADIUS] + [CUBE_RADIUS] * (len(names) - 1)
     # out of region: the plate and the cubes (so whichever is named is outside too)
-    flags = [outside and (n == "plate" or n in [f"cube_{c}" for c in COLORS]) for n in names]
+    flags = [outside and (n == "plate" or n in cubes) for n in names]
     outer = cfg.outside_region_m if outside else cfg.region_m
     xys = _place(rng, radii, flags, cfg.region_m, outer, cfg.gap_m / 2 if tight else cfg.gap_m)
     yaws = rng.uniform(-np.pi / 4, np.pi / 4, size=len(names))
@@ -444,8 +420,8 @@ def _sample_setting(spec, rng):
     return setting
 
 
-def _random_unit(rng, dim=3):
-    v = rng.normal(size=dim)
+def _random_unit(rng):
+    v = rng.normal(size=3)
     return v / np.linalg.norm(v)
 
 
@@ -455,35 +431,34 @@ def apply_camera(env, scene, s, rng):
     sign = lambda: rng.choice([-1.0, 1.0])
     az = cfg.camera_azimuth_deg + sign() * s["azimuth_deg"]
     el = np.clip(cfg.camera_elevation_deg + sign() * s["elevation_deg"], 25.0, 88.0)
-    pos, quat = _orbit_camera(cfg.camera_lookat, cfg.camera_distance * s["distance_scale"], az, el)
     cam = env.model.camera("agentview")
-    cam.pos[:], cam.quat[:] = pos, quat
+    cam.pos[:], cam.quat[:] = _orbit_camera(cfg.camera_lookat,
+                                            cfg.camera_distance * s["distance_scale"], az, el)
     cam.fovy[0] = cfg.camera_fovy_deg + sign() * s["fovy_deg"]
 
 
 def apply_robot(env, scene, s, rng):
     direction = _random_unit(rng)
-    direction[2] = abs(direction[2]) * rng.choice([-0.5, 1.0])  # mostly sideways or up: the start stays clear of the cubes
+    # mostly sideways or up: the start stays clear of the cubes
+    direction[2] = abs(direction[2]) * rng.choice([-0.5, 1.0])
     start = scene["hand"] + s["offset_m"] * direction / np.linalg.norm(direction)
     scene["hand"] = np.clip(start, [-0.2, -0.2, 0.09], [0.2, 0.2, 0.28])
     scene["grip_start"] = s["grip_start"]
 
 
 def apply_language(env, scene, s, rng):
-    scene["template"] = s["template"]
-    scene["color_words"] = s["color_words"]
+    scene["template"], scene["color_words"] = s["template"], s["color_words"]
 
 
 def apply_light(env, scene, s, rng):
-    light = env.model.light("sun")
-    nominal = env._nominal["light_dir"]
-    # tilt the nominal direction by tilt_deg about a random horizontal axis
+    light, nominal = env.model.light("sun"), env._nominal["light_dir"]
+    # tilt the nominal direction by tilt_deg about a random axis perpendicular to it (Rodrigues)
     axis = np.cross(nominal, _random_unit(rng))
     axis /= np.linalg.norm(axis)
     t = np.radians(s["tilt_deg"])
-    new_dir = nominal * np.cos(t) + np.cross(axis, nominal) * np.sin(t) + axis * np.dot(axis, nominal) * (1 - np.cos(t))
-    if new_dir[2] > -0.1:  # keep it shining downwards
-        new_dir[2] = -0.1
+    new_dir = (nominal * np.cos(t) + np.cross(axis, nominal) * np.sin(t)
+               + axis * np.dot(axis, nominal) * (1 - np.cos(t)))
+    new_dir[2] = min(new_dir[2], -0.1)  # keep it shining downwards
     light.dir[:] = new_dir / np.linalg.norm(new_dir)
     tint = (1 - s["tint"]) * np.ones(3) + s["tint"] * rng.uniform(0, 1, size=3) * 1.5
     light.diffuse[:] = env._nominal["light_diffuse"] * s["intensity"] * tint
@@ -508,67 +483,44 @@ def apply_noise(env, scene, s, rng):
 
 
 def apply_layout(env, scene, s, rng):
-    scene["objects"] = _layout(rng, env.cfg, s["distractors"], s["same_color_shape"], s["tight"], s["outside"])
+    scene["objects"] = _layout(rng, env.cfg, s["distractors"], s["same_color_shape"], s["tight"],
+                               s["outside"])
 
 
-APPLY = {"camera": apply_camera, "robot": apply_robot, "language": apply_language, "light": apply_light,
-         "background": apply_background, "noise": apply_noise, "layout": apply_layout}
-
-
-# ---------------------------------------------------------------------------------------------
-# Image corruptions (noise category), numpy only, uint8 (S, S, 3) in and out.
-# ---------------------------------------------------------------------------------------------
-def _convolve_axis(img, kernel, axis):
-    r = len(kernel) // 2
-    pad = [(0, 0)] * 3
-    pad[axis] = (r, r)
-    padded = np.pad(img, pad, mode="edge")
-    n = img.shape[axis]
-    return sum(w * np.take(padded, np.arange(i, i + n), axis=axis) for i, w in enumerate(kernel))
-
-
-def gaussian_blur(img, sigma):
-    r = max(1, int(np.ceil(2 * sigma)))
-    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
-    k /= k.sum()
-    out = _convolve_axis(_convolve_axis(img.astype(np.float32), k, 0), k, 1)
-    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
-
-
-def motion_blur(img, length, direction):
-    """Average of `length` copies shifted along (drow, dcol)."""
-    n = max(2, int(round(length)))
-    padded = np.pad(img.astype(np.float32), ((n, n), (n, n), (0, 0)), mode="edge")
-    h, w = img.shape[:2]
-    dr, dc = direction
-    out = sum(padded[n + i * dr:n + i * dr + h, n + i * dc:n + i * dc + w] for i in range(n)) / n
-    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+APPLY = {c: globals()[f"apply_{c}"] for c in CATEGORIES}  # category -> apply_<category>
 
 
 def corrupt(img, s, kind, rng, direction=(0, 1)):
-    """Apply one corruption of severity row `s` (a sampled PERTURBATIONS["noise"] level)."""
+    """The noise category's image corruption `kind` at severity `s` (a sampled level), numpy
+    only, uint8 (S, S, 3) in and out; motion blurs along direction (drow, dcol)."""
     scale = img.shape[0] / 64.0  # pixel sizes in the table are at 64 px
     x = img.astype(np.float32)
+    h, w = img.shape[:2]
     if kind == "gaussian":
         x = x + rng.normal(0, s["gaussian_std"], size=x.shape)
-    elif kind == "blur":
-        return gaussian_blur(img, s["blur_sigma"] * scale)
-    elif kind == "motion":
-        return motion_blur(img, s["motion_px"] * scale, direction)
-    elif kind == "fog":
-        # denser towards the top of the picture (the far side)
-        rows = np.linspace(1.0, 0.5, img.shape[0], dtype=np.float32)[:, None, None]
-        a = s["fog"] * rows
+    elif kind == "blur":  # separable: along rows, then columns, edges repeated
+        sigma = s["blur_sigma"] * scale
+        r = max(1, int(np.ceil(2 * sigma)))
+        k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+        k /= k.sum()
+        for axis, n in ((0, h), (1, w)):
+            padded = np.pad(x, [(r, r) if a == axis else (0, 0) for a in range(3)], mode="edge")
+            x = sum(k[i] * np.take(padded, np.arange(i, i + n), axis=axis) for i in range(len(k)))
+    elif kind == "motion":  # the mean of n copies shifted along direction
+        n = max(2, int(np.rint(s["motion_px"] * scale)))
+        padded, (dr, dc) = np.pad(x, ((n, n), (n, n), (0, 0)), mode="edge"), direction
+        x = sum(padded[n + i * dr:n + i * dr + h, n + i * dc:n + i * dc + w] for i in range(n)) / n
+    elif kind == "fog":  # denser towards the top of the picture (the far side)
+        a = s["fog"] * np.linspace(1.0, 0.5, img.shape[0], dtype=np.float32)[:, None, None]
         x = x * (1 - a) + 200.0 * a
     elif kind == "salt_pepper":
         u = rng.uniform(size=img.shape[:2])
         x[u < s["salt_pepper"] / 2] = 0
         x[u > 1 - s["salt_pepper"] / 2] = 255
     elif kind == "contrast":
-        brightness = s["brightness"] * rng.choice([-1.0, 1.0])
-        x = (x - 128.0) * s["contrast"] + 128.0 + brightness
+        x = (x - 128.0) * s["contrast"] + 128.0 + s["brightness"] * rng.choice([-1.0, 1.0])
     else:
-        raise ValueError(f"kind={kind!r}: expected one of {PERTURBATIONS['noise'][0]['kind']}")
+        raise ValueError(f"kind={kind!r}: expected one of {NOISE_KINDS}")
     return np.clip(x + 0.5, 0, 255).astype(np.uint8)
 
 
@@ -603,7 +555,8 @@ class Dict(dict):
     """gymnasium.spaces.Dict's role: {key: space}; contains(obs) checks every key."""
 
     def contains(self, x) -> bool:
-        return isinstance(x, dict) and set(x) == set(self) and all(s.contains(x[k]) for k, s in self.items())
+        return (isinstance(x, dict) and set(x) == set(self)
+                and all(s.contains(x[k]) for k, s in self.items()))
 
 
 # Bounds of proprio without proprio noise: the hand stays within the workspace's clip
@@ -620,30 +573,22 @@ class PickPlaceEnv:
 
     def __init__(self, cfg: SimConfig = SimConfig()):
         self.cfg = cfg
-        self.model = mujoco.MjModel.from_xml_string(_scene_xml(cfg))
-        self.data = mujoco.MjData(self.model)
-        m = self.model
+        self.model = m = mujoco.MjModel.from_xml_string(_scene_xml(cfg))
+        self.data = mujoco.MjData(m)
         self._hand_body = m.body("hand").id
         self._hand_mocap = m.body("hand_target").mocapid[0]
         self._plate_mocap = m.body("plate").mocapid[0]
         self._hand_qadr = m.jnt_qposadr[m.body("hand").jntadr[0]]
         self._finger_qadr = [m.jnt_qposadr[m.joint(f).id] for f in ("finger_l", "finger_r")]
         self._finger_geoms = {m.geom("finger_l").id, m.geom("finger_r").id}
-        self._cube_geom = {c: m.geom(f"cube_{c}").id for c in COLORS}
         self._objects = [f"cube_{c}" for c in COLORS + DISTRACTOR_COLORS] + ["cylinder"]
-        pos, quat = _orbit_camera(cfg.camera_lookat, cfg.camera_distance, cfg.camera_azimuth_deg, cfg.camera_elevation_deg)
-        m.camera("agentview").pos[:], m.camera("agentview").quat[:] = pos, quat
-        # everything a perturbation may change, restored at every reset
-        self._nominal = {
-            "cam_pos": m.cam_pos.copy(), "cam_quat": m.cam_quat.copy(), "cam_fovy": m.cam_fovy.copy(),
-            "light_dir": m.light("sun").dir.copy(), "light_diffuse": m.light("sun").diffuse.copy(),
-            "headlight_diffuse": m.vis.headlight.diffuse.copy(), "headlight_ambient": m.vis.headlight.ambient.copy(),
-            "geom_matid": m.geom_matid.copy(), "mat_rgba": m.mat_rgba.copy(), "geom_rgba": m.geom_rgba.copy(),
-        }
+        cam = m.camera("agentview")
+        cam.pos[:], cam.quat[:] = _orbit_camera(cfg.camera_lookat, cfg.camera_distance,
+                                                cfg.camera_azimuth_deg, cfg.camera_elevation_deg)
+        self._nominal = {k: v.copy() for k, v in self._perturbable().items()}
         self._renderer = mujoco.Renderer(m, cfg.image_size, cfg.image_size) if cfg.render else None
-        self.target = self.instruction = self.seed = self.perturbation = None  # target None: no episode
-        self.t, self._done = 0, True
-        self._seed_rng = None  # draws the seed of a reset(seed=None)
+        self.target = self.instruction = self.seed = self.perturbation = None  # None: no episode
+        self.t, self._done, self._seed_rng = 0, True, None  # _seed_rng: for reset(seed=None)
         image = Box(0, 255, (cfg.image_size, cfg.image_size, 3), np.uint8)
         self.observation_space = Dict(
             instruction=Text(MAX_INSTRUCTION_WORDS),
@@ -651,123 +596,121 @@ class PickPlaceEnv:
             **({"agentview": image, "wrist": image} if cfg.render else {}))
         self.action_space = Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
 
-    # ----- reset -----
+    def _perturbable(self) -> dict:
+        """Views of everything in the model a perturbation may change, restored at every reset."""
+        m, sun = self.model, self.model.light("sun")
+        return {"cam_pos": m.cam_pos, "cam_quat": m.cam_quat, "cam_fovy": m.cam_fovy,
+                "light_dir": sun.dir, "light_diffuse": sun.diffuse,
+                "headlight_diffuse": m.vis.headlight.diffuse,
+                "headlight_ambient": m.vis.headlight.ambient,
+                "geom_matid": m.geom_matid, "mat_rgba": m.mat_rgba, "geom_rgba": m.geom_rgba}
+
     def reset(self, seed=None, options=None):
-        # the last episode ends here, so that a reset that fails (bad arguments or later) leaves none to step
+        # the last episode ends here, so that a reset that fails leaves none to step
         self._done, self.target, self.instruction = True, None, None
-        if options is not None and not isinstance(options, dict):
-            raise ValueError(f"options={options!r}: expected a dict such as {{'perturbation': ('camera', 3)}}, or None")
+        _check(options is None or isinstance(options, dict), f"options={options!r}: expected a "
+               "dict such as {'perturbation': ('camera', 3)}, or None")
         options = dict(options or {})
-        unknown = set(options) - {"perturbation", "target"}
-        if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}: valid keys are 'perturbation', 'target'")
+        unknown = sorted(set(options) - {"perturbation", "target"})
+        _check(not unknown,
+               f"unknown reset options {unknown}: valid keys are 'perturbation', 'target'")
         if seed is None:  # gymnasium's rule: continue the generator the last seed started
             if self._seed_rng is None:
                 self._seed_rng = np.random.default_rng()
             seed = int(self._seed_rng.integers(2**31))
-        elif isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"seed={seed!r}: expected an integer >= 0, or None for the next of the env's own")
         else:
-            self._seed_rng = np.random.default_rng(int(seed))
-        seed = int(seed)
+            _check(_is_int(seed) and seed >= 0, f"seed={seed!r}: expected an integer >= 0, "
+                   "or None for the next of the env's own")
+
+            seed = int(seed)
+            self._seed_rng = np.random.default_rng(seed)
         category, level = None, 0
-        if options.get("perturbation") is not None:
-            if not isinstance(options["perturbation"], (tuple, list)) or len(options["perturbation"]) != 2:
-                raise ValueError(f"perturbation={options['perturbation']!r}: expected a (category, level) pair "
-                                 "such as ('camera', 3), or None")
-            category, level = options["perturbation"]
-            if category not in CATEGORIES:
-                raise ValueError(f"unknown perturbation category {category!r}: use one of {CATEGORIES}")
-            if isinstance(level, bool) or not (isinstance(level, (int, np.integer)) and 1 <= level <= 5):
-                raise ValueError(f"perturbation level {level!r}: use an integer 1..5")
+        if (perturbation := options.get("perturbation")) is not None:
+            _check(isinstance(perturbation, (tuple, list)) and len(perturbation) == 2,
+                   f"perturbation={perturbation!r}: expected a (category, level) pair such as "
+                   "('camera', 3), or None")
+            category, level = perturbation
+            _check(category in CATEGORIES,
+                   f"unknown perturbation category {category!r}: use one of {CATEGORIES}")
+            _check(_is_int(level) and 1 <= level <= 5,
+                   f"perturbation level {level!r}: use an integer 1..5")
             level = int(level)
-        target_override = options.get("target")
-        if target_override is not None and target_override not in COLORS:
-            raise ValueError(f"unknown target colour {target_override!r}: use one of {COLORS}")
+        target = options.get("target")
+        _check(target is None or target in COLORS,
+               f"unknown target colour {target!r}: use one of {COLORS}")
 
         m, d, cfg = self.model, self.data, self.cfg
-        for key in ("cam_pos", "cam_quat", "cam_fovy", "geom_matid", "mat_rgba", "geom_rgba"):
-            getattr(m, key)[:] = self._nominal[key]
-        m.light("sun").dir[:] = self._nominal["light_dir"]
-        m.light("sun").diffuse[:] = self._nominal["light_diffuse"]
-        m.vis.headlight.diffuse[:] = self._nominal["headlight_diffuse"]
-        m.vis.headlight.ambient[:] = self._nominal["headlight_ambient"]
+        for key, view in self._perturbable().items():
+            view[:] = self._nominal[key]
         self._corruption, self._motion_dir = None, (0, 1)
-
-        # nominal scene from the seed; a perturbation draws from its own stream
+        # the nominal scene from the seed; a perturbation draws from its own stream
         rng = np.random.default_rng(seed)
-        scene = {
-            "hand": np.array(cfg.home) + rng.uniform(-cfg.home_jitter_m, cfg.home_jitter_m, size=3),
-            "grip_start": 0.0,
-            "target": COLORS[rng.integers(len(COLORS))],
-            "template": TRAIN_TEMPLATES[rng.integers(len(TRAIN_TEMPLATES))],
-            "color_words": None,
-            "objects": _layout(rng, cfg),
-        }
-        if target_override is not None:
-            scene["target"] = target_override
+        jitter = rng.uniform(-cfg.home_jitter_m, cfg.home_jitter_m, size=3)
+        scene = {"hand": np.array(cfg.home) + jitter, "grip_start": 0.0,
+                 "target": COLORS[rng.integers(len(COLORS))],
+                 "template": TRAIN_TEMPLATES[rng.integers(len(TRAIN_TEMPLATES))],
+                 "color_words": None, "objects": _layout(rng, cfg)}
+        if target is not None:  # drawn all the same, so the rest of the scene is the seed's
+            scene["target"] = target
         self._noise_rng = np.random.default_rng([seed, 7919])
-        if category is not None:
+        if category is not None:  # its own stream, which the noise category's draws continue
             prng = np.random.default_rng([seed, 1 + CATEGORIES.index(category), level])
-            APPLY[category](self, scene, _sample_setting(PERTURBATIONS[category][level - 1], prng), prng)
+            setting = _sample_setting(PERTURBATIONS[category][level - 1], prng)
+            APPLY[category](self, scene, setting, prng)
             self._noise_rng = prng
-
         target = scene["target"]
         m.geom_rgba[m.geom("cylinder").id] = RGBA[target]  # the same-colour other-shape distractor
 
         # write the scene into a fully reset mjData
         mujoco.mj_resetData(m, d)
         objects = scene["objects"]
-        px, py, _ = objects["plate"]
-        d.mocap_pos[self._plate_mocap] = (px, py, 0.0)
+        d.mocap_pos[self._plate_mocap] = (*objects["plate"][:2], 0.0)
         for i, name in enumerate(self._objects):
             adr = m.jnt_qposadr[m.body(name).jntadr[0]]
             if name in objects:
                 x, y, yaw = objects[name]
-                d.qpos[adr:adr + 3] = (x, y, CUBE_HALF)
-                d.qpos[adr + 3:adr + 7] = (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2))
-            else:  # parked under the table, out of every view, floating and without contacts (cheaper)
-                d.qpos[adr:adr + 3] = (-0.15 + 0.06 * i, 0.0, -0.3)
-                d.qpos[adr + 3:adr + 7] = (1, 0, 0, 0)
-            geom, body = m.geom(name).id, m.body(name).id
+                d.qpos[adr:adr + 7] = (x, y, CUBE_HALF, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2))
+            else:  # parked under the table, out of every view, floating and without contacts
+                d.qpos[adr:adr + 7] = (-0.15 + 0.06 * i, 0.0, -0.3, 1, 0, 0, 0)
+            geom = m.geom(name).id
             m.geom_contype[geom] = m.geom_conaffinity[geom] = int(name in objects)
-            m.body_gravcomp[body] = float(name not in objects)
+            m.body_gravcomp[m.body(name).id] = float(name not in objects)
         d.qpos[self._hand_qadr:self._hand_qadr + 3] = scene["hand"]
         d.mocap_pos[self._hand_mocap] = scene["hand"]
-        q0 = FINGER_OPEN * (1.0 - scene["grip_start"])
-        for adr in self._finger_qadr:
-            d.qpos[adr] = q0
+        d.qpos[self._finger_qadr] = FINGER_OPEN * (1.0 - scene["grip_start"])
         self._grip_closed = scene["grip_start"] >= 1.0
         d.ctrl[:] = 0.0 if self._grip_closed else FINGER_OPEN
         mujoco.mj_forward(m, d)
 
-        self.seed, self.perturbation, self.t, self._done = seed, (category, level) if category else None, 0, False
-        self.target, self.instruction = target, _format_instruction(scene["template"], target, scene["color_words"])
-        obs = self._observe()
-        return obs, self._info(False)
+        self.seed, self.t, self._done = seed, 0, False
+        self.perturbation = (category, level) if category else None
+        self.target = target
+        self.instruction = _format_instruction(scene["template"], target, scene["color_words"])
+        return self._observe(), self._info(False)
 
-    # ----- step -----
     def step(self, action):
         self._require_episode()
         if self._done:
             raise RuntimeError("step() called after the episode ended: call reset() first")
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_DIM,):
-            raise ValueError(f"action must have shape ({ACTION_DIM},) = [dx, dy, dz, grip], got shape {action.shape}")
+            raise ValueError(f"action must have shape ({ACTION_DIM},) = [dx, dy, dz, grip], "
+                             f"got shape {action.shape}")
         if not np.all(np.isfinite(action)):
-            raise ValueError(f"action of shape ({ACTION_DIM},) must be finite, got {action.tolist()}")
-        action = np.clip(action, -1.0, 1.0)
-        m, d = self.model, self.data
-        target, self._grip_closed = action_to_ee_target(d.mocap_pos[self._hand_mocap].copy(), self.ee_pos(), action, self.cfg)
+            raise ValueError(f"action of shape ({ACTION_DIM},) must be finite, "
+                             f"got {action.tolist()}")
+        d = self.data
+        target, self._grip_closed = action_to_ee_target(
+            d.mocap_pos[self._hand_mocap].copy(), self.ee_pos(), np.clip(action, -1.0, 1.0),
+            self.cfg)
         d.mocap_pos[self._hand_mocap] = target
         d.ctrl[:] = 0.0 if self._grip_closed else FINGER_OPEN
-        mujoco.mj_step(m, d, nstep=self.cfg.substeps)
+        mujoco.mj_step(self.model, d, nstep=self.cfg.substeps)
         self.t += 1
         success = self.is_success()
         truncated = self.t >= self.cfg.max_steps and not success
         self._done = success or truncated
-        obs = self._observe()
-        info = self._info(success)
+        obs, info = self._observe(), self._info(success)
         return obs, STAGES.index(info["stage"]) / 4.0, success, truncated, info
 
     def close(self):
@@ -775,11 +718,11 @@ class PickPlaceEnv:
             self._renderer.close()
             self._renderer = None
 
-    # ----- state -----
     def _require_episode(self):
         """Before the first reset, or after a failed one, there is no scene to read or step."""
         if self.target is None:
-            raise RuntimeError("no episode in progress (none yet, or the last reset failed): call reset() first")
+            raise RuntimeError("no episode in progress (none yet, or the last reset failed): "
+                               "call reset() first")
 
     def ee_pos(self):
         self._require_episode()
@@ -805,20 +748,16 @@ class PickPlaceEnv:
 
     def privileged_state(self):
         """float32 (6,): named target cube centre xyz, plate top-surface centre xyz (m)."""
-        return np.concatenate([self.cube_positions()[self.target], self.plate_top()]).astype(np.float32)
+        cube = self.cube_positions()[self.target]
+        return np.concatenate([cube, self.plate_top()]).astype(np.float32)
 
     def finger_contacts(self, color=None):
         """Set of finger geom ids touching the named (default: target) cube."""
         self._require_episode()
-        cube = self._cube_geom[color or self.target]
-        d = self.data
-        touching = set()
-        for g1, g2 in zip(d.contact.geom1[:d.ncon], d.contact.geom2[:d.ncon]):
-            if g1 == cube and g2 in self._finger_geoms:
-                touching.add(int(g2))
-            elif g2 == cube and g1 in self._finger_geoms:
-                touching.add(int(g1))
-        return touching
+        cube, d = self.model.geom(f"cube_{color or self.target}").id, self.data
+        pairs = zip(d.contact.geom1[:d.ncon], d.contact.geom2[:d.ncon])
+        return {int(b) for g1, g2 in pairs for a, b in ((g1, g2), (g2, g1))
+                if a == cube and b in self._finger_geoms}
 
     def grasped(self):
         """Both fingers on the target with the grip closed."""
@@ -826,53 +765,47 @@ class PickPlaceEnv:
 
     def on_plate(self, color=None):
         """The cube lies on the plate (position only; `is_success` also needs release and rest)."""
-        cube = self.cube_positions()[color or self.target]
-        plate = self.plate_top()
+        cube, plate = self.cube_positions()[color or self.target], self.plate_top()
         return (np.linalg.norm(cube[:2] - plate[:2]) < PLATE_RADIUS - 0.01
                 and abs(cube[2] - (plate[2] + CUBE_HALF)) < 0.01)
 
     def is_success(self, color=None):
         self._require_episode()
         color = color or self.target
-        body = self.model.body(f"cube_{color}").id
         vel = np.zeros(6)
-        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_BODY, body, vel, 0)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_BODY,
+                                 self.model.body(f"cube_{color}").id, vel, 0)
         at_rest = np.linalg.norm(vel[3:]) < 0.02 and np.linalg.norm(vel[:3]) < 0.5
         return bool(self.on_plate(color) and not self.finger_contacts(color) and at_rest)
-
-    # ----- observation -----
-    def _proprio(self):
-        p = np.concatenate([self.ee_pos(), [self.finger_gap()]]).astype(np.float32)  # (PROPRIO_DIM,)
-        if self._corruption is not None and self._corruption["proprio_std"] > 0:
-            p += self._noise_rng.normal(0, self._corruption["proprio_std"], size=PROPRIO_DIM).astype(np.float32)
-        return p
 
     def _render(self, camera):
         self._renderer.update_scene(self.data, camera=camera)
         return self._renderer.render()
 
     def _observe(self):
-        obs = {"instruction": self.instruction, "proprio": self._proprio()}
+        c = self._corruption
+        proprio = np.concatenate([self.ee_pos(), [self.finger_gap()]]).astype(np.float32)
+        if c is not None and c["proprio_std"] > 0:
+            proprio += self._noise_rng.normal(0, c["proprio_std"], PROPRIO_DIM).astype(np.float32)
+        obs = {"instruction": self.instruction, "proprio": proprio}  # proprio (PROPRIO_DIM,)
         if self._renderer is not None:
             agentview = self._render("agentview")
-            if self._corruption is not None:
-                agentview = corrupt(agentview, self._corruption, self._corruption["kind"], self._noise_rng, self._motion_dir)
+            if c is not None:
+                agentview = corrupt(agentview, c, c["kind"], self._noise_rng, self._motion_dir)
             obs["agentview"], obs["wrist"] = agentview, self._render("wrist")
         return obs
 
-    def _stage_name(self, success):
-        if success:
-            return "placed"
-        cube = self.cube_positions()[self.target]
-        if self.grasped():
-            return "lifted" if cube[2] > CUBE_HALF + 0.03 else "grasped"
-        if np.linalg.norm(self.ee_pos() - cube) < 0.02:
-            return "reached"
-        return "none"
-
     def _info(self, success):
-        return {"is_success": success, "stage": self._stage_name(success), "target": self.target,
-                "privileged": self.privileged_state(), "seed": self.seed, "perturbation": self.perturbation}
+        cube, stage = self.cube_positions()[self.target], "none"
+        if success:
+            stage = "placed"
+        elif self.grasped():
+            stage = "lifted" if cube[2] > CUBE_HALF + 0.03 else "grasped"
+        elif np.linalg.norm(self.ee_pos() - cube) < 0.02:
+            stage = "reached"
+        return {"is_success": success, "stage": stage, "target": self.target,
+                "privileged": self.privileged_state(), "seed": self.seed,
+                "perturbation": self.perturbation}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -881,27 +814,28 @@ class PickPlaceEnv:
 # ---------------------------------------------------------------------------------------------
 TRAVEL_Z = 0.10  # grasp-point height for moving sideways (held cube clears the others)
 FINGER_HALF_WIDTH = 0.01  # finger pads span +-1 cm along x around the grasp point
-GRIP_MARGIN = 0.003  # slack kept on every gate below (finger compliance, a cube nudged while closing)
-DESCEND_RADIUS = 0.02  # xy error (m) under which the hand goes down to the cube; it keeps centring on the way
-RELEASE_RADIUS = PLATE_RADIUS - 0.01 - CUBE_HALF - GRIP_MARGIN  # 3.2 cm: a cube released there rests inside
-#                                                                 the success circle even if it tips a half side
+GRIP_MARGIN = 0.003  # slack kept on every gate below (finger compliance, a cube nudged closing)
+DESCEND_RADIUS = 0.02  # xy error (m) under which the hand descends; it keeps centring on the way
+# 3.2 cm: a cube released this near the plate centre rests in the success circle, even tipped
+RELEASE_RADIUS = PLATE_RADIUS - 0.01 - CUBE_HALF - GRIP_MARGIN
 
 
 def cube_half_extent(env, color=None) -> float:
-    """Half-size (m) of the cube's footprint along the world axes: CUBE_HALF (|cos yaw| + |sin yaw|),
-    2 cm at yaw 0 up to 2.8 cm at 45 deg."""
+    """Half-size (m) of the cube's footprint along the world axes: CUBE_HALF (|cos yaw| +
+    |sin yaw|), 2 cm at yaw 0 up to 2.8 cm at 45 deg."""
     w, _, _, z = env.data.xquat[env.model.body(f"cube_{color or env.target}").id]
     yaw = 2 * np.arctan2(z, w)
     return CUBE_HALF * (abs(np.cos(yaw)) + abs(np.sin(yaw)))
 
 
 def grasp_ready(env, cube, hand) -> bool:
-    """The geometry says the open fingers will take the cube when they close: it fits between them
-    along y (open faces at +-FINGER_OPEN), the pads cover it along x, and the pads reach its
-    middle in height."""
+    """The geometry says the open fingers will take the cube when they close: it fits between
+    them along y (open faces at +-FINGER_OPEN), the pads cover it along x, and the pads reach
+    its middle in height."""
     half = cube_half_extent(env)
     e = np.abs(cube[:2] - hand[:2])
-    return bool(e[1] + half < FINGER_OPEN - GRIP_MARGIN and e[0] < half - FINGER_HALF_WIDTH + GRIP_MARGIN
+    return bool(e[1] + half < FINGER_OPEN - GRIP_MARGIN
+                and e[0] < half - FINGER_HALF_WIDTH + GRIP_MARGIN
                 and hand[2] - cube[2] < CUBE_HALF / 2)
 
 
@@ -948,11 +882,10 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
 
     policy: any object with reset(n), called at the start of each wave of n episodes, and
     select_actions(observations, slots) -> actions (len(slots), ACTION_DIM), one for each live
-    environment (slot j = envs[j]), called every step; `lira.LiraPolicy` keeps one queue of a
-    chunk's first actions per slot there. options_for(seed, env) -> reset options or None.
+    env (slot j = envs[j]), called every step (`lira.LiraPolicy` keeps a chunk queue per slot).
+    options_for(seed, env) -> reset options or None; progress(done, successes) after each wave.
     Returns {"success_rate", "n_success", "n_episodes", "mean_length", "failures_by_stage",
-    "episodes": one dict per seed, "clips": with record, the frames of a success and a
-    failure}; progress(done, successes) after each wave.
+    "episodes": one dict per seed, "clips": with record, the frames of a success and a failure}.
     """
     results, clips = [], {}
     for w0 in range(0, len(seeds), len(envs)):
@@ -981,8 +914,8 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
                             "instruction": obs[j]["instruction"], "target": infos[j]["target"],
                             "best_stage": STAGES[best[j]], "final_stage": infos[j]["stage"],
                             "nearest_cube_at_end": infos[j]["nearest"]})
-            if record and ("success" if done[j] else "failure") not in clips:
-                clips["success" if done[j] else "failure"] = (frames[j], obs[j]["instruction"])
+            if record and (kind := "success" if done[j] else "failure") not in clips:
+                clips[kind] = (frames[j], obs[j]["instruction"])
         if progress is not None:
             progress(len(results), sum(r["success"] for r in results))
     k, failed = sum(r["success"] for r in results), [r for r in results if not r["success"]]
@@ -993,87 +926,70 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
             "failures_by_stage": stages, "episodes": results, "clips": clips}
 
 
-def _ignore_sigint():
-    """Pool workers leave Ctrl-C to the parent, which terminates them; a worker killed by it
-    would lose its task, and the pool would wait for that task forever."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 def _run_episodes(args):
+    """Expert episodes, one per seed, in one env: a worker's chunk of collect_demos."""
     seeds, cfg, noise, options = args
-    env = PickPlaceEnv(cfg)
-    episodes = [_run_episode(env, seed, noise, options) for seed in seeds]
+    env, episodes = PickPlaceEnv(cfg), []
+    for seed in seeds:
+        obs, info = env.reset(seed=seed, options=options)
+        noise_rng = np.random.default_rng([seed, 104729])
+        images = [k for k in ("agentview", "wrist") if k in obs]
+        record = {k: [] for k in images + ["proprio", "actions", "executed", "privileged", "cubes"]}
+        terminated = truncated = False
+        while not (terminated or truncated):
+            clean = expert_action(env)
+            executed = clean.copy()
+            if noise > 0:
+                executed[:3] = np.clip(clean[:3] + noise_rng.normal(0, noise, size=3), -1, 1)
+            for k in images + ["proprio"]:
+                record[k].append(obs[k])
+            record["actions"].append(clean)
+            record["executed"].append(executed)
+            record["privileged"].append(info["privileged"])
+            record["cubes"].append(np.concatenate([env.cube_positions()[c] for c in COLORS]))
+            obs, _, terminated, truncated, info = env.step(executed)
+        episode = {"seed": seed, "instruction": env.instruction, "target": env.target}
+        for k, v in record.items():
+            episode[k] = np.stack(v).astype(np.uint8 if k in images else np.float32)
+        episodes.append({**episode, "success": bool(terminated), "length": len(record["actions"])})
     env.close()
     return episodes
 
 
-def _run_episode(env, seed, noise, options=None):
-    obs, info = env.reset(seed=seed, options=options)
-    noise_rng = np.random.default_rng([seed, 104729])
-    keys = [k for k in ("agentview", "wrist") if k in obs]
-    record = {k: [] for k in keys + ["proprio", "actions", "executed", "privileged", "cubes"]}
-    success = False
-    while True:
-        clean = expert_action(env)
-        executed = clean.copy()
-        if noise > 0:
-            executed[:3] = np.clip(clean[:3] + noise_rng.normal(0, noise, size=3), -1, 1)
-        for k in keys + ["proprio"]:
-            record[k].append(obs[k])
-        record["actions"].append(clean)
-        record["executed"].append(executed)
-        record["privileged"].append(info["privileged"])
-        record["cubes"].append(np.concatenate([env.cube_positions()[c] for c in COLORS]))
-        obs, _, terminated, truncated, info = env.step(executed)
-        if terminated or truncated:
-            success = terminated
-            break
-    episode = {"seed": seed, "instruction": env.instruction, "target": env.target}
-    for k, v in record.items():
-        episode[k] = np.stack(v).astype(np.uint8 if k in keys else np.float32)
-    episode["success"], episode["length"] = bool(success), len(record["actions"])
-    return episode
-
-
 def collect_demos(n, seed, cfg=SimConfig(), noise=0.0, workers=1, progress=None, options=None):
-    """n expert episodes; episode j uses seed + j (identical for any number of workers).
-
-    Each: {"seed", "instruction", "target", "agentview" uint8 (T,S,S,3), "wrist" uint8 (T,S,S,3)
-    (both omitted with cfg.render=False), "proprio" float32 (T,PROPRIO_DIM), "actions" float32 (T,4) the clean
-    expert label at each visited state, "executed" float32 (T,4) what was run (clean xyz + N(0, noise),
-    clipped: DART-style, labels stay clean), "privileged" float32 (T,6), "cubes" float32 (T,9) the
-    red, green and blue cube centres (m), "success" bool, "length" int}.
-    Episodes end at success or max_steps. progress: optional callable(done, total). options: passed
-    to every reset, e.g. {"perturbation": ("layout", 5)}.
+    """n expert episodes, ended at success or max_steps; episode j uses seed + j (the same for
+    any number of workers). Each: {"seed", "instruction", "target", "agentview" and "wrist"
+    uint8 (T,S,S,3) (not with cfg.render=False), "proprio" float32 (T,PROPRIO_DIM), "actions"
+    float32 (T,4) the clean expert label at each visited state, "executed" float32 (T,4) what
+    was run (clean xyz + N(0, noise), clipped: DART-style), "privileged" float32 (T,6), "cubes"
+    float32 (T,9) the red, green and blue cube centres (m), "success" bool, "length" int}.
+    progress(done, total) if given; options go to every reset, e.g. {"perturbation": ("layout", 5)}.
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
-        raise ValueError(f"n={n!r}: expected a number of episodes >= 0")
-    if not noise >= 0:
-        raise ValueError(f"noise={noise}: expected an action noise std >= 0")
+    _check(_is_int(n) and n >= 0, f"n={n!r}: expected a number of episodes >= 0")
+    _check(noise >= 0, f"noise={noise}: expected an action noise std >= 0")
     seeds = [seed + j for j in range(n)]
     chunk = max(1, min(25, n // (4 * max(1, workers))))  # a few chunks per worker, for progress
     jobs = [(seeds[i:i + chunk], cfg, noise, options) for i in range(0, n, chunk)]
+    pool = None
+    if workers > 1:  # spawn: a forked child would inherit the parent's GL contexts. Workers leave
+        # Ctrl-C to this process, which terminates them (one killed by it would lose its task,
+        # and the pool would wait for that task forever).
+        pool = multiprocessing.get_context("spawn").Pool(
+            workers, initializer=signal.signal, initargs=(signal.SIGINT, signal.SIG_IGN))
     episodes = []
-    if workers <= 1:
-        results = map(_run_episodes, jobs)
-        pool = None
-    else:
-        # spawn: a forked child would inherit the parent's GL contexts
-        pool = multiprocessing.get_context("spawn").Pool(workers, initializer=_ignore_sigint)
-        results = pool.imap(_run_episodes, jobs)
     try:
-        for batch in results:
+        for batch in (map if pool is None else pool.imap)(_run_episodes, jobs):
             episodes.extend(batch)
             if progress is not None:
                 progress(len(episodes), n)
     except BaseException:  # Ctrl-C included: stop the workers, do not wait for their chunks
         if pool is not None:
             pool.terminate()
-            pool.join()
         raise
-    if pool is not None:
-        pool.close()
-        pool.join()
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
     return episodes
 
 
@@ -1103,14 +1019,12 @@ def cached_demos(n, seed, cfg, noise, workers, cache_dir, progress=None, log=pri
     "cache" path. Read from the cache, or collected once under a lock while other processes
     wait; a damaged cache is deleted and collected again."""
     path = demo_cache_path(cache_dir, cfg, seed, n, noise)
-    lock = claim_collection(path, log) if not os.path.exists(path) else None
-    if lock is not None:
+    if not os.path.exists(path) and (lock := claim_collection(path, log)) is not None:
         try:
             episodes = collect_demos(n, seed, cfg, noise, workers, progress)
             flat = {k: np.concatenate([e[k] for e in episodes]) for k in DEMO_KEYS}
-            flat["lengths"] = np.array([len(e["actions"]) for e in episodes])
-            for key, name in (("success", "success"), ("instructions", "instruction"),
-                              ("seeds", "seed")):
+            for key, name in (("lengths", "length"), ("success", "success"),
+                              ("instructions", "instruction"), ("seeds", "seed")):
                 flat[key] = np.array([e[name] for e in episodes])
             write_atomic(path, lambda tmp: _savez(tmp, flat), "the demo cache")
         finally:
@@ -1124,6 +1038,11 @@ def cached_demos(n, seed, cfg, noise, workers, cache_dir, progress=None, log=pri
     ok = demos["success"].astype(bool)  # the (rare) failed episodes would teach the failure
     frame_ok = np.repeat(ok, demos["lengths"])  # (frames,)
     return {**{k: v[frame_ok if k in DEMO_KEYS else ok] for k, v in demos.items()}, "cache": path}
+
+
+def _savez(path, arrays):
+    with open(path, "wb") as f:  # a file object: np.savez would add ".npz" to a name
+        np.savez(f, **arrays)
 
 
 def write_atomic(path, write, what="file"):
@@ -1151,11 +1070,6 @@ def write_atomic(path, write, what="file"):
             os.remove(tmp)
 
 
-def _savez(path, arrays):
-    with open(path, "wb") as f:  # a file object: np.savez would add ".npz" to a name
-        np.savez(f, **arrays)
-
-
 def read_demo_cache(path):
     """The arrays of a demo cache, or DamagedCache naming the file (truncated, not a zip,
     missing arrays, or arrays of inconsistent lengths)."""
@@ -1166,7 +1080,8 @@ def read_demo_cache(path):
         if any(len(demos[k]) != (frames if k in DEMO_KEYS else n)
                for k in (*DEMO_KEYS, "success", "instructions", "seeds")):
             raise ValueError("array lengths disagree")
-    except Exception as e:  # BadZipFile, EOFError, KeyError, ValueError, OSError, zlib.error, ...
+    # any failure to read is damage: BadZipFile, EOFError, KeyError, OSError, zlib.error, ...
+    except Exception as e:  # noqa: BLE001
         raise DamagedCache(f"demo cache {path} is damaged ({type(e).__name__}: "
                            f"{str(e).splitlines()[0] if str(e) else 'unreadable'})") from None
     return demos
@@ -1191,11 +1106,11 @@ def try_lock(path):
     OS lock dies with its holder (a crash, SIGKILL), so no lock is ever stale; the empty file
     stays. The demo cache uses it, train.py for its run folders, study.py for its runs."""
     lock = filelock.FileLock(path, timeout=0)
-    try:
+    with contextlib.suppress(filelock.Timeout):
         lock.acquire()
-    except filelock.Timeout:
-        return None
-    return lock
+        return lock
+    return None
+
 
 
 def claim_collection(path, log=print):
@@ -1285,66 +1200,16 @@ def instruction_target(instruction: str) -> str:
 # ---------------------------------------------------------------------------------------------
 # python sim.py: expert success per category, speed, and a picture of the suite
 # ---------------------------------------------------------------------------------------------
-def _success_rate(n, seed, cfg, options):
-    eps = collect_demos(n, seed, dataclasses.replace(cfg, render=False), options=options)
-    return np.mean([e["success"] for e in eps]), np.mean([e["length"] for e in eps])
-
-
-def _steps_per_second(cfg, seconds=3.0):
-    env = PickPlaceEnv(dataclasses.replace(cfg, render=True))
-    steps, elapsed, seed = 0, 0.0, 0
-    while elapsed < seconds:
-        env.reset(seed=seed)
-        done = False
-        while not done:
-            action = expert_action(env)
-            t0 = time.perf_counter()
-            _, _, terminated, truncated, _ = env.step(action)
-            elapsed += time.perf_counter() - t0
-            steps, done = steps + 1, terminated or truncated
-        seed += 1
-    env.close()
-    return steps / elapsed
-
-
-def _grid(path, seed, cfg, steps=6):
-    """Rows of (agentview | wrist) pairs: nominal, then each category at level 3 and 5."""
-    from PIL import Image, ImageDraw
-
-    conditions = [("nominal", None)] + [(f"{c} {lv}", (c, lv)) for c in CATEGORIES for lv in (3, 5)]
-    env = PickPlaceEnv(dataclasses.replace(cfg, render=True))
-    size = cfg.image_size
-    tiles, scale, per_row, label_h = [], 2, 5, 14
-    for name, pert in conditions:
-        obs, _ = env.reset(seed=seed, options={"perturbation": pert} if pert else None)
-        for _ in range(steps):
-            obs, *_ = env.step(expert_action(env))
-        pair = np.concatenate([obs["agentview"], obs["wrist"]], axis=1)
-        tiles.append((name, obs["instruction"], Image.fromarray(pair).resize((2 * size * scale, size * scale), Image.NEAREST)))
-    env.close()
-    tw, th = 2 * size * scale + 6, size * scale + label_h + 6
-    rows = (len(tiles) + per_row - 1) // per_row
-    grid = Image.new("RGB", (per_row * tw, rows * th), "white")
-    draw = ImageDraw.Draw(grid)
-    for i, (name, _, img) in enumerate(tiles):
-        x, y = (i % per_row) * tw, (i // per_row) * th
-        draw.text((x + 2, y + 1), name, fill="black")
-        grid.paste(img, (x, y + label_h))
-    grid.save(path)
-    return [(name, instr) for name, instr, _ in tiles]
-
-
-def _scalar_fields():
-    return [f for f in dataclasses.fields(SimConfig) if f.type in (int, float, "int", "float")]
-
-
 def build_parser():
-    """python sim.py's flags: the report's own, then SimConfig's scalar fields (e.g. --image-size 96)."""
+    """python sim.py's flags: the report's own, then SimConfig's scalar fields (--image-size 96)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--episodes", type=int, default=50, help="expert episodes per condition (default 50)")
+    parser.add_argument("--episodes", type=int, default=50,
+                        help="expert episodes per condition (default 50)")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
-    parser.add_argument("--out", default="runs/sim", help="where the pictures go (default runs/sim)")
-    for f in _scalar_fields():
+    parser.add_argument("--out", default="runs/sim",
+                        help="where the pictures go (default runs/sim)")
+    scalars = [f for f in dataclasses.fields(SimConfig) if f.type in (int, float, "int", "float")]
+    for f in scalars:
         parser.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, default=f.default,
                             type=int if f.type in (int, "int") else float,
                             help=f"SimConfig.{f.name} (default {f.default})")
@@ -1357,41 +1222,67 @@ def main(argv=None):
     if args.episodes < 1:
         parser.error(f"--episodes {args.episodes}: expected a positive integer")
     try:
-        cfg = SimConfig(**{f.name: getattr(args, f.name) for f in _scalar_fields()})
+        cfg = SimConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(SimConfig)
+                           if hasattr(args, f.name)})
     except ValueError as e:
         parser.error(str(e))
     os.makedirs(args.out, exist_ok=True)
+    from PIL import Image, ImageDraw
 
-    print(f"instructions per language level (0 = training), counted by instruction_words; budget {MAX_INSTRUCTION_WORDS} words")
+    print("instructions per language level (0 = training), counted by instruction_words; "
+          f"budget {MAX_INSTRUCTION_WORDS} words")
     for level in range(6):
         texts = all_instructions(level)
-        print(f"  level {level}  {len(set(texts)):3d} distinct  at most {max(len(instruction_words(t)) for t in texts):2d} words")
+        words = max(len(instruction_words(t)) for t in texts)
+        print(f"  level {level}  {len(set(texts)):3d} distinct  at most {words:2d} words")
 
-    n = args.episodes
-    print(f"expert success over {n} seeds from {args.seed} (render off; the expert uses privileged state, "
-          "so camera, language, light, background and noise cannot change its physics)")
-    rate, length = _success_rate(n, args.seed, cfg, None)
-    print(f"  nominal            success {rate:6.1%}  mean length {length:5.1f}", flush=True)
-    for c in CATEGORIES:
-        rate, length = _success_rate(n, args.seed, cfg, {"perturbation": (c, 5)})
-        print(f"  {c:<10} level 5  success {rate:6.1%}  mean length {length:5.1f}", flush=True)
+    print(f"expert success over {args.episodes} seeds from {args.seed} (render off; the expert "
+          "uses privileged state, so camera, language, light, background and noise cannot change "
+          "its physics)")
+    for name, perturbation in [("nominal", None)] + [(f"{c:<10} level 5", (c, 5))
+                                                     for c in CATEGORIES]:
+        eps = collect_demos(args.episodes, args.seed, dataclasses.replace(cfg, render=False),
+                            options={"perturbation": perturbation})
+        rate, length = np.mean([e["success"] for e in eps]), np.mean([e["length"] for e in eps])
+        print(f"  {name:<18}  success {rate:6.1%}  mean length {length:5.1f}", flush=True)
 
-    sps = _steps_per_second(cfg)
-    print(f"env steps/s with both {cfg.image_size} px renders, one process: {sps:.0f}", flush=True)
+    env, steps, elapsed, seed = PickPlaceEnv(dataclasses.replace(cfg, render=True)), 0, 0.0, 0
+    while elapsed < 3.0:  # whole expert episodes; only env.step is timed
+        env.reset(seed=seed)
+        seed, done = seed + 1, False
+        while not done:
+            action, t0 = expert_action(env), time.perf_counter()
+            done = any(env.step(action)[2:4])  # terminated or truncated
+            elapsed, steps = elapsed + time.perf_counter() - t0, steps + 1
+    print(f"env steps/s with both {cfg.image_size} px renders, one process: {steps / elapsed:.0f}",
+          flush=True)
 
-    path = os.path.join(args.out, "sim_grid.png")
-    for name, instruction in _grid(path, args.seed, cfg):
-        print(f"  {name:<14} {instruction}")
-    print(f"wrote {path} (agentview | wrist pairs, left to right, top to bottom in the order above)")
+    # the grid: (agentview | wrist) at twice the size after 6 expert steps, labelled, 5 a row
+    pair = lambda obs: Image.fromarray(np.concatenate([obs["agentview"], obs["wrist"]], axis=1))
+    conditions = [("nominal", None)] + [(f"{c} {lv}", (c, lv)) for c in CATEGORIES for lv in (3, 5)]
+    size, per_row = 2 * cfg.image_size, 5
+    tw, th = 2 * size + 6, size + 14 + 6
+    rows = (len(conditions) + per_row - 1) // per_row
+    grid = Image.new("RGB", (per_row * tw, rows * th), "white")
+    for i, (name, perturbation) in enumerate(conditions):
+        obs, _ = env.reset(seed=args.seed, options={"perturbation": perturbation})
+        for _ in range(6):
+            obs, *_ = env.step(expert_action(env))
+        x, y = (i % per_row) * tw, (i // per_row) * th
+        ImageDraw.Draw(grid).text((x + 2, y + 1), name, fill="black")
+        grid.paste(pair(obs).resize((2 * size, size), Image.NEAREST), (x, y + 14))
+        print(f"  {name:<14} {obs['instruction']}")
+    env.close()
+    grid.save(path := os.path.join(args.out, "sim_grid.png"))
+    print(f"wrote {path} (agentview | wrist pairs, left to right, top to bottom in the order "
+          "above)")
 
-    from PIL import Image
-
-    env = PickPlaceEnv(dataclasses.replace(cfg, image_size=128, render=True))
+    env = PickPlaceEnv(
+dataclasses.replace(cfg, image_size=128, render=True))
     obs, _ = env.reset(seed=args.seed)
     env.close()
-    ref = os.path.join(args.out, "sim_nominal_128.png")
-    Image.fromarray(np.concatenate([obs["agentview"], obs["wrist"]], axis=1)).save(ref)
-    print(f"wrote {ref}")
+    pair(obs).save(path := os.path.join(args.out, "sim_nominal_128.png"))
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":
