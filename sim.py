@@ -1129,72 +1129,17 @@ def claim_collection(path, log=print):
 
 
 # ---------------------------------------------------------------------------------------------
-# Grounding questions: what the VLM stand-in is pretrained on (train.py --pretrain). "Where
-# is it?" about a frame of an expert episode, answered in centimetres from its true state;
-# never an action. Its words are the training instructions' plus QUESTION_WORDS, so the
-# language suite's words stay unseen.
+# The scenes of the pretraining questions (pretrain.py) and of the per-layer probe: seeds that
+# no demo or evaluation uses. The questions' words are the training instructions' and "where
+# does ... sit", so the language suite's words (held_out_words) stay unseen.
 # ---------------------------------------------------------------------------------------------
 VQA_SEED = 2_147_400_000  # scene seeds from here: above every demo seed (train.MAX_SEED) and eval seed
 VQA_HELD_OUT = 50_000  # held-out questions ask about scenes VQA_SEED + VQA_HELD_OUT + j (j < 1000)
 VQA_PROBE, VQA_PROBE_MAX = 60_000, 20_000  # train.layer_probe's scenes: VQA_SEED + VQA_PROBE + j
-QUESTION_TYPES = ("instruction", "cube", "plate")  # what a question asks the place of
-QUESTION_WORDS = ("where", "does", "sit")
-BIN_M = 0.01  # an answer is one bin per axis, 1 cm wide
-BINS = 33  # bins b = 0..32 per axis, centred at -0.16 + b * BIN_M: the region (+-0.12 m) and a margin
-
-
-def position_bins(xy) -> np.ndarray:
-    """int (..., 2): the bin of each coordinate of xy (..., 2) in m, clipped to 0..BINS-1."""
-    b = np.round((np.asarray(xy, np.float64) + (BINS - 1) / 2 * BIN_M) / BIN_M)
-    return np.clip(b, 0, BINS - 1).astype(np.int64)
-
-
-def bin_centres(bins) -> np.ndarray:
-    """float (..., 2) in m: the centre of each bin, position_bins' inverse to within 0.5 cm."""
-    return np.asarray(bins, np.float64) * BIN_M - (BINS - 1) / 2 * BIN_M
-
-
 def held_out_words() -> list:
     """The words of the language suite's instructions that no training instruction uses."""
     train = {w for t in all_instructions(0) for w in instruction_words(t)}
     return sorted({w for t in all_instructions() for w in instruction_words(t)} - train)
-
-
-def grounding_question(kind, cubes, plate, instruction, target, rng):
-    """(question, xy (2,) m) of one QUESTION_TYPES kind about a frame: cubes {colour: xyz},
-    plate top xyz, the episode's instruction and the cube it names. "instruction" asks with
-    the instruction alone (the words the action stage reads), answered by the named cube's
-    place, so nothing but grounding the colour word in the images answers it."""
-    if kind == "instruction":
-        return instruction, np.asarray(cubes[target][:2])
-    if kind == "cube":
-        cube = COLORS[rng.integers(3)]
-        return f"where does the {cube} cube sit", np.asarray(cubes[cube][:2])
-    if kind == "plate":
-        return "where does the plate sit", np.asarray(plate[:2])
-    raise ValueError(f"kind={kind!r}: expected one of {QUESTION_TYPES}")
-
-
-def frame_questions(demos, frames, rng, kinds=None):
-    """[(kind, question, xy)] for frame indices of a cached_demos dict: a kind drawn per frame
-    (instruction 1/2, cube 3/8, plate 1/8; or kinds[j]), asked about that frame."""
-    episode = np.repeat(np.arange(len(demos["lengths"])), demos["lengths"])
-    out = []
-    for j, f in enumerate(frames):
-        kind = QUESTION_TYPES[rng.choice(3, p=(0.5, 0.375, 0.125))] if kinds is None else kinds[j]
-        cubes = dict(zip(COLORS, demos["cubes"][f].reshape(3, 3).astype(np.float64)))
-        instruction = str(demos["instructions"][episode[f]])
-        out.append((kind, *grounding_question(kind, cubes, demos["privileged"][f, 3:6], instruction,
-                                              instruction_target(instruction), rng)))
-    return out
-
-
-def instruction_target(instruction: str) -> str:
-    """The cube a training instruction names."""
-    named = [c for c in COLORS if c in instruction_words(instruction)]
-    if len(named) != 1:
-        raise ValueError(f"instruction {instruction!r}: expected exactly one of {COLORS} in it")
-    return named[0]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,12 +1,10 @@
 """study.py: the routing study (configurations x seeds, each run the whole perturbation suite),
 its statistics, report and figures; the profiler; the flag reference docs/cli.md.
 
-    python study.py --demos 1000 --steps 6000 --key-share 0 --aux-layers last --report docs
-    python study.py ... --report-only    # the report again: same flags, less --threads, --workers
+    python study.py --demos 1000 --steps 6000 --key-share 0 --report docs   # the whole study
     python study.py --configs lira one-to-one --seeds 0 1 --other-seeds 0   # a part of it
-    python study.py --profile                   # where the time of demos and a training step goes
-    python study.py --write-cli docs/cli.md     # every flag of train.py and study.py
-    python study.py --help
+    python study.py --profile       # the time of demos, a training step, the decoder's forward
+    python study.py --write-cli docs/cli.md     # every flag of train.py, pretrain.py, study.py
 
 Each run is one `python train.py ...` job (train.run_one), in OUT/NAME-seedK, recorded with the
 command that reproduces it; finished runs (there, or in the report's study.json) are skipped on
@@ -15,9 +13,9 @@ trained), and two studies may run side by side into one folder and one report. T
 (study.json, study.md, study.png, one attention heatmap per configuration) pools each
 configuration over seeds (Wilson 95%) and compares it with one-to-one by a paired bootstrap
 over training seeds and episodes. --profile times demo collection and train.train_step, the
-step the training loop runs, split per part. The flags are train.py's config flags (the study's
-presets: L = 8, --suite-episodes 20) plus the study's own; study.py imports train.py, never the
-reverse.
+step the training loop runs, split per part, and one-to-one's and LIRA's decoder forwards. The
+runs' flags are train.py's (the study's presets: L = 8, --suite-episodes 20); study.py imports
+train.py, never the reverse.
 """
 
 from __future__ import annotations
@@ -84,26 +82,8 @@ def study_plan(names, seeds, other_seeds) -> list:
     return plan
 
 
-def cli_flags(cfg: LiraConfig, tcfg: TrainConfig) -> list:
-    """The flags that turn the tiny presets into (cfg, tcfg): what a run's command needs."""
-    flags = []
-    for obj, base in ((cfg, LiraConfig.tiny()), (tcfg, TrainConfig.tiny())):
-        for f in fields(obj):
-            v, b = getattr(obj, f.name), getattr(base, f.name)
-            if v == b:
-                continue
-            flag = "--" + f.name.replace("_", "-")
-            if isinstance(b, bool):
-                flags.append(flag if v else "--no-" + f.name.replace("_", "-"))
-            elif isinstance(b, tuple):
-                flags += [flag, *map(str, v)]
-            else:
-                flags += [flag, str(v)]
-    return flags
-
-
 def run_command(cfg, tcfg, levels) -> str:
-    return " ".join(["python train.py --tiny", *cli_flags(cfg, tcfg), "--perturb all",
+    return " ".join(["python train.py --tiny", *train.command_flags(cfg, tcfg), "--perturb all",
                      "--levels", *map(str, levels)])
 
 
@@ -732,7 +712,11 @@ STUDY_FLAGS = {  # study.py's flags that are not config fields
 }
 GROUPS = [("study", ("configs", "seeds", "other_seeds", "levels", "report", "report_only",
                      "smoke")),
-          ("common", ("layers", "steps", "demos", "out", "threads", "device")),
+          ("common", ("layers", "steps", "demos", "out", "threads", "device", "workers", "cache")),
+          ("the runs' recipe (LiraConfig, TrainConfig)", (
+              "queries", "bridge", "lora_rank", "film", "words_first", "batch_size", "lr",
+              "aux_dim", "scene_dim", "key_share", "vlm", "vlm_lr", "vlm_checkpoint", "demo_noise",
+              "eval_episodes", "suite_episodes")),
           ("profiler and docs", ("profile", "profile_steps", "profile_demos", "paired",
                                  "against", "write_cli"))]
 SKIP = ("routing", "radius", "seed")  # the study sets them per run
@@ -756,8 +740,12 @@ def presets(smoke: bool = False) -> tuple:
 
 def build_parser() -> train.Parser:
     p = train.Parser(prog="study.py", description="\n\n".join(__doc__.split("\n\n")[:2]),
-                     formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
+                     formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False,
+                     usage="%(prog)s [FLAGS]: the flags below, each optional")
     train.add_flags(p, GROUPS, STUDY_FLAGS, presets(), skip=SKIP)
+    p._option_string_actions["--set"].help = ("set a config field without a flag of its own "
+                                              "(repeatable; defaults in docs/cli.md): " +
+                                              ", ".join(p.settable))
     return p
 
 

@@ -25,6 +25,7 @@ import pytest
 import torch
 
 import lira
+import pretrain
 import sim
 import study
 import train
@@ -1407,7 +1408,7 @@ def test_held_out_language_is_never_used_for_training():
 
 def fake_scenes(states, instruction="put the red cube on the plate"):
     """A cached_demos-shaped dict of one episode whose frames are the given (cubes {colour:
-    xyz}, plate xyz, proprio) states, for sim.frame_questions."""
+    xyz}, plate xyz, proprio) states, for pretrain.frame_questions."""
     return {"lengths": np.array([len(states)]), "instructions": np.array([instruction]),
             "cubes": np.stack([np.concatenate([c[k] for k in sim.COLORS]) for c, _, _ in states]),
             "privileged": np.stack([np.concatenate([c["red"], p]) for c, p, _ in states]),
@@ -1422,26 +1423,26 @@ def test_grounding_questions_are_answered_in_centimetre_bins_from_the_true_state
     rng = np.random.default_rng(0)
     seen = {}
     for _ in range(300):
-        kind = sim.QUESTION_TYPES[rng.integers(3)]
-        q, xy = sim.grounding_question(kind, cubes, plate, "put the red cube on the plate", "red", rng)
+        kind = pretrain.QUESTION_TYPES[rng.integers(3)]
+        q, xy = pretrain.grounding_question(kind, cubes, plate, "put the red cube on the plate", "red", rng)
         seen[q] = tuple(xy)
     assert seen == {"put the red cube on the plate": (0.08, -0.08), "where does the red cube sit":
                     (0.08, -0.08), "where does the green cube sit": (-0.08, 0.08),
                     "where does the blue cube sit": (0.0, 0.013), "where does the plate sit": (-0.08, -0.07)}
     # 1 cm bins over [-0.16, 0.16] m: the centre of an answer's bin is within 0.5 cm of it
     xy = np.random.default_rng(1).uniform(-0.16, 0.16, (1000, 2))
-    bins = sim.position_bins(xy)
-    assert bins.min() >= 0 and bins.max() == sim.BINS - 1 and sim.BINS * sim.BIN_M > 0.32
-    assert np.abs(sim.bin_centres(bins) - xy).max() <= sim.BIN_M / 2 + 1e-9
-    assert sim.position_bins([[-1.0, 1.0]]).tolist() == [[0, sim.BINS - 1]]  # clipped
-    assert sim.position_bins([[0.0, 0.0]]).tolist() == [[16, 16]]
+    bins = pretrain.position_bins(xy)
+    assert bins.min() >= 0 and bins.max() == pretrain.BINS - 1 and pretrain.BINS * pretrain.BIN_M > 0.32
+    assert np.abs(pretrain.bin_centres(bins) - xy).max() <= pretrain.BIN_M / 2 + 1e-9
+    assert pretrain.position_bins([[-1.0, 1.0]]).tolist() == [[0, pretrain.BINS - 1]]  # clipped
+    assert pretrain.position_bins([[0.0, 0.0]]).tolist() == [[16, 16]]
     with pytest.raises(ValueError, match="kind="):
-        sim.grounding_question("count", cubes, plate, "", "red", rng)
+        pretrain.grounding_question("count", cubes, plate, "", "red", rng)
 
 
 def test_pretraining_text_uses_training_words_only():
     """The language suite stays zero-shot: no word it holds out appears in any question, every
-    word is in the tokenizer's VOCAB, and every question fits train.vqa_words()."""
+    word is in the tokenizer's VOCAB, and every question fits pretrain.vqa_words()."""
     rng = np.random.default_rng(1)
     states = [({c: np.array([*rng.uniform(-0.12, 0.12, 2), rng.uniform(0.02, 0.1)])
                 for c in sim.COLORS}, np.array([*rng.uniform(-0.12, 0.12, 2), 0.012]),
@@ -1453,14 +1454,14 @@ def test_pretraining_text_uses_training_words_only():
     words, kinds = set(), set()
     for instruction in sim.all_instructions(0):
         demos = fake_scenes(states, instruction)
-        for kind, q, xy in sim.frame_questions(demos, np.arange(50), rng):
+        for kind, q, xy in pretrain.frame_questions(demos, np.arange(50), rng):
             text = sim.instruction_words(q)
-            assert len(text) <= train.vqa_words() and np.shape(xy) == (2,), (q, xy)
+            assert len(text) <= pretrain.vqa_words() and np.shape(xy) == (2,), (q, xy)
             words |= set(text)
             kinds.add(kind)
-    assert kinds == set(sim.QUESTION_TYPES)
+    assert kinds == set(pretrain.QUESTION_TYPES)
     assert not words & held, words & held
-    assert words <= train_words | set(sim.QUESTION_WORDS), words - train_words - set(sim.QUESTION_WORDS)
+    assert words <= train_words | set(pretrain.QUESTION_WORDS), words - train_words - set(pretrain.QUESTION_WORDS)
     assert all(w in lira.VOCAB_INDEX for w in words)
 
 
@@ -1719,9 +1720,12 @@ def test_demo_collection_lock(tmp_path):
 # train.py
 # =============================================================================================
 
-def flags(**kw) -> list:
-    """Command-line flags of config fields: flags(steps=10) == ["--steps", "10"]."""
-    return [x for k, v in kw.items() for x in ("--" + k.replace("_", "-"), str(v))]
+def flags(script=train, **kw) -> list:
+    """Command-line flags of config fields for script's parser: flags(steps=10) == ["--steps",
+    "10"]; a field without a flag of its own: flags(warmup=2) == ["--set", "warmup=2"]."""
+    own = script.build_parser()._option_string_actions
+    return [x for k, v in kw.items() for x in (("--" + k.replace("_", "-"), str(v)) if "--"
+            + k.replace("_", "-") in own else ("--set", f"{k}={v}"))]
 
 
 SMALL_RUN = dict(demos=3, steps=10, batch_size=4, eval_episodes=2, eval_batch=2, probe_scenes=8, workers=1,
@@ -2072,7 +2076,7 @@ def test_same_seed_same_loss_curve_and_resume_after_interrupt(trained, monkeypat
 
 def test_resume_from_other_config_exit_2(trained, capsys):
     ckpt = str(trained / "run" / "checkpoint.pt")
-    args = small_args(trained, "other") + ["--width", "64", "--resume", ckpt]
+    args = small_args(trained, "other") + ["--set", "width=64", "--resume", ckpt]
     assert train.main(args) == 2
     one_line_error(capsys, "width")
 
@@ -2250,22 +2254,25 @@ def test_compare_gives_both_routings_the_same_aux_setup(trained):
     (["--eval-seed", "-5"], "eval_seed"),
     (["--device", "cuda"], "device"),
     (["--device", "foo"], "device"),
-    (["--ckpt-every", "0"], "ckpt_every"),
-    (["--keypoints", "-1"], "keypoints"),
-    (["--mlp-hidden", "-1"], "mlp_hidden"),
+    (["--set", "ckpt_every=0"], "ckpt_every"),
+    (["--set", "keypoints=-1"], "keypoints"),
+    (["--set", "mlp_hidden=-1"], "mlp_hidden"),
     (["--aux-dim", "-1"], "aux_dim"),
-    (["--stem-channels", "0"], "stem_channels"),
+    (["--set", "stem_channels=0"], "stem_channels"),
     (["--threads", "-1"], "threads"),
     (["--threads", str((os.cpu_count() or 1) + 1)], "threads"),
     (["--eval-episodes", "0"], "eval_episodes"),
     (["--demo-noise", "-1"], "demo_noise"),
     (["--demo-noise", "1e300"], "demo_noise"),
-    (["--max-words", str(sim.MAX_INSTRUCTION_WORDS - 1)], "max_words"),
-    (["--aux-weight", "nan"], "aux_weight"),
+    (["--set", f"max_words={sim.MAX_INSTRUCTION_WORDS - 1}"], "max_words"),
+    (["--set", "aux_weight=nan"], "aux_weight"),
+    (["--set", "colour=red"], "--set colour=red: expected NAME=VALUE"),
+    (["--set", "routing=lira"], "the others have their own flags"),
+    (["--set", "warmup=x"], "warmup=x: expected a int value, e.g. warmup=200"),
     (["--lr", "inf"], "lr"),
     (["--seed", "100000000000000000000"], "seed"),
     (["--n-action-steps", "9"], "n_action_steps"),
-    (["--eval-only", __file__, "--width", "64"], "--width"),
+    (["--eval-only", __file__, "--set", "width=64"], "--width"),
     (["--study"], "--study"),
 ])
 def test_bad_flags_refused_before_any_demo(tmp_path, capsys, extra, needle):
@@ -2298,15 +2305,15 @@ TRAIN_REFUSED = [  # (flags, a flag the refusal names): each combination would i
     (["--compare", "--routing", "global"], "--routing"),
     (["--compare", "--resume", "x.pt"], "--resume"),
     (["--routing", "global", "--radius", "2"], "--radius"),
-    (["--key-share", "0", "--key-frames", "2"], "--key-frames"),
+    (["--key-share", "0", "--set", "key_frames=2"], "--key-frames"),
 ]
 TRAIN_READ = [  # combinations whose every flag is read
     ["--eval-only", "x.pt", "--tiny", "--perturb", "all", "--levels", "1", "--eval-episodes", "3",
      "--suite-episodes", "2", "--threads", "1", "--device", "cpu"],
     ["--compare", "--resume", "--radius", "2", "--steps", "5"],
     ["--routing", "lira", "--radius", "2"],
-    ["--image-size", "32", "--chunk", "8"],
-    ["--key-share", "0.5", "--key-frames", "2"],
+    ["--set", "image_size=32", "--set", "chunk=8"],
+    ["--key-share", "0.5", "--set", "key_frames=2"],
 ]
 
 
@@ -2361,13 +2368,13 @@ def test_a_dead_runs_lock_is_taken_over(trained, tmp_path):
 
 
 PHASES = {  # phase -> (extra flags, the output line that shows it started, what is on disk)
-    "demos": (["--demos", "60", "--workers", "2", "--log-every", "0.5"],  # a chunk collected
+    "demos": (["--demos", "60", "--workers", "2", "--set", "log_every=0.5"],  # a chunk collected
               lambda line: bool(re.match(r"\[demos\] \d+/60 ", line)),
               "no checkpoint had been written yet"),
-    "train": (["--steps", "100000", "--log-every", "0.5"],  # a line after the step-3 checkpoint
+    "train": (["--steps", "100000", "--set", "log_every=0.5"],  # a line after the step-3 checkpoint
               lambda line: bool(re.match(r"\[train\] .* step ([4-9]|\d\d+)/", line)),
               "the last complete checkpoint is intact"),
-    "eval": (["--eval-episodes", "5000", "--log-every", "0.3"], "/5000 success",
+    "eval": (["--eval-episodes", "5000", "--set", "log_every=0.3"], "/5000 success",
              "no results were written"),
 }
 
@@ -2388,7 +2395,7 @@ def test_ctrl_c_and_sigterm_in_every_phase(trained, tmp_path, capsys, phase, sig
     if phase == "eval":
         out = tmp_path / "ev" / "eval-seed10000000-n5000"
         cmd = [sys.executable, "train.py", "--eval-only", str(trained / "run" / "checkpoint.pt"),
-               "--eval-batch", "2", "--eval-steps", "20", "--out", str(tmp_path / "ev"),
+               "--set", "eval_batch=2", "--eval-steps", "20", "--out", str(tmp_path / "ev"),
                "--threads", "1", *extra]
 
     def second_run(proc):
@@ -2481,17 +2488,16 @@ def test_full_disk_while_caching_demos(tmp_path, capsys, monkeypatch):
 
 
 # ---------------------------------------------------------------------------------------------
-# The pretrained VLM stand-in: --pretrain, then --vlm frozen | lora | full
+# The pretrained VLM stand-in: pretrain.py, then --vlm frozen | lora | full
 # ---------------------------------------------------------------------------------------------
 
 PT_MODEL = ["--no-film", "--no-words-first"]
-PT_FLAGS = flags(**SMALL) + PT_MODEL + flags(vqa_scenes=3, vqa_steps=6, vqa_batch=4,
-                                             vqa_eval=12, workers=1, warmup=2, ckpt_every=3,
-                                             log_every=100)
+PT_FLAGS = flags(pretrain, **{k: v for k, v in SMALL.items() if k in pretrain.READS}, vqa_scenes=3, vqa_steps=6, vqa_batch=4, vqa_eval=12,
+                 workers=1, warmup=2, ckpt_every=3, log_every=100)
 
 
 def pretrain_args(tmp, out, *extra):
-    return ["--pretrain", *PT_FLAGS, "--cache", str(tmp / "cache"), "--out", str(tmp / out),
+    return [*PT_FLAGS, "--cache", str(tmp / "cache"), "--out", str(tmp / out),
             *extra]
 
 
@@ -2499,7 +2505,7 @@ def pretrain_args(tmp, out, *extra):
 def pretrained_vlm(tmp_path_factory):
     """A SMALL VLM pretrained for 6 steps: tmp/vlm/vlm.pt, its scenes in tmp/cache."""
     tmp = tmp_path_factory.mktemp("pretrain")
-    assert train.main(pretrain_args(tmp, "vlm")) == 0
+    assert pretrain.main(pretrain_args(tmp, "vlm")) == 0
     return tmp
 
 
@@ -2507,12 +2513,12 @@ def test_pretraining_is_deterministic_resumable_and_reports_every_question_type(
     tmp = pretrained_vlm
     report = json.loads((tmp / "vlm" / "vqa.json").read_text())
     acc = report["accuracy"]
-    assert set(acc) == set(sim.QUESTION_TYPES) and sum(acc[k]["n"] for k in acc) == 12
+    assert set(acc) == set(pretrain.QUESTION_TYPES) and sum(acc[k]["n"] for k in acc) == 12
     assert all(len(acc[k]["layers"]) == 4 and acc[k]["prior_cm"] > 0 for k in acc)
     assert len(report["probe"]["layers"]) == 4
-    assert train.main(pretrain_args(tmp, "again")) == 0
-    assert train.main(pretrain_args(tmp, "half", "--vqa-steps", "3")) == 0
-    assert train.main(pretrain_args(tmp, "half", "--resume")) == 0  # 3 -> 6 steps
+    assert pretrain.main(pretrain_args(tmp, "again")) == 0
+    assert pretrain.main(pretrain_args(tmp, "half", "--vqa-steps", "3")) == 0
+    assert pretrain.main(pretrain_args(tmp, "half", "--resume")) == 0  # 3 -> 6 steps
     vlm = {r: torch.load(tmp / r / "vlm.pt", weights_only=True) for r in ("vlm", "again", "half")}
     for r in ("again", "half"):
         assert vlm[r]["state_dict"].keys() == vlm["vlm"]["state_dict"].keys()
@@ -2527,14 +2533,14 @@ def test_the_answer_is_the_bins_of_the_place_asked_about_at_every_layer():
     cfg = LiraConfig.tiny(**SMALL, film=False, words_first=False)
     demos = {"agentview": np.zeros((1, 32, 32, 3), np.uint8), "wrist": np.zeros((1, 32, 32, 3), np.uint8),
              "lengths": np.array([1])}
-    b = train.QuestionSet(demos, cfg).batch((np.array([0]), [("cube", "where does the red cube sit",
+    b = pretrain.QuestionSet(demos, cfg).batch((np.array([0]), [("cube", "where does the red cube sit",
                                                               np.array([0.05, -0.1]))]))
     ids = [lira.VOCAB_INDEX[w] for w in "where does the red cube sit".split()]
     assert b["words"][0, :6].tolist() == ids and b["words"][0, 6:].eq(0).all()
     assert b["targets"].tolist() == [[21, 6]]  # (0.05 + 0.16) / 0.01, (-0.1 + 0.16) / 0.01
-    model = train.GroundingModel(cfg)
+    model = pretrain.GroundingModel(cfg)
     logits = model.logits(b)
-    assert logits.shape == (1, cfg.layers, 2, sim.BINS)
+    assert logits.shape == (1, cfg.layers, 2, pretrain.BINS)
     loss, _ = model(b)  # the L per-layer cross entropies, added
     ce = [torch.nn.functional.cross_entropy(logits[0, l], b["targets"][0]) for l in range(cfg.layers)]
     assert torch.allclose(loss, sum(ce), atol=1e-5)
@@ -2615,7 +2621,7 @@ def test_resume_refuses_another_vlm_lr_also_from_older_checkpoints(pretrained_vl
     (["--vlm", "full", "--vlm-lr", "0"], "vlm_lr"),
     (["--vlm", "lora"], "--lora-rank"),
     (["--vlm", "frozen", "--lora-rank", "2"], "--lora-rank"),
-    (["--vlm", "frozen", "--max-words", "15"], "max_words"),
+    (["--vlm", "frozen", "--set", "max_words=15"], "max_words"),
     (["--vlm", "frozen", "--vlm-checkpoint", "nowhere.pt"], "nowhere.pt"),
     (["--vlm", "pretrained"], "vlm="),
     (["--vqa-steps", "5"], "--vqa-steps"),
@@ -2639,21 +2645,21 @@ def test_a_vlm_of_another_vocabulary_is_refused_in_one_line(pretrained_vlm, tmp_
 
 
 @pytest.mark.parametrize("extra,needle", [
-    (["--words-first"], "--no-words-first"), (["--max-words", "10"], "--max-words"),
+    (["--set", "max_words=10"], "max_words"), (["--set", "words_first=true"], "words_first"),
     (["--steps", "5"], "--steps"), (["--vlm", "frozen"], "--vlm"),
     (["--vqa-steps", "0"], "vqa_steps"), (["--vqa-scenes", "50001"], "vqa_scenes"),
     (["--vqa-lr", "0"], "vqa_lr"),
-    (["--resume", "x.pt"], "--resume")])
+    (["--resume", "x.pt"], "x.pt")])
 def test_bad_pretrain_flags_refused_before_any_work(tmp_path, capsys, extra, needle):
-    assert train.main(pretrain_args(tmp_path, "bad", *extra)) == 2
+    assert pretrain.main(pretrain_args(tmp_path, "bad", *extra)) == 2
     one_line_error(capsys, needle)
     assert not (tmp_path / "cache").exists() and not (tmp_path / "bad").exists()
 
 
 def test_ctrl_c_in_pretraining_then_resume(pretrained_vlm, tmp_path):
     out = tmp_path / "pt"
-    cmd = [sys.executable, "train.py", *pretrain_args(pretrained_vlm, "x"), "--threads", "1",
-           "--vqa-steps", "100000", "--log-every", "0.5"]
+    cmd = [sys.executable, "pretrain.py", *pretrain_args(pretrained_vlm, "x"), "--threads", "1",
+           "--vqa-steps", "100000", "--set", "log_every=0.5"]
     cmd[cmd.index("--out") + 1] = str(out)
     rc, _, err = interrupt_when(cmd, lambda line: bool(re.match(
         r"\[train\] .* step ([4-9]|\d\d+)/", line)), signal.SIGINT)
@@ -2662,7 +2668,7 @@ def test_ctrl_c_in_pretraining_then_resume(pretrained_vlm, tmp_path):
     step = torch.load(out / "checkpoint.pt", weights_only=True)["step"]
     args = pretrain_args(pretrained_vlm, "x", "--vqa-steps", str(step + 3), "--resume")
     args[args.index("--out") + 1] = str(out)
-    assert train.main(args) == 0
+    assert pretrain.main(args) == 0
     assert read_losses(out)[-1][0] == step + 3
 
 
@@ -2675,12 +2681,12 @@ def test_committed_vlm_checkpoint_fits_today_and_answers_held_out_questions(tmp_
     assert os.path.getsize(path) <= 2 * 2**20
     payload = lira.read_checkpoint(path, fmt=train.VLM_FORMAT)
     cfg = LiraConfig(**{k: payload["config"][k] for k in train.VLM_FIELDS})  # what it fixes
-    model = train.GroundingModel(cfg)
+    model = pretrain.GroundingModel(cfg)
     model.vlm.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()}, strict=True)
     model.head.load_state_dict({k: v.float() for k, v in payload["head"].items()})
     held = sim.cached_demos(12, sim.VQA_SEED + sim.VQA_HELD_OUT, train.sim_config(cfg), 0.3, 1,
                             str(tmp_path / "cache"), None, lambda m: None)
-    acc = train.question_accuracy(model, held, 240, 1, torch.device("cpu"))
+    acc = pretrain.question_accuracy(model, held, 240, 1, torch.device("cpu"))
     best = min(m["median_cm"] for m in acc["instruction"]["layers"])
     recorded = min(m["median_cm"] for m in payload["accuracy"]["instruction"]["layers"])
     assert acc["instruction"]["n"] == 80 and best <= recorded + 0.5, (best, recorded)
@@ -2940,9 +2946,12 @@ def test_study_refuses_bad_or_ignored_flags_before_any_work(tmp_path, capsys, ex
 
 
 def test_help_gives_every_flag_a_description_and_the_default_that_applies():
-    for parser, layers in ((train.build_parser(), 4), (study.build_parser(), 8)):
+    for parser, layers in ((train.build_parser(), 4), (study.build_parser(), 8),
+                           (pretrain.build_parser(), 4)):
         groups = [g.title for g in parser._action_groups if g._group_actions]
-        assert groups[1] in ("common flags", "study"), groups
+        assert groups[1] in ("common", "study"), groups
+        assert len(parser._actions) <= 41, len(parser._actions)  # -h and at most 40 flags
+        assert len(parser.format_help().splitlines()) <= 100, parser.prog
         for a in parser._actions:
             assert a.help and "\n" not in a.help, a.option_strings
             takes_value = a.nargs != 0 and not isinstance(a, argparse.BooleanOptionalAction)
@@ -2950,7 +2959,7 @@ def test_help_gives_every_flag_a_description_and_the_default_that_applies():
         (flag,) = [a for a in parser._actions if a.dest == "layers"]
         assert flag.help.endswith(f"(default {layers})"), flag.help
     common = [a.dest for a in train.build_parser()._action_groups[2]._group_actions]
-    assert common == list(train.COMMON), common
+    assert common == list(train.FLAGS[0][1]), common
 
 
 def test_cli_reference_is_current():
@@ -2959,20 +2968,25 @@ def test_cli_reference_is_current():
         assert f.read() == study.cli_markdown(), f"regenerate it: {study.WRITE_CLI}"
 
 
-COMMAND = re.compile(r"python (train|study|sim)\.py\b([^`#|&>;\n]*)")
+COMMAND = re.compile(r"python (train|study|sim|pretrain)\.py\b([^`#|&>;\n]*)")
 
 
 def documented_commands():
-    """(file:line, script, argv) of every python train.py / study.py / sim.py in README.md and
-    docs/*.md; a command stops at a backtick, #, |, &&, > or ;, and '...' and --help are left
-    out (--help parses by definition, and would exit)."""
+    """(file:line, script, argv) of every python train.py / study.py / sim.py / pretrain.py in
+    README.md and docs/*.md; a command stops at a backtick, #, |, &&, > or ;, and '...' and
+    --help are left out (--help parses by definition, and would exit). A code block that starts
+    with `git checkout COMMIT` holds an earlier commit's commands: they parse there, not here."""
     paths = [os.path.join(ROOT, "README.md")] + sorted(
         os.path.join(ROOT, "docs", n) for n in os.listdir(os.path.join(ROOT, "docs"))
         if n.endswith(".md"))
     for path in paths:
         with open(path) as f:
+            earlier = False
             for k, line in enumerate(f, 1):
-                for m in COMMAND.finditer(line):
+                if line.startswith("```"):
+                    earlier = False
+                earlier = earlier or line.startswith("git checkout ")
+                for m in ([] if earlier else COMMAND.finditer(line)):
                     yield (f"{os.path.relpath(path, ROOT)}:{k}", m.group(1),
                            [t for t in m.group(2).split() if t not in ("...", "--help")])
 
@@ -2984,7 +2998,7 @@ DOCUMENTED = list(documented_commands())
 def test_every_documented_command_parses(where, script, argv):
     """Each command the docs give parses with its script's own parser and passes the same
     combination rules as its main: a renamed or ignored flag fails here, naming the line."""
-    module = {"train": train, "study": study, "sim": sim}[script]
+    module = {"train": train, "study": study, "sim": sim, "pretrain": pretrain}[script]
     parser = module.build_parser()
     parser.exit = lambda status=0, message=None: pytest.fail(f"{where}: {message}")
     args = parser.parse_args(argv)

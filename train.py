@@ -465,183 +465,13 @@ def save_checkpoint(policy, tcfg, opt, sampler, step, history, out, train_s=0.0)
 
 
 # ---------------------------------------------------------------------------------------------
-# The pretrained VLM stand-in: visual questions, next-token prediction, then --vlm
+# The pretrained VLM stand-in (pretrain.py writes it): --vlm frozen, lora or full
 # ---------------------------------------------------------------------------------------------
 
 VLM_FORMAT = "lira-vlm-v2"  # v2: grounding answers in centimetres, the LIRA Queries included
 # what the pretrained VLM decides; a policy that loads it must agree on each
 VLM_FIELDS = ("image_size", "patch_size", "stem_channels", "keypoints", "film",
               "max_words", "words_first", "width", "layers", "heads", "mlp_hidden", "queries")
-
-
-@dataclass
-class PretrainConfig:
-    """python train.py --pretrain: TinyVLM says where things are (sim.grounding_question)."""
-    vqa_scenes: int = _opt(300, "expert episodes (scene seeds sim.VQA_SEED + j) asked about",
-                           "pretraining", 1, sim.VQA_HELD_OUT)
-    vqa_steps: int = _opt(3000, "pretraining steps", "pretraining", 1)
-    vqa_batch: int = _opt(64, "questions per pretraining batch", "pretraining", 1)
-    vqa_lr: float = _opt(2e-3, "peak AdamW learning rate of the pretraining", "pretraining")
-    vqa_eval: int = _opt(600, "held-out questions, n/3 of each type", "pretraining",
-                         len(sim.QUESTION_TYPES), 20_000)  # 1000 scenes
-
-    def __post_init__(self):
-        check_ranges(self)
-        if self.vqa_lr <= 0:
-            raise ValueError(f"vqa_lr={self.vqa_lr}: expected a number > 0")
-
-
-def vqa_words() -> int:
-    """Tokens the longest question needs (a training instruction, asked alone)."""
-    return max(max(len(sim.instruction_words(t)) for t in sim.all_instructions(0)),
-               len(sim.instruction_words("where does the green cube sit")))
-
-
-class QuestionSet:
-    """Frames of expert episodes and grounding questions about them, drawn afresh for every
-    batch; the answer of each is the bins (sim.position_bins) of a place, one per axis."""
-
-    def __init__(self, demos: dict, cfg: LiraConfig):
-        self.d, self.cfg, self.n = demos, cfg, int(demos["lengths"].sum())
-
-    def sample(self, tcfg, generator: torch.Generator):
-        frames = torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()
-        seed = int(torch.randint(2**31, (1,), generator=generator))
-        return frames, sim.frame_questions(self.d, frames, np.random.default_rng(seed))
-
-    def batch(self, sample) -> dict:
-        frames, questions = sample
-        xy = np.stack([a for _, _, a in questions])  # (B, 2) m
-        return {"agentview": torch.from_numpy(self.d["agentview"][frames]),  # (B, S, S, 3)
-                "wrist": torch.from_numpy(self.d["wrist"][frames]),
-                "words": lira.tokenize([q for _, q, _ in questions], self.cfg.max_words),
-                "targets": torch.from_numpy(sim.position_bins(xy))}  # (B, 2) bin ids
-
-
-class GroundingModel(nn.Module):
-    """TinyVLM answering where a place is, from its LIRA Queries: at every layer l the mean of
-    R^(l) goes through a linear head to 2 x BINS logits (x and y, 1 cm bins), and the L cross
-    entropies are added. Our choice: PaliGemma writes a place as location tokens of its
-    vocabulary; we keep the vocabulary the action stage reads and put the bins in a head that
-    the action stage drops. Reading the queries of every layer makes each R^(l) hold the
-    answer, whatever the routing reads later. Cameras first (Prismatic order)."""
-    FORMAT = VLM_FORMAT + "-training"
-
-    def __init__(self, cfg: LiraConfig):
-        super().__init__()
-        self.cfg, self.vlm = cfg, lira.TinyVLM(cfg)
-        self.head = LayerwiseLinear(cfg.layers, cfg.width, 2 * sim.BINS)
-        self.apply(lira.init_weights)
-
-    def logits(self, batch):
-        """(B, L, 2, BINS): every layer's answer."""
-        hidden, _, _ = self.vlm([batch["agentview"], batch["wrist"]], batch["words"])
-        pooled = torch.stack([h[:, -self.cfg.queries:].mean(1) for h in hidden[1:]], 1)  # (B, L, D)
-        return self.head(pooled).unflatten(-1, (2, sim.BINS))  # (B, L, 2, BINS)
-
-    def forward(self, batch):
-        logits, targets = self.logits(batch), batch["targets"]  # (B, L, 2, BINS), (B, 2)
-        B, L = logits.shape[:2]
-        t = targets[:, None].expand(B, L, 2)  # (B, L, 2)
-        loss = nn.functional.cross_entropy(logits.flatten(0, 2), t.flatten(), reduction="none")
-        loss = loss.view(B, L, 2).mean((0, 2)).sum()  # one cross entropy per layer, added
-        return loss, {"loss": loss.item()}
-
-
-@torch.no_grad()
-def question_accuracy(model: GroundingModel, demos: dict, n: int, seed: int, device) -> dict:
-    """Held-out answers per question type, n questions (n / 3 of each) on frames of held-out
-    scenes, read per layer: the median error of the answered bin's centre (cm), the share
-    within 1 cm and, for "instruction" and "cube", the share answered nearer another cube
-    (wrong_cube). prior_cm: the median error of always answering the table's centre."""
-    model.eval()
-    rng = np.random.default_rng([seed, 31337])
-    frames = rng.integers(int(demos["lengths"].sum()), size=n)
-    kinds = [sim.QUESTION_TYPES[j % len(sim.QUESTION_TYPES)] for j in range(n)]
-    qs = sim.frame_questions(demos, frames, rng, kinds)
-    data, answers = QuestionSet(demos, model.cfg), []
-    for b in range(0, n, 100):
-        batch = {k: v.to(device) for k, v in data.batch((frames[b:b + 100], qs[b:b + 100])).items()}
-        answers.append(model.logits(batch).argmax(-1).cpu().numpy())  # (b, L, 2)
-    model.train()
-    pred = sim.bin_centres(np.concatenate(answers))  # (n, L, 2) m
-    truth = np.stack([a for _, _, a in qs])  # (n, 2)
-    err = np.linalg.norm(pred - truth[:, None], axis=-1) * 100  # (n, L) cm
-    cubes = demos["cubes"][frames].reshape(n, 3, 3)[..., :2]  # (n, 3, 2)
-    nearest = np.linalg.norm(pred[:, :, None] - cubes[:, None], axis=-1).argmin(-1)  # (n, L)
-    own = np.linalg.norm(cubes - truth[:, None], axis=-1).argmin(-1)  # (n,) the cube asked about
-    table = {}
-    for kind in sim.QUESTION_TYPES:
-        rows = np.array([k == kind for k, _, _ in qs])
-        table[kind] = {"n": int(rows.sum()), "prior_cm": float(np.median(np.linalg.norm(
-            truth[rows], axis=1)) * 100), "layers": [
-            {"median_cm": float(np.median(err[rows, l])), "within_1cm": float((err[rows, l] <= 1).mean()),
-             **({"wrong_cube": float((nearest[rows, l] != own[rows]).mean())} if kind != "plate" else {})}
-            for l in range(err.shape[1])]}
-    return table
-
-
-def format_answers(acc: dict) -> str:
-    lines = []
-    for kind, t in acc.items():
-        cells = "  ".join(f"{l}: {m['median_cm']:.1f} cm" + (f", {m['wrong_cube']:.0%} wrong"
-                                                             if "wrong_cube" in m else "")
-                          for l, m in enumerate(t["layers"]))
-        lines.append(f"  {kind:<12} n={t['n']:<4} prior {t['prior_cm']:.1f} cm   {cells}")
-    return "\n".join(lines)
-
-
-def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: bool) -> int:
-    """python train.py --pretrain: grounding questions on sim.VQA_SEED scenes -> OUT/vlm.pt
-    (the VLM's weights in float16, LIRA Queries included, its config, its held-out answers
-    and the per-layer probe) and OUT/vqa.json."""
-    if tcfg.threads:
-        torch.set_num_threads(tcfg.threads)
-    with claim_folder(tcfg.out):
-        device = pick_device(tcfg.device)
-        step_cfg = replace(tcfg, steps=pcfg.vqa_steps, lr=pcfg.vqa_lr, batch_size=pcfg.vqa_batch)
-        ckpt, state = os.path.join(tcfg.out, "checkpoint.pt"), None
-        torch.manual_seed(tcfg.seed)
-        model = GroundingModel(cfg)
-        if resume:
-            state = lira.read_checkpoint(ckpt, fmt=GroundingModel.FORMAT)
-            if state["config"] != asdict(cfg) or state["train_config"]["seed"] != tcfg.seed:
-                raise ValueError(f"{ckpt} was pretrained with other model flags or --seed: "
-                                 f"resume it with those")
-            if pcfg.vqa_steps <= int(state["step"]):
-                raise ValueError(f"--vqa-steps {pcfg.vqa_steps}: {ckpt} has trained "
-                                 f"{int(state['step'])} steps already; give more to continue it")
-            model.load_state_dict(state["state_dict"])
-        sim_cfg = sim_config(cfg)
-        scenes = sim.cached_demos(pcfg.vqa_scenes, sim.VQA_SEED, sim_cfg,
-                                  tcfg.demo_noise, tcfg.workers, tcfg.cache,
-                                  Progress("scenes", pcfg.vqa_scenes, tcfg.log_every), log)
-        held = sim.cached_demos(max(10, pcfg.vqa_eval // 20), sim.VQA_SEED + sim.VQA_HELD_OUT,
-                                sim_cfg, tcfg.demo_noise, tcfg.workers, tcfg.cache, None, log)
-        log(f"[pretrain] {int(scenes['lengths'].sum())} frames of {len(scenes['lengths'])} "
-            f"scenes; VLM {lira.count_parameters(model.vlm):,} parameters, L={cfg.layers}")
-        t0 = time.perf_counter()
-        history = train(model.to(device), QuestionSet(scenes, cfg), cfg, step_cfg, device,
-                        tcfg.out, state)
-        acc = question_accuracy(model, held, pcfg.vqa_eval, tcfg.seed, device)
-        log("[pretrain] held-out answers per question type, the median error of each layer's "
-            "answer (and how often nearer another cube):\n" + format_answers(acc))
-        probe_policy = LiraPolicy(cfg).to(device)
-        probe_policy.vlm.load_state_dict(model.vlm.state_dict())
-        probe = layer_probe(probe_policy, sim_config(cfg), device, 400)
-        log(format_probe(probe))
-        weights = {k: v.half() for k, v in model.vlm.state_dict().items()}  # LIRA Queries included
-        head = {k: v.half() for k, v in model.head.state_dict().items()}  # the answers' head
-        save_atomic({"format": VLM_FORMAT, "config": asdict(cfg), "state_dict": weights,
-                     "head": head, "accuracy": acc, "probe": probe,
-                     "pretrain_config": asdict(pcfg), "seed": tcfg.seed},
-                    os.path.join(tcfg.out, "vlm.pt"))
-        write_loss_curve(history, tcfg.out)
-        write_json({"accuracy": acc, "probe": probe, "pretrain_config": asdict(pcfg), "config": asdict(cfg),
-                    "seed": tcfg.seed, "train_s": time.perf_counter() - t0,
-                    "versions": versions()}, os.path.join(tcfg.out, "vqa.json"))
-        log(f"[pretrain] {tcfg.out}/vlm.pt written ({time.perf_counter() - t0:.0f}s of training)")
-    return 0
 
 
 def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
@@ -988,7 +818,6 @@ class RunOptions:
     compare: bool = False  # train one-to-one and lira on the same demos, into OUT/ROUTING
     perturb: str = ""  # "" = nominal only; one of sim.CATEGORIES, "grounding" or "all"
     levels: tuple = (1, 3, 5)  # the perturbation levels evaluated
-    pretrain: PretrainConfig | None = None  # set: pretrain the VLM stand-in instead
     finished_ok: bool = False  # resume may find every step trained: then only evaluate (study)
 
     def __post_init__(self):
@@ -1140,8 +969,6 @@ def run(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> int:
     t_start = time.perf_counter()
     if tcfg.threads:
         torch.set_num_threads(tcfg.threads)
-    if opts.pretrain is not None:
-        return pretrain(cfg, tcfg, opts.pretrain, opts.resume is not None)
     if opts.eval_only:
         policy, payload = load_policy(opts.eval_only)
         if tcfg.n_action_steps > policy.cfg.chunk:
@@ -1212,31 +1039,24 @@ MODE_FLAGS = {  # train.py's flags that are not config fields: they choose the m
                    f"(default {show(RunOptions.levels)})"),
     "resume": dict(nargs="?", const="", metavar="CHECKPOINT", help="continue training from "
                    "CHECKPOINT (default OUT/checkpoint.pt), given the flags that started it"),
-    "pretrain": dict(action="store_true", help="pretrain the VLM stand-in on visual questions "
-                     "into OUT/vlm.pt (default OUT: runs/vlm-L<layers>) instead of a policy"),
 }
-COMMON = ("tiny", "seed", "routing", "radius", "layers", "steps", "demos", "out", "compare",
-          "eval_only", "perturb", "levels", "resume", "pretrain", "threads", "device")
-GROUP_TITLES = {"common": "common flags", "model": "model (LiraConfig)",
-                "training": "training (TrainConfig)", "evaluation": "evaluation (TrainConfig)",
-                "pretraining": "VLM pretraining, --pretrain (PretrainConfig)"}
-PRETRAIN_SKIPS = {"demos", "steps", "batch_size", "lr", "key_share", "key_frames", "vlm",
-                  "vlm_checkpoint", "vlm_lr", "compare", "eval_only", "perturb", "levels",
-                  "routing", "radius"} | {f.name for f in fields(TrainConfig)
-                               if f.metadata["group"] == "evaluation"}  # --pretrain reads none
+# The fields a learner reaches for have a flag of their own, group by group; every other field
+# of the configs is set with --set NAME=VALUE (docs/cli.md lists them all).
+FLAGS = [("common", ("tiny", "seed", "routing", "radius", "layers", "steps", "demos", "out",
+                     "compare", "eval_only", "perturb", "levels", "resume", "threads", "device")),
+         ("model (LiraConfig)", ("queries", "bridge", "lora_rank", "film", "words_first")),
+         ("training (TrainConfig)", ("batch_size", "lr", "aux_dim", "scene_dim", "key_share",
+                                     "vlm", "vlm_lr", "vlm_checkpoint", "demo_noise", "workers",
+                                     "cache")),
+         ("evaluation (TrainConfig)", ("eval_episodes", "eval_seed", "n_action_steps",
+                                       "suite_episodes", "eval_steps", "probe_scenes"))]
 EVAL_ONLY_READS = {f.name for f in fields(TrainConfig) if f.metadata["group"] == "evaluation"} | {
     "eval_only", "tiny", "perturb", "levels", "out", "device", "threads", "log_every"}
 
 
 def mode_rules(a) -> list:
     """train.py's table: [(a combination of flags, the flags it does not read, why)]."""
-    vqa = {f.name for f in fields(PretrainConfig)}
-    return [(a.pretrain, PRETRAIN_SKIPS, "--pretrain trains the VLM on visual questions alone "
-             "(its own flags: --vqa-*)"),
-            (a.pretrain and a.resume, {"resume"}, "--pretrain resumes OUT/checkpoint.pt: give "
-             "--resume no path"),
-            (not a.pretrain, vqa, "--vqa-* flags shape --pretrain"),
-            (a.eval_only, set(vars(a)) - EVAL_ONLY_READS,
+    return [(a.eval_only, set(vars(a)) - EVAL_ONLY_READS,
              "--eval-only takes the model and its training from the checkpoint"),
             (not a.perturb, {"levels", "suite_episodes"}, "they shape the suite of --perturb"),
             (a.compare, {"routing"}, "--compare trains both one-to-one and lira"),
@@ -1256,45 +1076,86 @@ def refuse_ignored(args, rules: list):
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (exit 2)."""
+    """argparse with one-line errors (exit 2), and --set NAME=VALUE for the config fields
+    without a flag of their own: parsed by the type of the field's default, then set on the
+    namespace as if it had a flag (an unset field stays None: the preset's value)."""
+    settable: dict = {}
 
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
+    def parse_args(self, args=None, namespace=None):
+        ns = super().parse_args(args, namespace)
+        for item in ns.__dict__.pop("set", None) or ():
+            name, _, text = item.partition("=")
+            if name not in self.settable:
+                self.error(f"--set {item}: expected NAME=VALUE, NAME one of "
+                           f"{' '.join(self.settable)} (the others have their own flags)")
+            default = self.settable[name]
+            try:
+                if isinstance(default, bool):
+                    value = {"true": True, "false": False}[text.lower()]
+                elif isinstance(default, tuple):
+                    value = () if text == "none" else tuple(int(t) for t in text.split(","))
+                else:
+                    value = type(default)(text)
+            except (KeyError, ValueError):
+                self.error(f"--set {item}: expected a {type(default).__name__} value, e.g. "
+                           f"{name}={show(default).replace(' ', ',')}")
+            setattr(ns, name, value)
+        return ns
 
-def add_flags(parser, explicit: list, mode_flags: dict, presets: tuple, skip=()):
-    """One flag per field of the preset dataclasses (underscores -> dashes): help from the
-    field's metadata, the default shown its value in the preset that applies; an unset flag
-    parses to None (configs_from_args keeps the preset's value). The groups of `explicit`
-    [(group, names)] come first, then each field's metadata group ("model" for LiraConfig)."""
+
+def add_flags(parser: Parser, groups: list, mode_flags: dict, presets: tuple, skip=()):
+    """A flag for each name of groups [(title, names)]: a mode flag, or a field of the preset
+    dataclasses (underscores -> dashes; help from the field's metadata, with the value it has
+    in the preset); an unset flag parses to None. Every other field: --set NAME=VALUE."""
     values = {f.name: (f, getattr(p, f.name)) for p in presets for f in fields(p)}
-    placed = [(g, n) for g, names in explicit for n in names]
-    placed += [(f.metadata.get("group", "model"), n) for n, (f, _) in values.items()
-               if n not in skip and n not in {n for _, n in placed}]
-    groups = {}
-    for g, name in placed:
-        group = groups.setdefault(g, parser.add_argument_group(GROUP_TITLES.get(g, g)))
-        flag = "--" + name.replace("_", "-")
-        if name in mode_flags:
-            group.add_argument(flag, dest=name, **mode_flags[name])
-            continue
-        f, value = values[name]
-        text = f"{f.metadata['help']} (default {show(value)})".replace("%", "%%")
-        if isinstance(value, bool):
-            group.add_argument(flag, action=argparse.BooleanOptionalAction, help=text)
-        elif isinstance(value, tuple):
-            group.add_argument(flag, type=int, nargs="*", metavar="N", help=text)
-        else:
-            group.add_argument(flag, type=type(value), metavar=type(value).__name__.upper(),
-                               help=text)
+    for title, names in groups:
+        group = parser.add_argument_group(title)
+        for name in names:
+            flag = "--" + name.replace("_", "-")
+            if name in mode_flags:
+                group.add_argument(flag, dest=name, **mode_flags[name])
+                continue
+            f, value = values[name]
+            text = f"{f.metadata['help']} (default {show(value)})".replace("%", "%%")
+            if isinstance(value, bool):
+                group.add_argument(flag, action=argparse.BooleanOptionalAction, help=text)
+            else:
+                group.add_argument(flag, type=type(value), metavar=type(value).__name__.upper(),
+                                   help=text)
+    own = {n for _, names in groups for n in names}
+    parser.settable = {n: v for n, (_, v) in values.items() if n not in own and n not in skip}
+    parser.add_argument_group("every other field").add_argument(
+        "--set", action="append", metavar="NAME=VALUE", help="set a config field without a "
+        "flag of its own (repeatable; a tuple as 16,32 or none), each by default: " + ", ".join(
+            f"{n}={show(v).replace(' ', ',')}" for n, v in parser.settable.items()))
 
 
 def build_parser() -> Parser:
     p = Parser(prog="train.py", description="\n\n".join(__doc__.split("\n\n")[:2]),
-               formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False)
-    add_flags(p, [("common", COMMON)], MODE_FLAGS, (LiraConfig.tiny(), TrainConfig.tiny(),
-                                                   PretrainConfig()))
+               formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False,
+               usage="%(prog)s [FLAGS]: the flags below, each optional")
+    add_flags(p, FLAGS, MODE_FLAGS, (LiraConfig.tiny(), TrainConfig.tiny()))
     return p
+
+
+def command_flags(cfg: LiraConfig, tcfg: TrainConfig) -> list:
+    """The flags that turn the tiny presets into (cfg, tcfg), as build_parser reads them."""
+    own, out = {n for _, names in FLAGS for n in names}, []
+    for obj, base in ((cfg, LiraConfig.tiny()), (tcfg, TrainConfig.tiny())):
+        for f in fields(obj):
+            v, b, flag = getattr(obj, f.name), getattr(base, f.name), "--" + f.name.replace("_", "-")
+            if v == b:
+                continue
+            if f.name not in own:
+                out += ["--set", f"{f.name}={show(v).replace(' ', ',')}"]
+            elif isinstance(b, bool):
+                out.append(flag if v else "--no-" + f.name.replace("_", "-"))
+            else:
+                out += [flag, str(v)]
+    return out
 
 
 def configs_from_args(args, presets: tuple = None):
@@ -1328,16 +1189,10 @@ def parse(args):
     if args.eval_only and not os.path.isfile(args.eval_only):
         raise FileNotFoundError(f"--eval-only {args.eval_only}: no such checkpoint file")
     cfg, tcfg = configs_from_args(args)
-    pcfg = configs_from_args(args, (PretrainConfig(),))[0] if args.pretrain else None
     opts = RunOptions(args.eval_only or "", args.resume, args.compare, args.perturb or "",
-                      args.levels or RunOptions.levels, pcfg)
-    if pcfg is not None:
-        tcfg = replace(tcfg, out=args.out or f"runs/vlm-L{cfg.layers}")
-        if cfg.words_first or cfg.max_words < vqa_words():
-            raise ValueError(f"--pretrain: expected --no-words-first (Prismatic's order, cameras "
-                             f"first) and --max-words >= {vqa_words()} (the longest question)")
+                      args.levels or RunOptions.levels)
     check_machine(tcfg, cache=not opts.eval_only)
-    if not opts.eval_only and pcfg is None:  # an evaluation takes its model from the checkpoint
+    if not opts.eval_only:  # an evaluation takes its model from the checkpoint
         check_run(cfg, tcfg)
     return cfg, tcfg, opts
 
@@ -1416,8 +1271,7 @@ def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help (0), or a flag argparse refused (2, said in one line)
         return e.code
-    out = args.out or (f"runs/vlm-L{args.layers or LiraConfig.layers}" if args.pretrain
-                       else TrainConfig.tiny().out)
+    out = args.out or TrainConfig.tiny().out
     return exit_code("train.py", lambda: run(*parse(args)),
                      lambda: interrupted_state(out, bool(args.eval_only)))
 

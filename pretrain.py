@@ -1,0 +1,330 @@
+"""pretrain.py: the VLM stand-in learns to say where things are, before any action.
+
+    python pretrain.py                     # docs/tinyvlm-L4.pt's recipe: -> runs/vlm-L4/vlm.pt
+    python pretrain.py --layers 8          # -> runs/vlm-L8/vlm.pt
+    python train.py --tiny --vlm frozen --no-film --no-words-first   # a policy on top of it
+
+The paper fine-tunes a pretrained VLM that arrives able to read "the red cube"; none can be
+downloaded here. So TinyVLM is pretrained on questions about frames of scripted episodes (scene
+seeds that no demo or evaluation uses): the instruction alone ("put the red cube on the
+plate": where is that cube), "where does the red cube sit", "where does the plate sit". The
+answer is one 1 cm bin per axis (position_bins), read by a linear head from every layer's
+pooled LIRA Queries; never an action. Cameras come first (Prismatic's order) and there is no
+FiLM: the policy that loads it must say --no-film --no-words-first (train.vlm_payload checks).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+import lira
+import sim
+import train
+from lira import LiraConfig, LiraPolicy
+from train import TrainConfig, log
+
+
+# ---------------------------------------------------------------------------------------------
+# The questions: "where is it?" about a frame of an expert episode, answered from its true state
+# ---------------------------------------------------------------------------------------------
+QUESTION_TYPES = ("instruction", "cube", "plate")  # what a question asks the place of
+QUESTION_WORDS = ("where", "does", "sit")
+BIN_M = 0.01  # an answer is one bin per axis, 1 cm wide
+BINS = 33  # bins b = 0..32 per axis, centred at -0.16 + b * BIN_M: the region (+-0.12 m) and a margin
+
+
+def position_bins(xy) -> np.ndarray:
+    """int (..., 2): the bin of each coordinate of xy (..., 2) in m, clipped to 0..BINS-1."""
+    b = np.round((np.asarray(xy, np.float64) + (BINS - 1) / 2 * BIN_M) / BIN_M)
+    return np.clip(b, 0, BINS - 1).astype(np.int64)
+
+
+def bin_centres(bins) -> np.ndarray:
+    """float (..., 2) in m: the centre of each bin, position_bins' inverse to within 0.5 cm."""
+    return np.asarray(bins, np.float64) * BIN_M - (BINS - 1) / 2 * BIN_M
+
+
+def grounding_question(kind, cubes, plate, instruction, target, rng):
+    """(question, xy (2,) m) of one QUESTION_TYPES kind about a frame: cubes {colour: xyz},
+    plate top xyz, the episode's instruction and the cube it names. "instruction" asks with
+    the instruction alone (the words the action stage reads), answered by the named cube's
+    place, so nothing but grounding the colour word in the images answers it."""
+    if kind == "instruction":
+        return instruction, np.asarray(cubes[target][:2])
+    if kind == "cube":
+        cube = sim.COLORS[rng.integers(3)]
+        return f"where does the {cube} cube sit", np.asarray(cubes[cube][:2])
+    if kind == "plate":
+        return "where does the plate sit", np.asarray(plate[:2])
+    raise ValueError(f"kind={kind!r}: expected one of {QUESTION_TYPES}")
+
+
+def frame_questions(demos, frames, rng, kinds=None):
+    """[(kind, question, xy)] for frame indices of a cached_demos dict: a kind drawn per frame
+    (instruction 1/2, cube 3/8, plate 1/8; or kinds[j]), asked about that frame."""
+    episode = np.repeat(np.arange(len(demos["lengths"])), demos["lengths"])
+    out = []
+    for j, f in enumerate(frames):
+        kind = QUESTION_TYPES[rng.choice(3, p=(0.5, 0.375, 0.125))] if kinds is None else kinds[j]
+        cubes = dict(zip(sim.COLORS, demos["cubes"][f].reshape(3, 3).astype(np.float64)))
+        instruction = str(demos["instructions"][episode[f]])
+        out.append((kind, *grounding_question(kind, cubes, demos["privileged"][f, 3:6], instruction,
+                                              instruction_target(instruction), rng)))
+    return out
+
+
+def instruction_target(instruction: str) -> str:
+    """The cube a training instruction names."""
+    named = [c for c in sim.COLORS if c in sim.instruction_words(instruction)]
+    if len(named) != 1:
+        raise ValueError(f"instruction {instruction!r}: expected exactly one of {sim.COLORS} in it")
+    return named[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# The pretraining: a head on every layer's pooled LIRA Queries, one cross entropy per layer
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class PretrainConfig:
+    """What pretrain.py adds to TrainConfig: the questions and their optimisation."""
+    vqa_scenes: int = train._opt(300, "expert episodes (scene seeds sim.VQA_SEED + j) asked about",
+                           "pretraining", 1, sim.VQA_HELD_OUT)
+    vqa_steps: int = train._opt(3000, "pretraining steps", "pretraining", 1)
+    vqa_batch: int = train._opt(64, "questions per pretraining batch", "pretraining", 1)
+    vqa_lr: float = train._opt(2e-3, "peak AdamW learning rate of the pretraining", "pretraining")
+    vqa_eval: int = train._opt(600, "held-out questions, n/3 of each type", "pretraining",
+                         len(QUESTION_TYPES), 20_000)  # 1000 scenes
+
+    def __post_init__(self):
+        train.check_ranges(self)
+        if self.vqa_lr <= 0:
+            raise ValueError(f"vqa_lr={self.vqa_lr}: expected a number > 0")
+
+
+def vqa_words() -> int:
+    """Tokens the longest question needs (a training instruction, asked alone)."""
+    return max(max(len(sim.instruction_words(t)) for t in sim.all_instructions(0)),
+               len(sim.instruction_words("where does the green cube sit")))
+
+
+class QuestionSet:
+    """Frames of expert episodes and grounding questions about them, drawn afresh for every
+    batch; the answer of each is the bins (position_bins) of a place, one per axis."""
+
+    def __init__(self, demos: dict, cfg: LiraConfig):
+        self.d, self.cfg, self.n = demos, cfg, int(demos["lengths"].sum())
+
+    def sample(self, tcfg, generator: torch.Generator):
+        frames = torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()
+        seed = int(torch.randint(2**31, (1,), generator=generator))
+        return frames, frame_questions(self.d, frames, np.random.default_rng(seed))
+
+    def batch(self, sample) -> dict:
+        frames, questions = sample
+        xy = np.stack([a for _, _, a in questions])  # (B, 2) m
+        return {"agentview": torch.from_numpy(self.d["agentview"][frames]),  # (B, S, S, 3)
+                "wrist": torch.from_numpy(self.d["wrist"][frames]),
+                "words": lira.tokenize([q for _, q, _ in questions], self.cfg.max_words),
+                "targets": torch.from_numpy(position_bins(xy))}  # (B, 2) bin ids
+
+
+class GroundingModel(nn.Module):
+    """TinyVLM answering where a place is, from its LIRA Queries: at every layer l the mean of
+    R^(l) goes through a linear head to 2 x BINS logits (x and y, 1 cm bins), and the L cross
+    entropies are added. Our choice: PaliGemma writes a place as location tokens of its
+    vocabulary; we keep the vocabulary the action stage reads and put the bins in a head that
+    the action stage drops. Reading the queries of every layer makes each R^(l) hold the
+    answer, whatever the routing reads later. Cameras first (Prismatic order)."""
+    FORMAT = train.VLM_FORMAT + "-training"
+
+    def __init__(self, cfg: LiraConfig):
+        super().__init__()
+        self.cfg, self.vlm = cfg, lira.TinyVLM(cfg)
+        self.head = train.LayerwiseLinear(cfg.layers, cfg.width, 2 * BINS)
+        self.apply(lira.init_weights)
+
+    def logits(self, batch):
+        """(B, L, 2, BINS): every layer's answer."""
+        hidden, _, _ = self.vlm([batch["agentview"], batch["wrist"]], batch["words"])
+        pooled = torch.stack([h[:, -self.cfg.queries:].mean(1) for h in hidden[1:]], 1)  # (B, L, D)
+        return self.head(pooled).unflatten(-1, (2, BINS))  # (B, L, 2, BINS)
+
+    def forward(self, batch):
+        logits, targets = self.logits(batch), batch["targets"]  # (B, L, 2, BINS), (B, 2)
+        B, L = logits.shape[:2]
+        t = targets[:, None].expand(B, L, 2)  # (B, L, 2)
+        loss = nn.functional.cross_entropy(logits.flatten(0, 2), t.flatten(), reduction="none")
+        loss = loss.view(B, L, 2).mean((0, 2)).sum()  # one cross entropy per layer, added
+        return loss, {"loss": loss.item()}
+
+
+@torch.no_grad()
+def question_accuracy(model: GroundingModel, demos: dict, n: int, seed: int, device) -> dict:
+    """Held-out answers per question type, n questions (n / 3 of each) on frames of held-out
+    scenes, read per layer: the median error of the answered bin's centre (cm), the share
+    within 1 cm and, for "instruction" and "cube", the share answered nearer another cube
+    (wrong_cube). prior_cm: the median error of always answering the table's centre."""
+    model.eval()
+    rng = np.random.default_rng([seed, 31337])
+    frames = rng.integers(int(demos["lengths"].sum()), size=n)
+    kinds = [QUESTION_TYPES[j % len(QUESTION_TYPES)] for j in range(n)]
+    qs = frame_questions(demos, frames, rng, kinds)
+    data, answers = QuestionSet(demos, model.cfg), []
+    for b in range(0, n, 100):
+        batch = {k: v.to(device) for k, v in data.batch((frames[b:b + 100], qs[b:b + 100])).items()}
+        answers.append(model.logits(batch).argmax(-1).cpu().numpy())  # (b, L, 2)
+    model.train()
+    pred = bin_centres(np.concatenate(answers))  # (n, L, 2) m
+    truth = np.stack([a for _, _, a in qs])  # (n, 2)
+    err = np.linalg.norm(pred - truth[:, None], axis=-1) * 100  # (n, L) cm
+    cubes = demos["cubes"][frames].reshape(n, 3, 3)[..., :2]  # (n, 3, 2)
+    nearest = np.linalg.norm(pred[:, :, None] - cubes[:, None], axis=-1).argmin(-1)  # (n, L)
+    own = np.linalg.norm(cubes - truth[:, None], axis=-1).argmin(-1)  # (n,) the cube asked about
+    table = {}
+    for kind in QUESTION_TYPES:
+        rows = np.array([k == kind for k, _, _ in qs])
+        table[kind] = {"n": int(rows.sum()), "prior_cm": float(np.median(np.linalg.norm(
+            truth[rows], axis=1)) * 100), "layers": [
+            {"median_cm": float(np.median(err[rows, l])), "within_1cm": float((err[rows, l] <= 1).mean()),
+             **({"wrong_cube": float((nearest[rows, l] != own[rows]).mean())} if kind != "plate" else {})}
+            for l in range(err.shape[1])]}
+    return table
+
+
+def format_answers(acc: dict) -> str:
+    lines = []
+    for kind, t in acc.items():
+        cells = "  ".join(f"{l}: {m['median_cm']:.1f} cm" + (f", {m['wrong_cube']:.0%} wrong"
+                                                             if "wrong_cube" in m else "")
+                          for l, m in enumerate(t["layers"]))
+        lines.append(f"  {kind:<12} n={t['n']:<4} prior {t['prior_cm']:.1f} cm   {cells}")
+    return "\n".join(lines)
+
+
+def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: bool) -> int:
+    """Grounding questions on sim.VQA_SEED scenes -> OUT/vlm.pt
+    (the VLM's weights in float16, LIRA Queries included, its config, its held-out answers
+    and the per-layer probe) and OUT/vqa.json."""
+    if tcfg.threads:
+        torch.set_num_threads(tcfg.threads)
+    with train.claim_folder(tcfg.out):
+        device = train.pick_device(tcfg.device)
+        step_cfg = replace(tcfg, steps=pcfg.vqa_steps, lr=pcfg.vqa_lr, batch_size=pcfg.vqa_batch)
+        ckpt, state = os.path.join(tcfg.out, "checkpoint.pt"), None
+        torch.manual_seed(tcfg.seed)
+        model = GroundingModel(cfg)
+        if resume:
+            state = lira.read_checkpoint(ckpt, fmt=GroundingModel.FORMAT)
+            if state["config"] != asdict(cfg) or state["train_config"]["seed"] != tcfg.seed:
+                raise ValueError(f"{ckpt} was pretrained with other model flags or --seed: "
+                                 f"resume it with those")
+            if pcfg.vqa_steps <= int(state["step"]):
+                raise ValueError(f"--vqa-steps {pcfg.vqa_steps}: {ckpt} has trained "
+                                 f"{int(state['step'])} steps already; give more to continue it")
+            model.load_state_dict(state["state_dict"])
+        sim_cfg = train.sim_config(cfg)
+        scenes = sim.cached_demos(pcfg.vqa_scenes, sim.VQA_SEED, sim_cfg,
+                                  tcfg.demo_noise, tcfg.workers, tcfg.cache,
+                                  train.Progress("scenes", pcfg.vqa_scenes, tcfg.log_every), log)
+        held = sim.cached_demos(max(10, pcfg.vqa_eval // 20), sim.VQA_SEED + sim.VQA_HELD_OUT,
+                                sim_cfg, tcfg.demo_noise, tcfg.workers, tcfg.cache, None, log)
+        log(f"[pretrain] {int(scenes['lengths'].sum())} frames of {len(scenes['lengths'])} "
+            f"scenes; VLM {lira.count_parameters(model.vlm):,} parameters, L={cfg.layers}")
+        t0 = time.perf_counter()
+        history = train.train(model.to(device), QuestionSet(scenes, cfg), cfg, step_cfg, device,
+                        tcfg.out, state)
+        acc = question_accuracy(model, held, pcfg.vqa_eval, tcfg.seed, device)
+        log("[pretrain] held-out answers per question type, the median error of each layer's "
+            "answer (and how often nearer another cube):\n" + format_answers(acc))
+        probe_policy = LiraPolicy(cfg).to(device)
+        probe_policy.vlm.load_state_dict(model.vlm.state_dict())
+        probe = train.layer_probe(probe_policy, train.sim_config(cfg), device, 400)
+        log(train.format_probe(probe))
+        weights = {k: v.half() for k, v in model.vlm.state_dict().items()}  # LIRA Queries included
+        head = {k: v.half() for k, v in model.head.state_dict().items()}  # the answers' head
+        train.save_atomic({"format": train.VLM_FORMAT, "config": asdict(cfg), "state_dict": weights,
+                     "head": head, "accuracy": acc, "probe": probe,
+                     "pretrain_config": asdict(pcfg), "seed": tcfg.seed},
+                    os.path.join(tcfg.out, "vlm.pt"))
+        train.write_loss_curve(history, tcfg.out)
+        train.write_json({"accuracy": acc, "probe": probe, "pretrain_config": asdict(pcfg), "config": asdict(cfg),
+                    "seed": tcfg.seed, "train_s": time.perf_counter() - t0,
+                    "versions": train.versions()}, os.path.join(tcfg.out, "vqa.json"))
+        log(f"[pretrain] {tcfg.out}/vlm.pt written ({time.perf_counter() - t0:.0f}s of training)")
+    return 0
+
+
+
+# ---------------------------------------------------------------------------------------------
+# The command line
+# ---------------------------------------------------------------------------------------------
+
+MODE_FLAGS = {"resume": dict(action="store_true", help="continue OUT/checkpoint.pt, given the "
+                             "flags that started it")}
+FLAGS = [("common", ("layers", "seed", "out", "resume", "threads", "device", "workers", "cache")),
+         ("pretraining (PretrainConfig)", ("vqa_scenes", "vqa_steps", "vqa_batch", "vqa_lr",
+                                           "vqa_eval"))]
+READS = ("image_size", "patch_size", "stem_channels", "keypoints", "max_words", "width", "heads",
+         "mlp_hidden", "queries", "demo_noise", "weight_decay", "warmup", "grad_clip",
+         "ckpt_every", "log_every")  # what pretrain reads through --set
+
+
+def presets() -> tuple:
+    """(LiraConfig, TrainConfig, PretrainConfig) before flags: the tiny VLM in Prismatic's order
+    (cameras first) without FiLM, into runs/vlm-L4."""
+    return (LiraConfig.tiny(film=False, words_first=False), TrainConfig.tiny(out="runs/vlm-L4"),
+            PretrainConfig())
+
+
+def build_parser() -> train.Parser:
+    p = train.Parser(prog="pretrain.py", description="\n\n".join(__doc__.split("\n\n")[:2]),
+                     formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False,
+                     usage="%(prog)s [FLAGS]: the flags below, each optional")
+    train.add_flags(p, FLAGS, MODE_FLAGS, presets())
+    p.settable = {n: v for n, v in p.settable.items() if n in READS}
+    p._option_string_actions["--set"].help = ("set a field without a flag of its own "
+                                              "(repeatable), each by default: " + ", ".join(
+        f"{n}={train.show(v).replace(' ', ',')}" for n, v in p.settable.items()))
+    return p
+
+
+def mode_rules(a) -> list:
+    return []
+
+
+def parse(args):
+    """(cfg, tcfg, pcfg) from the parsed flags, or ValueError saying what to change."""
+    cfg, tcfg, pcfg = train.configs_from_args(args, presets())
+    tcfg = replace(tcfg, out=args.out or f"runs/vlm-L{cfg.layers}")
+    if cfg.max_words < vqa_words():
+        raise ValueError(f"max_words={cfg.max_words}: expected at least {vqa_words()} (the "
+                         f"longest question)")
+    train.check_machine(tcfg)
+    return cfg, tcfg, pcfg
+
+
+def main(argv=None) -> int:
+    train.code_commit()
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # --help (0), or a flag argparse refused (2, said in one line)
+        return e.code
+    out = args.out or f"runs/vlm-L{args.layers or LiraConfig.layers}"
+
+    def work():
+        cfg, tcfg, pcfg = parse(args)
+        return pretrain(cfg, tcfg, pcfg, args.resume)
+    return train.exit_code("pretrain.py", work, lambda: train.interrupted_state(out, False))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
