@@ -642,6 +642,35 @@ def profile_training(cfg: LiraConfig, tcfg: TrainConfig, data: train.ChunkDatase
             "batch_size": tcfg.batch_size, "threads": torch.get_num_threads()}
 
 
+def profile_decoders(cfg: LiraConfig, batch: int, rounds: int = 15, reps: int = 5,
+                     seed: int = 0) -> dict:
+    """One-to-one's and cfg's routing's decoder forward on the same random conditioning features
+    (no VLM), interleaved: each of `rounds` rounds times `reps` forwards of each, in turn, so
+    that the machine's drift falls on both. Returns the per-round ratio (cfg / one-to-one) as
+    median, min and max, the per-forward milliseconds, and the ratio of keys attended."""
+    import lira
+    torch.manual_seed(seed)
+    cfgs = {"one-to-one": replace(cfg, routing="one-to-one"), cfg.routing: cfg}
+    decoders = {k: lira.ActionDecoder(c, lira.routing_windows(c)).eval() for k, c in cfgs.items()}
+    inputs = ([torch.randn(batch, cfg.n_task, cfg.width) for _ in range(cfg.layers)],
+              torch.randn(batch, cfg.layers, cfg.queries, cfg.width),
+              torch.randn(batch, cfg.proprio_dim), torch.ones(batch, cfg.n_task, dtype=torch.bool))
+    ms = {k: [] for k in decoders}
+    with torch.inference_mode():
+        for r in range(rounds + 1):  # round 0 warms up, untimed
+            for k, dec in decoders.items():
+                t0 = time.perf_counter()
+                for _ in range(reps):
+                    dec(*inputs)
+                if r:
+                    ms[k].append(1e3 * (time.perf_counter() - t0) / reps)
+    ratios = sorted(b / a for a, b in zip(ms["one-to-one"], ms[cfg.routing]))
+    keys = {k: sum(row[3] for row in lira.routing_table(c)) for k, c in cfgs.items()}
+    return {"batch": batch, "rounds": rounds, "ms": {k: float(np.median(v)) for k, v in ms.items()},
+            "ratio_median": ratios[len(ratios) // 2], "ratio_min": ratios[0],
+            "ratio_max": ratios[-1], "key_ratio": keys[cfg.routing] / keys["one-to-one"]}
+
+
 def run_profile(cfg: LiraConfig, tcfg: TrainConfig, steps: int, n_demos: int) -> int:
     """Demo collection per part, the training step per part, then the same number of steps
     through train.train itself (its logging, history and one checkpoint); profile.json."""
@@ -668,8 +697,13 @@ def run_profile(cfg: LiraConfig, tcfg: TrainConfig, steps: int, n_demos: int) ->
         prof["train_loop_ms_per_step"] = 1e3 * (time.perf_counter() - t0) / steps
     log(f"  {'train() itself':<14} {prof['train_loop_ms_per_step']:7.2f} ms/step (the same number "
         f"of steps, its first steps and one checkpoint included)")
+    dec = profile_decoders(cfg, tcfg.batch_size)
+    log(f"[profile] decoder forward, batch {dec['batch']}, {dec['rounds']} interleaved rounds: "
+        f"one-to-one {dec['ms']['one-to-one']:.2f} ms, {cfg.routing} {dec['ms'][cfg.routing]:.2f} "
+        f"ms; ratio {dec['ratio_median']:.3f} (min {dec['ratio_min']:.3f}, max "
+        f"{dec['ratio_max']:.3f}) for {dec['key_ratio']:.3f} x the keys attended")
     os.makedirs(tcfg.out, exist_ok=True)
-    write_json({"demos": demo, "train_step": prof, "config": asdict(cfg),
+    write_json({"demos": demo, "train_step": prof, "decoder": dec, "config": asdict(cfg),
                 "train_config": asdict(tcfg), "versions": versions()},
                os.path.join(tcfg.out, "profile.json"))
     log(f"[profile] wrote {os.path.join(tcfg.out, 'profile.json')}")
@@ -696,8 +730,8 @@ STUDY_FLAGS = {  # study.py's flags that are not config fields
                   "explicit flags win"),
     "levels": dict(type=int, nargs="+", metavar="K", help="perturbation levels of every run "
                    f"(default {train.show(StudyOptions.levels)})"),
-    "profile": dict(action="store_true", help="time demo collection and the training step per "
-                    "part instead (profile.json in OUT)"),
+    "profile": dict(action="store_true", help="time demo collection, the training step per "
+                    "part and the decoder's forward instead (profile.json in OUT)"),
     "profile_steps": dict(type=int, metavar="N", help="training steps that --profile times "
                           "(default 50)"),
     "profile_demos": dict(type=int, metavar="N", help="episodes that --profile times "

@@ -2141,11 +2141,6 @@ def test_evaluation_records_how_far_each_failure_got(trained):
     assert m["failures_by_stage"] == expect, (m["failures_by_stage"], expect)
     assert sum(expect[st] for st in sim.STAGES[:-1]) == m["n_episodes"] - m["n_success"]
     assert all(e["nearest_cube_at_end"] in sim.COLORS for e in m["episodes"])
-    probe = m["grounding_probe"]  # the default aux reading, "each": one estimate per layer
-    assert probe["frames"] == m["n_episodes"]
-    assert [l["layer"] for l in probe["layers"]] == list(range(m["config"]["layers"]))
-    shares = [l["wrong_cube"] * probe["frames"] for l in probe["layers"]]  # frames, counted
-    assert all(abs(s - round(s)) < 1e-9 for s in shares), shares
     probe = m["layer_probe"]  # one ridge probe per VLM layer, 8 scenes: 6 to fit, 2 to test
     assert probe["frames"] == 2 and len(probe["layers"]) == m["config"]["layers"]
     assert all(0 <= l["wrong_cube"] <= 1 and l["median_cm"] > 0 for l in probe["layers"])
@@ -2179,37 +2174,6 @@ def test_attention_probe_shares():
         assert m["proprio"] == pytest.approx(ref["proprio"], abs=1e-9), (i, m, ref)
         assert m["gate"] == pytest.approx(np.tanh(0.1 * (i + 1))), (i, m["gate"])
     assert all(len(b.bridge._forward_hooks) == 1 for b in policy.decoder.blocks)  # the probe's gone
-
-
-class _CubeOracle:
-    """Stands in for a policy in grounding_probe: puts the named cube (offset=0) or the next
-    colour's cube (offset=1) of each environment's scene at every one of `reads` layers."""
-
-    def __init__(self, envs, offset, reads=2):
-        self.envs, self.offset, self.reads = envs, offset, reads
-        self.cfg = LiraConfig(layers=reads)
-
-    def predict_aux(self, obs):
-        rows = []
-        for env, instruction in zip(self.envs, obs["instruction"]):
-            colour = sim.COLORS[(sim.COLORS.index(env.target) + self.offset) % len(sim.COLORS)]
-            rows.append(np.tile(env.cube_positions()[colour], (self.reads, 1)))
-        est = torch.tensor(np.stack(rows), dtype=torch.float32)  # (B, reads, 3)
-        return torch.cat([est, torch.zeros(len(rows), self.reads, 9)], -1)  # (B, reads, 12)
-
-
-def test_grounding_probe_scores_the_named_cube_right_and_another_cube_wrong():
-    envs = [sim.PickPlaceEnv(SIM_SMALL) for _ in range(2)]
-    seeds = [10_000_000 + k for k in range(3)]  # two waves, the second not full
-    right = train.grounding_probe(_CubeOracle(envs, 0), envs, seeds, torch.device("cpu"))
-    assert right["frames"] == 3 and len(right["layers"]) == 2
-    assert all(l["median_cm"] < 1e-3 and l["wrong_cube"] == 0 for l in right["layers"])
-    wrong = train.grounding_probe(_CubeOracle(envs, 1), envs, seeds, torch.device("cpu"))
-    assert all(l["wrong_cube"] == 1 and l["median_cm"] > 2 for l in wrong["layers"])
-    assert [l["layer"] for l in right["layers"]] == [0, 1]  # 0 = first, as the layer probe
-    assert train.format_grounding(right).endswith("per layer: 0: 0.0 cm, 0% wrong  1: 0.0 cm, 0% wrong")
-    for env in envs:
-        env.close()
 
 
 def test_ridge_probe_reads_a_layer_that_holds_the_cube_and_not_one_that_does_not():

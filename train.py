@@ -4,18 +4,18 @@
     python train.py --tiny --compare            # one-to-one (VLA-Adapter) vs LIRA, same demos
     python train.py --tiny --resume             # continue runs/tiny/checkpoint.pt
     python train.py --eval-only runs/tiny/checkpoint.pt --perturb all --levels 1 3 5
-    python train.py --help                      # every flag, grouped, with the default that applies
+    python train.py --tiny --set warmup=100     # any field without a flag of its own
 
 In the order it runs: TrainConfig; 1. demos (sim.cached_demos: collected once, cached by a hash
-of all that decides them); 2. the dataset, frames and their H-action chunks; 3. training:
-train_step (the step the loop runs and `python study.py --profile` times), train (the loop),
-checkpoints; 4. closed-loop evaluation (sim.rollout) on seeds no training run uses, its probes,
-the perturbation suite; 5. the run (one per --out at a time), then the
-command line: flags come from the config fields, and a flag that the mode would not read is
-refused (mode_rules). study.py (the routing study, its statistics and figures, the profiler)
-imports this file; this file never imports it.
+of all that decides them); 2. the dataset, frames and their H-action chunks, and the tiny
+recipe's training aids (AidedPolicy: not the paper's); 3. training: train_step (the step the
+loop runs), train (the loop), checkpoints, and the pretrained VLM of pretrain.py (--vlm);
+4. closed-loop evaluation (sim.rollout) on seeds no training run uses, what the policy attends
+to and what each layer holds, the perturbation suite; 5. the run (one per --out at a time);
+then the command line: a flag per field a learner reaches for, --set for the rest, and a flag
+that the mode would not read is refused (mode_rules). pretrain.py and study.py import this
+file; it imports neither.
 """
-
 from __future__ import annotations
 
 import argparse
@@ -311,14 +311,6 @@ class AidedPolicy(LiraPolicy):
             info["aux_l1"] = aux_loss.item()
             loss = loss + self.aids[2] * aux_loss
         return loss, {**info, "loss": loss.item()}
-
-    @torch.no_grad()
-    def predict_aux(self, obs) -> torch.Tensor:
-        """aux_head's estimates in raw units (B, L, aux_dim), one per layer."""
-        if self.aux_head is None:
-            raise ValueError("predict_aux: this policy has no aux_head (aux_dim=0)")
-        pooled = self.features(obs)[1].mean(2)  # (B, L, D)
-        return self.aux_head(pooled) * self.aux_std + self.aux_mean
 
 
 def build_policy(cfg: LiraConfig, tcfg: "TrainConfig") -> LiraPolicy:
@@ -624,31 +616,6 @@ class AttentionProbe:
         return {"frames": self.frames, "pfb": pfbs}
 
 
-def grounding_probe(policy: LiraPolicy, envs: list, seeds: list, device) -> dict:
-    """The grounding diagnostic: on the first frame of each held-out episode (before the policy
-    acts), where aux_head puts the named cube, per layer:
-    {"frames", "layers": [{"layer" (0 = first), "median_cm" from the true cube, "wrong_cube":
-    share nearer another cube}]}. Features that picked the wrong cube show here; right
-    features, wrong actions not."""
-    errors, wrong = [], []
-    for w0 in range(0, len(seeds), len(envs)):
-        obs, infos, cubes = [], [], []
-        for env, seed in zip(envs, seeds[w0:w0 + len(envs)]):
-            o, info = env.reset(seed=int(seed))
-            obs.append(o), infos.append(info), cubes.append(env.cube_positions())
-        est = policy.predict_aux(lira.observation_batch(obs, device))[..., :3].cpu().numpy()
-        for j, info in enumerate(infos):  # est[j]: (L, 3), the named cube per layer
-            true = np.asarray(info["privileged"][:3])
-            errors.append(np.linalg.norm(est[j] - true, axis=-1))
-            dists = {c: np.linalg.norm(est[j] - p, axis=-1) for c, p in cubes[j].items()}
-            wrong.append(np.stack([dists[c] for c in dists if c != info["target"]]).min(0)
-                         < dists[info["target"]])
-    errors, wrong = np.stack(errors), np.stack(wrong)  # (episodes, layers read)
-    return {"frames": len(errors),
-            "layers": [{"layer": l, "median_cm": float(np.median(errors[:, l]) * 100),
-                        "wrong_cube": float(wrong[:, l].mean())} for l in range(errors.shape[1])]}
-
-
 @torch.no_grad()
 def layer_probe(policy: LiraPolicy, sim_cfg, device, n: int = 400) -> dict:
     """What each depth holds: per VLM layer, a ridge probe (ridge_probe) from its LIRA Query
@@ -694,13 +661,6 @@ def format_probe(p: dict) -> str:
                       for l, m in enumerate(p["layers"]))
     return (f"[probe] named cube from each VLM layer's LIRA Queries (ridge, {p['frames']} "
             f"held-out first frames; the mean is off by {p['mean_cm']:.1f} cm): {cells}")
-
-
-def format_grounding(g: dict) -> str:
-    cells = "  ".join(f"{m['layer']}: {m['median_cm']:.1f} cm, {m['wrong_cube']:.0%} wrong"
-                      for m in g["layers"])
-    return (f"[grounding] aux_head's named-cube estimate on the first frame of {g['frames']} "
-            f"held-out episodes, per layer: {cells}")
 
 
 def format_attention(att: dict) -> str:
@@ -934,9 +894,6 @@ def evaluate_and_report(policy, cfg, tcfg, opts: RunOptions, device, phases: dic
     log(f"[eval] failures by the furthest stage reached (and where the hand ended): {fails}")
     out["attention"] = probe.close()  # on the nominal held-out frames the policy re-planned on
     log(format_attention(out["attention"]))
-    if getattr(policy, "aux_head", None) is not None:
-        out["grounding_probe"] = grounding_probe(policy, envs, seeds, device)
-        log(format_grounding(out["grounding_probe"]))
     if tcfg.probe_scenes:
         out["layer_probe"] = layer_probe(policy, sim_config(cfg), device, tcfg.probe_scenes)
         log(format_probe(out["layer_probe"]))
