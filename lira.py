@@ -58,8 +58,7 @@ ROUTINGS = {
 BRIDGE_FORMS = ("separate", "joint")  # see BridgeAttention
 
 
-def _opt(default, help: str):
-    """A config field with its one-line description (the --help text of its flag)."""
+def _opt(default, help: str):  # a config field and its one-line description (its --help)
     return field(default=default, metadata={"help": help})
 
 
@@ -132,13 +131,8 @@ class LiraConfig:
                      decoder_width=512, decoder_heads=8, decoder_mlp_hidden=2048)
         return cls(**{**sizes, **overrides})
 
-    @property
-    def grid(self) -> int:  # patches per image side
-        return self.image_size // self.patch_size
-
-    @property
-    def n_task(self) -> int:  # N: task tokens per sample, two cameras and the words
-        return 2 * (self.grid ** 2 + self.keypoints) + self.max_words
+    grid = property(lambda self: self.image_size // self.patch_size)  # patches per image side
+    n_task = property(lambda self: 2 * (self.grid ** 2 + self.keypoints) + self.max_words)  # N
 
 
 ZERO_OK = ("radius", "keypoints", "lora_rank")  # int fields that may be 0
@@ -687,8 +681,7 @@ def load_checkpoint(path: str, cfg: LiraConfig = None):
     except (RuntimeError, TypeError) as e:  # another version of lira.py wrote it
         last = (str(e).strip().splitlines() or ["?"])[-1].strip()  # torch names the key there
         raise ValueError(f"{path}: weights do not fit this LiraPolicy ({last})") from None
-    bad = [k for k, v in policy.state_dict().items()
-           if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    bad = [k for k, v in state.items() if v.is_floating_point() and not v.isfinite().all()]
     if bad:
         raise ValueError(f"{path}: non-finite weights in {bad[0]} and {len(bad) - 1} more "
                          f"tensors: the checkpoint is damaged")
