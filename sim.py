@@ -1,40 +1,33 @@
-"""A MuJoCo pick-and-place task with two cameras, language, a scripted expert and a
-seven-category perturbation suite (after LIBERO-Plus), used by `train.py` to train and
-evaluate LIRA.
+"""A MuJoCo pick-and-place task with two cameras, language, a scripted expert and a seven-category
+perturbation suite (after LIBERO-Plus), on which `train.py` trains and evaluates LIRA.
 
-The scene: a grey table, a floating two-finger gripper, three coloured 4 cm cubes (red, green,
-blue; 50 g; yaw within +-45 deg) and a white plate, at random non-overlapping positions. The
-instruction names one cube ("put the red cube on the plate"), so a policy that ignores
-language succeeds about a third of the time at most. There is no arm: the gripper is a free
-body welded to a mocap target, which keeps the task about perception and grounding rather
-than kinematics. World frame: table top at z = 0, x towards the agentview camera, y to the
-right in both images. The end effector (ee) is the grasp point between the fingers.
+A grey table, a floating two-finger gripper, three 4 cm cubes (red, green, blue; 50 g; yaw within
++-45 deg) and a white plate at random non-overlapping positions; the instruction names one cube (a
+policy ignoring it succeeds about a third of the time at most). No arm: the gripper is a free body
+welded to a mocap target (perception and grounding, not kinematics). World frame: z = 0 on the
+table top, x towards the agentview camera, y right in both images; ee = grasp point between fingers.
 
 Observation (dict), S = `SimConfig.image_size`; `SimConfig.render=False` omits the images:
-    agentview    uint8 (S, S, 3)  third-person camera looking down steeply from the front of
+    agentview    uint8 (S, S, 3)  third-person camera looking steeply down from the front of
                                   the table, upright (row 0 = top of the picture)
-    wrist        uint8 (S, S, 3)  in the hand, looking down between the fingers, upright as
-                                  agentview is (image up = far side of the table, right = +y)
+    wrist        uint8 (S, S, 3)  in the hand, looking down between the fingers, upright too
+                                  (image up = far side of the table, right = +y)
     instruction  str              e.g. "put the red cube on the plate"
-    proprio      float32 (4,)     [ee_x, ee_y, ee_z (m), finger_gap (m, 0 closed .. 0.076 open)]:
-                                  a robot's state (LIBERO's: ee pose, finger positions); no
-                                  velocity or last command, which would echo the previous
-                                  action (the copycat shortcut)
-Action: float32 (4,) = [dx, dy, dz, grip], each in [-1, 1] (values outside are clipped).
-    dx, dy, dz   ee motion, `SimConfig.max_delta_m` (2 cm) per step at full action
-                 (LIBERO-style deltas; converted in `action_to_ee_target` only)
+    proprio      float32 (4,)     [ee_x, ee_y, ee_z (m), finger_gap (m, 0 closed .. 0.076 open)];
+                                  no velocity or last command, which echo the last action (copycat)
+Action: float32 (4,) = [dx, dy, dz, grip] in [-1, 1] (clipped), at 20 Hz (25 physics steps of 2 ms):
+    dx, dy, dz   ee motion (LIBERO-style deltas), `SimConfig.max_delta_m` (2 cm) per step at
+                 full action; `action_to_ee_target` is the one conversion
     grip         > 0 closes the fingers, <= 0 opens them
-Control runs at 20 Hz: each step is 25 physics steps of 2 ms.
 Spaces, gymnasium-shaped without gymnasium (`Box`, `Text`, `Dict`, each with contains(x)):
     env.observation_space  Dict(agentview, wrist: Box(0, 255, (S, S, 3), uint8); proprio:
                            Box(PROPRIO_LOW, PROPRIO_HIGH, (PROPRIO_DIM,), float32), bounds that
                            hold without proprio noise; instruction: Text(MAX_INSTRUCTION_WORDS))
     env.action_space       Box(-1, 1, (4,), float32)
 
-Success: the named cube rests on the plate (xy within plate radius - 1 cm of its centre,
-height within 1 cm of resting on it), no finger touches it and it is at rest; holding it over
-the plate is not success. `terminated = is_success`; `truncated` after `max_steps`. Reward,
-staged for debugging, is STAGES.index(stage) / 4: none, reached, grasped, lifted, placed.
+Success: the named cube at rest on the plate (xy within plate radius - 1 cm of its centre, height
+within 1 cm of resting on it), untouched by the fingers; held over it is not success. Reward, staged
+for debugging: STAGES.index(stage) / 4. `terminated = is_success`; `truncated` after `max_steps`.
 """
 
 import os
@@ -54,7 +47,6 @@ import re
 import signal
 import tempfile
 import time
-from dataclasses import dataclass
 
 import filelock
 import mujoco
@@ -69,9 +61,8 @@ STAGES = ("none", "reached", "grasped", "lifted", "placed")  # reward = index / 
 TRAIN_TEMPLATES = (
     "put the {color} cube on the plate", "place the {color} cube onto the plate",
     "pick up the {color} cube and put it on the plate", "move the {color} cube onto the plate")
-# The most words of any instruction the suite writes (`all_instructions`); the policy's budget must
-# be at least this, or the language category would measure a truncating tokenizer. Every word is a
-# VLM token, and a 20-word budget made the tiny policy learn far worse (README, Results).
+# The most words of any instruction the suite writes (`all_instructions`): a smaller budget would
+# truncate; a larger one costs VLM tokens (20 made the tiny policy learn far worse; see README).
 MAX_INSTRUCTION_WORDS = 12
 
 # Geometry (m, kg). The cube "radius" is its half diagonal, used for spacing.
@@ -102,11 +93,9 @@ def _levels(keys, *rows) -> tuple:
     return tuple(dict(zip(keys, row, strict=True)) for row in rows)
 
 
-# ---------------------------------------------------------------------------------------------
-# The perturbation suite: one literal table, five levels per category. A (lo, hi) pair of numbers
-# is sampled uniformly, a tuple of strings is a choice of one, anything else is used as is. Signs
-# and directions are drawn by the category's apply function. Training never uses any of these.
-# ---------------------------------------------------------------------------------------------
+# --- The perturbation suite ------------------------------------------------------------------
+# Five levels per category: a (lo, hi) pair of numbers is drawn uniformly, a tuple of strings is a
+# choice of one, the rest is as is; apply_<category> draws signs and directions. Never in training.
 NOISE_KINDS = ("gaussian", "blur", "motion", "fog", "salt_pepper", "contrast")
 PERTURBATIONS = {
     # third-person camera only: orbit about the look-at point (offsets with random sign)
@@ -121,25 +110,21 @@ PERTURBATIONS = {
                      ((0.02, 0.03), 0.0), ((0.05, 0.06), 0.0), ((0.08, 0.09), 0.0),
                      ((0.11, 0.12), 0.5), ((0.14, 0.15), 1.0)),
     # held-out phrasings; {other1}/{other2} are the two cubes not named
-    "language": (
-        {"template": ("transfer the {color} cube to the plate",
-                      "set the {color} cube down on the plate",
-                      "grab the {color} cube and drop it on the plate"), "color_words": None},
-        {"template": ("put the {color} block on the dish",
-                      "place the {color} box onto the dish",
-                      "move the {color} block to the platter"),
-         "color_words": {"red": "crimson", "green": "emerald", "blue": "azure"}},
-        {"template": ("could you please put the {color} cube on the plate?",
-                      "would you mind placing the {color} cube on the plate",
-                      "i would like the {color} cube to end up on the plate"), "color_words": None},
-        {"template": ("onto the round white plate, place the small {color} cube",
-                      "the plate is empty; the {color} cube belongs on it",
-                      "of the cubes, take the {color} one to the plate"), "color_words": None},
-        {"template": ("leave {other1} and {other2}; the {color} cube goes on the plate",
-                      "okay, not the {other1} one: the {color} cube goes on the plate",
-                      "the {other1} and {other2} cubes stay; the plate needs the {color} cube"),
-         "color_words": None},
-    ),
+    "language": _levels(("template", "color_words"),
+        (("transfer the {color} cube to the plate", "set the {color} cube down on the plate",
+          "grab the {color} cube and drop it on the plate"), None),
+        (("put the {color} block on the dish", "place the {color} box onto the dish",
+          "move the {color} block to the platter"),
+         {"red": "crimson", "green": "emerald", "blue": "azure"}),
+        (("could you please put the {color} cube on the plate?",
+          "would you mind placing the {color} cube on the plate",
+          "i would like the {color} cube to end up on the plate"), None),
+        (("onto the round white plate, place the small {color} cube",
+          "the plate is empty; the {color} cube belongs on it",
+          "of the cubes, take the {color} one to the plate"), None),
+        (("leave {other1} and {other2}; the {color} cube goes on the plate",
+          "okay, not the {other1} one: the {color} cube goes on the plate",
+          "the {other1} and {other2} cubes stay; the plate needs the {color} cube"), None)),
     # directional light intensity, tilt of its direction, colour tint, headlight ambient
     "light": _levels(("intensity", "tilt_deg", "tint", "ambient"),
                      ((0.8, 1.2), (5, 15), (0.0, 0.08), (0.9, 1.1)),
@@ -155,10 +140,8 @@ PERTURBATIONS = {
         {"table": ("checker_wood", "speckle_slate", "grid_cream"),
          "floor": ("checker_dark", "speckle_sand")},
         {"table": ("checker_red_green", "checker_blue_white", "speckle_red"),
-         "floor": ("checker_red_green", "checker_blue_white")},
-    ),
-    # one corruption of the third-person image per episode, at this level's severity for its kind;
-    # gaussian std and brightness in 0..255 units, blur and motion in pixels at 64 px
+         "floor": ("checker_red_green", "checker_blue_white")}),
+    # one agentview corruption an episode, kind drawn (std, brightness: 0..255; blur, motion: px)
     "noise": _levels(("kind", "gaussian_std", "blur_sigma", "motion_px", "fog", "salt_pepper",
                       "contrast", "brightness", "proprio_std"),
                      (NOISE_KINDS, 5, 0.5, 2, 0.15, 0.01, 0.85, 10, 0.0),
@@ -179,16 +162,13 @@ def instruction_words(text: str) -> list:
 
 
 def _format_instruction(template, target, color_words=None):
-    """The one place a template becomes an instruction: {color} names the target (through
-    `color_words` if given), {other1}/{other2} the other two cubes in COLORS order."""
-    others = [c for c in COLORS if c != target]
-    color = (color_words or {}).get(target, target)
-    return template.format(color=color, other1=others[0], other2=others[1])
+    """The one place a template becomes an instruction; {other1}, {other2}: the cubes not named."""
+    others = dict(zip(("other1", "other2"), (c for c in COLORS if c != target)))
+    return template.format(color=(color_words or {}).get(target, target), **others)
 
 
 def all_instructions(level=None) -> list:
-    """Every instruction `reset` can write at a "language" level: 0 the training templates, 1..5
-    the perturbation's, None all six; each template for each target colour."""
+    """Every instruction `reset` can write at a "language" level (0: training's; None: all six)."""
     if level is None:
         return [text for lv in range(6) for text in all_instructions(lv)]
     _check(_is_int(level) and 0 <= level <= 5, f"level={level!r}: expected an integer 0..5 "
@@ -198,7 +178,7 @@ def all_instructions(level=None) -> list:
             for t in row["template"] for c in COLORS]
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class SimConfig:
     # --- observations and episodes ---
     image_size: int = 64  # both cameras, square
@@ -229,7 +209,6 @@ class SimConfig:
         for name in ("home", "camera_lookat"):
             _check(np.shape(v := getattr(self, name)) == (3,),
                    f"{name}={v!r}: expected an (x, y, z) triple in m")
-
         _check(16 <= self.image_size <= 512, f"image_size={self.image_size}: use 16..512 pixels")
         _check(self.max_steps >= 1, f"max_steps={self.max_steps}: use at least 1")
         _check(self.timestep > 0,
@@ -252,16 +231,11 @@ class SimConfig:
         for name in ("gap_m", "home_jitter_m"):
             _check((v := getattr(self, name)) >= 0, f"{name}={v}: expected >= 0 m")
 
-    @property
-    def substeps(self) -> int:
-        return int(np.rint(1.0 / (self.control_hz * self.timestep)))
-
 
 def action_to_ee_target(mocap_pos, ee_pos, action, cfg):
-    """The one place where an action becomes a motion target: (mocap xyz, grip closed bool).
-    The target accumulates the deltas (a zero action holds position, even under load), stays
-    within `max_lead_m` of the hand (a blocked hand cannot wind up a large force) and inside the
-    workspace, whose floor keeps the fingertips just above the table."""
+    """The one place an action becomes a motion target: (mocap xyz, grip closed bool). Deltas
+    accumulate (a zero action holds position, even under load), within `max_lead_m` of the hand
+    (a blocked hand winds up no large force) and a workspace whose floor clears the table."""
     target = mocap_pos + cfg.max_delta_m * action[:3]
     lead = target - ee_pos
     dist = np.linalg.norm(lead)
@@ -285,15 +259,12 @@ def _orbit_camera(lookat, distance, azimuth_deg, elevation_deg):
 
 
 def _scene_xml(cfg):
-    """The MJCF model. Held-out background materials are defined here (textures load when a
-    renderer is created) and swapped in through `geom_matid`."""
-    hx, hy, hz = cfg.home
-    s = cfg.image_size
-    cubes = "\n".join(
-        f'    <body name="cube_{c}" pos="0 0 -0.3"><freejoint/>'
-        f'<geom name="cube_{c}" type="box" size="{CUBE_HALF} {CUBE_HALF} {CUBE_HALF}" '
-        f'mass="{CUBE_MASS}" rgba="{" ".join(map(str, RGBA[c]))}" class="grippy"/></body>'
-        for c in COLORS + DISTRACTOR_COLORS)
+    """The MJCF model, with the held-out background materials that `apply_background` swaps in."""
+    home, buffer = "{} {} {}".format(*cfg.home), max(cfg.image_size, 128)  # offscreen buffer, px
+    cubes = "\n".join(f'    <body name="cube_{c}" pos="0 0 -0.3"><freejoint/><geom name="cube_{c}" '
+                      f'type="box" size="{CUBE_HALF} {CUBE_HALF} {CUBE_HALF}" mass="{CUBE_MASS}" '
+                      f'rgba="{" ".join(map(str, RGBA[c]))}" class="grippy"/></body>'
+                      for c in COLORS + DISTRACTOR_COLORS)
     return f"""
 <mujoco model="lira_pick_place">
   <compiler angle="radian" autolimits="true"/>
@@ -303,7 +274,7 @@ def _scene_xml(cfg):
     <quality shadowsize="0" offsamples="0"/>
     <headlight ambient="0.4 0.4 0.4" diffuse="0.3 0.3 0.3" specular="0 0 0"/>
     <map znear="0.005" zfar="10"/>
-    <global offwidth="{max(s, 128)}" offheight="{max(s, 128)}"/>
+    <global offwidth="{buffer}" offheight="{buffer}"/>
   </visual>
   <default>
     <geom solref="0.005 1"/>
@@ -342,8 +313,8 @@ def _scene_xml(cfg):
     <body name="plate" mocap="true" pos="0 0 0">
       <geom name="plate" type="cylinder" size="{PLATE_RADIUS} {PLATE_HALF_HEIGHT}" pos="0 0 {PLATE_HALF_HEIGHT}" rgba="0.95 0.95 0.95 1"/>
     </body>
-    <body name="hand_target" mocap="true" pos="{hx} {hy} {hz}"/>
-    <body name="hand" pos="{hx} {hy} {hz}" gravcomp="1">
+    <body name="hand_target" mocap="true" pos="{home}"/>
+    <body name="hand" pos="{home}" gravcomp="1">
       <freejoint/>
       <geom name="palm" type="box" size="0.016 0.055 0.01" pos="0 0 0.055" mass="0.3" rgba="0.2 0.2 0.22 1"/>
       <geom name="wrist_stub" type="cylinder" size="0.012 0.03" pos="0 0 0.095" mass="0.05" rgba="0.2 0.2 0.22 1"/>
@@ -370,9 +341,7 @@ def _scene_xml(cfg):
 </mujoco>"""
 
 
-# ---------------------------------------------------------------------------------------------
-# Scene sampling: a scene is a plain dict, which perturbations edit before it is written.
-# ---------------------------------------------------------------------------------------------
+# --- Scene sampling: a scene is a plain dict, which perturbations edit before it is written --
 def _place(rng, radii, outside, inner, outer, gap, tries=2000):
     """Non-overlapping xy centres for discs of `radii`; those flagged `outside` lie beyond the
     training square `inner` (all within `outer`). Rejection sampling, restarted when stuck."""
@@ -409,15 +378,11 @@ def _layout(rng, cfg, n_distractors=0, same_color_shape=False, tight=False, outs
 
 def _sample_setting(spec, rng):
     """One draw from a row of PERTURBATIONS (see the table's header comment)."""
-    setting = {}
-    for key, value in spec.items():
+    def draw(value):
         if isinstance(value, tuple) and all(isinstance(v, str) for v in value):
-            setting[key] = value[rng.integers(len(value))]
-        elif isinstance(value, tuple) and len(value) == 2:
-            setting[key] = float(rng.uniform(*value))
-        else:
-            setting[key] = value
-    return setting
+            return value[rng.integers(len(value))]
+        return float(rng.uniform(*value)) if isinstance(value, tuple) and len(value) == 2 else value
+    return {key: draw(value) for key, value in spec.items()}
 
 
 def _random_unit(rng):
@@ -439,8 +404,7 @@ def apply_camera(env, scene, s, rng):
 
 def apply_robot(env, scene, s, rng):
     direction = _random_unit(rng)
-    # mostly sideways or up: the start stays clear of the cubes
-    direction[2] = abs(direction[2]) * rng.choice([-0.5, 1.0])
+    direction[2] = abs(direction[2]) * rng.choice([-0.5, 1.0])  # more up than down: clear of cubes
     start = scene["hand"] + s["offset_m"] * direction / np.linalg.norm(direction)
     scene["hand"] = np.clip(start, [-0.2, -0.2, 0.09], [0.2, 0.2, 0.28])
     scene["grip_start"] = s["grip_start"]
@@ -469,12 +433,11 @@ def apply_light(env, scene, s, rng):
 def apply_background(env, scene, s, rng):
     m = env.model
     for geom, choice in (("table", s["table"]), ("floor", s["floor"])):
-        if choice == "nominal":
-            continue
         if choice == "shift":
             m.mat_rgba[m.material("bg_shift").id, :3] = np.clip(
                 np.array(TABLE_GREY[:3]) + s["shift"] * _random_unit(rng), 0, 1)
-        m.geom_matid[m.geom(geom).id] = m.material(f"bg_{choice}").id
+        if choice != "nominal":
+            m.geom_matid[m.geom(geom).id] = m.material(f"bg_{choice}").id
 
 
 def apply_noise(env, scene, s, rng):
@@ -491,11 +454,9 @@ APPLY = {c: globals()[f"apply_{c}"] for c in CATEGORIES}  # category -> apply_<c
 
 
 def corrupt(img, s, kind, rng, direction=(0, 1)):
-    """The noise category's image corruption `kind` at severity `s` (a sampled level), numpy
-    only, uint8 (S, S, 3) in and out; motion blurs along direction (drow, dcol)."""
-    scale = img.shape[0] / 64.0  # pixel sizes in the table are at 64 px
-    x = img.astype(np.float32)
-    h, w = img.shape[:2]
+    """The noise category's corruption `kind` at severity `s`: uint8 (S, S, 3) in and out."""
+    x, (h, w) = img.astype(np.float32), img.shape[:2]
+    scale = h / 64.0  # pixel sizes in the table are at 64 px
     if kind == "gaussian":
         x = x + rng.normal(0, s["gaussian_std"], size=x.shape)
     elif kind == "blur":  # separable: along rows, then columns, edges repeated
@@ -506,15 +467,15 @@ def corrupt(img, s, kind, rng, direction=(0, 1)):
         for axis, n in ((0, h), (1, w)):
             padded = np.pad(x, [(r, r) if a == axis else (0, 0) for a in range(3)], mode="edge")
             x = sum(k[i] * np.take(padded, np.arange(i, i + n), axis=axis) for i in range(len(k)))
-    elif kind == "motion":  # the mean of n copies shifted along direction
+    elif kind == "motion":  # the mean of n copies shifted along direction (drow, dcol)
         n = max(2, int(np.rint(s["motion_px"] * scale)))
         padded, (dr, dc) = np.pad(x, ((n, n), (n, n), (0, 0)), mode="edge"), direction
         x = sum(padded[n + i * dr:n + i * dr + h, n + i * dc:n + i * dc + w] for i in range(n)) / n
     elif kind == "fog":  # denser towards the top of the picture (the far side)
-        a = s["fog"] * np.linspace(1.0, 0.5, img.shape[0], dtype=np.float32)[:, None, None]
+        a = s["fog"] * np.linspace(1.0, 0.5, h, dtype=np.float32)[:, None, None]
         x = x * (1 - a) + 200.0 * a
     elif kind == "salt_pepper":
-        u = rng.uniform(size=img.shape[:2])
+        u = rng.uniform(size=(h, w))
         x[u < s["salt_pepper"] / 2] = 0
         x[u > 1 - s["salt_pepper"] / 2] = 255
     elif kind == "contrast":
@@ -524,13 +485,10 @@ def corrupt(img, s, kind, rng, direction=(0, 1)):
     return np.clip(x + 0.5, 0, 255).astype(np.uint8)
 
 
-# ---------------------------------------------------------------------------------------------
-# The environment and its spaces
-# ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
+# --- The environment and its spaces ----------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
 class Box:
-    """gymnasium.spaces.Box's fields without gymnasium: `gymnasium.spaces.Box(s.low, s.high,
-    s.shape, s.dtype)` builds the real one from it."""
+    """gymnasium.spaces.Box's fields: gymnasium.spaces.Box(s.low, s.high, s.shape, s.dtype)."""
     low: object  # scalar or array of `shape`
     high: object
     shape: tuple
@@ -542,7 +500,7 @@ class Box:
                     and np.all(x >= self.low) and np.all(x <= self.high))
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class Text:
     """gymnasium.spaces.Text's role: a string of at most max_words words (instruction_words)."""
     max_words: int
@@ -559,17 +517,15 @@ class Dict(dict):
                 and all(s.contains(x[k]) for k, s in self.items()))
 
 
-# Bounds of proprio without proprio noise: the hand stays within the workspace's clip
-# (action_to_ee_target) widened by the mocap lead; the finger gap within its joint range.
+# Noise-free proprio bounds: the workspace clip (action_to_ee_target) plus the lead; finger range.
 PROPRIO_LOW = np.array([-0.28, -0.28, 0.0, -0.002], np.float32)
 PROPRIO_HIGH = np.array([0.28, 0.28, 0.33, 2 * FINGER_OPEN + 0.002], np.float32)
 
 
 class PickPlaceEnv:
-    """Gymnasium-shaped (without depending on gymnasium): reset(seed, options) -> (obs, info),
-    step(action) -> (obs, reward, terminated, truncated, info), observation_space and
-    action_space (Box, Text, Dict above). reset(seed=None) continues the env's own seed
-    generator (seeded by the last reset's seed, else from the OS), as gymnasium's envs do."""
+    """Gymnasium-shaped without gymnasium: reset(seed, options) -> (obs, info), step(action) ->
+    (obs, reward, terminated, truncated, info), observation_space, action_space. As in gymnasium,
+    reset(seed=None) continues a generator seeded by the last reset's seed (else by the OS)."""
 
     def __init__(self, cfg: SimConfig = SimConfig()):
         self.cfg = cfg
@@ -598,11 +554,10 @@ class PickPlaceEnv:
 
     def _perturbable(self) -> dict:
         """Views of everything in the model a perturbation may change, restored at every reset."""
-        m, sun = self.model, self.model.light("sun")
+        m, sun, head = self.model, self.model.light("sun"), self.model.vis.headlight
         return {"cam_pos": m.cam_pos, "cam_quat": m.cam_quat, "cam_fovy": m.cam_fovy,
                 "light_dir": sun.dir, "light_diffuse": sun.diffuse,
-                "headlight_diffuse": m.vis.headlight.diffuse,
-                "headlight_ambient": m.vis.headlight.ambient,
+                "headlight_diffuse": head.diffuse, "headlight_ambient": head.ambient,
                 "geom_matid": m.geom_matid, "mat_rgba": m.mat_rgba, "geom_rgba": m.geom_rgba}
 
     def reset(self, seed=None, options=None):
@@ -610,18 +565,15 @@ class PickPlaceEnv:
         self._done, self.target, self.instruction = True, None, None
         _check(options is None or isinstance(options, dict), f"options={options!r}: expected a "
                "dict such as {'perturbation': ('camera', 3)}, or None")
-        options = dict(options or {})
-        unknown = sorted(set(options) - {"perturbation", "target"})
-        _check(not unknown,
+        options = options or {}
+        _check(not (unknown := sorted(set(options) - {"perturbation", "target"})),
                f"unknown reset options {unknown}: valid keys are 'perturbation', 'target'")
         if seed is None:  # gymnasium's rule: continue the generator the last seed started
-            if self._seed_rng is None:
-                self._seed_rng = np.random.default_rng()
+            self._seed_rng = self._seed_rng or np.random.default_rng()
             seed = int(self._seed_rng.integers(2**31))
         else:
             _check(_is_int(seed) and seed >= 0, f"seed={seed!r}: expected an integer >= 0, "
                    "or None for the next of the env's own")
-
             seed = int(seed)
             self._seed_rng = np.random.default_rng(seed)
         category, level = None, 0
@@ -635,8 +587,7 @@ class PickPlaceEnv:
             _check(_is_int(level) and 1 <= level <= 5,
                    f"perturbation level {level!r}: use an integer 1..5")
             level = int(level)
-        target = options.get("target")
-        _check(target is None or target in COLORS,
+        _check((target := options.get("target")) is None or target in COLORS,
                f"unknown target colour {target!r}: use one of {COLORS}")
 
         m, d, cfg = self.model, self.data, self.cfg
@@ -646,13 +597,11 @@ class PickPlaceEnv:
         # the nominal scene from the seed; a perturbation draws from its own stream
         rng = np.random.default_rng(seed)
         jitter = rng.uniform(-cfg.home_jitter_m, cfg.home_jitter_m, size=3)
-        scene = {"hand": np.array(cfg.home) + jitter, "grip_start": 0.0,
-                 "target": COLORS[rng.integers(len(COLORS))],
+        scene = {"hand": np.array(cfg.home) + jitter, "target": COLORS[rng.integers(len(COLORS))],
                  "template": TRAIN_TEMPLATES[rng.integers(len(TRAIN_TEMPLATES))],
-                 "color_words": None, "objects": _layout(rng, cfg)}
+                 "color_words": None, "objects": _layout(rng, cfg), "grip_start": 0.0}
         if target is not None:  # drawn all the same, so the rest of the scene is the seed's
             scene["target"] = target
-        self._noise_rng = np.random.default_rng([seed, 7919])
         if category is not None:  # its own stream, which the noise category's draws continue
             prng = np.random.default_rng([seed, 1 + CATEGORIES.index(category), level])
             setting = _sample_setting(PERTURBATIONS[category][level - 1], prng)
@@ -661,8 +610,7 @@ class PickPlaceEnv:
         target = scene["target"]
         m.geom_rgba[m.geom("cylinder").id] = RGBA[target]  # the same-colour other-shape distractor
 
-        # write the scene into a fully reset mjData
-        mujoco.mj_resetData(m, d)
+        mujoco.mj_resetData(m, d)  # then the scene, written into it
         objects = scene["objects"]
         d.mocap_pos[self._plate_mocap] = (*objects["plate"][:2], 0.0)
         for i, name in enumerate(self._objects):
@@ -675,16 +623,14 @@ class PickPlaceEnv:
             geom = m.geom(name).id
             m.geom_contype[geom] = m.geom_conaffinity[geom] = int(name in objects)
             m.body_gravcomp[m.body(name).id] = float(name not in objects)
-        d.qpos[self._hand_qadr:self._hand_qadr + 3] = scene["hand"]
-        d.mocap_pos[self._hand_mocap] = scene["hand"]
+        d.qpos[self._hand_qadr:self._hand_qadr + 3] = d.mocap_pos[self._hand_mocap] = scene["hand"]
         d.qpos[self._finger_qadr] = FINGER_OPEN * (1.0 - scene["grip_start"])
         self._grip_closed = scene["grip_start"] >= 1.0
         d.ctrl[:] = 0.0 if self._grip_closed else FINGER_OPEN
         mujoco.mj_forward(m, d)
 
         self.seed, self.t, self._done = seed, 0, False
-        self.perturbation = (category, level) if category else None
-        self.target = target
+        self.target, self.perturbation = target, (category, level) if category else None
         self.instruction = _format_instruction(scene["template"], target, scene["color_words"])
         return self._observe(), self._info(False)
 
@@ -693,19 +639,15 @@ class PickPlaceEnv:
         if self._done:
             raise RuntimeError("step() called after the episode ended: call reset() first")
         action = np.asarray(action, dtype=np.float64)
-        if action.shape != (ACTION_DIM,):
-            raise ValueError(f"action must have shape ({ACTION_DIM},) = [dx, dy, dz, grip], "
-                             f"got shape {action.shape}")
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"action of shape ({ACTION_DIM},) must be finite, "
-                             f"got {action.tolist()}")
+        _check(action.shape == (ACTION_DIM,), f"action must have shape ({ACTION_DIM},) = "
+               f"[dx, dy, dz, grip], got shape {action.shape}")
+        _check(np.all(np.isfinite(action)),
+               f"action of shape ({ACTION_DIM},) must be finite, got {action.tolist()}")
         d = self.data
-        target, self._grip_closed = action_to_ee_target(
-            d.mocap_pos[self._hand_mocap].copy(), self.ee_pos(), np.clip(action, -1.0, 1.0),
-            self.cfg)
-        d.mocap_pos[self._hand_mocap] = target
+        d.mocap_pos[self._hand_mocap], self._grip_closed = action_to_ee_target(
+            d.mocap_pos[self._hand_mocap].copy(), self.ee_pos(), np.clip(action, -1, 1), self.cfg)
         d.ctrl[:] = 0.0 if self._grip_closed else FINGER_OPEN
-        mujoco.mj_step(self.model, d, nstep=self.cfg.substeps)
+        mujoco.mj_step(self.model, d, nstep=round(1 / (self.cfg.control_hz * self.cfg.timestep)))
         self.t += 1
         success = self.is_success()
         truncated = self.t >= self.cfg.max_steps and not success
@@ -719,7 +661,6 @@ class PickPlaceEnv:
             self._renderer = None
 
     def _require_episode(self):
-        """Before the first reset, or after a failed one, there is no scene to read or step."""
         if self.target is None:
             raise RuntimeError("no episode in progress (none yet, or the last reset failed): "
                                "call reset() first")
@@ -808,10 +749,7 @@ class PickPlaceEnv:
                 "perturbation": self.perturbation}
 
 
-# ---------------------------------------------------------------------------------------------
-# Scripted expert: stateless, so it re-plans from whatever happened (a miss, a drop, a closed
-# gripper at start) on every step. Acts on privileged state and the true gripper state.
-# ---------------------------------------------------------------------------------------------
+# --- Scripted expert: stateless, on privileged state; it re-plans from whatever happened -------
 TRAVEL_Z = 0.10  # grasp-point height for moving sideways (held cube clears the others)
 FINGER_HALF_WIDTH = 0.01  # finger pads span +-1 cm along x around the grasp point
 GRIP_MARGIN = 0.003  # slack kept on every gate below (finger compliance, a cube nudged closing)
@@ -820,19 +758,11 @@ DESCEND_RADIUS = 0.02  # xy error (m) under which the hand descends; it keeps ce
 RELEASE_RADIUS = PLATE_RADIUS - 0.01 - CUBE_HALF - GRIP_MARGIN
 
 
-def cube_half_extent(env, color=None) -> float:
-    """Half-size (m) of the cube's footprint along the world axes: CUBE_HALF (|cos yaw| +
-    |sin yaw|), 2 cm at yaw 0 up to 2.8 cm at 45 deg."""
-    w, _, _, z = env.data.xquat[env.model.body(f"cube_{color or env.target}").id]
-    yaw = 2 * np.arctan2(z, w)
-    return CUBE_HALF * (abs(np.cos(yaw)) + abs(np.sin(yaw)))
-
-
 def grasp_ready(env, cube, hand) -> bool:
-    """The geometry says the open fingers will take the cube when they close: it fits between
-    them along y (open faces at +-FINGER_OPEN), the pads cover it along x, and the pads reach
-    its middle in height."""
-    half = cube_half_extent(env)
+    """Whether closing the open fingers takes the cube (it fits between them, the pads reach it)."""
+    w, _, _, z = env.data.xquat[env.model.body(f"cube_{env.target}").id]
+    yaw = 2 * np.arctan2(z, w)
+    half = CUBE_HALF * (abs(np.cos(yaw)) + abs(np.sin(yaw)))  # of its footprint: 2 to 2.8 cm
     e = np.abs(cube[:2] - hand[:2])
     return bool(e[1] + half < FINGER_OPEN - GRIP_MARGIN
                 and e[0] < half - FINGER_HALF_WIDTH + GRIP_MARGIN
@@ -840,17 +770,13 @@ def grasp_ready(env, cube, hand) -> bool:
 
 
 def expert_action(env) -> np.ndarray:
-    """float32 (4,): above the cube, down, close, lift, above the plate, down, open, retreat.
-
-    Its gates come from the geometry (`grasp_ready`, RELEASE_RADIUS), not from a tolerance of
-    millimetres: a policy that imitates it with a position estimate 1-2 cm off still closes and
-    releases. On the way down it keeps centring, so its own demos stay near the middle."""
-    priv = env.privileged_state().astype(np.float64)
-    cube, plate = priv[:3], priv[3:]
+    """float32 (4,): above the cube, down, close, lift, above the plate, down, open, retreat. Its
+    gates come from geometry (`grasp_ready`, RELEASE_RADIUS), not mm: a policy imitating it with a
+    position estimate 1-2 cm off still closes and releases."""
+    cube, plate = np.split(env.privileged_state().astype(np.float64), 2)  # (3,) each
     hand, gap = env.ee_pos(), env.finger_gap()
-    close = False
-    if env.grasped():
-        close = True
+    close = env.grasped()  # holding the cube: keep it closed unless releasing it below
+    if close:
         err = np.linalg.norm(plate[:2] - hand[:2])
         place_z = plate[2] + CUBE_HALF + 0.004
         if err > RELEASE_RADIUS:
@@ -878,23 +804,19 @@ def expert_action(env) -> np.ndarray:
 
 
 def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
-    """Closed-loop episodes of any policy, one per seed, len(envs) at a time in lockstep.
-
-    policy: any object with reset(n), called at the start of each wave of n episodes, and
-    select_actions(observations, slots) -> actions (len(slots), ACTION_DIM), one for each live
-    env (slot j = envs[j]), called every step (`lira.LiraPolicy` keeps a chunk queue per slot).
-    options_for(seed, env) -> reset options or None; progress(done, successes) after each wave.
-    Returns {"success_rate", "n_success", "n_episodes", "mean_length", "failures_by_stage",
-    "episodes": one dict per seed, "clips": with record, the frames of a success and a failure}.
-    """
+    """Closed-loop episodes of any policy, one per seed, len(envs) at a time in lockstep. policy:
+    reset(n) at the start of each wave of n episodes, then every step select_actions(observations,
+    slots) -> actions (len(slots), ACTION_DIM) for the live envs (slot j = envs[j]).
+    options_for(seed, env) -> reset options; progress(done, successes) after each wave. Returns
+    {"success_rate", "n_success", "n_episodes", "mean_length", "failures_by_stage", "episodes": a
+    dict per seed, "clips": with record, a success's and a failure's frames}."""
     results, clips = [], {}
     for w0 in range(0, len(seeds), len(envs)):
         wave = [int(s) for s in seeds[w0:w0 + len(envs)]]
-        resets = [env.reset(seed=s, options=options_for(s, env) if options_for else None)
-                  for env, s in zip(envs, wave)]
-        obs, infos = [o for o, _ in resets], [i for _, i in resets]
+        obs = [env.reset(seed=s, options=options_for(s, env) if options_for else None)[0]
+               for env, s in zip(envs, wave)]
         n = len(wave)
-        frames, done, steps, best = [[] for _ in range(n)], [None] * n, [0] * n, [0] * n
+        frames, done, best, infos = [[] for _ in range(n)], [None] * n, [0] * n, [None] * n
         policy.reset(n)
         while any(d is None for d in done):
             live = [j for j in range(n) if done[j] is None]
@@ -903,17 +825,16 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
                 if record:
                     frames[j].append(np.concatenate([obs[j]["agentview"], obs[j]["wrist"]], 1))
                 obs[j], _, terminated, truncated, infos[j] = envs[j].step(action)
-                steps[j] += 1
                 best[j] = max(best[j], STAGES.index(infos[j]["stage"]))
                 if terminated or truncated:
-                    done[j] = bool(infos[j]["is_success"])
-                    cubes, hand = envs[j].cube_positions(), envs[j].ee_pos()
-                    infos[j]["nearest"] = min(cubes, key=lambda c: np.linalg.norm(cubes[c] - hand))
-        for j, seed in enumerate(wave):
-            results.append({"seed": seed, "success": done[j], "steps": steps[j],
-                            "instruction": obs[j]["instruction"], "target": infos[j]["target"],
+                    done[j] = bool(terminated)
+        for j, (env, seed) in enumerate(zip(envs, wave)):  # each env still holds its last state
+            cubes, hand = env.cube_positions(), env.ee_pos()
+            nearest = min(cubes, key=lambda c: np.linalg.norm(cubes[c] - hand))
+            results.append({"seed": seed, "success": done[j], "steps": env.t,
+                            "instruction": env.instruction, "target": env.target,
                             "best_stage": STAGES[best[j]], "final_stage": infos[j]["stage"],
-                            "nearest_cube_at_end": infos[j]["nearest"]})
+                            "nearest_cube_at_end": nearest})
             if record and (kind := "success" if done[j] else "failure") not in clips:
                 clips[kind] = (frames[j], obs[j]["instruction"])
         if progress is not None:
@@ -941,12 +862,10 @@ def _run_episodes(args):
             executed = clean.copy()
             if noise > 0:
                 executed[:3] = np.clip(clean[:3] + noise_rng.normal(0, noise, size=3), -1, 1)
-            for k in images + ["proprio"]:
-                record[k].append(obs[k])
-            record["actions"].append(clean)
-            record["executed"].append(executed)
-            record["privileged"].append(info["privileged"])
-            record["cubes"].append(np.concatenate([env.cube_positions()[c] for c in COLORS]))
+            now = {**obs, "actions": clean, "executed": executed, "privileged": info["privileged"],
+                   "cubes": np.concatenate([env.cube_positions()[c] for c in COLORS])}
+            for k, frames in record.items():
+                frames.append(now[k])
             obs, _, terminated, truncated, info = env.step(executed)
         episode = {"seed": seed, "instruction": env.instruction, "target": env.target}
         for k, v in record.items():
@@ -957,26 +876,22 @@ def _run_episodes(args):
 
 
 def collect_demos(n, seed, cfg=SimConfig(), noise=0.0, workers=1, progress=None, options=None):
-    """n expert episodes, ended at success or max_steps; episode j uses seed + j (the same for
-    any number of workers). Each: {"seed", "instruction", "target", "agentview" and "wrist"
-    uint8 (T,S,S,3) (not with cfg.render=False), "proprio" float32 (T,PROPRIO_DIM), "actions"
-    float32 (T,4) the clean expert label at each visited state, "executed" float32 (T,4) what
-    was run (clean xyz + N(0, noise), clipped: DART-style), "privileged" float32 (T,6), "cubes"
-    float32 (T,9) the red, green and blue cube centres (m), "success" bool, "length" int}.
-    progress(done, total) if given; options go to every reset, e.g. {"perturbation": ("layout", 5)}.
-    """
+    """n expert episodes, ended at success or max_steps; episode j uses seed + j, for any number
+    of workers. Each: {"seed", "instruction", "target", "agentview" and "wrist" uint8 (T,S,S,3)
+    (not with cfg.render=False), "proprio" float32 (T,PROPRIO_DIM), "actions" float32 (T,4) the
+    clean expert label at each visited state, "executed" float32 (T,4) what ran (clean xyz +
+    N(0, noise), clipped: DART-style), "privileged" float32 (T,6), "cubes" float32 (T,9) the red,
+    green, blue cube centres (m), "success", "length"}. progress(done, total); options: reset's."""
     _check(_is_int(n) and n >= 0, f"n={n!r}: expected a number of episodes >= 0")
     _check(noise >= 0, f"noise={noise}: expected an action noise std >= 0")
     seeds = [seed + j for j in range(n)]
     chunk = max(1, min(25, n // (4 * max(1, workers))))  # a few chunks per worker, for progress
     jobs = [(seeds[i:i + chunk], cfg, noise, options) for i in range(0, n, chunk)]
-    pool = None
-    if workers > 1:  # spawn: a forked child would inherit the parent's GL contexts. Workers leave
-        # Ctrl-C to this process, which terminates them (one killed by it would lose its task,
-        # and the pool would wait for that task forever).
+    episodes, pool = [], None
+    if workers > 1:  # spawn: a fork would inherit the parent's GL contexts. Workers leave Ctrl-C
+        # to this process, which terminates them (a pool would wait forever on a killed one's task).
         pool = multiprocessing.get_context("spawn").Pool(
             workers, initializer=signal.signal, initargs=(signal.SIGINT, signal.SIG_IGN))
-    episodes = []
     try:
         for batch in (map if pool is None else pool.imap)(_run_episodes, jobs):
             episodes.extend(batch)
@@ -993,19 +908,12 @@ def collect_demos(n, seed, cfg=SimConfig(), noise=0.0, workers=1, progress=None,
     return episodes
 
 
-# ---------------------------------------------------------------------------------------------
-# Demos on disk: a cache named by everything that decides the demos, shared by runs side by side
-# ---------------------------------------------------------------------------------------------
+# --- Demos on disk: a cache named by all that decides them, shared by runs side by side ------
 DEMO_KEYS = ("agentview", "wrist", "proprio", "actions", "privileged", "cubes")  # one row a frame
 
 
-class DamagedCache(ValueError):
-    """A demo cache that cannot be read: it is deleted and collected again."""
-
-
 def demo_cache_path(cache_dir, cfg, seed, n, noise):
-    """A cache file named by a hash of everything that determines the demos, this file's
-    source included (so a changed sim.py never reads stale demos)."""
+    """A file named by a hash of all that decides the demos, sim.py's source included."""
     with open(__file__, "rb") as f:
         source = hashlib.sha256(f.read()).hexdigest()
     key = json.dumps({"sim": dataclasses.asdict(cfg), "seeds": [seed, n], "noise": noise,
@@ -1014,10 +922,9 @@ def demo_cache_path(cache_dir, cfg, seed, n, noise):
 
 
 def cached_demos(n, seed, cfg, noise, workers, cache_dir, progress=None, log=print):
-    """collect_demos(n, seed, cfg, noise, workers) flattened into frames (DEMO_KEYS, then per
-    episode "lengths", "success", "instructions", "seeds"; failed episodes dropped) and its
-    "cache" path. Read from the cache, or collected once under a lock while other processes
-    wait; a damaged cache is deleted and collected again."""
+    """collect_demos(n, seed, cfg, noise, workers) without its failed episodes, flattened into
+    frames (DEMO_KEYS; per episode "lengths", "success", "instructions", "seeds"), and "cache":
+    its path. Collected once under a lock while other processes wait; a damaged cache again."""
     path = demo_cache_path(cache_dir, cfg, seed, n, noise)
     if not os.path.exists(path) and (lock := claim_collection(path, log)) is not None:
         try:
@@ -1026,13 +933,23 @@ def cached_demos(n, seed, cfg, noise, workers, cache_dir, progress=None, log=pri
             for key, name in (("lengths", "length"), ("success", "success"),
                               ("instructions", "instruction"), ("seeds", "seed")):
                 flat[key] = np.array([e[name] for e in episodes])
-            write_atomic(path, lambda tmp: _savez(tmp, flat), "the demo cache")
+            def save(tmp):
+                with open(tmp, "wb") as f:  # a file object: np.savez would add ".npz" to a name
+                    np.savez(f, **flat)
+            write_atomic(path, save, "the demo cache")
         finally:
             lock.release()
     try:
-        demos = read_demo_cache(path)
-    except DamagedCache as e:
-        log(f"[demos] {e}: deleting it and collecting the demos again")
+        with np.load(path) as data:
+            demos = {k: data[k] for k in data.files}
+        count, frames = len(demos["lengths"]), int(demos["lengths"].sum())  # KeyError: one missing
+        if any(len(demos[k]) != (frames if k in DEMO_KEYS else count)
+               for k in (*DEMO_KEYS, "success", "instructions", "seeds")):
+            raise ValueError("array lengths disagree")
+    except Exception as e:  # noqa: BLE001 (any failure to read is damage: BadZipFile, KeyError...)
+        log(f"[demos] demo cache {path} is damaged ({type(e).__name__}: "
+            f"{str(e).splitlines()[0] if str(e) else 'unreadable'}): deleting it and collecting "
+            "the demos again")
         os.remove(path)
         return cached_demos(n, seed, cfg, noise, workers, cache_dir, progress, log)
     ok = demos["success"].astype(bool)  # the (rare) failed episodes would teach the failure
@@ -1040,15 +957,9 @@ def cached_demos(n, seed, cfg, noise, workers, cache_dir, progress=None, log=pri
     return {**{k: v[frame_ok if k in DEMO_KEYS else ok] for k, v in demos.items()}, "cache": path}
 
 
-def _savez(path, arrays):
-    with open(path, "wb") as f:  # a file object: np.savez would add ".npz" to a name
-        np.savez(f, **arrays)
-
-
 def write_atomic(path, write, what="file"):
-    """write(tmp) into a temp file beside path, then rename: a crash or a full disk loses
-    nothing (the file there before, if any, is intact). Temp files are <name>.<pid>.<random>.tmp;
-    a killed process's leftovers are removed, never a live one's."""
+    """write(tmp) into <name>.<pid>.<random>.tmp beside path, then rename: a crash or a full disk
+    loses nothing. A dead process's leftover temp files are removed, never a live one's."""
     directory, name = os.path.split(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
     for stale in os.listdir(directory):
@@ -1070,26 +981,8 @@ def write_atomic(path, write, what="file"):
             os.remove(tmp)
 
 
-def read_demo_cache(path):
-    """The arrays of a demo cache, or DamagedCache naming the file (truncated, not a zip,
-    missing arrays, or arrays of inconsistent lengths)."""
-    try:
-        with np.load(path) as data:
-            demos = {k: data[k] for k in data.files}
-        n, frames = len(demos["lengths"]), int(demos["lengths"].sum())  # KeyError: one is missing
-        if any(len(demos[k]) != (frames if k in DEMO_KEYS else n)
-               for k in (*DEMO_KEYS, "success", "instructions", "seeds")):
-            raise ValueError("array lengths disagree")
-    # any failure to read is damage: BadZipFile, EOFError, KeyError, OSError, zlib.error, ...
-    except Exception as e:  # noqa: BLE001
-        raise DamagedCache(f"demo cache {path} is damaged ({type(e).__name__}: "
-                           f"{str(e).splitlines()[0] if str(e) else 'unreadable'})") from None
-    return demos
-
-
 def pid_alive(pid):
-    """Whether a temp file's writer may still run (write_atomic leaves a live writer's file).
-    Windows has no cheap check (os.kill there would send a signal): every writer counts as live."""
+    """Whether process `pid` may still run; always on Windows (its os.kill would send a signal)."""
     if os.name != "posix":
         return True
     try:
@@ -1102,9 +995,8 @@ def pid_alive(pid):
 
 
 def try_lock(path):
-    """An acquired `filelock.FileLock` on `path`, or None when another process holds it. The
-    OS lock dies with its holder (a crash, SIGKILL), so no lock is ever stale; the empty file
-    stays. The demo cache uses it, train.py for its run folders, study.py for its runs."""
+    """An acquired `filelock.FileLock` on `path`, or None when another process holds it. The OS
+    lock dies with its holder (a crash, SIGKILL): none is ever stale. train.py, study.py use it."""
     lock = filelock.FileLock(path, timeout=0)
     with contextlib.suppress(filelock.Timeout):
         lock.acquire()
@@ -1112,10 +1004,8 @@ def try_lock(path):
     return None
 
 
-
 def claim_collection(path, log=print):
-    """The held lock path.lock when this process should collect the demos, or None once
-    another process has written them (this one waits for it meanwhile)."""
+    """The held path.lock when this process should collect the demos; None once another has."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     lock = try_lock(path + ".lock")
     if lock is None:
@@ -1128,36 +1018,30 @@ def claim_collection(path, log=print):
     return lock
 
 
-# ---------------------------------------------------------------------------------------------
-# The scenes of the pretraining questions (pretrain.py) and of the per-layer probe: seeds that
-# no demo or evaluation uses. The questions' words are the training instructions' and "where
-# does ... sit", so the language suite's words (held_out_words) stay unseen.
-# ---------------------------------------------------------------------------------------------
-VQA_SEED = 2_147_400_000  # scene seeds from here: above every demo seed (train.MAX_SEED) and eval seed
+# --- Scenes no demo or evaluation uses: the pretraining questions' (pretrain.py), the probe's ---
+# The questions use training words and "where does ... sit", so held_out_words stay unseen.
+VQA_SEED = 2_147_400_000  # scene seeds from here: above every demo (train.MAX_SEED) and eval seed
 VQA_HELD_OUT = 50_000  # held-out questions ask about scenes VQA_SEED + VQA_HELD_OUT + j (j < 1000)
 VQA_PROBE, VQA_PROBE_MAX = 60_000, 20_000  # train.layer_probe's scenes: VQA_SEED + VQA_PROBE + j
+
+
 def held_out_words() -> list:
     """The words of the language suite's instructions that no training instruction uses."""
     train = {w for t in all_instructions(0) for w in instruction_words(t)}
     return sorted({w for t in all_instructions() for w in instruction_words(t)} - train)
 
 
-# ---------------------------------------------------------------------------------------------
-# python sim.py: expert success per category, speed, and a picture of the suite
-# ---------------------------------------------------------------------------------------------
+# --- python sim.py: expert success per category, speed, and a picture of the suite -----------
 def build_parser():
     """python sim.py's flags: the report's own, then SimConfig's scalar fields (--image-size 96)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--episodes", type=int, default=50,
-                        help="expert episodes per condition (default 50)")
+    parser.add_argument("--episodes", type=int, default=50, help="per condition (default 50)")
     parser.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
-    parser.add_argument("--out", default="runs/sim",
-                        help="where the pictures go (default runs/sim)")
-    scalars = [f for f in dataclasses.fields(SimConfig) if f.type in (int, float, "int", "float")]
-    for f in scalars:
-        parser.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, default=f.default,
-                            type=int if f.type in (int, "int") else float,
-                            help=f"SimConfig.{f.name} (default {f.default})")
+    parser.add_argument("--out", default="runs/sim", help="for sim_grid.png (default runs/sim)")
+    for f in dataclasses.fields(SimConfig):
+        if f.type in (int, float):
+            parser.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=f.type,
+                                default=f.default, help=f"SimConfig.{f.name} (default {f.default})")
     return parser
 
 
@@ -1174,22 +1058,12 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     from PIL import Image, ImageDraw
 
-    print("instructions per language level (0 = training), counted by instruction_words; "
-          f"budget {MAX_INSTRUCTION_WORDS} words")
-    for level in range(6):
-        texts = all_instructions(level)
-        words = max(len(instruction_words(t)) for t in texts)
-        print(f"  level {level}  {len(set(texts)):3d} distinct  at most {words:2d} words")
-
-    print(f"expert success over {args.episodes} seeds from {args.seed} (render off; the expert "
-          "uses privileged state, so camera, language, light, background and noise cannot change "
-          "its physics)")
-    for name, perturbation in [("nominal", None)] + [(f"{c:<10} level 5", (c, 5))
-                                                     for c in CATEGORIES]:
+    print(f"expert success over {args.episodes} seeds from {args.seed} (render off)")
+    for name, perturbation in [("nominal", None)] + [(f"{c} 5", (c, 5)) for c in CATEGORIES]:
         eps = collect_demos(args.episodes, args.seed, dataclasses.replace(cfg, render=False),
                             options={"perturbation": perturbation})
-        rate, length = np.mean([e["success"] for e in eps]), np.mean([e["length"] for e in eps])
-        print(f"  {name:<18}  success {rate:6.1%}  mean length {length:5.1f}", flush=True)
+        print(f"  {name:<12}  success {np.mean([e['success'] for e in eps]):6.1%}  "
+              f"mean length {np.mean([e['length'] for e in eps]):5.1f}", flush=True)
 
     env, steps, elapsed, seed = PickPlaceEnv(dataclasses.replace(cfg, render=True)), 0, 0.0, 0
     while elapsed < 3.0:  # whole expert episodes; only env.step is timed
@@ -1199,34 +1073,22 @@ def main(argv=None):
             action, t0 = expert_action(env), time.perf_counter()
             done = any(env.step(action)[2:4])  # terminated or truncated
             elapsed, steps = elapsed + time.perf_counter() - t0, steps + 1
-    print(f"env steps/s with both {cfg.image_size} px renders, one process: {steps / elapsed:.0f}",
-          flush=True)
+    print(f"env steps/s with both {cfg.image_size} px renders, one process: {steps / elapsed:.0f}")
 
-    # the grid: (agentview | wrist) at twice the size after 6 expert steps, labelled, 5 a row
-    pair = lambda obs: Image.fromarray(np.concatenate([obs["agentview"], obs["wrist"]], axis=1))
+    # the grid, 5 a row: nominal, then each category at levels 3 and 5, after 6 expert steps
     conditions = [("nominal", None)] + [(f"{c} {lv}", (c, lv)) for c in CATEGORIES for lv in (3, 5)]
-    size, per_row = 2 * cfg.image_size, 5
-    tw, th = 2 * size + 6, size + 14 + 6
-    rows = (len(conditions) + per_row - 1) // per_row
-    grid = Image.new("RGB", (per_row * tw, rows * th), "white")
+    s = 2 * cfg.image_size  # a tile: its label over (agentview | wrist) at twice the size
+    grid = Image.new("RGB", (5 * (2 * s + 6), (len(conditions) + 4) // 5 * (s + 20)), "white")
     for i, (name, perturbation) in enumerate(conditions):
         obs, _ = env.reset(seed=args.seed, options={"perturbation": perturbation})
         for _ in range(6):
             obs, *_ = env.step(expert_action(env))
-        x, y = (i % per_row) * tw, (i // per_row) * th
+        x, y = i % 5 * (2 * s + 6), i // 5 * (s + 20)
         ImageDraw.Draw(grid).text((x + 2, y + 1), name, fill="black")
-        grid.paste(pair(obs).resize((2 * size, size), Image.NEAREST), (x, y + 14))
-        print(f"  {name:<14} {obs['instruction']}")
+        pair = np.concatenate([obs["agentview"], obs["wrist"]], axis=1).repeat(2, 0).repeat(2, 1)
+        grid.paste(Image.fromarray(pair), (x, y + 14))
     env.close()
     grid.save(path := os.path.join(args.out, "sim_grid.png"))
-    print(f"wrote {path} (agentview | wrist pairs, left to right, top to bottom in the order "
-          "above)")
-
-    env = PickPlaceEnv(
-dataclasses.replace(cfg, image_size=128, render=True))
-    obs, _ = env.reset(seed=args.seed)
-    env.close()
-    pair(obs).save(path := os.path.join(args.out, "sim_nominal_128.png"))
     print(f"wrote {path}")
 
 
