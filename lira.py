@@ -102,16 +102,18 @@ class LiraConfig:
             if f.type == "int" and (type(v) is not int or v < lo):
                 raise ValueError(f"{f.name}={v!r}: expected an integer >= {lo}")
         for bad, msg in (
-                (self.routing not in ROUTINGS, f"routing={self.routing!r}: expected one of {list(ROUTINGS)}"),
-                (self.bridge not in BRIDGE_FORMS, f"bridge={self.bridge!r}: expected one of {BRIDGE_FORMS}"),
+                (self.routing not in ROUTINGS, f"routing={self.routing!r}: expected one of "
+                 f"{list(ROUTINGS)}"),
+                (self.bridge not in BRIDGE_FORMS, f"bridge={self.bridge!r}: expected one of "
+                 f"{BRIDGE_FORMS}"),
                 (self.image_size % self.patch_size, f"image_size={self.image_size}: expected a "
                  f"multiple of patch_size={self.patch_size}"),
-                (self.patch_size % 2 ** len(c), f"patch_size={self.patch_size}: expected a multiple "
-                 f"of the stem's downsampling 2^{len(c)}"),
+                (self.patch_size % 2 ** len(c), f"patch_size={self.patch_size}: expected a "
+                 f"multiple of the stem's downsampling 2^{len(c)}"),
                 (self.width % self.heads or self.decoder_width % self.decoder_heads,
                  "width must be divisible by heads and decoder_width by decoder_heads"),
-                ((self.film or self.keypoints) and not c, "film and keypoints act on the conv stem: "
-                 "set stem_channels, or film=False and keypoints=0")):
+                ((self.film or self.keypoints) and not c, "film and keypoints act on the conv "
+                 "stem: set stem_channels, or film=False and keypoints=0")):
             if bad:
                 raise ValueError(msg)
 
@@ -663,7 +665,8 @@ def load_checkpoint(path: str, cfg: LiraConfig = None):
         raise ValueError(f"{path}: the checkpoint has no model config or weights: it is damaged")
     if set(saved) - set(names):
         raise ValueError(f"{path}: the checkpoint's config has unknown keys "
-                         f"{sorted(set(saved) - set(names))}: written by another version of lira.py")
+                         f"{sorted(set(saved) - set(names))}: written by another version of "
+                         f"lira.py")
     try:
         saved = LiraConfig(**saved)
     except (ValueError, TypeError) as e:

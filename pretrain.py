@@ -38,7 +38,7 @@ from train import TrainConfig, log
 QUESTION_TYPES = ("instruction", "cube", "plate")  # what a question asks the place of
 QUESTION_WORDS = ("where", "does", "sit")
 BIN_M = 0.01  # an answer is one bin per axis, 1 cm wide
-BINS = 33  # bins b = 0..32 per axis, centred at -0.16 + b * BIN_M: the region (+-0.12 m) and a margin
+BINS = 33  # bins 0..32 per axis, centred at -0.16 + b * BIN_M: the region (+-0.12 m), a margin
 
 
 def position_bins(xy) -> np.ndarray:
@@ -194,8 +194,10 @@ def question_accuracy(model: GroundingModel, demos: dict, n: int, seed: int, dev
         rows = np.array([k == kind for k, _, _ in qs])
         table[kind] = {"n": int(rows.sum()), "prior_cm": float(np.median(np.linalg.norm(
             truth[rows], axis=1)) * 100), "layers": [
-            {"median_cm": float(np.median(err[rows, l])), "within_1cm": float((err[rows, l] <= 1).mean()),
-             **({"wrong_cube": float((nearest[rows, l] != own[rows]).mean())} if kind != "plate" else {})}
+            {"median_cm": float(np.median(err[rows, l])),
+             "within_1cm": float((err[rows, l] <= 1).mean()),
+             **({"wrong_cube": float((nearest[rows, l] != own[rows]).mean())}
+                if kind != "plate" else {})}
             for l in range(err.shape[1])]}
     return table
 
@@ -256,9 +258,10 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
                      "pretrain_config": asdict(pcfg), "seed": tcfg.seed},
                     os.path.join(tcfg.out, "vlm.pt"))
         train.write_loss_curve(history, tcfg.out)
-        train.write_json({"accuracy": acc, "probe": probe, "pretrain_config": asdict(pcfg), "config": asdict(cfg),
-                    "seed": tcfg.seed, "train_s": time.perf_counter() - t0,
-                    "versions": train.versions()}, os.path.join(tcfg.out, "vqa.json"))
+        train.write_json({"accuracy": acc, "probe": probe, "pretrain_config": asdict(pcfg),
+                          "config": asdict(cfg), "seed": tcfg.seed,
+                          "train_s": time.perf_counter() - t0, "versions": train.versions()},
+                         os.path.join(tcfg.out, "vqa.json"))
         log(f"[pretrain] {tcfg.out}/vlm.pt written ({time.perf_counter() - t0:.0f}s of training)")
     return 0
 

@@ -85,7 +85,7 @@ class TrainConfig:
     weight_decay: float = _opt(0.01, "AdamW weight decay of the matrices", low=0)
     warmup: int = _opt(200, "linear warm-up steps, then cosine decay to lr/10", low=0)
     grad_clip: float = _opt(1.0, "gradient-norm clip (0 = off)", low=0)
-    aux_dim: int = _opt(12, "aux_head target size: the named cube and plate (0 = off; an aid)", low=0)
+    aux_dim: int = _opt(12, "aux_head target size: the named cube and plate (0 = off)", low=0)
     scene_dim: int = _opt(24, "scene_head target size: every object, from the keypoints (0 = off)",
                           low=0)
     aux_weight: float = _opt(1.0, "weight of the auxiliary L1 terms in the loss", low=0)
@@ -468,7 +468,7 @@ VLM_FIELDS = ("image_size", "patch_size", "stem_channels", "keypoints", "film",
 
 def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
     """The pretrained VLM that --vlm frozen, lora or full starts from (OUT/vlm.pt of
-    --pretrain), refused in one line if its config differs from cfg in a VLM_FIELDS field."""
+    pretrain.py), refused in one line if its config differs from cfg in a VLM_FIELDS field."""
     path = tcfg.vlm_checkpoint.replace("{layers}", str(cfg.layers))
     payload = lira.read_checkpoint(path, fmt=VLM_FORMAT)
     diff = [f"{k}: checkpoint {show(payload['config'].get(k))}, policy "
@@ -629,8 +629,8 @@ def layer_probe(policy: LiraPolicy, sim_cfg, device, n: int = 400) -> dict:
         cubes.append(np.stack([p[:2] for p in env.cube_positions().values()]))  # (3, 2)
     env.close()
     policy.eval()
-    feats = torch.cat([policy.features(lira.observation_batch(obs[b:b + 100], device))[1].mean(2).cpu()
-                       for b in range(0, n, 100)])  # (n, L, D)
+    feats = torch.cat([policy.features(lira.observation_batch(obs[b:b + 100], device))[1]
+                       .mean(2).cpu() for b in range(0, n, 100)])  # (n, L, D)
     return ridge_probe(feats, np.stack(xy), np.stack(cubes), np.array(named), 3 * n // 4)
 
 
@@ -752,7 +752,8 @@ def code_commit() -> str:
 
 def versions() -> dict:
     import mujoco
-    return {"commit": code_commit(), "python": platform.python_version(), "torch": torch.__version__,
+    return {"commit": code_commit(), "python": platform.python_version(),
+            "torch": torch.__version__,
             "mujoco": mujoco.__version__, "numpy": np.__version__, "platform": platform.platform()}
 
 
@@ -1103,7 +1104,8 @@ def command_flags(cfg: LiraConfig, tcfg: TrainConfig) -> list:
     own, out = {n for _, names in FLAGS for n in names}, []
     for obj, base in ((cfg, LiraConfig.tiny()), (tcfg, TrainConfig.tiny())):
         for f in fields(obj):
-            v, b, flag = getattr(obj, f.name), getattr(base, f.name), "--" + f.name.replace("_", "-")
+            v, b = getattr(obj, f.name), getattr(base, f.name)
+            flag = "--" + f.name.replace("_", "-")
             if v == b:
                 continue
             if f.name not in own:
@@ -1169,7 +1171,8 @@ def check_run(cfg: LiraConfig, tcfg: TrainConfig):
         raise ValueError(f"--vlm-lr {tcfg.vlm_lr} with --vlm {tcfg.vlm}: it scales the rate of "
                          f"a pretrained VLM that trains, so it goes with --vlm lora or full")
     if tcfg.scene_dim and not cfg.keypoints:
-        raise ValueError("--scene-dim > 0 reads the keypoints: set --keypoints > 0 or --scene-dim 0")
+        raise ValueError("--scene-dim > 0 reads the keypoints: set --set keypoints=16 or "
+                         "--scene-dim 0")
     if tcfg.vlm != "scratch":
         vlm_payload(tcfg, cfg)  # refused now, before any demo, if it does not fit
     if (cfg.action_dim, cfg.proprio_dim) != (sim.ACTION_DIM, sim.PROPRIO_DIM):
