@@ -676,9 +676,10 @@ def load_checkpoint(path: str, cfg: LiraConfig = None):
             for k in names if cfg is not None and getattr(saved, k) != getattr(cfg, k)]
     if diff:
         raise ValueError(f"{path}: checkpoint config does not match: " + "; ".join(diff))
-    policy = LiraPolicy(saved)
-    state = {k: v for k, v in payload["state_dict"].items()  # less what only training read
-             if k.split(".")[0] not in payload.get("training_only", ())}
+    policy, drop = LiraPolicy(saved), payload.get("training_only", [])  # what only training read
+    if not isinstance(drop, list) or not all(isinstance(k, str) for k in drop):
+        raise ValueError(f"{path}: the checkpoint's training_only is not a list of names: damaged")
+    state = {k: v for k, v in payload["state_dict"].items() if k.split(".")[0] not in drop}
     try:
         policy.load_state_dict(state, strict=True)
     except (RuntimeError, TypeError) as e:  # another version of lira.py wrote it

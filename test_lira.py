@@ -2031,13 +2031,18 @@ def tamper(payload, how):
         payload["state_dict"].pop("decoder.action_queries")
     elif how == "NaN in a weight":
         payload["state_dict"]["decoder.head.weight"][0, 0] = float("nan")
+    elif how == "training_only not a list":
+        payload["training_only"] = 5
+    elif how == "training_only not kept out":
+        payload["training_only"] = []
     return payload
 
 
 @pytest.mark.parametrize("how,needle", [
     ("unknown config key", "unknown keys ['colour']"), ("invalid config", "routing"),
     ("config missing", "damaged"), ("state_dict missing", "damaged"),
-    ("weights that do not fit", "do not fit"), ("NaN in a weight", "non-finite")])
+    ("weights that do not fit", "do not fit"), ("NaN in a weight", "non-finite"),
+    ("training_only not a list", "training_only"), ("training_only not kept out", "aux_head")])
 def test_tampered_checkpoint_is_a_one_line_error(trained, tmp_path, capsys, how, needle):
     """A checkpoint that still unpickles but is not what lira.py writes: one line naming the
     file, from load_checkpoint and from --eval-only (exit 2), with nothing written."""
