@@ -325,7 +325,11 @@ def load_policy(path: str, cfg: LiraConfig = None):
                                      if k in ("aux_dim", "scene_dim", "aux_weight")})
     if isinstance(payload.get("training_only"), list) and (tcfg.aux_dim or tcfg.scene_dim):
         aided = AidedPolicy(policy.cfg, tcfg)
-        aided.load_state_dict(payload["state_dict"], strict=True)
+        try:
+            aided.load_state_dict(payload["state_dict"], strict=True)
+        except RuntimeError as e:  # heads of other sizes than its train_config says
+            last = (str(e).strip().splitlines() or ["?"])[-1].strip()
+            raise ValueError(f"{path}: its auxiliary heads do not fit ({last})") from None
         aided.n_action_steps, policy = policy.n_action_steps, aided.eval()
     return policy, payload
 
