@@ -103,11 +103,15 @@ class PretrainConfig:
     vqa_lr: float = train._opt(2e-3, "peak AdamW learning rate of the pretraining", "pretraining")
     vqa_eval: int = train._opt(600, "held-out questions, n/3 of each type", "pretraining",
                                len(QUESTION_TYPES), 20_000)  # 1000 scenes
+    vqa_answer: str = train._opt("bins", "bins (1 cm per axis, cross entropy) or offset (cm "
+                                 "from the hand, L1: linear in the features)", "pretraining")
 
     def __post_init__(self):
         train.check_ranges(self)
         if self.vqa_lr <= 0:
             raise ValueError(f"vqa_lr={self.vqa_lr}: expected a number > 0")
+        if self.vqa_answer not in ("bins", "offset"):
+            raise ValueError(f"vqa_answer={self.vqa_answer!r}: expected bins or offset")
 
 
 def vqa_words() -> int:
@@ -134,7 +138,9 @@ class QuestionSet:
         return {"agentview": torch.from_numpy(self.d["agentview"][frames]),  # (B, S, S, 3)
                 "wrist": torch.from_numpy(self.d["wrist"][frames]),
                 "words": lira.tokenize([q for _, q, _ in questions], self.cfg.max_words),
-                "targets": torch.from_numpy(position_bins(xy))}  # (B, 2) bin ids
+                "targets": torch.from_numpy(position_bins(xy)),  # (B, 2) bin ids
+                "place": torch.from_numpy(xy.astype(np.float32)),  # (B, 2) m
+                "hand": torch.from_numpy(self.d["proprio"][frames, :2].astype(np.float32))}
 
 
 class GroundingModel(nn.Module):
@@ -143,22 +149,40 @@ class GroundingModel(nn.Module):
     entropies are added. Our choice: PaliGemma writes a place as location tokens of its
     vocabulary; we keep the vocabulary the action stage reads and put the bins in a head that
     the action stage drops. Reading the queries of every layer makes each R^(l) hold the
-    answer, whatever the routing reads later. Cameras first (Prismatic order)."""
+    answer, whatever the routing reads later. Cameras first (Prismatic order).
+    answer="offset" (measured in docs/recipe.md, not the default): the place's offset from the
+    hand in cm, by a linear head per layer under L1, so that the answer is linear in R^(l)."""
     FORMAT = train.VLM_FORMAT + "-training"
 
-    def __init__(self, cfg: LiraConfig):
+    def __init__(self, cfg: LiraConfig, answer: str = "bins"):
         super().__init__()
-        self.cfg, self.vlm = cfg, lira.TinyVLM(cfg)
+        self.cfg, self.vlm, self.answer = cfg, lira.TinyVLM(cfg), answer
         self.head = train.LayerwiseLinear(cfg.layers, cfg.width, 2 * BINS)
+        if answer == "offset":
+            self.offset_head = train.LayerwiseLinear(cfg.layers, cfg.width, 2)
         self.apply(lira.init_weights)
+
+    def pooled(self, batch):
+        """(B, L, D): every layer's LIRA Queries, averaged."""
+        hidden, _, _ = self.vlm([batch["agentview"], batch["wrist"]], batch["words"])
+        return torch.stack([h[:, -self.cfg.queries:].mean(1) for h in hidden[1:]], 1)
 
     def logits(self, batch):
         """(B, L, 2, BINS): every layer's answer."""
-        hidden, _, _ = self.vlm([batch["agentview"], batch["wrist"]], batch["words"])
-        pooled = torch.stack([h[:, -self.cfg.queries:].mean(1) for h in hidden[1:]], 1)  # (B, L, D)
-        return self.head(pooled).unflatten(-1, (2, BINS))  # (B, L, 2, BINS)
+        return self.head(self.pooled(batch)).unflatten(-1, (2, BINS))  # (B, L, 2, BINS)
+
+    def places(self, batch) -> torch.Tensor:
+        """(B, L, 2) m: every layer's answer as a place on the table."""
+        if self.answer == "offset":
+            return self.offset_head(self.pooled(batch)) / 100 + batch["hand"][:, None]
+        return torch.from_numpy(bin_centres(self.logits(batch).argmax(-1).cpu().numpy()))
 
     def forward(self, batch):
+        if self.answer == "offset":  # one L1 (cm) per layer, added
+            offset = (batch["place"] - batch["hand"]) * 100  # (B, 2) cm
+            err = self.offset_head(self.pooled(batch)) - offset[:, None]  # (B, L, 2)
+            loss = err.abs().mean((0, 2)).sum()
+            return loss, {"loss": loss.item()}
         logits, targets = self.logits(batch), batch["targets"]  # (B, L, 2, BINS), (B, 2)
         B, L = logits.shape[:2]
         t = targets[:, None].expand(B, L, 2)  # (B, L, 2)
@@ -170,7 +194,7 @@ class GroundingModel(nn.Module):
 @torch.no_grad()
 def question_accuracy(model: GroundingModel, demos: dict, n: int, seed: int, device) -> dict:
     """Held-out answers per question type, n questions (n / 3 of each) on frames of held-out
-    scenes, read per layer: the median error of the answered bin's centre (cm), the share
+    scenes, read per layer: the median error of the answered place (cm), the share
     within 1 cm and, for "instruction" and "cube", the share answered nearer another cube
     (wrong_cube). prior_cm: the median error of always answering the table's centre."""
     model.eval()
@@ -181,9 +205,9 @@ def question_accuracy(model: GroundingModel, demos: dict, n: int, seed: int, dev
     data, answers = QuestionSet(demos, model.cfg), []
     for b in range(0, n, 100):
         batch = {k: v.to(device) for k, v in data.batch((frames[b:b + 100], qs[b:b + 100])).items()}
-        answers.append(model.logits(batch).argmax(-1).cpu().numpy())  # (b, L, 2)
+        answers.append(model.places(batch).cpu().numpy())  # (b, L, 2) m
     model.train()
-    pred = bin_centres(np.concatenate(answers))  # (n, L, 2) m
+    pred = np.concatenate(answers)  # (n, L, 2) m
     truth = np.stack([a for _, _, a in qs])  # (n, 2)
     err = np.linalg.norm(pred - truth[:, None], axis=-1) * 100  # (n, L) cm
     cubes = demos["cubes"][frames].reshape(n, 3, 3)[..., :2]  # (n, 3, 2)
@@ -223,7 +247,7 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
         step_cfg = replace(tcfg, steps=pcfg.vqa_steps, lr=pcfg.vqa_lr, batch_size=pcfg.vqa_batch)
         ckpt, state = os.path.join(tcfg.out, "checkpoint.pt"), None
         torch.manual_seed(tcfg.seed)
-        model = GroundingModel(cfg)
+        model = GroundingModel(cfg, pcfg.vqa_answer)
         if resume:
             state = lira.read_checkpoint(ckpt, fmt=GroundingModel.FORMAT)
             if state["config"] != asdict(cfg) or state["train_config"]["seed"] != tcfg.seed:
@@ -275,7 +299,7 @@ MODE_FLAGS = {"resume": dict(action="store_true", help="continue OUT/checkpoint.
                              "flags that started it")}
 FLAGS = [("common", ("layers", "seed", "out", "resume", "threads", "device", "workers", "cache")),
          ("pretraining (PretrainConfig)", ("vqa_scenes", "vqa_steps", "vqa_batch", "vqa_lr",
-                                           "vqa_eval"))]
+                                           "vqa_eval", "vqa_answer"))]
 READS = ("image_size", "patch_size", "stem_channels", "keypoints", "max_words", "width", "heads",
          "mlp_hidden", "queries", "demo_noise", "weight_decay", "warmup", "grad_clip",
          "ckpt_every", "log_every")  # what pretrain reads through --set

@@ -2501,7 +2501,7 @@ def test_pretraining_is_deterministic_resumable_and_reports_every_question_type(
 def test_the_answer_is_the_bins_of_the_place_asked_about_at_every_layer():
     cfg = LiraConfig.tiny(**SMALL, film=False, words_first=False)
     demos = {"agentview": np.zeros((1, 32, 32, 3), np.uint8), "wrist": np.zeros((1, 32, 32, 3), np.uint8),
-             "lengths": np.array([1])}
+             "lengths": np.array([1]), "proprio": np.array([[0.01, 0.02, 0.1, 0.07]], np.float32)}
     b = pretrain.QuestionSet(demos, cfg).batch((np.array([0]), [("cube", "where does the red cube sit",
                                                               np.array([0.05, -0.1]))]))
     ids = [lira.VOCAB_INDEX[w] for w in "where does the red cube sit".split()]
@@ -2513,6 +2513,14 @@ def test_the_answer_is_the_bins_of_the_place_asked_about_at_every_layer():
     loss, _ = model(b)  # the L per-layer cross entropies, added
     ce = [torch.nn.functional.cross_entropy(logits[0, l], b["targets"][0]) for l in range(cfg.layers)]
     assert torch.allclose(loss, sum(ce), atol=1e-5)
+    # --vqa-answer offset: the place less the hand, in cm, by a linear head per layer under L1
+    torch.manual_seed(0)
+    offset = pretrain.GroundingModel(cfg, "offset")
+    pred = offset.offset_head(offset.pooled(b))  # (1, L, 2) cm
+    target = torch.tensor([[4.0, -12.0]])  # (0.05 - 0.01, -0.1 - 0.02) m in cm
+    loss, _ = offset(b)
+    assert torch.allclose(loss, (pred - target[:, None]).abs().mean((0, 2)).sum(), atol=1e-4)
+    assert torch.allclose(offset.places(b), pred / 100 + b["hand"][:, None], atol=1e-6)
 
 
 def action_args(pretrained_vlm, tmp_path, out, *extra):
