@@ -731,12 +731,12 @@ def report(name: str, cfg: LiraConfig):
           f"H={cfg.chunk} A={cfg.action_dim} d={cfg.decoder_width} ===")
     base = replace(cfg, routing="one-to-one")
     for label, c in (("one-to-one (VLA-Adapter)", base), (f"lira r={cfg.radius} (Eq. 1)", cfg)):
-        rows = routing_table(c)
+        rows, share = routing_table(c), proprio_share(c)
         print(f"\n{label}\n  {'PFB':>4}  {'VLM layers':<14} {'query tokens':>12}  "
               f"{'keys attended':>13}  {'E^p share':>9}")
         for row in (rows if len(rows) <= 8 else rows[:3] + [None] + rows[-3:]):
             print(f"  {'...':>4}" if row is None else f"  {row[0]:>4}  {str(row[1]):<14} "
-                  f"{row[2]:>12}  {row[3]:>13}  {1 / (row[2] + 1):>9.4f}")
+                  f"{row[2]:>12}  {row[3]:>13}  {share[row[0]]:>9.4f}")
     tables = [parameter_table(base), parameter_table(cfg)]
     print(f"\n  {'parameters':<16} {'one-to-one':>14} {'lira':>14}")
     for part in tables[1]:

@@ -82,8 +82,27 @@ def study_plan(names, seeds, other_seeds) -> list:
     return plan
 
 
+def command_flags(cfg: LiraConfig, tcfg: TrainConfig) -> list:
+    """The flags that turn the tiny presets into (cfg, tcfg), as train.build_parser reads them:
+    a run's command in the study's records."""
+    own, out = {n for _, names in train.FLAGS for n in names}, []
+    for obj, base in ((cfg, LiraConfig.tiny()), (tcfg, TrainConfig.tiny())):
+        for f in fields(obj):
+            v, b = getattr(obj, f.name), getattr(base, f.name)
+            flag = "--" + f.name.replace("_", "-")
+            if v == b:
+                continue
+            if f.name not in own:
+                out += ["--set", f"{f.name}={train.show(v).replace(' ', ',')}"]
+            elif isinstance(b, bool):
+                out.append(flag if v else "--no-" + f.name.replace("_", "-"))
+            else:
+                out += [flag, str(v)]
+    return out
+
+
 def run_command(cfg, tcfg, levels) -> str:
-    return " ".join(["python train.py --tiny", *train.command_flags(cfg, tcfg), "--perturb all",
+    return " ".join(["python train.py --tiny", *command_flags(cfg, tcfg), "--perturb all",
                      "--levels", *map(str, levels)])
 
 

@@ -1103,24 +1103,6 @@ def build_parser() -> Parser:
     return p
 
 
-def command_flags(cfg: LiraConfig, tcfg: TrainConfig) -> list:
-    """The flags that turn the tiny presets into (cfg, tcfg), as build_parser reads them."""
-    own, out = {n for _, names in FLAGS for n in names}, []
-    for obj, base in ((cfg, LiraConfig.tiny()), (tcfg, TrainConfig.tiny())):
-        for f in fields(obj):
-            v, b = getattr(obj, f.name), getattr(base, f.name)
-            flag = "--" + f.name.replace("_", "-")
-            if v == b:
-                continue
-            if f.name not in own:
-                out += ["--set", f"{f.name}={show(v).replace(' ', ',')}"]
-            elif isinstance(b, bool):
-                out.append(flag if v else "--no-" + f.name.replace("_", "-"))
-            else:
-                out += [flag, str(v)]
-    return out
-
-
 def configs_from_args(args, presets: tuple = None):
     """(LiraConfig, TrainConfig): the presets (default the tiny ones) with the flags given."""
     return tuple(replace(p, **{f.name: getattr(args, f.name) for f in fields(p)
