@@ -412,8 +412,13 @@ class LiraPolicy(nn.Module):
         return [t for t, _ in split], query_feats, task_valid, keypoints
 
     def chunk(self, batch):
-        """The normalised action chunk (B, H, A), and the features it was decoded from."""
-        task_feats, query_feats, task_valid, _ = feats = self.features(batch)
+        """The normalised action chunk (B, H, A), and the features it was decoded from (given
+        as batch "task_feats" (B, L, N, D), "query_feats", "task_valid": train.py's cache)."""
+        if "query_feats" in batch:
+            feats = (batch["task_feats"].unbind(1), batch["query_feats"], batch["task_valid"], None)
+        else:
+            feats = self.features(batch)
+        task_feats, query_feats, task_valid, _ = feats
         proprio = (batch["proprio"] - self.proprio_mean) / self.proprio_std  # (B, P)
         return self.decoder(task_feats, query_feats, proprio, task_valid), feats  # (B, H, A)
 

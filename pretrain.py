@@ -93,6 +93,9 @@ def instruction_target(instruction: str) -> str:
 # The pretraining: a head on every layer's pooled LIRA Queries, one cross entropy per layer
 # ---------------------------------------------------------------------------------------------
 
+ANSWERS = ("bins", "offset", "position")  # how a place is answered (GroundingModel)
+
+
 @dataclass
 class PretrainConfig:
     """What pretrain.py adds to TrainConfig: the questions and their optimisation."""
@@ -103,15 +106,17 @@ class PretrainConfig:
     vqa_lr: float = train._opt(2e-3, "peak AdamW learning rate of the pretraining", "pretraining")
     vqa_eval: int = train._opt(600, "held-out questions, n/3 of each type", "pretraining",
                                len(QUESTION_TYPES), 20_000)  # 1000 scenes
-    vqa_answer: str = train._opt("bins", "bins (1 cm per axis, cross entropy) or offset (cm "
-                                 "from the hand, L1: linear in the features)", "pretraining")
+    vqa_answer: str = train._opt("bins", "bins (1 cm per axis, cross entropy), offset (cm "
+                                 "from the hand, L1: linear in the features) or position (cm, "
+                                 "absolute and from the hand, L1, and every object from the "
+                                 "keypoints)", "pretraining")
 
     def __post_init__(self):
         train.check_ranges(self)
         if self.vqa_lr <= 0:
             raise ValueError(f"vqa_lr={self.vqa_lr}: expected a number > 0")
-        if self.vqa_answer not in ("bins", "offset"):
-            raise ValueError(f"vqa_answer={self.vqa_answer!r}: expected bins or offset")
+        if self.vqa_answer not in ANSWERS:
+            raise ValueError(f"vqa_answer={self.vqa_answer!r}: expected one of {ANSWERS}")
 
 
 def vqa_words() -> int:
@@ -140,7 +145,10 @@ class QuestionSet:
                 "words": lira.tokenize([q for _, q, _ in questions], self.cfg.max_words),
                 "targets": torch.from_numpy(position_bins(xy)),  # (B, 2) bin ids
                 "place": torch.from_numpy(xy.astype(np.float32)),  # (B, 2) m
-                "hand": torch.from_numpy(self.d["proprio"][frames, :2].astype(np.float32))}
+                "hand": torch.from_numpy(self.d["proprio"][frames, :2].astype(np.float32)),
+                "scene": torch.from_numpy(np.concatenate(  # (B, 4, 2) m: the cubes, the plate
+                    [self.d["cubes"][frames].reshape(-1, 3, 3)[..., :2],
+                     self.d["privileged"][frames, None, 3:5]], 1).astype(np.float32))}
 
 
 class GroundingModel(nn.Module):
@@ -158,14 +166,18 @@ class GroundingModel(nn.Module):
         super().__init__()
         self.cfg, self.vlm, self.answer = cfg, lira.TinyVLM(cfg), answer
         self.head = train.LayerwiseLinear(cfg.layers, cfg.width, 2 * BINS)
-        if answer == "offset":
-            self.offset_head = train.LayerwiseLinear(cfg.layers, cfg.width, 2)
+        if answer in ("offset", "position"):
+            self.offset_head = train.LayerwiseLinear(cfg.layers, cfg.width, 2 if answer ==
+                                                     "offset" else 4)
+        if answer == "position" and cfg.keypoints:  # every object, from both cameras' keypoints
+            self.scene_head = nn.Linear(4 * cfg.keypoints, 16)
         self.apply(lira.init_weights)
 
-    def pooled(self, batch):
-        """(B, L, D): every layer's LIRA Queries, averaged."""
-        hidden, _, _ = self.vlm([batch["agentview"], batch["wrist"]], batch["words"])
-        return torch.stack([h[:, -self.cfg.queries:].mean(1) for h in hidden[1:]], 1)
+    def pooled(self, batch, keypoints=False):
+        """(B, L, D): every layer's LIRA Queries, averaged (and the keypoints, if asked)."""
+        hidden, _, kp = self.vlm([batch["agentview"], batch["wrist"]], batch["words"])
+        pooled = torch.stack([h[:, -self.cfg.queries:].mean(1) for h in hidden[1:]], 1)
+        return (pooled, kp) if keypoints else pooled
 
     def logits(self, batch):
         """(B, L, 2, BINS): every layer's answer."""
@@ -175,6 +187,8 @@ class GroundingModel(nn.Module):
         """(B, L, 2) m: every layer's answer as a place on the table."""
         if self.answer == "offset":
             return self.offset_head(self.pooled(batch)) / 100 + batch["hand"][:, None]
+        if self.answer == "position":  # the absolute answer
+            return self.offset_head(self.pooled(batch))[..., :2] / 100
         return torch.from_numpy(bin_centres(self.logits(batch).argmax(-1).cpu().numpy()))
 
     def forward(self, batch):
@@ -182,6 +196,16 @@ class GroundingModel(nn.Module):
             offset = (batch["place"] - batch["hand"]) * 100  # (B, 2) cm
             err = self.offset_head(self.pooled(batch)) - offset[:, None]  # (B, L, 2)
             loss = err.abs().mean((0, 2)).sum()
+            return loss, {"loss": loss.item()}
+        if self.answer == "position":  # L1 (cm) per layer of (absolute, from the hand), added
+            pooled, kp = self.pooled(batch, keypoints=True)
+            hand = batch["hand"][:, None]  # (B, 1, 2) m
+            target = torch.cat([batch["place"][:, None], batch["place"][:, None] - hand], -1)
+            loss = (self.offset_head(pooled) - 100 * target).abs().mean((0, 2)).sum()
+            if getattr(self, "scene_head", None) is not None:
+                scene = torch.cat([batch["scene"], batch["scene"] - hand], -1)  # (B, 4, 4)
+                kp = torch.cat([k.flatten(1) for k in kp], 1)  # (B, 2*K*2)
+                loss = loss + (self.scene_head(kp) - 100 * scene.flatten(1)).abs().mean()
             return loss, {"loss": loss.item()}
         logits, targets = self.logits(batch), batch["targets"]  # (B, L, 2, BINS), (B, 2)
         B, L = logits.shape[:2]
@@ -300,7 +324,7 @@ MODE_FLAGS = {"resume": dict(action="store_true", help="continue OUT/checkpoint.
 FLAGS = [("common", ("layers", "seed", "out", "resume", "threads", "device", "workers", "cache")),
          ("pretraining (PretrainConfig)", ("vqa_scenes", "vqa_steps", "vqa_batch", "vqa_lr",
                                            "vqa_eval", "vqa_answer"))]
-READS = ("image_size", "patch_size", "stem_channels", "keypoints", "max_words", "width", "heads",
+READS = ("film", "words_first", "image_size", "patch_size", "stem_channels", "keypoints", "max_words", "width", "heads",
          "mlp_hidden", "queries", "demo_noise", "weight_decay", "warmup", "grad_clip",
          "ckpt_every", "log_every")  # what pretrain reads through --set
 

@@ -2622,7 +2622,7 @@ def test_a_vlm_of_another_vocabulary_is_refused_in_one_line(pretrained_vlm, tmp_
 
 
 @pytest.mark.parametrize("extra,needle", [
-    (["--set", "max_words=10"], "max_words"), (["--set", "words_first=true"], "words_first"),
+    (["--set", "max_words=10"], "max_words"), (["--set", "film=maybe"], "film"),
     (["--steps", "5"], "--steps"), (["--vlm", "frozen"], "--vlm"),
     (["--vqa-steps", "0"], "vqa_steps"), (["--vqa-scenes", "50001"], "vqa_scenes"),
     (["--vqa-lr", "0"], "vqa_lr"),

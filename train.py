@@ -44,7 +44,7 @@ from lira import LiraConfig, LiraPolicy
 
 
 MAX_SEED = (2**31 - 1) // 100_000 - 1  # the largest --seed whose demo seeds fit in int32
-VLM_MODES = ("scratch", "frozen", "lora", "full")  # how the action stage treats the VLM
+VLM_MODES = ("scratch", "frozen", "cached", "lora", "full")  # how training treats the VLM
 
 
 def _opt(default, help: str, group: str = "training", low=None, high=None):
@@ -93,7 +93,8 @@ class TrainConfig:
     key_frames: int = _opt(4, "opening frames per episode that key frames come from", low=1)
     ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
     vlm: str = _opt("scratch", "the VLM: scratch (trained with the decoder), or the pretrained "
-                    "one frozen, with LoRA adapters (--lora-rank) or fully fine-tuned")
+                    "one frozen, cached (frozen, its LIRA Queries too: features computed once), "
+                    "with LoRA adapters (--lora-rank) or fully fine-tuned")
     vlm_lr: float = _opt(1.0, "learning-rate multiplier of the pretrained VLM's parameters "
                          "(layers or LoRA adapters, not its LIRA Queries), --vlm lora, full",
                          low=1e-6)
@@ -211,6 +212,7 @@ class ChunkDataset:
         self.words = lira.tokenize([str(s) for s in demos["instructions"]], cfg.max_words)
         self.n = int(lengths.sum())
         self.aux, self.scene = aux_targets(demos)  # (frames, 12), (frames, 24)
+        self.features = None  # cache_features fills it
 
     def sample(self, tcfg: TrainConfig, generator: torch.Generator) -> np.ndarray:
         """Frame indices of one training batch (B,), drawn from `generator`: uniform over all
@@ -229,15 +231,36 @@ class ChunkDataset:
 
     def batch(self, idx: np.ndarray) -> dict:
         d = self.d  # frames of all episodes, concatenated
-        return {
-            "agentview": torch.from_numpy(d["agentview"][idx]),  # (B, S, S, 3) uint8
-            "wrist": torch.from_numpy(d["wrist"][idx]),
-            "words": self.words[self.episode[idx]],  # (B, max_words)
-            "proprio": torch.from_numpy(d["proprio"][idx]),  # (B, P)
-            "actions": torch.from_numpy(d["actions"][self.chunk_idx[idx]]),  # (B, H, A)
-            "aux_target": torch.from_numpy(self.aux[idx]),  # (B, 12)
-            "scene_target": torch.from_numpy(self.scene[idx]),  # (B, 24)
-        }
+        out = {"proprio": torch.from_numpy(d["proprio"][idx]),  # (B, P)
+               "actions": torch.from_numpy(d["actions"][self.chunk_idx[idx]]),  # (B, H, A)
+               "aux_target": torch.from_numpy(self.aux[idx]),  # (B, 12)
+               "scene_target": torch.from_numpy(self.scene[idx])}  # (B, 24)
+        if self.features is not None:  # --vlm cached: the frozen VLM's, computed once
+            t, r, valid = self.features
+            return {**out, "task_feats": t[idx].float(), "query_feats": r[idx].float(),
+                    "task_valid": valid[idx]}  # (B, L, N, D), (B, L, M, D), (B, N)
+        return {**out, "agentview": torch.from_numpy(d["agentview"][idx]),  # (B, S, S, 3) uint8
+                "wrist": torch.from_numpy(d["wrist"][idx]),
+                "words": self.words[self.episode[idx]]}  # (B, max_words)
+
+    @torch.no_grad()
+    def cache_features(self, policy: LiraPolicy, device, batch: int = 256) -> float:
+        """--vlm cached: every frame once through the frozen VLM (its LIRA Queries frozen too),
+        T^(l) and R^(l) kept in float16, so that each training step runs the decoder alone.
+        Returns the megabytes kept."""
+        policy.eval()
+        t, r, valid = [], [], []
+        for b in range(0, self.n, batch):
+            idx = np.arange(b, min(b + batch, self.n))
+            frames = {"agentview": torch.from_numpy(self.d["agentview"][idx]).to(device),
+                      "wrist": torch.from_numpy(self.d["wrist"][idx]).to(device),
+                      "words": self.words[self.episode[idx]]}
+            task_feats, query_feats, task_valid, _ = policy.features(frames)
+            t.append(torch.stack(task_feats, 1).half().cpu())  # (b, L, N, D)
+            r.append(query_feats.half().cpu()), valid.append(task_valid.cpu())  # (b, L, M, D)
+        policy.train()
+        self.features = (torch.cat(t), torch.cat(r), torch.cat(valid))
+        return sum(x.numel() * x.element_size() for x in self.features) / 2**20
 
 
 def aux_targets(demos: dict):
@@ -525,10 +548,11 @@ def fit_normalization(policy: LiraPolicy, demos: dict):
 def adapt_vlm(policy: LiraPolicy, mode: str):
     """Which VLM parameters the action stage trains: scratch and full all of them; lora the
     LoRA adapters only (VLA-Adapter's setting, there rank 64 on every linear layer); frozen
-    none. The LIRA Queries, the proprio projector and the decoder train in every mode."""
+    none. The LIRA Queries train in every mode but cached, the proprio projector and the
+    decoder in every mode."""
     for name, p in policy.vlm.named_parameters():
-        p.requires_grad = (mode in ("scratch", "full") or name.startswith("query.")
-                           or (mode == "lora" and ".lora_" in name))
+        p.requires_grad = (mode in ("scratch", "full") or (mode == "lora" and ".lora_" in name)
+                           or (name.startswith("query.") and mode != "cached"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -872,7 +896,12 @@ def _run_one(cfg, tcfg, opts, demos, demos_s) -> dict:
     log(f"[model] {type(policy).__name__} routing={cfg.routing} r={cfg.radius} "
         f"parameters {n_params:,} ({n_train:,} trained, --vlm {tcfg.vlm}) device {device}")
     t0 = time.perf_counter()
-    history = train(policy, ChunkDataset(demos, cfg), cfg, tcfg, device, tcfg.out, resume)
+    data = ChunkDataset(demos, cfg)
+    if tcfg.vlm == "cached":
+        mb = data.cache_features(policy, device)
+        log(f"[features] {data.n} frames through the frozen VLM once, {mb:.0f} MB, "
+            f"{time.perf_counter() - t0:.1f}s")
+    history = train(policy, data, cfg, tcfg, device, tcfg.out, resume)
     # the training seconds of the steps kept, over every resume (older checkpoints: this one's)
     phases["train_s"] = train_seconds(resume) + time.perf_counter() - t0
     metrics = {"routing": cfg.routing, "radius": cfg.radius, "vlm": tcfg.vlm,
@@ -1156,6 +1185,9 @@ def check_run(cfg: LiraConfig, tcfg: TrainConfig):
     if tcfg.vlm_lr != 1 and tcfg.vlm not in ("lora", "full"):
         raise ValueError(f"--vlm-lr {tcfg.vlm_lr} with --vlm {tcfg.vlm}: it scales the rate of "
                          f"a pretrained VLM that trains, so it goes with --vlm lora or full")
+    if tcfg.vlm == "cached" and (tcfg.aux_dim or tcfg.scene_dim):
+        raise ValueError("--vlm cached trains the decoder alone: it goes with --aux-dim 0 "
+                         "--scene-dim 0")
     if tcfg.scene_dim and not cfg.keypoints:
         raise ValueError("--scene-dim > 0 reads the keypoints: set --set keypoints=16 or "
                          "--scene-dim 0")
