@@ -93,9 +93,6 @@ def instruction_target(instruction: str) -> str:
 # The pretraining: a head on every layer's pooled LIRA Queries, one cross entropy per layer
 # ---------------------------------------------------------------------------------------------
 
-ANSWERS = ("bins", "offset", "position")  # how a place is answered (GroundingModel)
-
-
 @dataclass
 class PretrainConfig:
     """What pretrain.py adds to TrainConfig: the questions and their optimisation."""
@@ -106,17 +103,11 @@ class PretrainConfig:
     vqa_lr: float = train._opt(2e-3, "peak AdamW learning rate of the pretraining", "pretraining")
     vqa_eval: int = train._opt(600, "held-out questions, n/3 of each type", "pretraining",
                                len(QUESTION_TYPES), 20_000)  # 1000 scenes
-    vqa_answer: str = train._opt("bins", "bins (1 cm per axis, cross entropy), offset (cm "
-                                 "from the hand, L1: linear in the features) or position (cm, "
-                                 "absolute and from the hand, L1, and every object from the "
-                                 "keypoints)", "pretraining")
 
     def __post_init__(self):
         train.check_ranges(self)
         if self.vqa_lr <= 0:
             raise ValueError(f"vqa_lr={self.vqa_lr}: expected a number > 0")
-        if self.vqa_answer not in ANSWERS:
-            raise ValueError(f"vqa_answer={self.vqa_answer!r}: expected one of {ANSWERS}")
 
 
 def vqa_words() -> int:
@@ -144,74 +135,48 @@ class QuestionSet:
                 "wrist": torch.from_numpy(self.d["wrist"][frames]),
                 "words": lira.tokenize([q for _, q, _ in questions], self.cfg.max_words),
                 "targets": torch.from_numpy(position_bins(xy)),  # (B, 2) bin ids
-                "place": torch.from_numpy(xy.astype(np.float32)),  # (B, 2) m
-                "hand": torch.from_numpy(self.d["proprio"][frames, :2].astype(np.float32)),
-                "scene": torch.from_numpy(np.concatenate(  # (B, 4, 2) m: the cubes, the plate
-                    [self.d["cubes"][frames].reshape(-1, 3, 3)[..., :2],
-                     self.d["privileged"][frames, None, 3:5]], 1).astype(np.float32))}
+                "plate": torch.from_numpy(position_bins(self.d["privileged"][frames, 3:5])),
+                "names_plate": torch.tensor([k == "instruction" for k, _, _ in questions])}
 
 
 class GroundingModel(nn.Module):
-    """TinyVLM answering where a place is, from its LIRA Queries: at every layer l the mean of
-    R^(l) goes through a linear head to 2 x BINS logits (x and y, 1 cm bins), and the L cross
-    entropies are added. Our choice: PaliGemma writes a place as location tokens of its
-    vocabulary; we keep the vocabulary the action stage reads and put the bins in a head that
-    the action stage drops. Reading the queries of every layer makes each R^(l) hold the
-    answer, whatever the routing reads later. Cameras first (Prismatic order).
-    answer="offset" (measured in docs/recipe.md, not the default): the place's offset from the
-    hand in cm, by a linear head per layer under L1, so that the answer is linear in R^(l)."""
+    """TinyVLM answering where the places a question names are, from its LIRA Queries: at every
+    layer l the mean of R^(l) goes through a linear head to two places, each one 1 cm bin per
+    axis (x and y), and the L cross entropies are added. The first place is the one asked
+    about. The second is the plate, answered for the instruction only, which names both: the
+    action stage reads the queries of the instruction, and needs the plate once the cube is
+    lifted (without it, docs/recipe.md: the policy lifts the named cube, then hovers). Our
+    choice: PaliGemma writes a place as location tokens of its vocabulary; we keep the
+    vocabulary the action stage reads and put the bins in a head that the action stage drops.
+    Reading the queries of every layer makes each R^(l) hold the answer, whatever the routing
+    reads later."""
     FORMAT = train.VLM_FORMAT + "-training"
 
-    def __init__(self, cfg: LiraConfig, answer: str = "bins"):
+    def __init__(self, cfg: LiraConfig):
         super().__init__()
-        self.cfg, self.vlm, self.answer = cfg, lira.TinyVLM(cfg), answer
-        self.head = train.LayerwiseLinear(cfg.layers, cfg.width, 2 * BINS)
-        if answer in ("offset", "position"):
-            self.offset_head = train.LayerwiseLinear(cfg.layers, cfg.width, 2 if answer ==
-                                                     "offset" else 4)
-        if answer == "position" and cfg.keypoints:  # every object, from both cameras' keypoints
-            self.scene_head = nn.Linear(4 * cfg.keypoints, 16)
+        self.cfg, self.vlm = cfg, lira.TinyVLM(cfg)
+        self.head = train.LayerwiseLinear(cfg.layers, cfg.width, 4 * BINS)
         self.apply(lira.init_weights)
 
-    def pooled(self, batch, keypoints=False):
-        """(B, L, D): every layer's LIRA Queries, averaged (and the keypoints, if asked)."""
-        hidden, _, kp = self.vlm([batch["agentview"], batch["wrist"]], batch["words"])
-        pooled = torch.stack([h[:, -self.cfg.queries:].mean(1) for h in hidden[1:]], 1)
-        return (pooled, kp) if keypoints else pooled
-
     def logits(self, batch):
-        """(B, L, 2, BINS): every layer's answer."""
-        return self.head(self.pooled(batch)).unflatten(-1, (2, BINS))  # (B, L, 2, BINS)
+        """(B, L, 2, 2, BINS): every layer's answer, the place asked about, then the plate."""
+        hidden, _, _ = self.vlm([batch["agentview"], batch["wrist"]], batch["words"])
+        pooled = torch.stack([h[:, -self.cfg.queries:].mean(1) for h in hidden[1:]], 1)  # (B,L,D)
+        return self.head(pooled).unflatten(-1, (2, 2, BINS))  # (B, L, 2, 2, BINS)
 
     def places(self, batch) -> torch.Tensor:
-        """(B, L, 2) m: every layer's answer as a place on the table."""
-        if self.answer == "offset":
-            return self.offset_head(self.pooled(batch)) / 100 + batch["hand"][:, None]
-        if self.answer == "position":  # the absolute answer
-            return self.offset_head(self.pooled(batch))[..., :2] / 100
+        """(B, L, 2, 2) m: every layer's two answers as places on the table."""
         return torch.from_numpy(bin_centres(self.logits(batch).argmax(-1).cpu().numpy()))
 
     def forward(self, batch):
-        if self.answer == "offset":  # one L1 (cm) per layer, added
-            offset = (batch["place"] - batch["hand"]) * 100  # (B, 2) cm
-            err = self.offset_head(self.pooled(batch)) - offset[:, None]  # (B, L, 2)
-            loss = err.abs().mean((0, 2)).sum()
-            return loss, {"loss": loss.item()}
-        if self.answer == "position":  # L1 (cm) per layer of (absolute, from the hand), added
-            pooled, kp = self.pooled(batch, keypoints=True)
-            hand = batch["hand"][:, None]  # (B, 1, 2) m
-            target = torch.cat([batch["place"][:, None], batch["place"][:, None] - hand], -1)
-            loss = (self.offset_head(pooled) - 100 * target).abs().mean((0, 2)).sum()
-            if getattr(self, "scene_head", None) is not None:
-                scene = torch.cat([batch["scene"], batch["scene"] - hand], -1)  # (B, 4, 4)
-                kp = torch.cat([k.flatten(1) for k in kp], 1)  # (B, 2*K*2)
-                loss = loss + (self.scene_head(kp) - 100 * scene.flatten(1)).abs().mean()
-            return loss, {"loss": loss.item()}
-        logits, targets = self.logits(batch), batch["targets"]  # (B, L, 2, BINS), (B, 2)
+        logits = self.logits(batch)  # (B, L, 2, 2, BINS)
         B, L = logits.shape[:2]
-        t = targets[:, None].expand(B, L, 2)  # (B, L, 2)
-        loss = nn.functional.cross_entropy(logits.flatten(0, 2), t.flatten(), reduction="none")
-        loss = loss.view(B, L, 2).mean((0, 2)).sum()  # one cross entropy per layer, added
+        ce = lambda lg, t: nn.functional.cross_entropy(  # (B, L): the two axes' mean, per layer
+            lg.flatten(0, 2), t[:, None].expand(B, L, 2).flatten(), reduction="none").view(
+            B, L, 2).mean(2)
+        asked, plate = ce(logits[:, :, 0], batch["targets"]), ce(logits[:, :, 1], batch["plate"])
+        mask = batch["names_plate"].float()[:, None]  # (B, 1): the plate, for the instruction
+        loss = (asked + mask * plate).mean(0).sum()  # one cross entropy per layer, added
         return loss, {"loss": loss.item()}
 
 
@@ -229,14 +194,16 @@ def question_accuracy(model: GroundingModel, demos: dict, n: int, seed: int, dev
     data, answers = QuestionSet(demos, model.cfg), []
     for b in range(0, n, 100):
         batch = {k: v.to(device) for k, v in data.batch((frames[b:b + 100], qs[b:b + 100])).items()}
-        answers.append(model.places(batch).cpu().numpy())  # (b, L, 2) m
+        answers.append(model.places(batch).cpu().numpy())  # (b, L, 2, 2) m
     model.train()
-    pred = np.concatenate(answers)  # (n, L, 2) m
+    pred, plate_pred = np.concatenate(answers).transpose(2, 0, 1, 3)  # (n, L, 2) m each
     truth = np.stack([a for _, _, a in qs])  # (n, 2)
     err = np.linalg.norm(pred - truth[:, None], axis=-1) * 100  # (n, L) cm
     cubes = demos["cubes"][frames].reshape(n, 3, 3)[..., :2]  # (n, 3, 2)
     nearest = np.linalg.norm(pred[:, :, None] - cubes[:, None], axis=-1).argmin(-1)  # (n, L)
     own = np.linalg.norm(cubes - truth[:, None], axis=-1).argmin(-1)  # (n,) the cube asked about
+    plate = demos["privileged"][frames, None, 3:5]  # (n, 1, 2)
+    plate_err = np.linalg.norm(plate_pred - plate, axis=-1) * 100  # (n, L) cm
     table = {}
     for kind in QUESTION_TYPES:
         rows = np.array([k == kind for k, _, _ in qs])
@@ -245,7 +212,9 @@ def question_accuracy(model: GroundingModel, demos: dict, n: int, seed: int, dev
             {"median_cm": float(np.median(err[rows, l])),
              "within_1cm": float((err[rows, l] <= 1).mean()),
              **({"wrong_cube": float((nearest[rows, l] != own[rows]).mean())}
-                if kind != "plate" else {})}
+                if kind != "plate" else {}),
+             **({"plate_cm": float(np.median(plate_err[rows, l]))} if kind == "instruction"
+                else {})}
             for l in range(err.shape[1])]}
     return table
 
@@ -255,6 +224,7 @@ def format_answers(acc: dict) -> str:
     for kind, t in acc.items():
         cells = "  ".join(f"{l}: {m['median_cm']:.1f} cm" + (f", {m['wrong_cube']:.0%} wrong"
                                                              if "wrong_cube" in m else "")
+                          + (f", plate {m['plate_cm']:.1f} cm" if "plate_cm" in m else "")
                           for l, m in enumerate(t["layers"]))
         lines.append(f"  {kind:<12} n={t['n']:<4} prior {t['prior_cm']:.1f} cm   {cells}")
     return "\n".join(lines)
@@ -271,7 +241,7 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
         step_cfg = replace(tcfg, steps=pcfg.vqa_steps, lr=pcfg.vqa_lr, batch_size=pcfg.vqa_batch)
         ckpt, state = os.path.join(tcfg.out, "checkpoint.pt"), None
         torch.manual_seed(tcfg.seed)
-        model = GroundingModel(cfg, pcfg.vqa_answer)
+        model = GroundingModel(cfg)
         if resume:
             state = lira.read_checkpoint(ckpt, fmt=GroundingModel.FORMAT)
             if state["config"] != asdict(cfg) or state["train_config"]["seed"] != tcfg.seed:
@@ -323,7 +293,7 @@ MODE_FLAGS = {"resume": dict(action="store_true", help="continue OUT/checkpoint.
                              "flags that started it")}
 FLAGS = [("common", ("layers", "seed", "out", "resume", "threads", "device", "workers", "cache")),
          ("pretraining (PretrainConfig)", ("vqa_scenes", "vqa_steps", "vqa_batch", "vqa_lr",
-                                           "vqa_eval", "vqa_answer"))]
+                                           "vqa_eval"))]
 READS = ("film", "words_first", "image_size", "patch_size", "stem_channels", "keypoints", "max_words", "width", "heads",
          "mlp_hidden", "queries", "demo_noise", "weight_decay", "warmup", "grad_clip",
          "ckpt_every", "log_every")  # what pretrain reads through --set
@@ -332,7 +302,7 @@ READS = ("film", "words_first", "image_size", "patch_size", "stem_channels", "ke
 def presets() -> tuple:
     """(LiraConfig, TrainConfig, PretrainConfig) before flags: the tiny VLM in Prismatic's order
     (cameras first) without FiLM, into runs/vlm-L4."""
-    return (LiraConfig.tiny(film=False, words_first=False), TrainConfig.tiny(out="runs/vlm-L4"),
+    return (LiraConfig.tiny(), TrainConfig.tiny(out="runs/vlm-L4"),
             PretrainConfig())
 
 
