@@ -2,8 +2,8 @@
 
 The paper's method first, in its order: Sec. 3.1 the depth-aligned interface, Sec. 3.2 local
 cross-layer routing (Eq. 1, 2), Sec. 3.3 action prediction (Eq. 3). Then the policy, the small
-VLM that stands in for the paper's (not the paper's: FiLM and words first there are training
-aids of the tiny recipe, as are the auxiliary heads of train.AidedPolicy), and checkpoints.
+VLM that stands in for the paper's (not the paper's; pretrain.py teaches it where things are),
+and checkpoints.
 
   camera images + instruction words      M learnable LIRA Query tokens (LiraQuery)
                  \\                          /
@@ -88,7 +88,7 @@ class LiraConfig:
     routing: str = _opt("lira", "the layers each PFB reads: " + ", ".join(ROUTINGS))
     radius: int = _opt(1, "r of Eq. 1 (routing lira only)")
     bridge: str = _opt("separate", "Bridge Attention: separate softmaxes or one joint softmax")
-    # --- training aids of the tiny recipe in the VLM stand-in, not the paper's ----------------
+    # --- the VLM stand-in's early fusion of the words (ours, not the paper's) ----------------
     film: bool = _opt(True, "the instruction modulates the conv stem (FiLM); needs a stem")
     words_first: bool = _opt(True, "VLM input [words; cameras; queries], not [cameras; words; ...]")
 
@@ -124,9 +124,10 @@ class LiraConfig:
 
     @classmethod
     def paper_sized(cls, **overrides) -> "LiraConfig":
-        """The paper's sizes, no aid: M=64, r=1 (Sec. 4.1); Qwen2.5-0.5B's D=896, L=24, 14 heads,
-        MLP 4864 (not its SwiGLU or 2 KV heads); VLA-Adapter's H=8, A=7, P=8, 224 px in 14 px
-        patches, 8 decoder heads; ours d=512, FFN 2048, 32 words (docs/vla-adapter.md)."""
+        """The paper's sizes, Prismatic's order, no FiLM: M=64, r=1 (Sec. 4.1); Qwen2.5-0.5B's
+        D=896, L=24, 14 heads, MLP 4864 (not its SwiGLU or 2 KV heads); VLA-Adapter's H=8, A=7,
+        P=8, 224 px in 14 px patches, 8 decoder heads; ours d=512, FFN 2048, 32 words
+        (docs/vla-adapter.md)."""
         sizes = dict(image_size=224, patch_size=14, stem_channels=(), keypoints=0, film=False,
                      words_first=False, max_words=32, width=896, layers=24, heads=14,
                      mlp_hidden=4864, queries=64, chunk=8, action_dim=7, proprio_dim=8,
@@ -379,7 +380,6 @@ class LiraPolicy(nn.Module):
         self.cfg = cfg
         self.vlm = TinyVLM(cfg)
         self.decoder = ActionDecoder(cfg, routing_windows(cfg))
-        self.add_heads(cfg)
         for name, dim in (("action", cfg.action_dim), ("proprio", cfg.proprio_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
@@ -389,17 +389,12 @@ class LiraPolicy(nn.Module):
                 nn.init.zeros_(cam.film.weight), nn.init.zeros_(cam.film.bias)
         self._queues = None  # select_actions' plans, one list per environment (reset)
 
-    def add_heads(self, cfg: LiraConfig):
-        """Modules made before the shared initialisation: none (train.AidedPolicy adds its aids)."""
-
-    def set_normalization(self, actions, proprio, **targets):
-        """mean/std from training data: actions (..., A), proprio (..., P), and NAME= the data
-        of any other NAME_mean buffer. std is clamped at 1e-2."""
-        for name, x in (("action", actions), ("proprio", proprio), *targets.items()):
+    def set_normalization(self, actions, proprio):
+        """mean/std from training data: actions (..., A), proprio (..., P); std clamped at 1e-2."""
+        for name, x in (("action", actions), ("proprio", proprio)):
             mean, std = getattr(self, f"{name}_mean"), getattr(self, f"{name}_std")
-            if x is not None and mean.numel():
-                x = torch.as_tensor(x, dtype=torch.float32).reshape(-1, mean.numel())  # (n, dim)
-                mean[:], std[:] = x.mean(0), x.std(0).clamp(min=1e-2)
+            x = torch.as_tensor(x, dtype=torch.float32).reshape(-1, mean.numel())  # (n, dim)
+            mean[:], std[:] = x.mean(0), x.std(0).clamp(min=1e-2)
 
     def features(self, batch):
         """The VLM's T^(l) (L tensors (B, N, D)), R (B, L, M, D), task mask (B, N), keypoints."""
@@ -426,7 +421,7 @@ class LiraPolicy(nn.Module):
         """Training: (loss, info), loss = Eq. 3 on the z-scored chunk."""
         loss = l1_chunk_loss(self.chunk(batch)[0], (batch["actions"] - self.action_mean)
                              / self.action_std)
-        return loss, {"action_l1": loss.item(), "loss": loss.item()}
+        return loss, {"loss": loss.item()}
 
     @torch.no_grad()
     def predict_chunk(self, obs) -> torch.Tensor:
@@ -537,7 +532,7 @@ def images_to_float(images: torch.Tensor) -> torch.Tensor:
 
 
 class VisionEncoder(nn.Module):
-    """One camera -> tokens: a conv stem (FiLM-modulated by the instruction, an aid), patch
+    """One camera -> tokens: a conv stem (FiLM-modulated by the instruction: ours), patch
     tokens, then K spatial-softmax keypoint tokens (the expected (x, y) of K maps: sub-patch
     positions of small objects). stem_channels=() and keypoints=0: a plain ViT patchify.
     forward(img (B, 3, px, px), text_summary (B, D)) -> (B, grid^2 + K, D), keypoints (B, K, 2)."""
@@ -577,7 +572,7 @@ class VisionEncoder(nn.Module):
 
 
 class TinyVLM(nn.Module):
-    """[cameras; words; LIRA Query tokens] -> L layers; cfg.words_first (an aid) puts the words
+    """[cameras; words; LIRA Query tokens] -> L layers; cfg.words_first (ours) puts the words
     first, so that the camera tokens attend to them. Causal attention with padded words masked,
     as in Qwen2.5: the queries, last, see everything. No final norm: all L+1 states are alike.
     forward -> (hidden: L+1 states (B, N+M, D), index 0 = embeddings, as HF returns them;
@@ -681,10 +676,7 @@ def load_checkpoint(path: str, cfg: LiraConfig = None):
             for k in names if cfg is not None and getattr(saved, k) != getattr(cfg, k)]
     if diff:
         raise ValueError(f"{path}: checkpoint config does not match: " + "; ".join(diff))
-    policy, drop = LiraPolicy(saved), payload.get("training_only", [])  # what only training read
-    if not isinstance(drop, list) or not all(isinstance(k, str) for k in drop):
-        raise ValueError(f"{path}: the checkpoint's training_only is not a list of names: damaged")
-    state = {k: v for k, v in payload["state_dict"].items() if k.split(".")[0] not in drop}
+    policy, state = LiraPolicy(saved), payload["state_dict"]
     try:
         policy.load_state_dict(state, strict=True)
     except (RuntimeError, TypeError) as e:  # another version of lira.py wrote it

@@ -2,15 +2,16 @@
 
     python pretrain.py                     # docs/tinyvlm-L4.pt's recipe: -> runs/vlm-L4/vlm.pt
     python pretrain.py --layers 8          # -> runs/vlm-L8/vlm.pt
-    python train.py --tiny --vlm frozen --no-film --no-words-first   # a policy on top of it
+    python train.py --tiny --vlm-checkpoint runs/vlm-L4/vlm.pt   # a policy on top of it
 
 The paper fine-tunes a pretrained VLM that arrives able to read "the red cube"; none can be
 downloaded here. So TinyVLM is pretrained on questions about frames of scripted episodes (scene
 seeds that no demo or evaluation uses): the instruction alone ("put the red cube on the
-plate": where is that cube), "where does the red cube sit", "where does the plate sit". The
-answer is one 1 cm bin per axis (position_bins), read by a linear head from every layer's
-pooled LIRA Queries; never an action. Cameras come first (Prismatic's order) and there is no
-FiLM: the policy that loads it must say --no-film --no-words-first (train.vlm_payload checks).
+plate": where are that cube and the plate), "where does the red cube sit", "where does the
+plate sit". Each place is one 1 cm bin per axis (position_bins), read by a linear head from
+every layer's pooled LIRA Queries; never an action. The VLM is LiraConfig.tiny()'s, with FiLM
+and the words first: without them a linear probe of its queries placed the named cube 3.6-4.5
+cm off, not 1.0-1.4 (docs/recipe.md).
 """
 
 from __future__ import annotations
@@ -139,6 +140,18 @@ class QuestionSet:
                 "names_plate": torch.tensor([k == "instruction" for k, _, _ in questions])}
 
 
+class LayerwiseLinear(nn.Module):
+    """L independent linear maps, one per layer: (B, L, n_in) -> (B, L, n_out)."""
+
+    def __init__(self, n_layers: int, n_in: int, n_out: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.randn(n_layers, n_in, n_out) * 0.02)
+        self.bias = nn.Parameter(torch.zeros(n_layers, n_out))
+
+    def forward(self, x):
+        return torch.einsum("bli,lio->blo", x, self.weight) + self.bias  # (B, L, n_out)
+
+
 class GroundingModel(nn.Module):
     """TinyVLM answering where the places a question names are, from its LIRA Queries: at every
     layer l the mean of R^(l) goes through a linear head to two places, each one 1 cm bin per
@@ -155,7 +168,7 @@ class GroundingModel(nn.Module):
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.cfg, self.vlm = cfg, lira.TinyVLM(cfg)
-        self.head = train.LayerwiseLinear(cfg.layers, cfg.width, 4 * BINS)
+        self.head = LayerwiseLinear(cfg.layers, cfg.width, 4 * BINS)
         self.apply(lira.init_weights)
 
     def logits(self, batch):
@@ -294,9 +307,9 @@ MODE_FLAGS = {"resume": dict(action="store_true", help="continue OUT/checkpoint.
 FLAGS = [("common", ("layers", "seed", "out", "resume", "threads", "device", "workers", "cache")),
          ("pretraining (PretrainConfig)", ("vqa_scenes", "vqa_steps", "vqa_batch", "vqa_lr",
                                            "vqa_eval"))]
-READS = ("film", "words_first", "image_size", "patch_size", "stem_channels", "keypoints", "max_words", "width", "heads",
-         "mlp_hidden", "queries", "demo_noise", "weight_decay", "warmup", "grad_clip",
-         "ckpt_every", "log_every")  # what pretrain reads through --set
+READS = ("film", "words_first", "image_size", "patch_size", "stem_channels", "keypoints",
+         "max_words", "width", "heads", "mlp_hidden", "queries", "demo_noise", "weight_decay",
+         "warmup", "grad_clip", "ckpt_every", "log_every")  # what pretrain reads through --set
 
 
 def presets() -> tuple:

@@ -135,8 +135,6 @@ def study_manifest(cfg: LiraConfig, tcfg: TrainConfig, levels) -> dict:
     """What every run of a study shares; a study folder made with other settings is refused."""
     shared = {k: v for k, v in asdict(tcfg).items()
               if k not in ("out", "seed", "workers", "threads", "device", "log_every", "cache")}
-    if not tcfg.key_share:  # uniform batches: the key-frame settings are not read, not recorded
-        del shared["key_share"], shared["key_frames"]
     if tcfg.vlm == "scratch":  # no pretrained VLM is read: recorded as before --vlm existed
         del shared["vlm"], shared["vlm_checkpoint"]
     if tcfg.vlm_lr == 1:  # the default rate: recorded as before --vlm-lr existed
@@ -767,16 +765,16 @@ GROUPS = [("study", ("configs", "seeds", "other_seeds", "levels", "report", "rep
                      "smoke")),
           ("common", ("layers", "steps", "demos", "out", "threads", "device", "workers", "cache")),
           ("the runs' recipe (LiraConfig, TrainConfig)", (
-              "queries", "bridge", "lora_rank", "film", "words_first", "batch_size", "lr",
-              "aux_dim", "scene_dim", "key_share", "vlm", "vlm_lr", "vlm_checkpoint", "demo_noise",
-              "eval_episodes", "suite_episodes")),
+              "queries", "bridge", "lora_rank", "vlm", "vlm_checkpoint", "vlm_lr", "batch_size",
+              "lr", "demo_noise", "eval_episodes", "suite_episodes")),
           ("profiler and docs", ("profile", "profile_steps", "profile_demos", "paired",
                                  "against", "write_cli"))]
 SKIP = ("routing", "radius", "seed")  # the study sets them per run
 SMOKE = {"image_size": 32, "width": 32, "heads": 2, "mlp_hidden": 64, "decoder_width": 32,
          "decoder_heads": 2, "decoder_mlp_hidden": 64, "keypoints": 4, "demos": 3, "steps": 6,
          "batch_size": 4, "eval_episodes": 2, "suite_episodes": 1, "eval_batch": 2,
-         "workers": 1, "ckpt_every": 3, "warmup": 2, "log_every": 100.0, "eval_steps": 12}
+         "workers": 1, "ckpt_every": 3, "warmup": 2, "log_every": 100.0, "eval_steps": 12,
+         "vlm": "scratch"}
 
 
 def presets(smoke: bool = False) -> tuple:
@@ -813,8 +811,7 @@ def mode_rules(a) -> list:
              "--profile times demos and training steps and runs no study"),
             (not a.profile, {"profile_steps", "profile_demos"}, "they size --profile"),
             (a.report_only, {"threads", "device", "workers", "cache", "log_every"},
-             "--report-only rewrites the report and runs nothing"),
-            (a.key_share == 0, {"key_frames"}, "--key-share 0 draws no key frames")]
+             "--report-only rewrites the report and runs nothing")]
 
 
 def cli_markdown() -> str:

@@ -55,10 +55,8 @@ def small_cfg(**kw):
     return LiraConfig.tiny(**{**SMALL, **kw})
 
 
-def make_policy(cfg, **aids):
-    """The policy train.py trains: with the tiny recipe's auxiliary heads unless aids turn them
-    off (aux_dim=0, scene_dim=0)."""
-    return train.build_policy(cfg, train.TrainConfig(**aids))
+def make_policy(cfg):
+    return LiraPolicy(cfg)
 
 
 def fake_batch(cfg, B, seed=0):
@@ -71,8 +69,6 @@ def fake_batch(cfg, B, seed=0):
         "instruction": [f"put the {colors[b % 3]} cube on the plate" for b in range(B)],
         "proprio": torch.randn(B, cfg.proprio_dim, generator=g),
         "actions": torch.randn(B, cfg.chunk, cfg.action_dim, generator=g),
-        "aux_target": torch.randn(B, train.TrainConfig.aux_dim, generator=g),
-        "scene_target": torch.randn(B, train.TrainConfig.scene_dim, generator=g),
     }
 
 
@@ -672,7 +668,7 @@ def test_copyable_core_runs_with_torch_alone():
 
 
 # ---------------------------------------------------------------------------------------------
-# The policy: gradients, the auxiliary heads, overfitting one batch, the seed
+# The policy: gradients, overfitting one batch, the seed
 # ---------------------------------------------------------------------------------------------
 
 def test_gradients_reach_every_parameter():
@@ -702,62 +698,6 @@ def test_gate_gets_gradient_at_init():
     assert min(grads) > 1e-6, grads
 
 
-def test_aux_terms_train_the_vlm_never_the_decoder():
-    """The auxiliary L1 terms (aux_weight) reach the aux heads and the VLM (its LIRA Queries,
-    its keypoints), never the decoder: its gradient is Eq. 3's alone."""
-    def grads(aux_weight):
-        torch.manual_seed(0)
-        policy = make_policy(make_cfg(), aux_weight=aux_weight)
-        loss, _ = policy(fake_batch(policy.cfg, 4))
-        loss.backward()
-        return {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
-
-    on, off = grads(1.0), grads(0.0)
-    decoder = [n for n in on if n.startswith("decoder.")]
-    assert decoder and all(torch.equal(on[n], off[n]) for n in decoder), [
-        n for n in decoder if not torch.equal(on[n], off[n])]
-    for name in ("vlm.query.tokens", "vlm.cameras.0.keypoints.weight", "aux_head.weight",
-                 "scene_head.weight"):
-        moved = (on[name] - off.get(name, torch.zeros_like(on[name]))).norm().item()
-        assert moved > 1e-6, (name, moved)
-    assert all(off[n].norm() == 0 for n in off if n.startswith(("aux_head.", "scene_head."))), \
-        "aux_weight 0 still trains the aux heads"
-
-
-def test_aux_signal_is_the_same_for_every_routing():
-    """The auxiliary heads read only VLM features (queries or task tokens, and the keypoints):
-    with the same weights and batch, every topology gets the same aux targets and loss."""
-    torch.manual_seed(0)
-    cfg = small_cfg(layers=4)
-    ref = make_policy(cfg)
-    batch = fake_batch(cfg, 3)
-    losses = {}
-    for routing in lira.ROUTINGS:
-        p = make_policy(LiraConfig(**{**vars(cfg), "routing": routing}))
-        p.load_state_dict(ref.state_dict(), strict=True)
-        _, info = p(batch)
-        losses[routing] = info["aux_l1"]
-    assert len(set(losses.values())) == 1, losses
-
-
-def test_aux_head_supervises_every_layer_with_its_own_probe():
-    """One linear head per layer, and the aux loss is the sum of the per-layer L1s, so every
-    layer's queries get the supervision a head on R^(L) alone would give the last."""
-    torch.manual_seed(0)
-    each = make_policy(LiraConfig.tiny(**SMALL, layers=3), scene_dim=0)
-    batch = fake_batch(each.cfg, 4)
-    aux_input = each.features(batch)[1].mean(2)  # (B, L, D): each layer's pooled queries
-    assert aux_input.shape == (4, 3, 32) and each.aux_head.weight.shape == (3, 32, 12)
-    est = each.aux_head(aux_input).detach()  # (B, L, aux_dim)
-    for l in range(3):  # layer l's estimate uses its own head only
-        own = (aux_input[:, l] @ each.aux_head.weight[l] + each.aux_head.bias[l]).detach()
-        torch.testing.assert_close(est[:, l], own)
-    target = (batch["aux_target"] - each.aux_mean) / each.aux_std
-    per_layer = [(est[:, l] - target).abs().mean() for l in range(3)]
-    _, info = each(batch)
-    assert info["aux_l1"] == pytest.approx(float(sum(per_layer)), rel=1e-5)
-
-
 def overfit(cfg, steps, seed=0):
     torch.manual_seed(seed)
     policy = make_policy(cfg)
@@ -769,7 +709,7 @@ def overfit(cfg, steps, seed=0):
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(info["action_l1"])
+        losses.append(info["loss"])
     return losses
 
 
@@ -803,7 +743,7 @@ def test_the_seed_decides_the_initial_weights():
 
 def test_tiny_parameter_count_by_hand():
     """The tiny preset, counted by hand (D=64, L=4, M=8, H=8, A=4, d=64, P=4, 64 px, 32 px
-    patches, stem (16, 32), K=16 keypoints, 12 words, MLPs 128, aux 12 per layer, scene 24):
+    patches, stem (16, 32), K=16 keypoints, 12 words, MLPs 128):
       per camera: conv 3->16 3x3 448, conv 16->32 3x3 4,640, FiLM 64->32 2,080, patchify
         8x8 32->64 131,136, pos 4x64 256, keypoint conv 528, kp_embed 1,024, kp_proj 192,
         temperature 1 = 140,305; two cameras 280,610
@@ -812,8 +752,7 @@ def test_tiny_parameter_count_by_hand():
       decoder: X^(0) 512, phi_p 320, per PFB 2 LayerNorms 256 + Bridge (q 4,160, kv_self,
         kv_query, kv_task 8,320 each, 2 LayerNorms 256, g 1, proj 4,160 = 33,537) + FFN 16,576
         = 50,369, x4 201,476; ln_out 128, head 260 -> 202,696
-    total 625,066, for one-to-one and LIRA alike: routing adds no parameters. train.py's aux
-    heads add 4 x (64 x 12 + 12) = 3,120 and scene (2 x 16 x 2 = 64) x 24 + 24 = 1,560: 629,746."""
+    total 625,066, for one-to-one and LIRA alike: routing adds no parameters."""
     assert len(lira.VOCAB) == 103
     expect = {"vision": 280_610, "words": 7_360, "LIRA queries": 512, "VLM layers": 133_888,
               "action decoder": 202_696, "total": 625_066}
@@ -821,7 +760,7 @@ def test_tiny_parameter_count_by_hand():
         cfg = make_cfg(routing=routing)
         table = lira.parameter_table(cfg)
         assert table == expect, (routing, table)
-        assert lira.count_parameters(make_policy(cfg)) == 629_746
+        assert lira.count_parameters(make_policy(cfg)) == 625_066
     assert sum(v for k, v in expect.items() if k != "total") == expect["total"]
 
 
@@ -901,13 +840,11 @@ def test_every_suite_instruction_fits_the_word_budget():
 # ---------------------------------------------------------------------------------------------
 
 def save_policy(path, cfg=None, n_action_steps=None):
-    """A checkpoint as train.py writes its first keys (torch alone), of a fresh policy with the
-    tiny recipe's auxiliary heads (training only: LiraPolicy.load leaves them out)."""
+    """A checkpoint as train.py writes its first keys (torch alone), of a fresh policy."""
     policy = make_policy(cfg or make_cfg())
     extra = {"train_config": {"n_action_steps": n_action_steps}} if n_action_steps else {}
     torch.save({"format": lira.CHECKPOINT_FORMAT, "config": dataclasses.asdict(policy.cfg),
-                "state_dict": policy.state_dict(), "training_only": list(policy.TRAINING_ONLY),
-                **extra}, path)
+                "state_dict": policy.state_dict(), **extra}, path)
     return policy
 
 
@@ -1729,7 +1666,7 @@ def flags(script=train, **kw) -> list:
 
 
 SMALL_RUN = dict(demos=3, steps=10, batch_size=4, eval_episodes=2, eval_batch=2, probe_scenes=8, workers=1,
-                 ckpt_every=3, warmup=2, log_every=100, eval_steps=20)
+                 ckpt_every=3, warmup=2, log_every=100, eval_steps=20, vlm="scratch")
 SMALL_FLAGS = flags(**SMALL, **SMALL_RUN)
 EVAL_FLAGS = flags(eval_episodes=2, eval_batch=2, eval_steps=20, log_every=100)
 
@@ -1795,7 +1732,7 @@ def small_cache_path(cache_dir) -> str:
 # ---------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("kw,needle", [
-    ({"key_share": 1.5}, "key_share"), ({"key_frames": 0}, "key_frames"), ({"vlm": "x"}, "vlm"),
+    ({"vlm": "x"}, "vlm"),
     ({"threads": (os.cpu_count() or 1) + 1}, "threads"), ({"demo_noise": 1e300}, "demo_noise"),
     ({"demo_noise": float("nan")}, "demo_noise"), ({"seed": train.MAX_SEED + 1}, "seed"),
     ({"steps": 2.0}, "steps"), ({"lr": 0.0}, "lr"),
@@ -1850,27 +1787,33 @@ def test_chunks_hold_the_next_H_actions_and_repeat_the_last_past_the_end():
                       [3, 4, 5, 6], [4, 5, 6, 7], [5, 6, 7, 7], [6, 7, 7, 7], [7, 7, 7, 7]], chunks
 
 
-def test_batches_oversample_episode_openings_only_when_asked():
-    """key_share = 0 draws exactly what uniform sampling draws; key_share = 0.5 draws half the
-    batch from the episodes' first key_frames frames, the same draws as commit 3bb8cfd's
-    --start-share 0.5, never past a short episode's end."""
+def test_batches_are_uniform_over_frames_and_drawn_by_the_generator():
     lengths = np.array([5, 12, 3, 20])
-    n = int(lengths.sum())
     data = train.ChunkDataset(tiny_demos(lengths), LiraConfig.tiny())
-    uniform = train.TrainConfig(batch_size=64, key_share=0.0)
-    assert np.array_equal(data.sample(uniform, torch.Generator().manual_seed(3)),
-                          torch.randint(n, (64,), generator=torch.Generator().manual_seed(3)).numpy())
-    start = train.TrainConfig(batch_size=64, key_share=0.5, key_frames=4)
-    idx = data.sample(start, torch.Generator().manual_seed(3))
-    offset = idx - data.starts[data.episode[idx]]  # frame number inside its episode
-    assert (offset[:32] < 4).all() and len(set(data.episode[idx[:32]])) == 4, idx[:32]
-    assert (offset[32:] >= 4).any(), idx[32:]  # the rest stays uniform
-    g = torch.Generator().manual_seed(3)  # the draws of commit 3bb8cfd's --start-share 0.5
-    old = torch.randint(n, (64,), generator=g).numpy()
-    ep, off = torch.randint(4, (32,), generator=g).numpy(), torch.randint(4, (32,), generator=g).numpy()
-    old[:32] = data.starts[ep] + np.minimum(off, lengths[ep] - 1)
-    assert np.array_equal(idx, old)
-    assert np.array_equal(idx, data.sample(start, torch.Generator().manual_seed(3)))
+    idx = data.sample(train.TrainConfig(batch_size=64), torch.Generator().manual_seed(3))
+    assert np.array_equal(idx, torch.randint(int(lengths.sum()), (64,),
+                                             generator=torch.Generator().manual_seed(3)).numpy())
+
+
+def test_cached_features_are_the_frozen_vlms_and_give_its_loss():
+    """--vlm cached: a batch's T^(l), R^(l) and task mask are what the VLM computes for its
+    frames (to float16), with no image in the batch, and Eq. 3 on them is the live forward's."""
+    cfg, rng = small_cfg(), np.random.default_rng(0)
+    demos = tiny_demos([3, 4])
+    for cam in ("agentview", "wrist"):
+        demos[cam] = rng.integers(0, 256, (7, cfg.image_size, cfg.image_size, 3), dtype=np.uint8)
+    demos["proprio"] = rng.normal(size=(7, cfg.proprio_dim)).astype(np.float32)
+    torch.manual_seed(0)
+    policy, data = make_policy(cfg), train.ChunkDataset(demos, cfg)
+    live = data.batch(np.array([6, 0, 2]))
+    assert data.cache_features(policy, torch.device("cpu"), batch=4) > 0  # two chunks of frames
+    cached = data.batch(np.array([6, 0, 2]))
+    assert "agentview" not in cached and cached["query_feats"].dtype == torch.float32
+    task, query, valid, _ = policy.features(live)
+    torch.testing.assert_close(cached["query_feats"], query, atol=2e-3, rtol=2e-3)
+    torch.testing.assert_close(cached["task_feats"], torch.stack(task, 1), atol=2e-3, rtol=2e-3)
+    assert torch.equal(cached["task_valid"], valid)
+    assert policy(cached)[0].item() == pytest.approx(policy(live)[0].item(), rel=1e-3)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1911,14 +1854,14 @@ def test_the_loop_learns_and_its_seed_decides_the_batches(trained, tmp_path):
     def run(seed, steps):
         torch.manual_seed(0)
         policy = make_policy(cfg)
-        train.fit_normalization(policy, demos)
+        policy.set_normalization(demos["actions"], demos["proprio"])
         with torch.no_grad():
-            before = policy(every_frame)[1]["action_l1"]
+            before = policy(every_frame)[1]["loss"]
         tcfg = train.TrainConfig(seed=seed, steps=steps, batch_size=8, warmup=2, ckpt_every=steps,
                                  log_every=1e9)
         history = train.train(policy, data, cfg, tcfg, torch.device("cpu"), str(tmp_path / f"{seed}-{steps}"))
         with torch.no_grad():
-            after = policy(every_frame)[1]["action_l1"]
+            after = policy(every_frame)[1]["loss"]
         return before, after, [h[1] for h in history]
 
     before, after, curve = run(0, 100)
@@ -1932,8 +1875,8 @@ def test_first_losses_and_demos_are_pinned(trained):
     """The SMALL run's first five losses (seed 0, one torch thread), pinned: a change in the
     demos, the sampler, the model's initialisation (the vocabulary's size included), the
     optimiser or the schedule moves these numbers."""
-    before = [7.490652084350586, 7.24778938293457, 7.2662553787231445, 6.458339691162109,
-              8.428950309753418]
+    before = [2.955564498901367, 2.940140724182129, 3.067774772644043, 2.7387735843658447,
+              3.131377935409546]
     got = [loss for _, loss in read_losses(trained / "run")[:5]]
     assert got == pytest.approx(before, rel=1e-5), (got, before)
     m = json.loads((trained / "run" / "metrics.json").read_text())
@@ -1952,12 +1895,12 @@ def test_another_seed_gives_other_demos_initial_weights_and_loss_curve(trained, 
         assert da["actions"].shape != db["actions"].shape or not np.array_equal(da["actions"], db["actions"])
     assert not same_weights(trained / "run.initial.pt", trained / "seed1.initial.pt")
     got = [loss for _, loss in read_losses(trained / "seed1")]
-    assert got == pytest.approx([6.403657913208008, 8.361503601074219, 8.165602684020996], rel=1e-5), got
+    assert got == pytest.approx([3.186194658279419, 4.024772644042969, 3.1612389087677], rel=1e-5), got
     assert got != [loss for _, loss in read_losses(trained / "run")[:3]]
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(trained, capsys, monkeypatch):
-    real = train.AidedPolicy.forward  # the tiny default has the aids
+    real = LiraPolicy.forward
     calls = {"n": 0}
 
     def nan_at_step_5(self, batch):
@@ -1967,7 +1910,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(trained, capsy
             loss = loss * float("nan")
             info = {**info, "loss": float("nan")}
         return loss, info
-    monkeypatch.setattr(train.AidedPolicy, "forward", nan_at_step_5)
+    monkeypatch.setattr(LiraPolicy, "forward", nan_at_step_5)
     assert train.main(small_args(trained, "nan")) == 1
     one_line_error(capsys, "step 5", "step 3")
     payload = torch.load(trained / "nan" / "checkpoint.pt", weights_only=True)
@@ -1980,7 +1923,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(trained, capsy
 # ---------------------------------------------------------------------------------------------
 
 CHECKPOINT_KEYS = {"format", "config", "state_dict", "train_config", "optimizer", "step",
-                   "sampler_state", "torch_rng", "history", "train_s", "training_only"}
+                   "sampler_state", "torch_rng", "history", "train_s"}
 
 
 def test_checkpoint_round_trip(tmp_path):
@@ -1990,9 +1933,9 @@ def test_checkpoint_round_trip(tmp_path):
     policy.set_normalization(torch.randn(100, cfg.action_dim) * 3, torch.randn(100, cfg.proprio_dim))
     tcfg = train.TrainConfig(out=str(tmp_path))
     opt = train.make_optimizer(policy, tcfg, torch.device("cpu"))
-    train.save_checkpoint(policy, tcfg, opt, torch.Generator(), 7, [(7, 1.0, 0.5, 0.5, 1e-3)],
+    train.save_checkpoint(policy, tcfg, opt, torch.Generator(), 7, [(7, 1.0, 1e-3)],
                           str(tmp_path))
-    loaded, payload = train.load_policy(str(tmp_path / "checkpoint.pt"), cfg)
+    loaded, payload = lira.load_checkpoint(str(tmp_path / "checkpoint.pt"), cfg)
     assert set(payload) == CHECKPOINT_KEYS and payload["step"] == 7, sorted(payload)
     batch = fake_batch(cfg, 3)
     assert torch.equal(policy.predict_chunk(batch), loaded.eval().predict_chunk(batch))
@@ -2031,18 +1974,13 @@ def tamper(payload, how):
         payload["state_dict"].pop("decoder.action_queries")
     elif how == "NaN in a weight":
         payload["state_dict"]["decoder.head.weight"][0, 0] = float("nan")
-    elif how == "training_only not a list":
-        payload["training_only"] = 5
-    elif how == "training_only not kept out":
-        payload["training_only"] = []
     return payload
 
 
 @pytest.mark.parametrize("how,needle", [
     ("unknown config key", "unknown keys ['colour']"), ("invalid config", "routing"),
     ("config missing", "damaged"), ("state_dict missing", "damaged"),
-    ("weights that do not fit", "do not fit"), ("NaN in a weight", "non-finite"),
-    ("training_only not a list", "training_only"), ("training_only not kept out", "aux_head")])
+    ("weights that do not fit", "do not fit"), ("NaN in a weight", "non-finite")])
 def test_tampered_checkpoint_is_a_one_line_error(trained, tmp_path, capsys, how, needle):
     """A checkpoint that still unpickles but is not what lira.py writes: one line naming the
     file, from load_checkpoint and from --eval-only (exit 2), with nothing written."""
@@ -2096,7 +2034,7 @@ def test_resume_refused_before_any_work(trained, tmp_path, capsys, case):
     if case == "no training state":
         payload = torch.load(ckpt, weights_only=True)
         ckpt = str(tmp_path / "weights-only.pt")
-        torch.save({k: payload[k] for k in ("format", "config", "state_dict", "training_only")}, ckpt)
+        torch.save({k: payload[k] for k in ("format", "config", "state_dict")}, ckpt)
     assert train.main(small_args(tmp_path, "resumed", "--resume", ckpt, *extra)) == 2
     one_line_error(capsys, needle, ckpt)
     assert not (tmp_path / "cache").exists(), "demos were collected before the refusal"
@@ -2199,16 +2137,15 @@ def test_ridge_probe_reads_a_layer_that_holds_the_cube_and_not_one_that_does_not
     assert p["layers"][1]["wrong_cube"] > 0.3
 
 
-def test_compare_gives_both_routings_the_same_aux_setup(trained):
+def test_compare_gives_both_routings_the_same_setup(trained):
     assert train.main(small_args(trained, "cmp", "--compare", "--steps", "2",
                                  "--eval-episodes", "1")) == 0
     rows = json.loads((trained / "cmp" / "compare.json").read_text())
     assert [r["routing"] for r in rows] == ["one-to-one", "lira"]
-    for key in ("aux_dim", "scene_dim", "aux_weight"):
-        assert rows[0]["train_config"][key] == rows[1]["train_config"][key], key
+    assert {**rows[0]["train_config"], "out": ""} == {**rows[1]["train_config"], "out": ""}
     for key in ("queries", "layers"):
         assert rows[0]["config"][key] == rows[1]["config"][key], key
-    assert rows[0]["demo_cache"] == rows[1]["demo_cache"]  # the same demos, so the same targets
+    assert rows[0]["demo_cache"] == rows[1]["demo_cache"]  # the same demos
     assert lock_is_free(trained / "cmp" / ".lock")
 
 
@@ -2226,7 +2163,7 @@ def test_compare_gives_both_routings_the_same_aux_setup(trained):
     (["--set", "ckpt_every=0"], "ckpt_every"),
     (["--set", "keypoints=-1"], "keypoints"),
     (["--set", "mlp_hidden=-1"], "mlp_hidden"),
-    (["--aux-dim", "-1"], "aux_dim"),
+    (["--vlm", "frozen", "--vlm-lr", "0.5"], "--vlm-lr"),
     (["--set", "stem_channels=0"], "stem_channels"),
     (["--threads", "-1"], "threads"),
     (["--threads", str((os.cpu_count() or 1) + 1)], "threads"),
@@ -2234,7 +2171,7 @@ def test_compare_gives_both_routings_the_same_aux_setup(trained):
     (["--demo-noise", "-1"], "demo_noise"),
     (["--demo-noise", "1e300"], "demo_noise"),
     (["--set", f"max_words={sim.MAX_INSTRUCTION_WORDS - 1}"], "max_words"),
-    (["--set", "aux_weight=nan"], "aux_weight"),
+    (["--set", "weight_decay=nan"], "weight_decay"),
     (["--set", "colour=red"], "--set colour=red: expected NAME=VALUE"),
     (["--set", "routing=lira"], "the others have their own flags"),
     (["--set", "warmup=x"], "warmup=x: expected a int value, e.g. warmup=200"),
@@ -2274,7 +2211,6 @@ TRAIN_REFUSED = [  # (flags, a flag the refusal names): each combination would i
     (["--compare", "--routing", "global"], "--routing"),
     (["--compare", "--resume", "x.pt"], "--resume"),
     (["--routing", "global", "--radius", "2"], "--radius"),
-    (["--key-share", "0", "--set", "key_frames=2"], "--key-frames"),
 ]
 TRAIN_READ = [  # combinations whose every flag is read
     ["--eval-only", "x.pt", "--tiny", "--perturb", "all", "--levels", "1", "--eval-episodes", "3",
@@ -2282,7 +2218,6 @@ TRAIN_READ = [  # combinations whose every flag is read
     ["--compare", "--resume", "--radius", "2", "--steps", "5"],
     ["--routing", "lira", "--radius", "2"],
     ["--set", "image_size=32", "--set", "chunk=8"],
-    ["--key-share", "0.5", "--set", "key_frames=2"],
 ]
 
 
@@ -2460,7 +2395,6 @@ def test_full_disk_while_caching_demos(tmp_path, capsys, monkeypatch):
 # The pretrained VLM stand-in: pretrain.py, then --vlm frozen | lora | full
 # ---------------------------------------------------------------------------------------------
 
-PT_MODEL = ["--no-film", "--no-words-first"]
 PT_FLAGS = flags(pretrain, **{k: v for k, v in SMALL.items() if k in pretrain.READS}, vqa_scenes=3, vqa_steps=6, vqa_batch=4, vqa_eval=12,
                  workers=1, warmup=2, ckpt_every=3, log_every=100)
 
@@ -2498,44 +2432,45 @@ def test_pretraining_is_deterministic_resumable_and_reports_every_question_type(
     assert "query.tokens" in vlm["vlm"]["state_dict"]  # the LIRA Queries are pretrained too
 
 
-def test_the_answer_is_the_bins_of_the_place_asked_about_at_every_layer():
-    cfg = LiraConfig.tiny(**SMALL, film=False, words_first=False)
-    demos = {"agentview": np.zeros((1, 32, 32, 3), np.uint8), "wrist": np.zeros((1, 32, 32, 3), np.uint8),
-             "lengths": np.array([1]), "proprio": np.array([[0.01, 0.02, 0.1, 0.07]], np.float32)}
-    b = pretrain.QuestionSet(demos, cfg).batch((np.array([0]), [("cube", "where does the red cube sit",
-                                                              np.array([0.05, -0.1]))]))
+def test_the_answer_is_the_bins_of_the_places_named_at_every_layer():
+    """The first place is the one asked about; the second, the plate, counts for the
+    instruction only (which names it); one cross entropy per layer, added."""
+    cfg = LiraConfig.tiny(**SMALL)
+    demos = {"agentview": np.zeros((2, 32, 32, 3), np.uint8), "wrist": np.zeros((2, 32, 32, 3), np.uint8),
+             "lengths": np.array([2]), "privileged": np.array([[0, 0, 0, 0.1, 0.02, 0]] * 2, np.float32)}
+    qs = [("cube", "where does the red cube sit", np.array([0.05, -0.1])),
+          ("instruction", "put the red cube on the plate", np.array([0.0, 0.0]))]
+    b = pretrain.QuestionSet(demos, cfg).batch((np.array([0, 1]), qs))
     ids = [lira.VOCAB_INDEX[w] for w in "where does the red cube sit".split()]
     assert b["words"][0, :6].tolist() == ids and b["words"][0, 6:].eq(0).all()
-    assert b["targets"].tolist() == [[21, 6]]  # (0.05 + 0.16) / 0.01, (-0.1 + 0.16) / 0.01
+    assert b["targets"].tolist() == [[21, 6], [16, 16]]  # (0.05 + 0.16) / 0.01, (-0.1 + 0.16) / 0.01
+    assert b["plate"].tolist() == [[26, 18]] * 2 and b["names_plate"].tolist() == [False, True]
+    torch.manual_seed(0)
     model = pretrain.GroundingModel(cfg)
     logits = model.logits(b)
-    assert logits.shape == (1, cfg.layers, 2, pretrain.BINS)
-    loss, _ = model(b)  # the L per-layer cross entropies, added
-    ce = [torch.nn.functional.cross_entropy(logits[0, l], b["targets"][0]) for l in range(cfg.layers)]
-    assert torch.allclose(loss, sum(ce), atol=1e-5)
-    # --vqa-answer offset: the place less the hand, in cm, by a linear head per layer under L1
-    torch.manual_seed(0)
-    offset = pretrain.GroundingModel(cfg, "offset")
-    pred = offset.offset_head(offset.pooled(b))  # (1, L, 2) cm
-    target = torch.tensor([[4.0, -12.0]])  # (0.05 - 0.01, -0.1 - 0.02) m in cm
-    loss, _ = offset(b)
-    assert torch.allclose(loss, (pred - target[:, None]).abs().mean((0, 2)).sum(), atol=1e-4)
-    assert torch.allclose(offset.places(b), pred / 100 + b["hand"][:, None], atol=1e-6)
+    assert logits.shape == (2, cfg.layers, 2, 2, pretrain.BINS)
+    loss, _ = model(b)
+    ce = lambda lg, t: torch.nn.functional.cross_entropy(lg, t)  # the two axes' mean
+    want = sum(ce(logits[0, l, 0], b["targets"][0]) + ce(logits[1, l, 0], b["targets"][1])
+               + ce(logits[1, l, 1], b["plate"][1]) for l in range(cfg.layers)) / 2
+    assert torch.allclose(loss, want, atol=1e-5)
+    places = model.places(b)  # (B, L, 2, 2) m
+    assert places.shape == (2, cfg.layers, 2, 2)
+    assert torch.allclose(places, torch.from_numpy(pretrain.bin_centres(logits.argmax(-1).numpy())))
 
 
 def action_args(pretrained_vlm, tmp_path, out, *extra):
-    return (SMALL_FLAGS + PT_MODEL + ["--aux-dim", "0", "--scene-dim", "0", "--key-share", "0",
-            "--vlm-checkpoint", str(pretrained_vlm / "vlm" / "vlm.pt"), "--cache",
+    return (SMALL_FLAGS + ["--vlm-checkpoint", str(pretrained_vlm / "vlm" / "vlm.pt"), "--cache",
             str(pretrained_vlm / "cache"), "--out", str(tmp_path / out), *extra])
 
 
 def test_vlm_modes_train_what_they_say(pretrained_vlm, tmp_path):
     """frozen: the VLM's weights stay the pretrained ones (its LIRA Queries, loaded from the
-    pretraining too, train); lora: they
-    stay too and the adapters train; full: they train. Routing adds no parameters in any."""
+    pretraining too, train); cached: they and the queries stay; lora: they stay and the
+    adapters train; full: they train. Routing adds no parameters in any."""
     start = torch.load(pretrained_vlm / "vlm" / "vlm.pt", weights_only=True)["state_dict"]
     params = {}
-    for mode, extra in (("frozen", []), ("lora", ["--lora-rank", "2"]), ("full", [])):
+    for mode, extra in (("frozen", []), ("cached", []), ("lora", ["--lora-rank", "2"]), ("full", [])):
         for routing in ("lira", "one-to-one"):
             out = f"{mode}-{routing}"
             assert train.main(action_args(pretrained_vlm, tmp_path, out, "--vlm", mode,
@@ -2544,9 +2479,10 @@ def test_vlm_modes_train_what_they_say(pretrained_vlm, tmp_path):
         policy, _ = lira.load_checkpoint(str(tmp_path / f"{mode}-lira" / "checkpoint.pt"))
         vlm = policy.vlm.state_dict()
         same = [torch.equal(vlm[k], v.float()) for k, v in start.items() if not k.startswith("query.")]
-        assert all(same) if mode in ("frozen", "lora") else not all(same), mode
-        fresh = make_policy(policy.cfg)
-        assert not torch.equal(policy.vlm.query.tokens, fresh.vlm.query.tokens)
+        assert all(same) if mode in ("frozen", "cached", "lora") else not all(same), mode
+        queries = start["query.tokens"].float()
+        assert torch.equal(policy.vlm.query.tokens, queries) == (mode == "cached"), mode
+        assert not torch.equal(policy.vlm.query.tokens, make_policy(policy.cfg).vlm.query.tokens)
         if mode == "lora":
             assert all(v.abs().sum() > 0 for k, v in vlm.items() if k.endswith("lora_b"))
         assert params[f"{mode}-lira"] == params[f"{mode}-one-to-one"], mode

@@ -6,15 +6,18 @@
     python train.py --eval-only runs/tiny/checkpoint.pt --perturb all --levels 1 3 5
     python train.py --tiny --set warmup=100     # any field without a flag of its own
 
+The recipe is the paper's loss alone (Eq. 3) on top of a VLM stand-in pretrained to say where
+things are (pretrain.py; docs/tinyvlm-L4.pt): --vlm cached keeps it frozen, its LIRA Queries
+too, so that every demo frame's features are computed once and each step trains the decoder.
+
 In the order it runs: TrainConfig; 1. demos (sim.cached_demos: collected once, cached by a hash
-of all that decides them); 2. the dataset, frames and their H-action chunks, and the tiny
-recipe's training aids (AidedPolicy: not the paper's); 3. training: train_step (the step the
-loop runs), train (the loop), checkpoints, and the pretrained VLM of pretrain.py (--vlm);
-4. closed-loop evaluation (sim.rollout) on seeds no training run uses, what the policy attends
-to and what each layer holds, the perturbation suite; 5. the run (one per --out at a time);
-then the command line: a flag per field a learner reaches for, --set for the rest, and a flag
-that the mode would not read is refused (mode_rules). pretrain.py and study.py import this
-file; it imports neither.
+of all that decides them); 2. the dataset, frames and their H-action chunks, and the feature
+cache; 3. training: train_step (the step the loop runs), train (the loop), checkpoints, and the
+pretrained VLM (--vlm); 4. closed-loop evaluation (sim.rollout) on seeds no training run uses,
+what the policy attends to and what each layer holds, the perturbation suite; 5. the run (one
+per --out at a time); then the command line: a flag per field a learner reaches for, --set for
+the rest, and a flag that the mode would not read is refused (mode_rules). pretrain.py and
+study.py import this file; it imports neither.
 """
 from __future__ import annotations
 
@@ -85,14 +88,8 @@ class TrainConfig:
     weight_decay: float = _opt(0.01, "AdamW weight decay of the matrices", low=0)
     warmup: int = _opt(200, "linear warm-up steps, then cosine decay to lr/10", low=0)
     grad_clip: float = _opt(1.0, "gradient-norm clip (0 = off)", low=0)
-    aux_dim: int = _opt(12, "aux_head target size: the named cube and plate (0 = off)", low=0)
-    scene_dim: int = _opt(24, "scene_head target size: every object, from the keypoints (0 = off)",
-                          low=0)
-    aux_weight: float = _opt(1.0, "weight of the auxiliary L1 terms in the loss", low=0)
-    key_share: float = _opt(0.25, "share of each batch from the episodes' openings (0 = uniform)")
-    key_frames: int = _opt(4, "opening frames per episode that key frames come from", low=1)
     ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
-    vlm: str = _opt("scratch", "the VLM: scratch (trained with the decoder), or the pretrained "
+    vlm: str = _opt("cached", "the VLM: scratch (trained with the decoder), or the pretrained "
                     "one frozen, cached (frozen, its LIRA Queries too: features computed once), "
                     "with LoRA adapters (--lora-rank) or fully fine-tuned")
     vlm_lr: float = _opt(1.0, "learning-rate multiplier of the pretrained VLM's parameters "
@@ -122,8 +119,6 @@ class TrainConfig:
             raise ValueError(f"lr={self.lr}, log_every={self.log_every}: expected numbers > 0")
         if self.vlm not in VLM_MODES:
             raise ValueError(f"vlm={self.vlm!r}: expected one of {list(VLM_MODES)}")
-        if not 0 <= self.key_share <= 1:
-            raise ValueError(f"key_share={self.key_share}: expected a share in [0, 1]")
         if self.demos > 100_000 or self.seed > MAX_SEED:  # demo seeds are int32 for MuJoCo
             raise ValueError(f"demos={self.demos}, seed={self.seed}: expected at most 100000 "
                              f"demos and seed <= {MAX_SEED} (demo seeds seed*100000 + j)")
@@ -211,30 +206,16 @@ class ChunkDataset:
         self.starts, self.lengths = starts, lengths  # (episodes,) each
         self.words = lira.tokenize([str(s) for s in demos["instructions"]], cfg.max_words)
         self.n = int(lengths.sum())
-        self.aux, self.scene = aux_targets(demos)  # (frames, 12), (frames, 24)
         self.features = None  # cache_features fills it
 
     def sample(self, tcfg: TrainConfig, generator: torch.Generator) -> np.ndarray:
-        """Frame indices of one training batch (B,), drawn from `generator`: uniform over all
-        frames, except that a share tcfg.key_share of the batch is drawn from the episodes'
-        openings (an episode, then one of its first key_frames frames; our choice, not in the
-        paper). Why: the scripted expert heads for the named cube from its first step, so after
-        a few frames the hand's path gives the cube away; only the openings need the words, and
-        uniform batches give them ~4/43 of the samples (docs/recipe.md)."""
-        idx = torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()
-        n_key = int(round(tcfg.key_share * tcfg.batch_size))
-        if n_key:
-            ep = torch.randint(len(self.starts), (n_key,), generator=generator).numpy()
-            offset = torch.randint(tcfg.key_frames, (n_key,), generator=generator).numpy()
-            idx[:n_key] = self.starts[ep] + np.minimum(offset, self.lengths[ep] - 1)
-        return idx  # (B,)
+        """Frame indices of one training batch (B,), uniform over all frames, from generator."""
+        return torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()  # (B,)
 
     def batch(self, idx: np.ndarray) -> dict:
         d = self.d  # frames of all episodes, concatenated
         out = {"proprio": torch.from_numpy(d["proprio"][idx]),  # (B, P)
-               "actions": torch.from_numpy(d["actions"][self.chunk_idx[idx]]),  # (B, H, A)
-               "aux_target": torch.from_numpy(self.aux[idx]),  # (B, 12)
-               "scene_target": torch.from_numpy(self.scene[idx])}  # (B, 24)
+               "actions": torch.from_numpy(d["actions"][self.chunk_idx[idx]])}  # (B, H, A)
         if self.features is not None:  # --vlm cached: the frozen VLM's, computed once
             t, r, valid = self.features
             return {**out, "task_feats": t[idx].float(), "query_feats": r[idx].float(),
@@ -261,100 +242,6 @@ class ChunkDataset:
         policy.train()
         self.features = (torch.cat(t), torch.cat(r), torch.cat(valid))
         return sum(x.numel() * x.element_size() for x in self.features) / 2**20
-
-
-def aux_targets(demos: dict):
-    """What the auxiliary heads regress (training only), in metres.
-    From the LIRA Queries (12): the named cube and the plate, absolute and relative to the hand.
-    From the keypoints of both cameras (24): the red, green, blue cubes and the plate, absolute
-    (what agentview sees) and relative to the hand (what the wrist camera sees)."""
-    ee = demos["proprio"][:, None, :3]  # (frames, 1, 3)
-    named = demos["privileged"].reshape(-1, 2, 3)  # (frames, 2, 3): target cube, plate
-    scene = np.concatenate([demos["cubes"].reshape(-1, 3, 3), named[:, 1:]], 1)  # (frames, 4, 3)
-    aux = np.concatenate([named, named - ee], 1).reshape(len(ee), -1)  # (frames, 12)
-    scene = np.concatenate([scene, scene - ee], 1).reshape(len(ee), -1)  # (frames, 24)
-    return aux.astype(np.float32), scene.astype(np.float32)
-
-
-# ---------------------------------------------------------------------------------------------
-# The tiny recipe's training aids (not the paper's): two auxiliary heads
-# ---------------------------------------------------------------------------------------------
-# With its VLM trained from scratch on 500 demos, Eq. 3 alone does not teach the tiny policy to
-# ground the instruction (docs/recipe.md measures it, rung by rung). The default recipe adds the
-# heads below, key-frame batches (ChunkDataset.sample), and FiLM and words first in the VLM
-# stand-in (LiraConfig.film, words_first). --aux-dim 0 --scene-dim 0 --key-share 0 is Eq. 3 alone.
-
-class LayerwiseLinear(nn.Module):
-    """L independent linear maps, one per layer: (B, L, n_in) -> (B, L, n_out)."""
-
-    def __init__(self, n_layers: int, n_in: int, n_out: int):
-        super().__init__()
-        self.weight = nn.Parameter(torch.randn(n_layers, n_in, n_out) * 0.02)
-        self.bias = nn.Parameter(torch.zeros(n_layers, n_out))
-
-    def forward(self, x):
-        return torch.einsum("bli,lio->blo", x, self.weight) + self.bias  # (B, L, n_out)
-
-
-class AidedPolicy(LiraPolicy):
-    """LiraPolicy plus two auxiliary L1 heads, a training signal only (it never acts on them):
-    aux_head regresses the named cube and the plate from each layer's pooled LIRA Queries (one
-    probe per layer: every layer supervised alike, whatever the routing), scene_head every
-    object from the keypoints; their targets come from aux_targets. A checkpoint lists them as
-    training_only: lira.load_checkpoint gives the LiraPolicy without them."""
-    TRAINING_ONLY = ("aux_head", "scene_head", "aux_mean", "aux_std", "scene_mean", "scene_std")
-
-    def __init__(self, cfg: LiraConfig, tcfg: "TrainConfig"):
-        self.aids = (tcfg.aux_dim, tcfg.scene_dim, tcfg.aux_weight)
-        super().__init__(cfg)
-
-    def add_heads(self, cfg: LiraConfig):  # before LiraPolicy's initialisation, as it always was
-        aux_dim, scene_dim, _ = self.aids
-        self.aux_head = LayerwiseLinear(cfg.layers, cfg.width, aux_dim) if aux_dim else None
-        self.scene_head = nn.Linear(4 * cfg.keypoints, scene_dim) if scene_dim else None
-        for name, dim in (("aux", aux_dim), ("scene", scene_dim)):
-            self.register_buffer(f"{name}_mean", torch.zeros(dim))
-            self.register_buffer(f"{name}_std", torch.ones(dim))
-
-    def forward(self, batch):
-        """(loss, info): Eq. 3, plus aux_weight x the L1 of each head whose target is given."""
-        pred, (_, query_feats, _, keypoints) = self.chunk(batch)
-        loss = lira.l1_chunk_loss(pred, (batch["actions"] - self.action_mean) / self.action_std)
-        info, terms = {"action_l1": loss.item()}, []
-        if self.aux_head is not None and "aux_target" in batch:
-            aux = self.aux_head(query_feats.mean(2))  # (B, L, aux_dim): one estimate per layer
-            target = (batch["aux_target"] - self.aux_mean) / self.aux_std  # (B, aux_dim)
-            terms.append((aux - target[:, None]).abs().mean(dim=(0, 2)).sum())  # L1s, added
-        if self.scene_head is not None and "scene_target" in batch:
-            kp = torch.cat([k.flatten(1) for k in keypoints], dim=1)  # (B, 2*K*2)
-            target = (batch["scene_target"] - self.scene_mean) / self.scene_std
-            terms.append((self.scene_head(kp) - target).abs().mean())  # (B, scene_dim)
-        if terms:
-            aux_loss = sum(terms[1:], terms[0])
-            info["aux_l1"] = aux_loss.item()
-            loss = loss + self.aids[2] * aux_loss
-        return loss, {**info, "loss": loss.item()}
-
-
-def build_policy(cfg: LiraConfig, tcfg: "TrainConfig") -> LiraPolicy:
-    """The paper's LiraPolicy, or AidedPolicy where tcfg turns an auxiliary head on."""
-    return AidedPolicy(cfg, tcfg) if tcfg.aux_dim or tcfg.scene_dim else LiraPolicy(cfg)
-
-
-def load_policy(path: str, cfg: LiraConfig = None):
-    """(policy, payload) of a checkpoint, as it trained: with its auxiliary heads, if any."""
-    policy, payload = lira.load_checkpoint(path, cfg)
-    tcfg = replace(TrainConfig(), **{k: v for k, v in (payload.get("train_config") or {}).items()
-                                     if k in ("aux_dim", "scene_dim", "aux_weight")})
-    if isinstance(payload.get("training_only"), list) and (tcfg.aux_dim or tcfg.scene_dim):
-        aided = AidedPolicy(policy.cfg, tcfg)
-        try:
-            aided.load_state_dict(payload["state_dict"], strict=True)
-        except RuntimeError as e:  # heads of other sizes than its train_config says
-            last = (str(e).strip().splitlines() or ["?"])[-1].strip()
-            raise ValueError(f"{path}: its auxiliary heads do not fit ({last})") from None
-        aided.n_action_steps, policy = policy.n_action_steps, aided.eval()
-    return policy, payload
 
 
 def save_atomic(payload: dict, path: str):
@@ -404,7 +291,7 @@ def make_optimizer(policy: nn.Module, tcfg: TrainConfig, device) -> torch.optim.
 def train_step(model: nn.Module, opt, batch: dict, lr: float,
                tcfg: TrainConfig, timer=lambda name: contextlib.nullcontext()) -> dict:
     """One optimisation step, the one the loop runs and study.py --profile times: forward (Eq. 3
-    plus the aux terms), a check that the loss is finite, backward, gradient clipping, AdamW at
+    on the batch), a check that the loss is finite, backward, gradient clipping, AdamW at
     learning rate lr (times each group's lr_scale). timer(name): a context manager around
     "backward" and "optimizer".
     Returns forward's info."""
@@ -412,8 +299,7 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
         group["lr"] = lr * group.get("lr_scale", 1.0)  # a resumed older run has no lr_scale
     loss, info = model(batch)
     if not math.isfinite(info["loss"]):
-        raise TrainingFailed(f"the loss is {info['loss']} (action L1 "
-                             f"{info.get('action_l1', '-')}, aux L1 {info.get('aux_l1', '-')})")
+        raise TrainingFailed(f"the loss is {info['loss']}")
     with timer("backward"):
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -426,7 +312,7 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
 
 def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device, out: str,
           resume: dict = None):
-    """Trains in place; returns the loss history [(step, loss, action_l1, aux_l1, lr)]."""
+    """Trains in place; returns the loss history [(step, loss, lr)]."""
     t0, seconds_before = time.perf_counter(), train_seconds(resume)
     opt = make_optimizer(policy, tcfg, device)
     sampler = torch.Generator().manual_seed(tcfg.seed * 1000)
@@ -451,8 +337,7 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
             raise TrainingFailed(f"step {step + 1}: {e}; stopped, {kept}. Lower --lr or check "
                                  f"the flags") from None
         done = step + 1
-        history.append((done, info["loss"], info.get("action_l1", float("nan")),
-                        info.get("aux_l1", float("nan")), lr))
+        history.append((done, info["loss"], lr))
         if time.perf_counter() - progress.last >= tcfg.log_every or done == tcfg.steps:
             ms = 1e3 * (time.perf_counter() - progress.t0) / (done - start)  # since the (re)start
             progress(done - start, tcfg.steps - start, f"step {done}/{tcfg.steps} loss "
@@ -475,7 +360,6 @@ def save_checkpoint(policy, tcfg, opt, sampler, step, history, out, train_s=0.0)
     seconds its steps took)."""
     save_atomic({"format": getattr(policy, "FORMAT", lira.CHECKPOINT_FORMAT),
                  "config": asdict(policy.cfg),
-                 "training_only": list(getattr(policy, "TRAINING_ONLY", ())),
                  "state_dict": policy.state_dict(), "train_config": asdict(tcfg),
                  "optimizer": opt.state_dict(), "step": step, "sampler_state": sampler.get_state(),
                  "torch_rng": torch.get_rng_state(),
@@ -529,20 +413,12 @@ def make_policy(cfg: LiraConfig, tcfg: TrainConfig, demos: dict) -> LiraPolicy:
     """A fresh policy to train (torch seeded with tcfg.seed): its VLM the pretrained one unless
     --vlm scratch, normalised with the demos' statistics, its trained parameters per --vlm."""
     torch.manual_seed(tcfg.seed)
-    policy = build_policy(cfg, tcfg)
+    policy = LiraPolicy(cfg)
     if tcfg.vlm != "scratch":
         load_vlm(policy, vlm_payload(tcfg, cfg))
-    fit_normalization(policy, demos)
+    policy.set_normalization(demos["actions"], demos["proprio"])
     adapt_vlm(policy, tcfg.vlm)
     return policy
-
-
-def fit_normalization(policy: LiraPolicy, demos: dict):
-    """The policy's mean/std buffers from the demos: actions, proprio and, for an AidedPolicy,
-    its heads' targets."""
-    aids = isinstance(policy, AidedPolicy)
-    targets = dict(zip(("aux", "scene"), aux_targets(demos))) if aids else {}
-    policy.set_normalization(demos["actions"], demos["proprio"], **targets)
 
 
 def adapt_vlm(policy: LiraPolicy, mode: str):
@@ -733,9 +609,9 @@ def format_perturbations(table: dict, levels) -> str:
 # ---------------------------------------------------------------------------------------------
 
 def write_loss_curve(history, out: str):
-    """loss.csv: every step's loss, its action and auxiliary L1 terms, and learning rate."""
+    """loss.csv: every step's loss (Eq. 3) and learning rate."""
     with open(os.path.join(out, "loss.csv"), "w", newline="") as f:
-        csv.writer(f).writerows([("step", "loss", "action_l1", "aux_l1", "lr"), *history])
+        csv.writer(f).writerows([("step", "loss", "lr"), *history])
 
 
 def write_gif(clips: dict, out: str, scale: int = 3):
@@ -852,7 +728,7 @@ def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool
     started with this model, the flags that decide its demos, its --vlm and --vlm-lr. With
     finished_ok, a checkpoint of all tcfg.steps passes too (a study run cut off in its
     evaluation: nothing is left to train)."""
-    policy, payload = load_policy(path, cfg)
+    policy, payload = lira.load_checkpoint(path, cfg)
     if not {"optimizer", "train_config", "sampler_state", "history", "step"} <= set(payload):
         raise ValueError(f"{path}: holds weights but no training state to resume from")
     done = int(payload["step"])
@@ -861,7 +737,7 @@ def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool
                          f"already; give more to continue it")
     was = {"vlm": "scratch", "vlm_lr": 1.0, **payload["train_config"]}  # defaults of older runs
     differ = [f"--{k.replace('_', '-')} {show(was[k])}" for k in ("seed", "demos", "demo_noise",
-              "vlm", "vlm_lr", "aux_dim", "scene_dim") if getattr(tcfg, k) != was.get(k)]
+              "vlm", "vlm_lr") if getattr(tcfg, k) != was.get(k)]
     if differ:
         raise ValueError(f"{path} was trained with {' '.join(differ)}: resume it with those")
     return policy, payload
@@ -961,7 +837,7 @@ def run(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> int:
     if tcfg.threads:
         torch.set_num_threads(tcfg.threads)
     if opts.eval_only:
-        policy, payload = load_policy(opts.eval_only)
+        policy, payload = lira.load_checkpoint(opts.eval_only)
         if tcfg.n_action_steps > policy.cfg.chunk:
             raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the "
                              f"checkpoint's chunk length H = {policy.cfg.chunk}")
@@ -1035,10 +911,9 @@ MODE_FLAGS = {  # train.py's flags that are not config fields: they choose the m
 # of the configs is set with --set NAME=VALUE (docs/cli.md lists them all).
 FLAGS = [("common", ("tiny", "seed", "routing", "radius", "layers", "steps", "demos", "out",
                      "compare", "eval_only", "perturb", "levels", "resume", "threads", "device")),
-         ("model (LiraConfig)", ("queries", "bridge", "lora_rank", "film", "words_first")),
-         ("training (TrainConfig)", ("batch_size", "lr", "aux_dim", "scene_dim", "key_share",
-                                     "vlm", "vlm_lr", "vlm_checkpoint", "demo_noise", "workers",
-                                     "cache")),
+         ("model (LiraConfig)", ("queries", "bridge", "lora_rank")),
+         ("training (TrainConfig)", ("vlm", "vlm_checkpoint", "vlm_lr", "batch_size", "lr",
+                                     "demo_noise", "workers", "cache")),
          ("evaluation (TrainConfig)", ("eval_episodes", "eval_seed", "n_action_steps",
                                        "suite_episodes", "eval_steps", "probe_scenes"))]
 EVAL_ONLY_READS = {f.name for f in fields(TrainConfig) if f.metadata["group"] == "evaluation"} | {
@@ -1053,8 +928,7 @@ def mode_rules(a) -> list:
             (a.compare, {"routing"}, "--compare trains both one-to-one and lira"),
             (a.compare and a.resume, {"resume"}, "--compare resumes each routing from "
              "OUT/ROUTING/checkpoint.pt: give --resume no path"),
-            (a.routing not in (None, "lira"), {"radius"}, "only --routing lira reads r (Eq. 1)"),
-            (a.key_share == 0, {"key_frames"}, "--key-share 0 draws no key frames")]
+            (a.routing not in (None, "lira"), {"radius"}, "only --routing lira reads r (Eq. 1)")]
 
 
 def refuse_ignored(args, rules: list):
@@ -1185,12 +1059,6 @@ def check_run(cfg: LiraConfig, tcfg: TrainConfig):
     if tcfg.vlm_lr != 1 and tcfg.vlm not in ("lora", "full"):
         raise ValueError(f"--vlm-lr {tcfg.vlm_lr} with --vlm {tcfg.vlm}: it scales the rate of "
                          f"a pretrained VLM that trains, so it goes with --vlm lora or full")
-    if tcfg.vlm == "cached" and (tcfg.aux_dim or tcfg.scene_dim):
-        raise ValueError("--vlm cached trains the decoder alone: it goes with --aux-dim 0 "
-                         "--scene-dim 0")
-    if tcfg.scene_dim and not cfg.keypoints:
-        raise ValueError("--scene-dim > 0 reads the keypoints: set --set keypoints=16 or "
-                         "--scene-dim 0")
     if tcfg.vlm != "scratch":
         vlm_payload(tcfg, cfg)  # refused now, before any demo, if it does not fit
     if (cfg.action_dim, cfg.proprio_dim) != (sim.ACTION_DIM, sim.PROPRIO_DIM):
