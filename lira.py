@@ -98,17 +98,13 @@ class LiraConfig:
             raise ValueError(f"stem_channels={c!r}: expected positive integers, e.g. (16, 32)")
         self.stem_channels = tuple(c)
         for f in fields(self):
-            v, lo = getattr(self, f.name), int(f.name not in ZERO_OK)
-            if f.type == "int" and (type(v) is not int or v < lo):
-                raise ValueError(f"{f.name}={v!r}: expected an integer >= {lo}")
+            v, lo, allowed = getattr(self, f.name), int(f.name not in ZERO_OK), CHOICES.get(f.name)
+            if (f.type == "int" and (type(v) is not int or v < lo)) or v not in list(allowed or [v]):
+                raise ValueError(f"{f.name}={v!r}: expected " + (f"one of {list(allowed)}"
+                                 if allowed else f"an integer >= {lo}"))
         for bad, msg in (
-                (self.routing not in ROUTINGS, f"routing={self.routing!r}: expected one of "
-                 f"{list(ROUTINGS)}"),
-                (self.bridge not in BRIDGE_FORMS, f"bridge={self.bridge!r}: expected one of "
-                 f"{BRIDGE_FORMS}"),
-                (self.image_size % self.patch_size, f"image_size={self.image_size}: expected a "
-                 f"multiple of patch_size={self.patch_size}"),
-                (self.patch_size % 2 ** len(c), f"patch_size={self.patch_size}: expected a "
+                (self.image_size % self.patch_size or self.patch_size % 2 ** len(c), f"patch_size="
+                 f"{self.patch_size}: expected a divisor of image_size={self.image_size} and a "
                  f"multiple of the stem's downsampling 2^{len(c)}"),
                 (self.width % self.heads or self.decoder_width % self.decoder_heads,
                  "width must be divisible by heads and decoder_width by decoder_heads"),
@@ -139,6 +135,7 @@ class LiraConfig:
 
 
 ZERO_OK = ("radius", "keypoints", "lora_rank")  # int fields that may be 0
+CHOICES = {"routing": ROUTINGS, "bridge": BRIDGE_FORMS}  # fields that take one of a few values
 
 
 # --- Sec. 3.1: the depth-aligned interface: LIRA Query tokens, T^(l) and R^(l) ----------------
