@@ -2585,7 +2585,7 @@ def test_ctrl_c_in_pretraining_then_resume(pretrained_vlm, tmp_path):
     assert read_losses(out)[-1][0] == step + 3
 
 
-@pytest.mark.parametrize("layers", [4])
+@pytest.mark.parametrize("layers", [4, 8])
 def test_committed_vlm_checkpoint_fits_today_and_answers_held_out_questions(tmp_path, layers):
     """docs/tinyvlm-L{layers}.pt: at most 2 MB, loads strictly into today's TinyVLM (its LIRA
     Queries included), and places the named cube of 240 held-out questions as well as it did

@@ -82,7 +82,7 @@ class TrainConfig:
     workers: int = _opt(2, "processes collecting demos", low=0)
     cache: str = _opt(".cache/demos", "demo cache directory")
     # --- optimisation -----------------------------------------------------------------------
-    steps: int = _opt(3500, "training steps", "common", 1)
+    steps: int = _opt(7000, "training steps", "common", 1)
     batch_size: int = _opt(32, "frames per training batch", low=1)
     lr: float = _opt(2e-3, "peak AdamW learning rate")
     weight_decay: float = _opt(0.01, "AdamW weight decay of the matrices", low=0)
@@ -132,7 +132,8 @@ class TrainConfig:
 
     @classmethod
     def tiny(cls, **overrides) -> "TrainConfig":
-        """What `python train.py --tiny` runs: 500 demos, 3500 steps, 100 evaluation episodes."""
+        """What `python train.py --tiny` runs: 500 demos, 7000 steps on the cached pretrained VLM,
+        100 evaluation episodes."""
         return cls(**overrides)
 
     @property
@@ -371,7 +372,7 @@ def save_checkpoint(policy, tcfg, opt, sampler, step, history, out, train_s=0.0)
 # The pretrained VLM stand-in (pretrain.py writes it): --vlm frozen, lora or full
 # ---------------------------------------------------------------------------------------------
 
-VLM_FORMAT = "lira-vlm-v2"  # v2: grounding answers in centimetres, the LIRA Queries included
+VLM_FORMAT = "lira-vlm-v3"  # v3: the instruction answered by its cube and the plate, 1 cm bins
 # what the pretrained VLM decides; a policy that loads it must agree on each
 VLM_FIELDS = ("image_size", "patch_size", "stem_channels", "keypoints", "film",
               "max_words", "words_first", "width", "layers", "heads", "mlp_hidden", "queries")
