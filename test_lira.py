@@ -2536,6 +2536,8 @@ def test_resume_refuses_another_vlm_lr_also_from_older_checkpoints(pretrained_vl
     (["--vlm", "frozen", "--lora-rank", "2"], "--lora-rank"),
     (["--vlm", "frozen", "--set", "max_words=15"], "max_words"),
     (["--vlm", "frozen", "--vlm-checkpoint", "nowhere.pt"], "nowhere.pt"),
+    (["--vlm", "cached", "--layers", "6", "--vlm-checkpoint", "docs/tinyvlm-L{layers}.pt"],
+     "pretrain.py --layers 6"),
     (["--vlm", "pretrained"], "vlm="),
     (["--vqa-steps", "5"], "--vqa-steps"),
 ])

@@ -382,6 +382,10 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
     """The pretrained VLM that --vlm frozen, lora or full starts from (OUT/vlm.pt of
     pretrain.py), refused in one line if its config differs from cfg in a VLM_FIELDS field."""
     path = tcfg.vlm_checkpoint.replace("{layers}", str(cfg.layers))
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"--vlm-checkpoint {path}: no such file; python pretrain.py "
+                                f"--layers {cfg.layers} writes one (then --vlm-checkpoint runs/vlm-"
+                                f"L{cfg.layers}/vlm.pt), or --vlm scratch trains the VLM anew")
     payload = lira.read_checkpoint(path, fmt=VLM_FORMAT)
     diff = [f"{k}: checkpoint {show(payload['config'].get(k))}, policy "
             f"{show(getattr(cfg, k))}" for k in VLM_FIELDS
@@ -391,7 +395,7 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
         diff.append(f"vocabulary: checkpoint {tuple(rows)} words, lira.VOCAB {len(lira.VOCAB)}")
     if diff:
         raise ValueError(f"{path}: the pretrained VLM does not fit this model: "
-                         + "; ".join(diff))
+                         + "; ".join(diff) + " (pretrain.py makes one that fits, or --vlm scratch)")
     return {**payload, "path": path}
 
 
