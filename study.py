@@ -1,7 +1,7 @@
 """study.py: the routing study (configurations x seeds, each run the whole perturbation suite),
 its statistics, report and figures; the profiler; the flag reference docs/cli.md.
 
-    python study.py --demos 1000 --steps 6000 --key-share 0 --report docs   # the whole study
+    python study.py --report runs/study     # the whole study, on today's recipe
     python study.py --configs lira one-to-one --seeds 0 1 --other-seeds 0   # a part of it
     python study.py --profile       # the time of demos, a training step, the decoder's forward
     python study.py --write-cli docs/cli.md     # every flag of train.py, pretrain.py, study.py

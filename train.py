@@ -89,9 +89,9 @@ class TrainConfig:
     warmup: int = _opt(200, "linear warm-up steps, then cosine decay to lr/10", low=0)
     grad_clip: float = _opt(1.0, "gradient-norm clip (0 = off)", low=0)
     ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
-    vlm: str = _opt("cached", "the VLM: scratch (trained with the decoder), or the pretrained "
-                    "one frozen, cached (frozen, its LIRA Queries too: features computed once), "
-                    "with LoRA adapters (--lora-rank) or fully fine-tuned")
+    vlm: str = _opt("cached", "the VLM: cached (the pretrained one frozen, its LIRA Queries too: "
+                    "each frame's features computed once), frozen (its queries train), lora "
+                    "(adapters, --lora-rank), full (fine-tuned), or scratch (trained anew)")
     vlm_lr: float = _opt(1.0, "learning-rate multiplier of the pretrained VLM's parameters "
                          "(layers or LoRA adapters, not its LIRA Queries), --vlm lora, full",
                          low=1e-6)
