@@ -99,7 +99,8 @@ class LiraConfig:
         self.stem_channels = tuple(c)
         for f in fields(self):
             v, lo, allowed = getattr(self, f.name), int(f.name not in ZERO_OK), CHOICES.get(f.name)
-            if (f.type == "int" and (type(v) is not int or v < lo)) or v not in list(allowed or [v]):
+            bad_int = f.type == "int" and (type(v) is not int or v < lo)
+            if bad_int or (allowed and v not in list(allowed)):
                 raise ValueError(f"{f.name}={v!r}: expected " + (f"one of {list(allowed)}"
                                  if allowed else f"an integer >= {lo}"))
         for bad, msg in (

@@ -119,7 +119,8 @@ def vqa_words() -> int:
 
 class QuestionSet:
     """Frames of expert episodes and grounding questions about them, drawn afresh for every
-    batch; the answer of each is the bins (position_bins) of a place, one per axis."""
+    batch; the answer of each is the bins (position_bins) of the place asked about, one per
+    axis, and the plate's (a second answer, counted where the question is the instruction)."""
 
     def __init__(self, demos: dict, cfg: LiraConfig):
         self.d, self.cfg, self.n = demos, cfg, int(demos["lengths"].sum())
@@ -137,7 +138,7 @@ class QuestionSet:
                 "words": lira.tokenize([q for _, q, _ in questions], self.cfg.max_words),
                 "targets": torch.from_numpy(position_bins(xy)),  # (B, 2) bin ids
                 "plate": torch.from_numpy(position_bins(self.d["privileged"][frames, 3:5])),
-                "names_plate": torch.tensor([k == "instruction" for k, _, _ in questions])}
+                "names_plate": torch.tensor([k == "instruction" for k, _, _ in questions])}  # (B,)
 
 
 class LayerwiseLinear(nn.Module):
