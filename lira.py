@@ -77,7 +77,6 @@ class LiraConfig:
     layers: int = _opt(4, "L, VLM layers = Parallel Fusion Blocks")
     heads: int = _opt(4, "VLM attention heads")
     mlp_hidden: int = _opt(128, "VLM MLP hidden width")
-    lora_rank: int = _opt(0, "LoRA rank on the linear maps of every VLM layer (0 = none)")
     queries: int = _opt(8, "M, LIRA Query tokens")
     # --- the action decoder and its routing (Sec. 3.2) ----------------------------------------
     chunk: int = _opt(8, "H, actions predicted per call")
@@ -135,7 +134,7 @@ class LiraConfig:
     n_task = property(lambda self: 2 * (self.grid ** 2 + self.keypoints) + self.max_words)  # N
 
 
-ZERO_OK = ("radius", "keypoints", "lora_rank")  # int fields that may be 0
+ZERO_OK = ("radius", "keypoints")  # int fields that may be 0
 CHOICES = {"routing": ROUTINGS, "bridge": BRIDGE_FORMS}  # fields that take one of a few values
 
 
@@ -291,9 +290,9 @@ class BridgeAttention(nn.Module):
 
 
 class MLP(nn.Module):
-    def __init__(self, dim: int, hidden: int, rank: int = 0):
+    def __init__(self, dim: int, hidden: int):
         super().__init__()
-        self.fc, self.proj = LoRALinear(dim, hidden, rank), LoRALinear(hidden, dim, rank)
+        self.fc, self.proj = nn.Linear(dim, hidden), nn.Linear(hidden, dim)
 
     def forward(self, x):
         return self.proj(F.gelu(self.fc(x)))
@@ -479,25 +478,11 @@ def observation_batch(observations: Sequence[dict], device="cpu") -> dict:
 # The paper's VLM (a Prismatic-style ViT + Qwen2.5-0.5B) cannot be downloaded here: this one
 # has its interface, and is trained with the policy or pretrained first (pretrain.py).
 
-class LoRALinear(nn.Linear):
-    """nn.Linear plus an optional update B A x (LoRA, scale 1: ours). B starts at zero, so a
-    pretrained W is unchanged at the start; rank 0 is nn.Linear exactly."""
-
-    def __init__(self, n_in: int, n_out: int, rank: int = 0):
-        super().__init__(n_in, n_out)
-        self.lora_a = nn.Parameter(torch.randn(rank, n_in) / math.sqrt(n_in)) if rank else None
-        self.lora_b = nn.Parameter(torch.zeros(n_out, rank)) if rank else None
-
-    def forward(self, x):
-        y = super().forward(x)
-        return y if self.lora_a is None else y + (x @ self.lora_a.T) @ self.lora_b.T
-
-
 class SelfAttention(nn.Module):
-    def __init__(self, dim: int, heads: int, rank: int = 0):
+    def __init__(self, dim: int, heads: int):
         super().__init__()
         self.heads = heads
-        self.qkv, self.proj = LoRALinear(dim, 3 * dim, rank), LoRALinear(dim, dim, rank)
+        self.qkv, self.proj = nn.Linear(dim, 3 * dim), nn.Linear(dim, dim)
 
     def forward(self, x, mask=None):
         B, S, C = x.shape
@@ -513,8 +498,8 @@ class VLMLayer(nn.Module):
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.ln1, self.ln2 = nn.LayerNorm(cfg.width), nn.LayerNorm(cfg.width)
-        self.attn = SelfAttention(cfg.width, cfg.heads, cfg.lora_rank)
-        self.mlp = MLP(cfg.width, cfg.mlp_hidden, cfg.lora_rank)
+        self.attn = SelfAttention(cfg.width, cfg.heads)
+        self.mlp = MLP(cfg.width, cfg.mlp_hidden)
 
     def forward(self, x, mask):
         x = x + self.attn(self.ln1(x), mask)

@@ -137,11 +137,8 @@ def study_manifest(cfg: LiraConfig, tcfg: TrainConfig, levels) -> dict:
               if k not in ("out", "seed", "workers", "threads", "device", "log_every", "cache")}
     if tcfg.vlm == "scratch":  # no pretrained VLM is read: recorded as before --vlm existed
         del shared["vlm"], shared["vlm_checkpoint"]
-    if tcfg.vlm_lr == 1:  # the default rate: recorded as before --vlm-lr existed
-        del shared["vlm_lr"]
     del shared["probe_scenes"]  # a diagnostic: it changes no outcome
-    model = {k: v for k, v in asdict(cfg).items() if k not in ("routing", "radius", "queries")
-             and not (k == "lora_rank" and v == 0)}
+    model = {k: v for k, v in asdict(cfg).items() if k not in ("routing", "radius", "queries")}
     return json.loads(json.dumps({"model": model, "train": shared, "levels": list(levels)}))
 
 
@@ -765,7 +762,7 @@ GROUPS = [("study", ("configs", "seeds", "other_seeds", "levels", "report", "rep
                      "smoke")),
           ("common", ("layers", "steps", "demos", "out", "threads", "device", "workers", "cache")),
           ("the runs' recipe (LiraConfig, TrainConfig)", (
-              "queries", "bridge", "lora_rank", "vlm", "vlm_checkpoint", "vlm_lr", "batch_size",
+              "queries", "bridge", "vlm", "vlm_checkpoint", "batch_size",
               "lr", "demo_noise", "eval_episodes", "suite_episodes")),
           ("profiler and docs", ("profile", "profile_steps", "profile_demos", "paired",
                                  "against", "write_cli"))]

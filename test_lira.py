@@ -764,31 +764,6 @@ def test_tiny_parameter_count_by_hand():
     assert sum(v for k, v in expect.items() if k != "total") == expect["total"]
 
 
-def test_lora_starts_as_the_plain_layer_and_adds_only_its_adapters():
-    """LoRALinear rank 0 is nn.Linear (same names, same initialisation stream); rank r adds
-    A (r, n_in) and B (n_out, r) with B = 0, so a policy with adapters computes what the same
-    weights compute without them, and its parameters differ by the adapters alone, for every
-    routing."""
-    torch.manual_seed(0)
-    plain = make_policy(small_cfg())
-    torch.manual_seed(0)
-    again = make_policy(small_cfg(lora_rank=0))
-    assert all(torch.equal(a, b) for a, b in zip(plain.state_dict().values(),
-                                                 again.state_dict().values()))
-    lora = make_policy(small_cfg(lora_rank=3))
-    missing, unexpected = lora.load_state_dict(plain.state_dict(), strict=False)
-    assert not unexpected and missing and all(".lora_" in k for k in missing)
-    assert len(missing) == 2 * 4 * small_cfg().layers  # qkv, proj, fc, proj of every layer
-    batch = fake_batch(small_cfg(), 2)
-    plain.eval(), lora.eval()
-    assert torch.allclose(plain.predict_chunk(batch), lora.predict_chunk(batch), atol=1e-6)
-    D, hid, L = small_cfg().width, small_cfg().mlp_hidden, small_cfg().layers
-    per_layer = 3 * ((D + 3 * D) + (D + D) + (D + hid) + (hid + D))  # r (n_in + n_out) each
-    counts = {r: lira.count_parameters(make_policy(small_cfg(lora_rank=3, routing=r)))
-              for r in ("one-to-one", "lira", "global")}
-    assert set(counts.values()) == {lira.count_parameters(plain) + L * per_layer}, counts
-
-
 def test_parameter_parity_at_the_paper_size():
     """Parity holds at the paper's sizes too (counted on the meta device)."""
     tables = {r: lira.parameter_table(LiraConfig.paper_sized(routing=r)) for r in lira.ROUTINGS}
@@ -2163,7 +2138,6 @@ def test_compare_gives_both_routings_the_same_setup(trained):
     (["--set", "ckpt_every=0"], "ckpt_every"),
     (["--set", "keypoints=-1"], "keypoints"),
     (["--set", "mlp_hidden=-1"], "mlp_hidden"),
-    (["--vlm", "frozen", "--vlm-lr", "0.5"], "--vlm-lr"),
     (["--set", "stem_channels=0"], "stem_channels"),
     (["--threads", "-1"], "threads"),
     (["--threads", str((os.cpu_count() or 1) + 1)], "threads"),
@@ -2392,7 +2366,7 @@ def test_full_disk_while_caching_demos(tmp_path, capsys, monkeypatch):
 
 
 # ---------------------------------------------------------------------------------------------
-# The pretrained VLM stand-in: pretrain.py, then --vlm frozen | lora | full
+# The pretrained VLM stand-in: pretrain.py, then --vlm cached
 # ---------------------------------------------------------------------------------------------
 
 PT_FLAGS = flags(pretrain, **{k: v for k, v in SMALL.items() if k in pretrain.READS}, vqa_scenes=3, vqa_steps=6, vqa_batch=4, vqa_eval=12,
@@ -2464,78 +2438,30 @@ def action_args(pretrained_vlm, tmp_path, out, *extra):
             str(pretrained_vlm / "cache"), "--out", str(tmp_path / out), *extra])
 
 
-def test_vlm_modes_train_what_they_say(pretrained_vlm, tmp_path):
-    """frozen: the VLM's weights stay the pretrained ones (its LIRA Queries, loaded from the
-    pretraining too, train); cached: they and the queries stay; lora: they stay and the
-    adapters train; full: they train. Routing adds no parameters in any."""
+def test_cached_vlm_stays_the_pretrained_one_and_routing_adds_no_parameter(pretrained_vlm,
+                                                                          tmp_path):
+    """cached: the VLM's weights and its LIRA Queries stay the pretrained ones (the decoder
+    trains); scratch: the VLM trains too. Routing adds no parameters in either."""
     start = torch.load(pretrained_vlm / "vlm" / "vlm.pt", weights_only=True)["state_dict"]
     params = {}
-    for mode, extra in (("frozen", []), ("cached", []), ("lora", ["--lora-rank", "2"]), ("full", [])):
+    for mode in ("cached", "scratch"):
         for routing in ("lira", "one-to-one"):
             out = f"{mode}-{routing}"
             assert train.main(action_args(pretrained_vlm, tmp_path, out, "--vlm", mode,
-                                          "--routing", routing, *extra)) == 0
+                                          "--routing", routing)) == 0
             params[out] = json.loads((tmp_path / out / "metrics.json").read_text())["parameters"]
-        policy, _ = lira.load_checkpoint(str(tmp_path / f"{mode}-lira" / "checkpoint.pt"))
-        vlm = policy.vlm.state_dict()
-        same = [torch.equal(vlm[k], v.float()) for k, v in start.items() if not k.startswith("query.")]
-        assert all(same) if mode in ("frozen", "cached", "lora") else not all(same), mode
-        queries = start["query.tokens"].float()
-        assert torch.equal(policy.vlm.query.tokens, queries) == (mode == "cached"), mode
-        assert not torch.equal(policy.vlm.query.tokens, make_policy(policy.cfg).vlm.query.tokens)
-        if mode == "lora":
-            assert all(v.abs().sum() > 0 for k, v in vlm.items() if k.endswith("lora_b"))
         assert params[f"{mode}-lira"] == params[f"{mode}-one-to-one"], mode
-
-
-def test_vlm_lr_scales_the_pretrained_vlm_and_nothing_else():
-    """--vlm-lr s: one step moves every VLM weight but the LIRA Queries by s x what it moves
-    at s = 1 (Adam's first step is lr x sign(g), so the ratio is exact up to rounding); the
-    queries, the decoder and the projector move by the same amount either way."""
-    cfg = small_cfg()
-    torch.manual_seed(0)
-    start = LiraPolicy(cfg)
-    start.set_normalization(torch.randn(100, cfg.action_dim), torch.randn(100, cfg.proprio_dim))
-    steps = {}
-    for scale in (1.0, 0.1):
-        policy = copy.deepcopy(start)
-        tcfg = train.TrainConfig(vlm="full", vlm_lr=scale, grad_clip=0, weight_decay=0)
-        opt = train.make_optimizer(policy, tcfg, torch.device("cpu"))
-        train.train_step(policy, opt, fake_batch(cfg, 4), 1e-3, tcfg)
-        steps[scale] = {n: (p.detach() - start.state_dict()[n]).abs().max().item()
-                        for n, p in policy.named_parameters()}
-    queries = {id(p) for p in start.vlm.query.parameters()}  # the VLM's, found by module
-    vlm = {n for n, p in start.named_parameters()
-           if any(p is q for q in start.vlm.parameters()) and id(p) not in queries}
-    assert vlm and queries and all(steps[1.0][n] > 0 for n in vlm)
-    for n, moved in steps[1.0].items():
-        want = 0.1 * moved if n in vlm else moved
-        assert steps[0.1][n] == pytest.approx(want, rel=1e-3, abs=1e-9), n
-
-
-def test_resume_refuses_another_vlm_lr_also_from_older_checkpoints(pretrained_vlm, tmp_path,
-                                                                   capsys):
-    """A run at the default rate, and the same checkpoint as written before --vlm-lr existed
-    (no vlm_lr in its train_config): resuming either at 0.1 x is refused, naming the file."""
-    assert train.main(action_args(pretrained_vlm, tmp_path, "run", "--vlm", "full")) == 0
-    ckpt = tmp_path / "run" / "checkpoint.pt"
-    payload = torch.load(ckpt, weights_only=True)
-    del payload["train_config"]["vlm_lr"]
-    torch.save(payload, tmp_path / "older.pt")
-    for path in (ckpt, tmp_path / "older.pt"):
-        assert train.main(action_args(pretrained_vlm, tmp_path, "resumed", "--vlm", "full",
-                                      "--vlm-lr", "0.1", "--steps", "50",
-                                      "--resume", str(path))) == 2
-        one_line_error(capsys, "--vlm-lr 1", str(path))
+    policy, _ = lira.load_checkpoint(str(tmp_path / "cached-lira" / "checkpoint.pt"))
+    vlm = policy.vlm.state_dict()
+    assert all(torch.equal(vlm[k], v.float()) for k, v in start.items())
+    assert not torch.equal(policy.vlm.query.tokens, make_policy(policy.cfg).vlm.query.tokens)
 
 
 @pytest.mark.parametrize("extra,needle", [
-    (["--vlm", "frozen", "--vlm-lr", "0.1"], "--vlm-lr"),
-    (["--vlm", "full", "--vlm-lr", "0"], "vlm_lr"),
-    (["--vlm", "lora"], "--lora-rank"),
-    (["--vlm", "frozen", "--lora-rank", "2"], "--lora-rank"),
-    (["--vlm", "frozen", "--set", "max_words=15"], "max_words"),
-    (["--vlm", "frozen", "--vlm-checkpoint", "nowhere.pt"], "nowhere.pt"),
+    (["--vlm", "cached", "--set", "max_words=15"], "max_words"),
+    (["--vlm", "cached", "--vlm-checkpoint", "nowhere.pt"], "nowhere.pt"),
+    (["--vlm", "frozen"], "vlm="),
+    (["--lora-rank", "2"], "--lora-rank"),
     (["--vlm", "cached", "--layers", "6", "--vlm-checkpoint", "docs/tinyvlm-L{layers}.pt"],
      "pretrain.py --layers 6"),
     (["--vlm", "pretrained"], "vlm="),
@@ -2553,7 +2479,7 @@ def test_a_vlm_of_another_vocabulary_is_refused_in_one_line(pretrained_vlm, tmp_
     payload = torch.load(pretrained_vlm / "vlm" / "vlm.pt", weights_only=True)
     payload["state_dict"]["word_embed.weight"] = payload["state_dict"]["word_embed.weight"][:-1]
     torch.save(payload, tmp_path / "old.pt")
-    args = action_args(pretrained_vlm, tmp_path, "bad", "--vlm", "frozen", "--vlm-checkpoint",
+    args = action_args(pretrained_vlm, tmp_path, "bad", "--vlm", "cached", "--vlm-checkpoint",
                        str(tmp_path / "old.pt"))
     assert train.main(args) == 2
     one_line_error(capsys, "old.pt", "vocabulary")
@@ -2561,7 +2487,7 @@ def test_a_vlm_of_another_vocabulary_is_refused_in_one_line(pretrained_vlm, tmp_
 
 @pytest.mark.parametrize("extra,needle", [
     (["--set", "max_words=10"], "max_words"), (["--set", "film=maybe"], "film"),
-    (["--steps", "5"], "--steps"), (["--vlm", "frozen"], "--vlm"),
+    (["--steps", "5"], "--steps"), (["--vlm", "cached"], "--vlm"),
     (["--vqa-steps", "0"], "vqa_steps"), (["--vqa-scenes", "50001"], "vqa_scenes"),
     (["--vqa-lr", "0"], "vqa_lr"),
     (["--resume", "x.pt"], "x.pt")])

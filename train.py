@@ -47,7 +47,7 @@ from lira import LiraConfig, LiraPolicy
 
 
 MAX_SEED = (2**31 - 1) // 100_000 - 1  # the largest --seed whose demo seeds fit in int32
-VLM_MODES = ("scratch", "frozen", "cached", "lora", "full")  # how training treats the VLM
+VLM_MODES = ("cached", "scratch")  # the pretrained VLM frozen, or a VLM trained with the policy
 
 
 def _opt(default, help: str, group: str = "training", low=None, high=None):
@@ -89,14 +89,10 @@ class TrainConfig:
     warmup: int = _opt(200, "linear warm-up steps, then cosine decay to lr/10", low=0)
     grad_clip: float = _opt(1.0, "gradient-norm clip (0 = off)", low=0)
     ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
-    vlm: str = _opt("cached", "the VLM: cached (the pretrained one frozen, its LIRA Queries too: "
-                    "each frame's features computed once), frozen (its queries train), lora "
-                    "(adapters, --lora-rank), full (fine-tuned), or scratch (trained anew)")
-    vlm_lr: float = _opt(1.0, "learning-rate multiplier of the pretrained VLM's parameters "
-                         "(layers or LoRA adapters, not its LIRA Queries), --vlm lora, full",
-                         low=1e-6)
-    vlm_checkpoint: str = _opt("docs/tinyvlm-L{layers}.pt", "the pretrained VLM (--vlm frozen, "
-                               "lora, full); {layers} is replaced by L")
+    vlm: str = _opt("cached", "the VLM: cached (pretrain.py's, frozen with its LIRA Queries: each "
+                    "frame's features computed once) or scratch (trained with the policy)")
+    vlm_checkpoint: str = _opt("docs/tinyvlm-L{layers}.pt", "the pretrained VLM of --vlm cached; "
+                               "{layers} is replaced by L")
     # --- evaluation ---------------------------------------------------------------------------
     eval_episodes: int = _opt(100, "closed-loop evaluation episodes", "evaluation", 1)
     eval_seed: int = _opt(10_000_000, "first evaluation seed; never a training seed", "evaluation")
@@ -274,17 +270,11 @@ def next_batch(data: ChunkDataset, tcfg: TrainConfig, sampler: torch.Generator, 
 
 
 def make_optimizer(policy: nn.Module, tcfg: TrainConfig, device) -> torch.optim.AdamW:
-    """AdamW; weight decay on the parameters of 2+ dims only (not on biases, norms, gates). With
-    --vlm-lr s != 1 the pretrained VLM's parameters but its LIRA Queries learn at s x the rate
-    (each group's "lr_scale"; train_step applies it), their decoupled weight decay with it.
-    The default 1 is the paper's setting, one learning rate for all (1e-4 with LoRA rank 64,
-    its implementation details); s < 1 is ours (docs/pretrained.md)."""
-    params = [(n, p) for n, p in policy.named_parameters() if p.requires_grad]  # what --vlm trains
-    scaled = lambda n: tcfg.vlm_lr != 1 and n.startswith("vlm.") and not n.startswith("vlm.query.")
-    groups = [{"params": [p for n, p in params if (p.dim() >= 2) == matrix and scaled(n) == s],
-               "weight_decay": tcfg.weight_decay if matrix else 0.0,
-               "lr_scale": tcfg.vlm_lr if s else 1.0}
-              for s in (False, True) for matrix in (True, False)]
+    """AdamW, one learning rate for all (as the paper); weight decay on the parameters of 2+
+    dims only (not on biases, norms, gates)."""
+    params = [p for p in policy.parameters() if p.requires_grad]  # what --vlm trains
+    groups = [{"params": [p for p in params if p.dim() >= 2], "weight_decay": tcfg.weight_decay},
+              {"params": [p for p in params if p.dim() < 2], "weight_decay": 0.0}]
     fused = device.type in ("cpu", "cuda")  # one kernel for all parameters (same results to 1e-5)
     return torch.optim.AdamW([g for g in groups if g["params"]], lr=tcfg.lr, fused=fused)
 
@@ -293,11 +283,11 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
                tcfg: TrainConfig, timer=lambda name: contextlib.nullcontext()) -> dict:
     """One optimisation step, the one the loop runs and study.py --profile times: forward (Eq. 3
     on the batch), a check that the loss is finite, backward, gradient clipping, AdamW at
-    learning rate lr (times each group's lr_scale). timer(name): a context manager around
+    learning rate lr. timer(name): a context manager around
     "backward" and "optimizer".
     Returns forward's info."""
     for group in opt.param_groups:
-        group["lr"] = lr * group.get("lr_scale", 1.0)  # a resumed older run has no lr_scale
+        group["lr"] = lr
     loss, info = model(batch)
     if not math.isfinite(info["loss"]):
         raise TrainingFailed(f"the loss is {info['loss']}")
@@ -369,7 +359,7 @@ def save_checkpoint(policy, tcfg, opt, sampler, step, history, out, train_s=0.0)
 
 
 # ---------------------------------------------------------------------------------------------
-# The pretrained VLM stand-in (pretrain.py writes it): --vlm frozen, lora or full
+# The pretrained VLM stand-in (pretrain.py writes it): --vlm cached
 # ---------------------------------------------------------------------------------------------
 
 VLM_FORMAT = "lira-vlm-v3"  # v3: the instruction answered by its cube and the plate, 1 cm bins
@@ -379,7 +369,7 @@ VLM_FIELDS = ("image_size", "patch_size", "stem_channels", "keypoints", "film",
 
 
 def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
-    """The pretrained VLM that --vlm frozen, lora or full starts from (OUT/vlm.pt of
+    """The pretrained VLM that --vlm cached reads (OUT/vlm.pt of
     pretrain.py), refused in one line if its config differs from cfg in a VLM_FIELDS field."""
     path = tcfg.vlm_checkpoint.replace("{layers}", str(cfg.layers))
     if not os.path.isfile(path):
@@ -400,15 +390,13 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
 
 
 def load_vlm(policy: LiraPolicy, payload: dict):
-    """Its weights, the LIRA Queries included, into policy.vlm. LoRA adapters keep their
-    initialisation (LoRA's B = 0: the pretrained function, unchanged, at the start)."""
+    """Its weights, the LIRA Queries included, into policy.vlm."""
     try:
         missing, unexpected = policy.vlm.load_state_dict(
             {k: v.float() for k, v in payload["state_dict"].items()}, strict=False)
     except RuntimeError as e:  # a shape that differs
         raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM "
                          f"({(str(e).strip().splitlines() or ['?'])[-1].strip()})") from None
-    missing = [k for k in missing if ".lora_" not in k]
     if missing or unexpected:
         raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM (missing "
                          f"{missing[:2]}, unexpected {unexpected[:2]})")
@@ -427,13 +415,10 @@ def make_policy(cfg: LiraConfig, tcfg: TrainConfig, demos: dict) -> LiraPolicy:
 
 
 def adapt_vlm(policy: LiraPolicy, mode: str):
-    """Which VLM parameters the action stage trains: scratch and full all of them; lora the
-    LoRA adapters only (VLA-Adapter's setting, there rank 64 on every linear layer); frozen
-    none. The LIRA Queries train in every mode but cached, the proprio projector and the
-    decoder in every mode."""
-    for name, p in policy.vlm.named_parameters():
-        p.requires_grad = (mode in ("scratch", "full") or (mode == "lora" and ".lora_" in name)
-                           or (name.startswith("query.") and mode != "cached"))
+    """What the action stage trains: the decoder and the proprio projector always; the VLM, its
+    LIRA Queries included, with --vlm scratch only (cached keeps the pretrained one frozen)."""
+    for p in policy.vlm.parameters():
+        p.requires_grad = mode == "scratch"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -730,7 +715,7 @@ def sim_config(cfg: LiraConfig, tcfg: TrainConfig = None) -> sim.SimConfig:
 
 def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool = False):
     """(policy, payload) of a run to continue; refused unless it holds a training state and was
-    started with this model, the flags that decide its demos, its --vlm and --vlm-lr. With
+    started with this model, the flags that decide its demos, and its --vlm. With
     finished_ok, a checkpoint of all tcfg.steps passes too (a study run cut off in its
     evaluation: nothing is left to train)."""
     policy, payload = lira.load_checkpoint(path, cfg)
@@ -740,9 +725,9 @@ def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool
     if tcfg.steps < done or (tcfg.steps == done and not finished_ok):
         raise ValueError(f"--steps {tcfg.steps}: {path} has trained {done} steps "
                          f"already; give more to continue it")
-    was = {"vlm": "scratch", "vlm_lr": 1.0, **payload["train_config"]}  # defaults of older runs
+    was = {"vlm": "scratch", **payload["train_config"]}  # the default of older runs
     differ = [f"--{k.replace('_', '-')} {show(was[k])}" for k in ("seed", "demos", "demo_noise",
-              "vlm", "vlm_lr") if getattr(tcfg, k) != was.get(k)]
+              "vlm") if getattr(tcfg, k) != was.get(k)]
     if differ:
         raise ValueError(f"{path} was trained with {' '.join(differ)}: resume it with those")
     return policy, payload
@@ -916,8 +901,8 @@ MODE_FLAGS = {  # train.py's flags that are not config fields: they choose the m
 # of the configs is set with --set NAME=VALUE (docs/cli.md lists them all).
 FLAGS = [("common", ("tiny", "seed", "routing", "radius", "layers", "steps", "demos", "out",
                      "compare", "eval_only", "perturb", "levels", "resume", "threads", "device")),
-         ("model (LiraConfig)", ("queries", "bridge", "lora_rank")),
-         ("training (TrainConfig)", ("vlm", "vlm_checkpoint", "vlm_lr", "batch_size", "lr",
+         ("model (LiraConfig)", ("queries", "bridge")),
+         ("training (TrainConfig)", ("vlm", "vlm_checkpoint", "batch_size", "lr",
                                      "demo_noise", "workers", "cache")),
          ("evaluation (TrainConfig)", ("eval_episodes", "eval_seed", "n_action_steps",
                                        "suite_episodes", "eval_steps", "probe_scenes"))]
@@ -1058,12 +1043,6 @@ def check_run(cfg: LiraConfig, tcfg: TrainConfig):
     if cfg.max_words < sim.MAX_INSTRUCTION_WORDS:
         raise ValueError(f"max_words={cfg.max_words}: expected at least "
                          f"{sim.MAX_INSTRUCTION_WORDS} (sim's longest instruction)")
-    if (tcfg.vlm == "lora") != (cfg.lora_rank > 0):
-        raise ValueError(f"--vlm {tcfg.vlm} with --lora-rank {cfg.lora_rank}: LoRA adapters "
-                         f"(rank > 0) go with --vlm lora, and only with it")
-    if tcfg.vlm_lr != 1 and tcfg.vlm not in ("lora", "full"):
-        raise ValueError(f"--vlm-lr {tcfg.vlm_lr} with --vlm {tcfg.vlm}: it scales the rate of "
-                         f"a pretrained VLM that trains, so it goes with --vlm lora or full")
     if tcfg.vlm != "scratch":
         vlm_payload(tcfg, cfg)  # refused now, before any demo, if it does not fit
     if (cfg.action_dim, cfg.proprio_dim) != (sim.ACTION_DIM, sim.PROPRIO_DIM):
