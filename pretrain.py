@@ -244,6 +244,53 @@ def format_answers(acc: dict) -> str:
     return "\n".join(lines)
 
 
+@torch.no_grad()
+def layer_probe(policy: LiraPolicy, sim_cfg, device, n: int = 400) -> dict:
+    """What each depth holds: per VLM layer, a ridge probe (ridge_probe) from its LIRA Query
+    features, the mean over the M queries, to the named cube's xy, on the first frames of n
+    scenes whose seeds no demo or evaluation uses, before the policy acts."""
+    env, obs, xy, cubes, named = sim.PickPlaceEnv(sim_cfg), [], [], [], []
+    for j in range(n):
+        o, info = env.reset(seed=sim.VQA_SEED + sim.VQA_PROBE + j)
+        obs.append(o), xy.append(info["privileged"][:2]), named.append(
+            sim.COLORS.index(info["target"]))
+        cubes.append(np.stack([p[:2] for p in env.cube_positions().values()]))  # (3, 2)
+    env.close()
+    policy.eval()
+    feats = torch.cat([policy.features(lira.observation_batch(obs[b:b + 100], device))[1]
+                       .mean(2).cpu() for b in range(0, n, 100)])  # (n, L, D)
+    return ridge_probe(feats, np.stack(xy), np.stack(cubes), np.array(named), 3 * n // 4)
+
+
+def ridge_probe(feats, xy, cubes, named, fit: int) -> dict:
+    """Per layer l, ridge regression (lambda 1, standardised features) of xy (n, 2) from
+    feats[:, l] (n, L, D), fitted on the first `fit` rows and tested on the rest: {"frames",
+    "layers": [{"median_cm", "wrong_cube": share whose estimate is nearer another of the
+    cubes (n, 3, 2) than the named one}], "mean_cm": the error of always guessing the mean}."""
+    feats, y = torch.as_tensor(feats).double(), torch.as_tensor(xy).double()
+    out = {"frames": len(y) - fit, "layers": [],
+           "mean_cm": float((y[fit:] - y[:fit].mean(0)).norm(dim=1).median() * 100)}
+    for l in range(feats.shape[1]):
+        x = feats[:, l]
+        x = (x - x[:fit].mean(0)) / (x[:fit].std(0) + 1e-6)
+        x = torch.cat([x, torch.ones(len(x), 1, dtype=x.dtype)], 1)  # (n, D+1)
+        w = torch.linalg.solve(x[:fit].T @ x[:fit] + torch.eye(x.shape[1], dtype=x.dtype),
+                               x[:fit].T @ y[:fit])  # (D+1, 2)
+        pred = (x[fit:] @ w).numpy()  # (n - fit, 2)
+        nearest = np.linalg.norm(cubes[fit:] - pred[:, None], axis=-1).argmin(1)
+        out["layers"].append({"median_cm": float(np.median(np.linalg.norm(
+            pred - y[fit:].numpy(), axis=1)) * 100), "wrong_cube": float(
+            (nearest != named[fit:]).mean())})
+    return out
+
+
+def format_probe(p: dict) -> str:
+    cells = "  ".join(f"{l}: {m['median_cm']:.1f} cm, {m['wrong_cube']:.0%} wrong"
+                      for l, m in enumerate(p["layers"]))
+    return (f"[probe] named cube from each VLM layer's LIRA Queries (ridge, {p['frames']} "
+            f"held-out first frames; the mean is off by {p['mean_cm']:.1f} cm): {cells}")
+
+
 def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: bool) -> int:
     """Grounding questions on sim.VQA_SEED scenes -> OUT/vlm.pt
     (the VLM's weights in float16, LIRA Queries included, its config, its held-out answers
@@ -281,8 +328,8 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
             "answer (and how often nearer another cube):\n" + format_answers(acc))
         probe_policy = LiraPolicy(cfg).to(device)
         probe_policy.vlm.load_state_dict(model.vlm.state_dict())
-        probe = train.layer_probe(probe_policy, train.sim_config(cfg), device, 400)
-        log(train.format_probe(probe))
+        probe = layer_probe(probe_policy, train.sim_config(cfg), device, 400)
+        log(format_probe(probe))
         weights = {k: v.half() for k, v in model.vlm.state_dict().items()}  # LIRA Queries included
         head = {k: v.half() for k, v in model.head.state_dict().items()}  # the answers' head
         train.save_atomic({"format": train.VLM_FORMAT, "config": asdict(cfg), "state_dict": weights,

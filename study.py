@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import sys
 import tempfile
@@ -35,8 +36,97 @@ import torch.nn as nn
 
 import sim
 import train
-from lira import LiraConfig
+import lira
+from lira import LiraConfig, LiraPolicy
 from train import RunOptions, TrainConfig, log, versions, wilson, write_json
+
+
+# ---------------------------------------------------------------------------------------------
+# The attention probe: where each PFB's routed attention goes (each run's RunOptions.diagnose)
+# ---------------------------------------------------------------------------------------------
+
+def attention_mass(weights: torch.Tensor, layers, M: int) -> dict:
+    """Where a PFB's routed-branch attention goes. weights (B, heads, H, W*M+1) over its keys
+    [R~; E^p]: the M queries of each of the W = len(layers) layers in that order, E^p last.
+    Returns {"layers": {l: share}, "proprio": share, "total": share}, means over batch, heads
+    and Action Queries of the weight summed over each layer's M keys."""
+    W = len(layers)
+    if weights.dim() != 4 or weights.shape[-1] != W * M + 1:
+        raise ValueError(f"weights: expected (B, heads, H, {W}*{M}+1), got {tuple(weights.shape)}")
+    per_key = weights.double().mean(dim=(0, 1, 2))  # (W*M+1,)
+    per_layer = per_key[:-1].view(W, M).sum(1)  # (W,)
+    return {"layers": {int(l): float(v) for l, v in zip(layers, per_layer)},
+            "proprio": float(per_key[-1]), "total": float(per_key.sum())}
+
+
+def routed_weights(bridge: lira.BridgeAttention, x, task, cond, task_valid) -> torch.Tensor:
+    """The attention of Bridge Attention's Action Queries over [R~; E^p], recomputed from its
+    inputs: (B, heads, H, W*M+1). In the joint form, the slice of the one softmax over
+    [X; R~; E^p; T] that falls on [R~; E^p]."""
+    q, ((k_s, _), (k_c, _), (k_t, _)) = bridge.keys(x, task, cond)
+    scale = 1 / math.sqrt(q.shape[-1])
+    if bridge.form == "separate":
+        return (q @ k_c.transpose(-2, -1) * scale).softmax(-1)  # (B, heads, H, W*M+1)
+    k = torch.cat([k_s, k_c, torch.tanh(bridge.gate) * k_t], 2)  # (B, heads, S, hs)
+    logits = q @ k.transpose(-2, -1) * scale  # (B, heads, H, S)
+    H, n_c = k_s.shape[2], k_c.shape[2]
+    logits[..., H + n_c:] = logits[..., H + n_c:].masked_fill(~task_valid[:, None, None], -math.inf)
+    return logits.softmax(-1)[..., H:H + n_c]  # (B, heads, H, W*M+1)
+
+
+class AttentionProbe:
+    """The attention-mass diagnostic: while open, a forward hook on every Bridge Attention adds
+    its routed-branch weights (summed over batch, heads and Action Queries) to a running total;
+    close() returns, per PFB i, attention_mass of the mean: the share of the branch that
+    falls on each source layer and on E^p, with tanh(g), over `frames` observations."""
+
+    def __init__(self, policy: LiraPolicy):
+        self.policy, self.sums, self.frames, self.handles = policy, {}, 0, []
+        for i, block in enumerate(policy.decoder.blocks):
+            self.handles.append(block.bridge.register_forward_hook(self._hook(i)))
+
+    def _hook(self, i):
+        def hook(module, inputs, output):
+            w = routed_weights(module, *inputs)  # (B, heads, H, W*M+1)
+            self.sums[i] = self.sums.get(i, 0) + w.double().sum(dim=(0, 1, 2))  # (W*M+1,)
+            if i == 0:
+                self.frames += w.shape[0]
+            self.heads_queries = w.shape[1] * w.shape[2]
+        return hook
+
+    def close(self) -> dict:
+        cfg = self.policy.cfg
+        for h in self.handles:
+            h.remove()
+        pfbs = []
+        for i, block in enumerate(self.policy.decoder.blocks):
+            layers = lira.routing_table(cfg)[i][1]
+            mean = self.sums[i] / (self.frames * self.heads_queries)  # (W*M+1,)
+            mass = attention_mass(mean.view(1, 1, 1, -1), layers, cfg.queries)
+            mass["gate"] = float(torch.tanh(block.bridge.gate).item())
+            pfbs.append(mass)
+        return {"frames": self.frames, "pfb": pfbs}
+
+
+def format_attention(att: dict) -> str:
+    lines = [f"[attention] routed-branch share per source layer, E^p and tanh(g), "
+             f"over {att['frames']} held-out frames"]
+    for i, m in enumerate(att["pfb"]):
+        layers = " ".join(f"{l}:{v:.2f}" for l, v in m["layers"].items())
+        lines.append(f"  PFB {i:>2}  {layers:<40} E^p {m['proprio']:.3f}  tanh(g) {m['gate']:+.3f}")
+    return "\n".join(lines)
+
+
+def attention_probe(policy: LiraPolicy):
+    """RunOptions.diagnose: an AttentionProbe open during the nominal episodes; its result is
+    metrics["attention"], printed."""
+    probe = AttentionProbe(policy)
+
+    def finish():
+        att = probe.close()
+        log(format_attention(att))
+        return {"attention": att}
+    return finish
 
 
 # ---------------------------------------------------------------------------------------------
@@ -137,7 +227,6 @@ def study_manifest(cfg: LiraConfig, tcfg: TrainConfig, levels) -> dict:
               if k not in ("out", "seed", "workers", "threads", "device", "log_every", "cache")}
     if tcfg.vlm == "scratch":  # no pretrained VLM is read: recorded as before --vlm existed
         del shared["vlm"], shared["vlm_checkpoint"]
-    del shared["probe_scenes"]  # a diagnostic: it changes no outcome
     model = {k: v for k, v in asdict(cfg).items() if k not in ("routing", "radius", "queries")}
     return json.loads(json.dumps({"model": model, "train": shared, "levels": list(levels)}))
 
@@ -222,7 +311,7 @@ def study_run(name: str, c: LiraConfig, t: TrainConfig, levels, k: int, n: int) 
         (" (resuming its checkpoint)" if resume is not None else ""))
     t_run = time.perf_counter()
     metrics = train.run_one(c, t, RunOptions(resume=resume, perturb="all", levels=levels,
-                                             finished_ok=True))
+                                             finished_ok=True, diagnose=attention_probe))
     record = study_record(name, c, t, levels, metrics)
     write_json(record, os.path.join(t.out, "study-record.json"))
     log(f"[study] {k + 1}/{n} {name} seed {t.seed}: run {time.perf_counter() - t_run:.0f}s")

@@ -4,7 +4,6 @@ Run: python -m pytest -q"""
 
 import argparse
 import contextlib
-import copy
 import csv
 import dataclasses
 import errno
@@ -476,15 +475,15 @@ def test_attention_mass_by_hand():
     # (B=1, heads=1, H=2, W*M+1 = 2*2+1): keys [layer 3: 2 keys; layer 4: 2 keys; E^p]
     w = torch.tensor([[[[0.1, 0.2, 0.3, 0.1, 0.3],
                         [0.3, 0.0, 0.1, 0.4, 0.2]]]])
-    mass = train.attention_mass(w, [3, 4], M=2)
+    mass = study.attention_mass(w, [3, 4], M=2)
     # per-key means [0.2, 0.1, 0.2, 0.25, 0.25]: layer 3 = 0.3, layer 4 = 0.45, E^p = 0.25
     assert mass["layers"] == pytest.approx({3: 0.3, 4: 0.45}), mass
     assert mass["proprio"] == pytest.approx(0.25) and mass["total"] == pytest.approx(1.0), mass
-    half = train.attention_mass(w / 2, [3, 4], M=2)  # a branch holding half of a joint softmax
+    half = study.attention_mass(w / 2, [3, 4], M=2)  # a branch holding half of a joint softmax
     assert half["layers"] == pytest.approx({3: 0.15, 4: 0.225}), half
     assert half["proprio"] == pytest.approx(0.125) and half["total"] == pytest.approx(0.5), half
     with pytest.raises(ValueError, match="weights"):
-        train.attention_mass(w, [3, 4, 5], M=2)
+        study.attention_mass(w, [3, 4, 5], M=2)
 
 
 @pytest.mark.parametrize("form", ["separate", "joint"])
@@ -500,13 +499,13 @@ def test_attention_mass_of_recorded_weights(form):
         bridge.gate.fill_(0.8)
     inputs = bridge_inputs(cfg)  # cond: 2 layers' M queries + E^p
     with torch.no_grad():
-        got = train.routed_weights(bridge, *inputs)
+        got = study.routed_weights(bridge, *inputs)
         _, ref = bridge_reference(bridge, *inputs, form)
     assert got.shape == ref.shape == (2, cfg.decoder_heads, cfg.chunk, 2 * cfg.queries + 1)
     spread = (ref.max(-1).values / ref.min(-1).values).min().item()
     assert spread > 2, spread  # not uniform: a wrong slice or key set would differ
     torch.testing.assert_close(got, ref, atol=1e-6, rtol=1e-5)
-    mass = train.attention_mass(got, [1, 2], cfg.queries)
+    mass = study.attention_mass(got, [1, 2], cfg.queries)
     total = ref.double().sum(-1).mean().item()  # 1 for the separate softmax, less for joint
     assert mass["total"] == pytest.approx(total, abs=1e-6), (mass, total)
     assert (total == pytest.approx(1.0)) == (form == "separate"), total
@@ -524,8 +523,8 @@ def test_proprio_share_is_what_uniform_attention_gives():
     x, task, cond = torch.randn(2, cfg.chunk, cfg.decoder_width), torch.randn(2, 5, cfg.width), \
         torch.randn(2, W * M + 1, cfg.width)
     with torch.no_grad():
-        weights = train.routed_weights(bridge, x, task, cond, torch.ones(2, 5, dtype=torch.bool))
-    mass = train.attention_mass(weights, [0, 1, 2], M)
+        weights = study.routed_weights(bridge, x, task, cond, torch.ones(2, 5, dtype=torch.bool))
+    mass = study.attention_mass(weights, [0, 1, 2], M)
     assert mass["proprio"] == pytest.approx(lira.proprio_share(cfg)[1]), mass
     assert mass["proprio"] == pytest.approx(1 / (W * M + 1))
 
@@ -1640,7 +1639,7 @@ def flags(script=train, **kw) -> list:
             + k.replace("_", "-") in own else ("--set", f"{k}={v}"))]
 
 
-SMALL_RUN = dict(demos=3, steps=10, batch_size=4, eval_episodes=2, eval_batch=2, probe_scenes=8, workers=1,
+SMALL_RUN = dict(demos=3, steps=10, batch_size=4, eval_episodes=2, eval_batch=2, workers=1,
                  ckpt_every=3, warmup=2, log_every=100, eval_steps=20, vlm="scratch")
 SMALL_FLAGS = flags(**SMALL, **SMALL_RUN)
 EVAL_FLAGS = flags(eval_episodes=2, eval_batch=2, eval_steps=20, log_every=100)
@@ -2059,9 +2058,6 @@ def test_evaluation_records_how_far_each_failure_got(trained):
     assert m["failures_by_stage"] == expect, (m["failures_by_stage"], expect)
     assert sum(expect[st] for st in sim.STAGES[:-1]) == m["n_episodes"] - m["n_success"]
     assert all(e["nearest_cube_at_end"] in sim.COLORS for e in m["episodes"])
-    probe = m["layer_probe"]  # one ridge probe per VLM layer, 8 scenes: 6 to fit, 2 to test
-    assert probe["frames"] == 2 and len(probe["layers"]) == m["config"]["layers"]
-    assert all(0 <= l["wrong_cube"] <= 1 and l["median_cm"] > 0 for l in probe["layers"])
 
 
 def test_attention_probe_shares():
@@ -2075,18 +2071,18 @@ def test_attention_probe_shares():
             block.bridge.q.weight.normal_(std=0.5)
             block.bridge.kv_query.weight.normal_(std=0.5)
             block.bridge.gate.fill_(0.1 * (i + 1))
-    probe = train.AttentionProbe(policy)
+    probe = study.AttentionProbe(policy)
     seen = {i: [] for i in range(cfg.layers)}
     for i, block in enumerate(policy.decoder.blocks):
         block.bridge.register_forward_hook(
-            lambda m, inp, out, i=i: seen[i].append(train.routed_weights(m, *inp)))
+            lambda m, inp, out, i=i: seen[i].append(study.routed_weights(m, *inp)))
     policy.predict_chunk(fake_batch(cfg, 3))
     policy.predict_chunk(fake_batch(cfg, 1, seed=1))
     att = probe.close()
     assert att["frames"] == 4 and len(att["pfb"]) == 5
     for i, m in enumerate(att["pfb"]):
         layers = lira.routing_table(cfg)[i][1]
-        ref = train.attention_mass(torch.cat(seen[i]), layers, cfg.queries)  # (4, heads, H, .)
+        ref = study.attention_mass(torch.cat(seen[i]), layers, cfg.queries)  # (4, heads, H, .)
         assert [int(l) for l in m["layers"]] == layers, (i, m["layers"])
         assert list(m["layers"].values()) == pytest.approx(list(ref["layers"].values()), abs=1e-9), (i, m, ref)
         assert m["proprio"] == pytest.approx(ref["proprio"], abs=1e-9), (i, m, ref)
@@ -2105,7 +2101,7 @@ def test_ridge_probe_reads_a_layer_that_holds_the_cube_and_not_one_that_does_not
     xy = cubes[np.arange(n), named]  # (n, 2)
     mix = rng.normal(size=(2, 16))
     feats = np.stack([xy @ mix + 1e-3 * rng.normal(size=(n, 16)), rng.normal(size=(n, 16))], 1)
-    p = train.ridge_probe(torch.tensor(feats), xy, cubes, named, fit)
+    p = pretrain.ridge_probe(torch.tensor(feats), xy, cubes, named, fit)
     assert p["frames"] == 100 and len(p["layers"]) == 2
     assert p["layers"][0]["median_cm"] < 0.5 and p["layers"][0]["wrong_cube"] == 0
     assert p["layers"][1]["median_cm"] > 0.8 * p["mean_cm"] > 0

@@ -100,8 +100,6 @@ class TrainConfig:
     eval_batch: int = _opt(25, "environments stepped in lockstep", "evaluation", 1)
     suite_episodes: int = _opt(0, "episodes per suite cell (0 = eval_episodes)", "evaluation", 0)
     eval_steps: int = _opt(0, "step limit of an episode (0 = sim's max_steps)", "evaluation", 0)
-    probe_scenes: int = _opt(400, "first frames of the per-layer probe, 3/4 to fit it, 1/4 to "
-                             "test it (0 = no probe)", "evaluation", 0, sim.VQA_PROBE_MAX)
     # --- where it runs ------------------------------------------------------------------------
     device: str = _opt("auto", "auto (cuda, mps, cpu), cpu, cuda, cuda:K or mps", "common")
     out: str = _opt("runs/tiny", "directory of the run's artifacts", "common")
@@ -447,125 +445,6 @@ def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options
     return {**out, "ci95": wilson(out["n_success"], out["n_episodes"])}
 
 
-def attention_mass(weights: torch.Tensor, layers, M: int) -> dict:
-    """Where a PFB's routed-branch attention goes. weights (B, heads, H, W*M+1) over its keys
-    [R~; E^p]: the M queries of each of the W = len(layers) layers in that order, E^p last.
-    Returns {"layers": {l: share}, "proprio": share, "total": share}, means over batch, heads
-    and Action Queries of the weight summed over each layer's M keys."""
-    W = len(layers)
-    if weights.dim() != 4 or weights.shape[-1] != W * M + 1:
-        raise ValueError(f"weights: expected (B, heads, H, {W}*{M}+1), got {tuple(weights.shape)}")
-    per_key = weights.double().mean(dim=(0, 1, 2))  # (W*M+1,)
-    per_layer = per_key[:-1].view(W, M).sum(1)  # (W,)
-    return {"layers": {int(l): float(v) for l, v in zip(layers, per_layer)},
-            "proprio": float(per_key[-1]), "total": float(per_key.sum())}
-
-
-def routed_weights(bridge: lira.BridgeAttention, x, task, cond, task_valid) -> torch.Tensor:
-    """The attention of Bridge Attention's Action Queries over [R~; E^p], recomputed from its
-    inputs: (B, heads, H, W*M+1). In the joint form, the slice of the one softmax over
-    [X; R~; E^p; T] that falls on [R~; E^p]."""
-    q, ((k_s, _), (k_c, _), (k_t, _)) = bridge.keys(x, task, cond)
-    scale = 1 / math.sqrt(q.shape[-1])
-    if bridge.form == "separate":
-        return (q @ k_c.transpose(-2, -1) * scale).softmax(-1)  # (B, heads, H, W*M+1)
-    k = torch.cat([k_s, k_c, torch.tanh(bridge.gate) * k_t], 2)  # (B, heads, S, hs)
-    logits = q @ k.transpose(-2, -1) * scale  # (B, heads, H, S)
-    H, n_c = k_s.shape[2], k_c.shape[2]
-    logits[..., H + n_c:] = logits[..., H + n_c:].masked_fill(~task_valid[:, None, None], -math.inf)
-    return logits.softmax(-1)[..., H:H + n_c]  # (B, heads, H, W*M+1)
-
-
-class AttentionProbe:
-    """The attention-mass diagnostic: while open, a forward hook on every Bridge Attention adds
-    its routed-branch weights (summed over batch, heads and Action Queries) to a running total;
-    close() returns, per PFB i, attention_mass of the mean: the share of the branch that
-    falls on each source layer and on E^p, with tanh(g), over `frames` observations."""
-
-    def __init__(self, policy: LiraPolicy):
-        self.policy, self.sums, self.frames, self.handles = policy, {}, 0, []
-        for i, block in enumerate(policy.decoder.blocks):
-            self.handles.append(block.bridge.register_forward_hook(self._hook(i)))
-
-    def _hook(self, i):
-        def hook(module, inputs, output):
-            w = routed_weights(module, *inputs)  # (B, heads, H, W*M+1)
-            self.sums[i] = self.sums.get(i, 0) + w.double().sum(dim=(0, 1, 2))  # (W*M+1,)
-            if i == 0:
-                self.frames += w.shape[0]
-            self.heads_queries = w.shape[1] * w.shape[2]
-        return hook
-
-    def close(self) -> dict:
-        cfg = self.policy.cfg
-        for h in self.handles:
-            h.remove()
-        pfbs = []
-        for i, block in enumerate(self.policy.decoder.blocks):
-            layers = lira.routing_table(cfg)[i][1]
-            mean = self.sums[i] / (self.frames * self.heads_queries)  # (W*M+1,)
-            mass = attention_mass(mean.view(1, 1, 1, -1), layers, cfg.queries)
-            mass["gate"] = float(torch.tanh(block.bridge.gate).item())
-            pfbs.append(mass)
-        return {"frames": self.frames, "pfb": pfbs}
-
-
-@torch.no_grad()
-def layer_probe(policy: LiraPolicy, sim_cfg, device, n: int = 400) -> dict:
-    """What each depth holds: per VLM layer, a ridge probe (ridge_probe) from its LIRA Query
-    features, the mean over the M queries, to the named cube's xy, on the first frames of n
-    scenes whose seeds no demo or evaluation uses, before the policy acts."""
-    env, obs, xy, cubes, named = sim.PickPlaceEnv(sim_cfg), [], [], [], []
-    for j in range(n):
-        o, info = env.reset(seed=sim.VQA_SEED + sim.VQA_PROBE + j)
-        obs.append(o), xy.append(info["privileged"][:2]), named.append(
-            sim.COLORS.index(info["target"]))
-        cubes.append(np.stack([p[:2] for p in env.cube_positions().values()]))  # (3, 2)
-    env.close()
-    policy.eval()
-    feats = torch.cat([policy.features(lira.observation_batch(obs[b:b + 100], device))[1]
-                       .mean(2).cpu() for b in range(0, n, 100)])  # (n, L, D)
-    return ridge_probe(feats, np.stack(xy), np.stack(cubes), np.array(named), 3 * n // 4)
-
-
-def ridge_probe(feats, xy, cubes, named, fit: int) -> dict:
-    """Per layer l, ridge regression (lambda 1, standardised features) of xy (n, 2) from
-    feats[:, l] (n, L, D), fitted on the first `fit` rows and tested on the rest: {"frames",
-    "layers": [{"median_cm", "wrong_cube": share whose estimate is nearer another of the
-    cubes (n, 3, 2) than the named one}], "mean_cm": the error of always guessing the mean}."""
-    feats, y = torch.as_tensor(feats).double(), torch.as_tensor(xy).double()
-    out = {"frames": len(y) - fit, "layers": [],
-           "mean_cm": float((y[fit:] - y[:fit].mean(0)).norm(dim=1).median() * 100)}
-    for l in range(feats.shape[1]):
-        x = feats[:, l]
-        x = (x - x[:fit].mean(0)) / (x[:fit].std(0) + 1e-6)
-        x = torch.cat([x, torch.ones(len(x), 1, dtype=x.dtype)], 1)  # (n, D+1)
-        w = torch.linalg.solve(x[:fit].T @ x[:fit] + torch.eye(x.shape[1], dtype=x.dtype),
-                               x[:fit].T @ y[:fit])  # (D+1, 2)
-        pred = (x[fit:] @ w).numpy()  # (n - fit, 2)
-        nearest = np.linalg.norm(cubes[fit:] - pred[:, None], axis=-1).argmin(1)
-        out["layers"].append({"median_cm": float(np.median(np.linalg.norm(
-            pred - y[fit:].numpy(), axis=1)) * 100), "wrong_cube": float(
-            (nearest != named[fit:]).mean())})
-    return out
-
-
-def format_probe(p: dict) -> str:
-    cells = "  ".join(f"{l}: {m['median_cm']:.1f} cm, {m['wrong_cube']:.0%} wrong"
-                      for l, m in enumerate(p["layers"]))
-    return (f"[probe] named cube from each VLM layer's LIRA Queries (ridge, {p['frames']} "
-            f"held-out first frames; the mean is off by {p['mean_cm']:.1f} cm): {cells}")
-
-
-def format_attention(att: dict) -> str:
-    lines = [f"[attention] routed-branch share per source layer, E^p and tanh(g), "
-             f"over {att['frames']} held-out frames"]
-    for i, m in enumerate(att["pfb"]):
-        layers = " ".join(f"{l}:{v:.2f}" for l, v in m["layers"].items())
-        lines.append(f"  PFB {i:>2}  {layers:<40} E^p {m['proprio']:.3f}  tanh(g) {m['gate']:+.3f}")
-    return "\n".join(lines)
-
-
 def grounding_options(seed, env):
     """The language-grounding control: same scene, the instruction names another cube."""
     _, info = env.reset(seed=int(seed))
@@ -674,6 +553,8 @@ class RunOptions:
     perturb: str = ""  # "" = nominal only; one of sim.CATEGORIES, "grounding" or "all"
     levels: tuple = (1, 3, 5)  # the perturbation levels evaluated
     finished_ok: bool = False  # resume may find every step trained: then only evaluate (study)
+    diagnose: object = None  # study.py's probe: f(policy) before the nominal episodes, its
+    # returned g() after them, whose dict joins the results
 
     def __post_init__(self):
         self.levels, valid = tuple(self.levels), (*sim.CATEGORIES, "grounding", "all")
@@ -781,22 +662,20 @@ def _run_one(cfg, tcfg, opts, demos, demos_s) -> dict:
 
 
 def evaluate_and_report(policy, cfg, tcfg, opts: RunOptions, device, phases: dict) -> dict:
-    """The nominal evaluation, its probes and (with opts.perturb) the suite; writes the gif."""
+    """The nominal evaluation (opts.diagnose open during it) and, with opts.perturb, the suite;
+    writes the gif."""
     envs = [sim.PickPlaceEnv(sim_config(cfg, tcfg))
             for _ in range(min(tcfg.eval_batch, tcfg.eval_episodes))]
     seeds = list(range(tcfg.eval_seed, tcfg.eval_seed + tcfg.eval_episodes))
     t0 = time.perf_counter()
-    probe = AttentionProbe(policy)
+    finish = opts.diagnose(policy) if opts.diagnose else None
     out = evaluate(policy, envs, seeds, tcfg, device, record=True)
     phases["eval_s"] = time.perf_counter() - t0
     write_gif(out.pop("clips"), tcfg.out)
     fails = ", ".join(f"{st} {k}" for st, k in out["failures_by_stage"].items())
     log(f"[eval] failures by the furthest stage reached (and where the hand ended): {fails}")
-    out["attention"] = probe.close()  # on the nominal held-out frames the policy re-planned on
-    log(format_attention(out["attention"]))
-    if tcfg.probe_scenes:
-        out["layer_probe"] = layer_probe(policy, sim_config(cfg), device, tcfg.probe_scenes)
-        log(format_probe(out["layer_probe"]))
+    if finish:
+        out.update(finish())
     if opts.perturb:
         cats = [*sim.CATEGORIES, "grounding"] if opts.perturb == "all" else [opts.perturb]
         t0 = time.perf_counter()
@@ -905,7 +784,7 @@ FLAGS = [("common", ("tiny", "seed", "routing", "radius", "layers", "steps", "de
          ("training (TrainConfig)", ("vlm", "vlm_checkpoint", "batch_size", "lr",
                                      "demo_noise", "workers", "cache")),
          ("evaluation (TrainConfig)", ("eval_episodes", "eval_seed", "n_action_steps",
-                                       "suite_episodes", "eval_steps", "probe_scenes"))]
+                                       "suite_episodes", "eval_steps"))]
 EVAL_ONLY_READS = {f.name for f in fields(TrainConfig) if f.metadata["group"] == "evaluation"} | {
     "eval_only", "tiny", "perturb", "levels", "out", "device", "threads", "log_every"}
 
