@@ -1,21 +1,25 @@
 """study.py: the routing study (configurations x seeds, each run the whole perturbation suite),
-its statistics, report and figures; the profiler; the flag reference docs/cli.md.
+its statistics, report and figures; the perturbation suite and the attention probe; the
+profiler; the flag reference docs/cli.md.
 
     python study.py --report runs/study     # the whole study, on today's recipe
     python study.py --configs lira one-to-one --seeds 0 1 --other-seeds 0   # a part of it
+    python study.py --suite runs/tiny/checkpoint.pt --levels 1 3 5   # one policy under the suite
+    python study.py --paired runs/one-to-one --against runs/lira     # paired by seed and episode
     python study.py --profile       # the time of demos, a training step, the decoder's forward
     python study.py --write-cli docs/cli.md     # every flag of train.py, pretrain.py, study.py
 
-Each run is one `python train.py ...` job (train.run_one), in OUT/NAME-seedK, recorded with the
-command that reproduces it; finished runs (there, or in the report's study.json) are skipped on
-restart, a cut-off run continues from its checkpoint (only its evaluation, if every step was
-trained), and two studies may run side by side into one folder and one report. The report
-(study.json, study.md, study.png, one attention heatmap per configuration) pools each
-configuration over seeds (Wilson 95%) and compares it with one-to-one by a paired bootstrap
-over training seeds and episodes. --profile times demo collection and train.train_step, the
-step the training loop runs, split per part, and one-to-one's and LIRA's decoder forwards. The
-runs' flags are train.py's (the study's presets: L = 8, --suite-episodes 20); study.py imports
-train.py, never the reverse.
+Each run is train.run_one, in OUT/NAME-seedK, its nominal evaluation joined by the attention
+probe and the suite (RunOptions.diagnose), recorded with the commands that reproduce it;
+finished runs (there, or in the report's study.json) are skipped on restart, a cut-off run
+continues from its checkpoint (only its evaluation, if every step was trained), and two studies
+may run side by side into one folder and one report. The report (study.json, study.md,
+study.png, one attention heatmap per configuration) pools each configuration over seeds (Wilson
+95%) and compares it with one-to-one by a paired bootstrap over training seeds and episodes.
+--profile times demo collection and train.train_step, the step the training loop runs, split
+per part, and one-to-one's and LIRA's decoder forwards. The runs' flags are train.py's (the
+study's presets: L = 8, 20 episodes per suite cell); study.py imports train.py, never the
+reverse.
 """
 
 from __future__ import annotations
@@ -42,7 +46,8 @@ from train import RunOptions, TrainConfig, log, versions, wilson, write_json
 
 
 # ---------------------------------------------------------------------------------------------
-# The attention probe: where each PFB's routed attention goes (each run's RunOptions.diagnose)
+# What each run is evaluated on besides its nominal episodes: where each PFB's routed attention
+# goes, and the perturbation suite (RunOptions.diagnose)
 # ---------------------------------------------------------------------------------------------
 
 def attention_mass(weights: torch.Tensor, layers, M: int) -> dict:
@@ -117,16 +122,51 @@ def format_attention(att: dict) -> str:
     return "\n".join(lines)
 
 
-def attention_probe(policy: LiraPolicy):
-    """RunOptions.diagnose: an AttentionProbe open during the nominal episodes; its result is
-    metrics["attention"], printed."""
-    probe = AttentionProbe(policy)
+def grounding_options(seed, env):
+    """The language-grounding control: same scene, the instruction names another cube."""
+    _, info = env.reset(seed=int(seed))
+    return {"target": sim.COLORS[(sim.COLORS.index(info["target"]) + 1) % len(sim.COLORS)]}
 
-    def finish():
-        att = probe.close()
-        log(format_attention(att))
-        return {"attention": att}
-    return finish
+
+def evaluate_perturbations(policy, envs, seeds, tcfg, device, categories, levels) -> dict:
+    """{category: {level: evaluate's result}}; the grounding control has one level, "-"."""
+    table = {}
+    for cat in categories:
+        for level in ["-"] if cat == "grounding" else levels:
+            options = grounding_options if cat == "grounding" else (
+                lambda s, e, c=cat, lv=level: {"perturbation": (c, lv)})
+            r = train.evaluate(policy, envs, seeds, tcfg, device, options,
+                         phase=cat if level == "-" else f"{cat} L{level}")
+            table.setdefault(cat, {})[str(level)] = {k: v for k, v in r.items() if k != "clips"}
+    return table
+
+
+def format_perturbations(table: dict, levels) -> str:
+    lines = [f"{'category':<12}" + "".join(f"{'L' + str(l):>16}" for l in levels)]
+    for cat, row in table.items():
+        cells = [f"{100 * r['success_rate']:5.1f} [{100 * r['ci95'][0]:3.0f},"
+                 f"{100 * r['ci95'][1]:3.0f}]" for r in row.values()]
+        lines.append(f"{cat:<12}" + "".join(f"{c:>16}" for c in cells))
+    return "\n".join(lines)
+
+
+def diagnostics(levels, suite_episodes: int):
+    """RunOptions.diagnose of every study run and of --suite: the AttentionProbe, open during the
+    nominal episodes, then the suite (every sim.CATEGORIES category at levels, and the
+    grounding control) on the first suite_episodes of their seeds (0 = all of them)."""
+    def diagnose(policy: LiraPolicy, tcfg: TrainConfig, device):
+        probe = AttentionProbe(policy)
+
+        def finish(envs, seeds):
+            att = probe.close()
+            log(format_attention(att))
+            t0 = time.perf_counter()
+            table = evaluate_perturbations(policy, envs, seeds[:suite_episodes or len(seeds)],
+                                           tcfg, device, [*sim.CATEGORIES, "grounding"], levels)
+            log("\n" + format_perturbations(table, levels))
+            return {"attention": att, "perturbation": table, "perturb_s": time.perf_counter() - t0}
+        return finish
+    return diagnose
 
 
 # ---------------------------------------------------------------------------------------------
@@ -142,6 +182,15 @@ class StudyOptions:
     report: str = ""  # directory of study.json, study.md and the figures ("" = --out)
     report_only: bool = False  # rewrite the report from the finished runs; run nothing
     levels: tuple = (1, 2, 3, 4, 5)  # perturbation levels of every run
+    suite_episodes: int = 20  # episodes per suite cell (0 = every evaluation episode)
+
+    def __post_init__(self):
+        self.levels = tuple(self.levels)
+        if not self.levels or any(not 1 <= lv <= 5 for lv in self.levels):
+            raise ValueError(f"--levels {list(self.levels)}: expected levels between 1 and 5")
+        if isinstance(self.suite_episodes, bool) or not isinstance(self.suite_episodes, int) \
+                or self.suite_episodes < 0:
+            raise ValueError(f"suite_episodes={self.suite_episodes!r}: expected an integer >= 0")
 
 
 def study_configs(M: int) -> dict:
@@ -172,10 +221,10 @@ def study_plan(names, seeds, other_seeds) -> list:
     return plan
 
 
-def command_flags(cfg: LiraConfig, tcfg: TrainConfig) -> list:
-    """The flags that turn the tiny presets into (cfg, tcfg), as train.build_parser reads them:
-    a run's command in the study's records."""
-    own, out = {n for _, names in train.FLAGS for n in names}, []
+def command_flags(cfg: LiraConfig, tcfg: TrainConfig, groups=None) -> list:
+    """The flags that turn the tiny presets into (cfg, tcfg), as train.build_parser reads them
+    (with groups, a parser of those flag groups): a run's command in the study's records."""
+    own, out = {n for _, names in groups or train.FLAGS for n in names}, []
     for obj, base in ((cfg, LiraConfig.tiny()), (tcfg, TrainConfig.tiny())):
         for f in fields(obj):
             v, b = getattr(obj, f.name), getattr(base, f.name)
@@ -191,12 +240,19 @@ def command_flags(cfg: LiraConfig, tcfg: TrainConfig) -> list:
     return out
 
 
-def run_command(cfg, tcfg, levels) -> str:
-    return " ".join(["python train.py --tiny", *command_flags(cfg, tcfg), "--perturb all",
-                     "--levels", *map(str, levels)])
+def run_command(cfg, tcfg, opts: StudyOptions) -> str:
+    """What reproduces a run: train.py trains it and evaluates it nominally, then study.py
+    --suite evaluates its checkpoint again, with the attention probe and the suite."""
+    evaluation = {f.name: getattr(tcfg, f.name) for f in fields(TrainConfig)
+                  if f.metadata["group"] == "evaluation"}
+    suite = command_flags(LiraConfig.tiny(), replace(TrainConfig.tiny(), **evaluation), GROUPS)
+    return " ".join(["python train.py --tiny", *command_flags(cfg, tcfg), "&& python study.py "
+                     "--suite", os.path.join(tcfg.out, "checkpoint.pt"), *suite, "--levels",
+                     *map(str, opts.levels), "--suite-episodes", str(opts.suite_episodes)])
 
 
-def study_record(name: str, cfg: LiraConfig, tcfg: TrainConfig, levels, metrics: dict) -> dict:
+def study_record(name: str, cfg: LiraConfig, tcfg: TrainConfig, opts: StudyOptions,
+                 metrics: dict) -> dict:
     """One run of docs/study.json: settings, the exact command, successes, attention, gates."""
     def counts(r):
         return {"successes": int(r["n_success"]), "episodes": int(r["n_episodes"])}
@@ -207,7 +263,7 @@ def study_record(name: str, cfg: LiraConfig, tcfg: TrainConfig, levels, metrics:
     att = metrics.get("attention", {"frames": 0, "pfb": []})
     return {
         "config": name, "routing": cfg.routing, "radius": cfg.radius, "queries": cfg.queries,
-        "layers": cfg.layers, "seed": tcfg.seed, "command": run_command(cfg, tcfg, levels),
+        "layers": cfg.layers, "seed": tcfg.seed, "command": run_command(cfg, tcfg, opts),
         "nominal": counts(metrics), "nominal_outcomes": outcomes(metrics),
         "perturbed": {c: {lv: counts(r) for lv, r in row.items()} for c, row in pert.items()
                       if c != "grounding"},
@@ -221,14 +277,15 @@ def study_record(name: str, cfg: LiraConfig, tcfg: TrainConfig, levels, metrics:
     }
 
 
-def study_manifest(cfg: LiraConfig, tcfg: TrainConfig, levels) -> dict:
+def study_manifest(cfg: LiraConfig, tcfg: TrainConfig, opts: StudyOptions) -> dict:
     """What every run of a study shares; a study folder made with other settings is refused."""
     shared = {k: v for k, v in asdict(tcfg).items()
               if k not in ("out", "seed", "workers", "threads", "device", "log_every", "cache")}
+    shared["suite_episodes"] = opts.suite_episodes
     if tcfg.vlm == "scratch":  # no pretrained VLM is read: recorded as before --vlm existed
         del shared["vlm"], shared["vlm_checkpoint"]
     model = {k: v for k, v in asdict(cfg).items() if k not in ("routing", "radius", "queries")}
-    return json.loads(json.dumps({"model": model, "train": shared, "levels": list(levels)}))
+    return json.loads(json.dumps({"model": model, "train": shared, "levels": list(opts.levels)}))
 
 
 def manifest_diff(old: dict, new: dict) -> str:
@@ -246,7 +303,7 @@ def run_study(cfg: LiraConfig, tcfg: TrainConfig, opts: StudyOptions) -> int:
     plan = study_plan(names, seeds, other_seeds)
     root = tcfg.out
     os.makedirs(root, exist_ok=True)
-    manifest = study_manifest(cfg, tcfg, opts.levels)
+    manifest = study_manifest(cfg, tcfg, opts)
     path = os.path.join(root, "study-manifest.json")
     if os.path.exists(path):
         with open(path) as f:
@@ -288,7 +345,7 @@ def run_study(cfg: LiraConfig, tcfg: TrainConfig, opts: StudyOptions) -> int:
                 with open(record_path) as f:
                     records.append(json.load(f))
                 continue
-            record = study_run(name, c, t, opts.levels, k, len(plan))
+            record = study_run(name, c, t, opts, k, len(plan))
         finally:
             held.release()
         records.append(record)
@@ -304,15 +361,16 @@ def run_study(cfg: LiraConfig, tcfg: TrainConfig, opts: StudyOptions) -> int:
     return 0
 
 
-def study_run(name: str, c: LiraConfig, t: TrainConfig, levels, k: int, n: int) -> dict:
+def study_run(name: str, c: LiraConfig, t: TrainConfig, opts: StudyOptions, k: int,
+              n: int) -> dict:
     """Run k of n: trains (or resumes its checkpoint), evaluates, writes study-record.json."""
     resume = "" if os.path.exists(os.path.join(t.out, "checkpoint.pt")) else None
     log(f"\n[study] {k + 1}/{n} {name} seed {t.seed}" +
         (" (resuming its checkpoint)" if resume is not None else ""))
     t_run = time.perf_counter()
-    metrics = train.run_one(c, t, RunOptions(resume=resume, perturb="all", levels=levels,
-                                             finished_ok=True, diagnose=attention_probe))
-    record = study_record(name, c, t, levels, metrics)
+    metrics = train.run_one(c, t, RunOptions(resume=resume, finished_ok=True, diagnose=diagnostics(
+        opts.levels, opts.suite_episodes)))
+    record = study_record(name, c, t, opts, metrics)
     write_json(record, os.path.join(t.out, "study-record.json"))
     log(f"[study] {k + 1}/{n} {name} seed {t.seed}: run {time.perf_counter() - t_run:.0f}s")
     return record
@@ -833,6 +891,12 @@ STUDY_FLAGS = {  # study.py's flags that are not config fields
                   "explicit flags win"),
     "levels": dict(type=int, nargs="+", metavar="K", help="perturbation levels of every run "
                    f"(default {train.show(StudyOptions.levels)})"),
+    "suite_episodes": dict(type=int, metavar="N", help="episodes per suite cell, the first of "
+                           "the evaluation seeds (0 = all; default "
+                           f"{StudyOptions.suite_episodes}, 1 with --smoke)"),
+    "suite": dict(metavar="CHECKPOINT", help="evaluate CHECKPOINT instead, with its own model: "
+                  "the nominal episodes, the attention probe and the suite at --levels, beside "
+                  "it (default: run the study)"),
     "profile": dict(action="store_true", help="time demo collection, the training step per "
                     "part and the decoder's forward instead (profile.json in OUT)"),
     "profile_steps": dict(type=int, metavar="N", help="training steps that --profile times "
@@ -847,28 +911,28 @@ STUDY_FLAGS = {  # study.py's flags that are not config fields
     "write_cli": dict(metavar="PATH", help="write the three scripts' flag reference to PATH "
                       "(docs/cli.md) and exit (default: run the study)"),
 }
-GROUPS = [("study", ("configs", "seeds", "other_seeds", "levels", "report", "report_only",
-                     "smoke")),
+GROUPS = [("study", ("configs", "seeds", "other_seeds", "levels", "suite_episodes", "suite",
+                     "report", "report_only", "smoke")),
           ("common", ("layers", "steps", "demos", "out", "threads", "device", "workers", "cache")),
           ("the runs' recipe (LiraConfig, TrainConfig)", (
               "queries", "bridge", "vlm", "vlm_checkpoint", "batch_size",
-              "lr", "demo_noise", "eval_episodes", "suite_episodes")),
+              "lr", "demo_noise", "eval_episodes")),
           ("profiler and docs", ("profile", "profile_steps", "profile_demos", "paired",
                                  "against", "write_cli"))]
 SKIP = ("routing", "radius", "seed")  # the study sets them per run
 SMOKE = {"image_size": 32, "width": 32, "heads": 2, "mlp_hidden": 64, "decoder_width": 32,
          "decoder_heads": 2, "decoder_mlp_hidden": 64, "keypoints": 4, "demos": 3, "steps": 6,
-         "batch_size": 4, "eval_episodes": 2, "suite_episodes": 1, "eval_batch": 2,
+         "batch_size": 4, "eval_episodes": 2, "eval_batch": 2,
          "workers": 1, "ckpt_every": 3, "warmup": 2, "log_every": 100.0, "eval_steps": 12,
          "vlm": "scratch"}
 
 
 def presets(smoke: bool = False) -> tuple:
     """The study's (LiraConfig, TrainConfig) before flags: the tiny presets with L = 8 (r = 1
-    then covers 3 of 8 layers: "local" means something), 20 episodes per suite cell, OUT
-    runs/study; with smoke, SMOKE's sizes on top."""
+    then covers 3 of 8 layers: "local" means something), OUT runs/study; with smoke, SMOKE's
+    sizes on top."""
     cfg = LiraConfig.tiny(layers=8)
-    tcfg = TrainConfig.tiny(out="runs/study", suite_episodes=20)
+    tcfg = TrainConfig.tiny(out="runs/study")
     if not smoke:
         return cfg, tcfg
     return tuple(replace(p, **{f.name: SMOKE[f.name] for f in fields(p) if f.name in SMOKE})
@@ -888,9 +952,14 @@ def build_parser() -> train.Parser:
 
 def mode_rules(a) -> list:
     """study.py's table: [(a combination of flags, the flags it does not read, why)]."""
-    study = {"configs", "seeds", "other_seeds", "levels", "report", "report_only"}
+    study = {"configs", "seeds", "other_seeds", "levels", "report", "report_only",
+             "suite_episodes"}
     evaluation = {f.name for f in fields(TrainConfig) if f.metadata["group"] == "evaluation"}
+    suite_reads = evaluation | {"suite", "levels", "suite_episodes", "smoke", "out", "device",
+                                "threads", "log_every"}
     return [(a.write_cli, set(vars(a)) - {"write_cli"}, "--write-cli only writes the reference"),
+            (a.suite, set(vars(a)) - suite_reads, "--suite takes the model and its training from "
+             "the checkpoint"),
             (a.paired or a.against, set(vars(a)) - {"paired", "against"},
              "--paired compares finished runs and runs nothing"),
             (a.profile, study | evaluation | {"steps", "warmup", "ckpt_every", "log_every"},
@@ -921,6 +990,30 @@ def cli_markdown() -> str:
     return "\n".join(lines) + "\n"
 
 
+def suite_episodes(args) -> int:
+    return args.suite_episodes if args.suite_episodes is not None else (
+        1 if args.smoke else StudyOptions.suite_episodes)
+
+
+def evaluate_suite(args) -> int:
+    """--suite CHECKPOINT: train.py's --eval-only with this study's diagnostics, into the
+    checkpoint's folder unless --out."""
+    if not os.path.isfile(args.suite):
+        raise FileNotFoundError(f"--suite {args.suite}: no such checkpoint file")
+    opts = StudyOptions(levels=tuple(args.levels or StudyOptions.levels),
+                        suite_episodes=suite_episodes(args))
+    _, tcfg = train.configs_from_args(args, presets(args.smoke))
+    tcfg = replace(tcfg, out=args.out or os.path.dirname(os.path.abspath(args.suite)))
+    train.check_machine(tcfg, cache=False)
+    if tcfg.threads:
+        torch.set_num_threads(tcfg.threads)
+    tag = f"-suite-L{''.join(map(str, opts.levels))}-n{opts.suite_episodes}"
+    m = train.evaluate_checkpoint(tcfg, RunOptions(eval_only=args.suite, diagnose=diagnostics(
+        opts.levels, opts.suite_episodes)), tag)
+    log(train.summary(m))
+    return 0
+
+
 def parse(args):
     """(cfg, tcfg, StudyOptions) from the parsed flags, or ValueError naming what to change."""
     cfg, tcfg = train.configs_from_args(args, presets(args.smoke))
@@ -929,10 +1022,10 @@ def parse(args):
     if unknown:
         raise ValueError(f"--configs {' '.join(unknown)}: unknown; expected some of "
                          f"{' '.join(names)}")
-    levels = RunOptions(levels=args.levels or StudyOptions.levels).levels  # checks them
     opts = StudyOptions(tuple(args.configs or ()), tuple(args.seeds or StudyOptions.seeds),
                         tuple(args.other_seeds or StudyOptions.other_seeds), args.report or "",
-                        args.report_only, levels)
+                        args.report_only, tuple(args.levels or StudyOptions.levels),
+                        suite_episodes(args))
     for s in opts.seeds + opts.other_seeds:
         replace(tcfg, seed=s)  # validates every seed before any work
     if (args.profile_steps or 1) < 1 or (args.profile_demos or 1) < 1:
@@ -962,6 +1055,8 @@ def main(argv=None) -> int:
                 raise ValueError("--paired and --against go together: the run folders of each")
             log(compare_runs(args.paired, args.against))
             return 0
+        if args.suite:
+            return evaluate_suite(args)
         cfg, tcfg, opts = parse(args)
         if tcfg.threads:
             torch.set_num_threads(tcfg.threads)

@@ -2036,13 +2036,42 @@ def test_eval_only_writes_beside_the_run_never_over_it(trained, capsys):
     assert train.eval_folder(train.TrainConfig(out="o")) != train.eval_folder(
         train.TrainConfig(out="o", n_action_steps=2))
     assert train.eval_folder(train.TrainConfig(out="o")) != train.eval_folder(
-        train.TrainConfig(out="o"), train.RunOptions(perturb="all"))
+        train.TrainConfig(out="o"), "-suite-L1-n1")
     assert f"[eval] results in {folder}" in capsys.readouterr().out
     assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
     assert unlocked_files(folder) == ["metrics.json", "rollout.gif"]
     a, b = (json.loads((d / "metrics.json").read_text()) for d in (run, folder))
     assert a["episodes"] == b["episodes"] and a["success_rate"] == b["success_rate"]
     assert b["checkpoint"] == str(run / "checkpoint.pt") and b["train_steps"] == 10
+
+
+def test_suite_evaluates_a_checkpoint_beside_it_with_the_probe(trained, capsys):
+    """study.py --suite: the nominal episodes as --eval-only gives them, the attention probe of
+    every PFB, and every category at each level plus the grounding control, on the first
+    --suite-episodes seeds, in a folder beside the checkpoint named by the suite."""
+    run = trained / "run"
+    assert study.main(["--suite", str(run / "checkpoint.pt"), "--levels", "1", "2",
+                       "--suite-episodes", "1", *flags(study, eval_episodes=2, eval_batch=2,
+                                                       eval_steps=20, log_every=100)]) == 0
+    folder = run / "eval-seed10000000-n2-eval-steps20-suite-L12-n1"
+    m = json.loads((folder / "metrics.json").read_text())
+    nominal = json.loads((run / "metrics.json").read_text())
+    assert m["episodes"] == nominal["episodes"]
+    assert set(m["perturbation"]) == {*sim.CATEGORIES, "grounding"}
+    assert all(list(m["perturbation"][c]) == ["1", "2"] for c in sim.CATEGORIES)
+    assert all(r["n_episodes"] == 1 for row in m["perturbation"].values() for r in row.values())
+    assert len(m["attention"]["pfb"]) == nominal["config"]["layers"]
+    assert "[attention]" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("extra,needle", [
+    (["--suite", "/nonexistent/ckpt.pt"], "no such checkpoint"),
+    (["--suite", __file__, "--steps", "5"], "--steps"), (["--suite", __file__, "--levels", "6"], "levels"),
+    (["--suite", __file__, "--suite-episodes", "-1"], "suite_episodes")])
+def test_bad_suite_flags_refused_in_one_line(tmp_path, capsys, extra, needle):
+    assert study.main(extra + ["--out", str(tmp_path / "o")]) == 2
+    one_line_error(capsys, needle)
+    assert not (tmp_path / "o").exists()
 
 
 def test_eval_only_of_a_missing_checkpoint_exit_2(tmp_path, capsys):
@@ -2108,18 +2137,6 @@ def test_ridge_probe_reads_a_layer_that_holds_the_cube_and_not_one_that_does_not
     assert p["layers"][1]["wrong_cube"] > 0.3
 
 
-def test_compare_gives_both_routings_the_same_setup(trained):
-    assert train.main(small_args(trained, "cmp", "--compare", "--steps", "2",
-                                 "--eval-episodes", "1")) == 0
-    rows = json.loads((trained / "cmp" / "compare.json").read_text())
-    assert [r["routing"] for r in rows] == ["one-to-one", "lira"]
-    assert {**rows[0]["train_config"], "out": ""} == {**rows[1]["train_config"], "out": ""}
-    for key in ("queries", "layers"):
-        assert rows[0]["config"][key] == rows[1]["config"][key], key
-    assert rows[0]["demo_cache"] == rows[1]["demo_cache"]  # the same demos
-    assert lock_is_free(trained / "cmp" / ".lock")
-
-
 # ---------------------------------------------------------------------------------------------
 # The command line and its refusals (before any work, exit 2, one line naming the flag)
 # ---------------------------------------------------------------------------------------------
@@ -2169,23 +2186,17 @@ def test_bad_output_paths_refused(tmp_path, capsys):
 
 
 TRAIN_REFUSED = [  # (flags, a flag the refusal names): each combination would ignore that flag
-    (["--eval-only", __file__, "--compare"], "--compare"),
     (["--eval-only", __file__, "--resume"], "--resume"),
     (["--eval-only", __file__, "--steps", "5"], "--steps"),
     (["--eval-only", __file__, "--demos", "5"], "--demos"),
     (["--eval-only", __file__, "--lr", "0.1"], "--lr"),
     (["--eval-only", __file__, "--seed", "1"], "--seed"),
     (["--eval-only", __file__, "--layers", "8"], "--layers"),
-    (["--levels", "1"], "--levels"),
-    (["--suite-episodes", "3"], "--suite-episodes"),
-    (["--compare", "--routing", "global"], "--routing"),
-    (["--compare", "--resume", "x.pt"], "--resume"),
     (["--routing", "global", "--radius", "2"], "--radius"),
 ]
 TRAIN_READ = [  # combinations whose every flag is read
-    ["--eval-only", "x.pt", "--tiny", "--perturb", "all", "--levels", "1", "--eval-episodes", "3",
-     "--suite-episodes", "2", "--threads", "1", "--device", "cpu"],
-    ["--compare", "--resume", "--radius", "2", "--steps", "5"],
+    ["--eval-only", "x.pt", "--tiny", "--eval-episodes", "3", "--threads", "1", "--device", "cpu"],
+    ["--resume", "--radius", "2", "--steps", "5"],
     ["--routing", "lira", "--radius", "2"],
     ["--set", "image_size=32", "--set", "chunk=8"],
 ]
@@ -2209,12 +2220,12 @@ def test_train_accepts_combinations_whose_every_flag_is_read(argv):
 # Reliability: one run per folder, signals, failed writes
 # ---------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("mode", ["run", "compare", "eval-only"])
+@pytest.mark.parametrize("mode", ["run", "eval-only"])
 def test_a_second_run_into_a_folder_in_use_is_refused(trained, tmp_path, capsys, mode):
     """A live process holds OUT/.lock: the run is refused before any work, naming the folder,
     and leaves the lock to its holder."""
     folder = tmp_path / "busy"
-    args = small_args(tmp_path, "busy") + (["--compare"] if mode == "compare" else [])
+    args = small_args(tmp_path, "busy")
     if mode == "eval-only":
         args = ["--eval-only", str(trained / "run" / "checkpoint.pt"), "--out", str(folder), *EVAL_FLAGS]
         folder = folder / "eval-seed10000000-n2-eval-steps20"
@@ -2546,11 +2557,17 @@ def test_study_skips_finished_runs_and_refuses_another_config(tmp_path, capsys, 
     assert runs == {("last-layer", 0)}
     for r in report["runs"]:
         assert r["command"].startswith("python train.py --tiny") and "--layers 8" in r["command"]
-        parsed = train.build_parser().parse_args(r["command"].split()[2:])  # it reproduces the run
+        trains, suite = r["command"].split(" && ")  # train.py trains, study.py --suite evaluates
+        parsed = train.build_parser().parse_args(trains.split()[2:])  # it reproduces the run
         train.refuse_ignored(parsed, train.mode_rules(parsed))
         cfg, tcfg = train.configs_from_args(parsed)
         assert (cfg.routing, cfg.layers, tcfg.steps, tcfg.out) == (
             "last-layer", 8, 6, str(tmp_path / "study" / "last-layer-seed0")), r["command"]
+        assert suite.startswith("python study.py --suite"), suite
+        parsed = study.build_parser().parse_args(suite.split()[2:])
+        train.refuse_ignored(parsed, study.mode_rules(parsed))
+        assert parsed.suite == os.path.join(tcfg.out, "checkpoint.pt") and parsed.levels == [1]
+        assert (parsed.suite_episodes, parsed.eval_episodes) == (1, 2), suite
         assert set(r["perturbed"]) == set(sim.CATEGORIES) and len(r["attention_mass"]) == 8
         assert r["nominal"]["episodes"] == 2
     assert (tmp_path / "study" / "study.png").exists()

@@ -1,23 +1,20 @@
 """train.py: scripted demos -> a trained LIRA policy -> its closed-loop success rate, in one run.
 
     python train.py --tiny                      # demos, training, evaluation (a laptop CPU)
-    python train.py --tiny --compare            # one-to-one (VLA-Adapter) vs LIRA, same demos
+    python train.py --tiny --routing one-to-one --out runs/one-to-one    # VLA-Adapter's routing
     python train.py --tiny --resume             # continue runs/tiny/checkpoint.pt
-    python train.py --eval-only runs/tiny/checkpoint.pt --perturb all --levels 1 3 5
+    python train.py --eval-only runs/tiny/checkpoint.pt   # evaluate a trained policy again
     python train.py --tiny --set warmup=100     # any field without a flag of its own
 
-The recipe is the paper's loss alone (Eq. 3) on top of a VLM stand-in pretrained to say where
-things are (pretrain.py; docs/tinyvlm-L4.pt): --vlm cached keeps it frozen, its LIRA Queries
-too, so that every demo frame's features are computed once and each step trains the decoder.
+The recipe is the paper's loss alone (Eq. 3) on a VLM stand-in pretrained to say where things
+are (pretrain.py; docs/tinyvlm-L4.pt). --vlm cached keeps it frozen, its LIRA Queries too, so
+every demo frame's features are computed once and each step trains the decoder alone.
 
-In the order it runs: TrainConfig; 1. demos (sim.cached_demos: collected once, cached by a hash
-of all that decides them); 2. the dataset, frames and their H-action chunks, and the feature
-cache; 3. training: train_step (the step the loop runs), train (the loop), checkpoints, and the
-pretrained VLM (--vlm); 4. closed-loop evaluation (sim.rollout) on seeds no training run uses,
-what the policy attends to and what each layer holds, the perturbation suite; 5. the run (one
-per --out at a time); then the command line: a flag per field a learner reaches for, --set for
-the rest, and a flag that the mode would not read is refused (mode_rules). pretrain.py and
-study.py import this file; it imports neither.
+In the order it runs: TrainConfig; 1. demos (sim.cached_demos); 2. the dataset of frames and
+their H-action chunks, and the feature cache; 3. training: train_step, the loop, checkpoints,
+the pretrained VLM; 4. closed-loop evaluation on seeds no training run uses (the perturbation
+suite is study.py's); 5. the run; then the command line. pretrain.py and study.py import this
+file; it imports neither.
 """
 from __future__ import annotations
 
@@ -98,7 +95,6 @@ class TrainConfig:
     eval_seed: int = _opt(10_000_000, "first evaluation seed; never a training seed", "evaluation")
     n_action_steps: int = _opt(4, "actions executed from each predicted chunk", "evaluation", 1)
     eval_batch: int = _opt(25, "environments stepped in lockstep", "evaluation", 1)
-    suite_episodes: int = _opt(0, "episodes per suite cell (0 = eval_episodes)", "evaluation", 0)
     eval_steps: int = _opt(0, "step limit of an episode (0 = sim's max_steps)", "evaluation", 0)
     # --- where it runs ------------------------------------------------------------------------
     device: str = _opt("auto", "auto (cuda, mps, cpu), cpu, cuda, cuda:K or mps", "common")
@@ -155,9 +151,7 @@ class Progress:
         log(f"[{self.phase}] {done}/{total} {extra} elapsed {now - self.t0:.0f}s ETA {eta:.0f}s")
 
 
-# ---------------------------------------------------------------------------------------------
-# 1. Demos
-# ---------------------------------------------------------------------------------------------
+# --- 1. Demos ---------------------------------------------------------------------------------
 
 def load_or_collect_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig) -> dict:
     """sim.cached_demos of this run's demo seeds (seed*100000 + j), with progress lines: the
@@ -182,9 +176,7 @@ def claim_folder(path: str):
         lock.release()
 
 
-# ---------------------------------------------------------------------------------------------
-# 2. The dataset: frames and their action chunks
-# ---------------------------------------------------------------------------------------------
+# --- 2. The dataset: frames and their action chunks -------------------------------------------
 
 class ChunkDataset:
     """Frames of all episodes; a sample is a frame plus the H actions from it (padded by
@@ -244,9 +236,7 @@ def save_atomic(payload: dict, path: str):
     sim.write_atomic(path, lambda tmp: torch.save(payload, tmp), "the checkpoint")
 
 
-# ---------------------------------------------------------------------------------------------
-# 3. Training
-# ---------------------------------------------------------------------------------------------
+# --- 3. Training ------------------------------------------------------------------------------
 
 class TrainingFailed(RuntimeError):
     """A run that started correctly but cannot go on (a non-finite loss): exit code 1."""
@@ -302,7 +292,7 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
 def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device, out: str,
           resume: dict = None):
     """Trains in place; returns the loss history [(step, loss, lr)]."""
-    t0, seconds_before = time.perf_counter(), train_seconds(resume)
+    t0, seconds_before = time.perf_counter(), (resume or {}).get("train_s", 0.0)
     opt = make_optimizer(policy, tcfg, device)
     sampler = torch.Generator().manual_seed(tcfg.seed * 1000)
     start, history = 0, []
@@ -338,11 +328,6 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
     return history
 
 
-def train_seconds(resume: dict = None) -> float:
-    """Training seconds a resumed checkpoint holds (0 for a fresh run or an older checkpoint)."""
-    return float(resume.get("train_s", 0.0)) if resume else 0.0
-
-
 def save_checkpoint(policy, tcfg, opt, sampler, step, history, out, train_s=0.0):
     """OUT/checkpoint.pt: the weights and config (what --eval-only loads), and the training
     state that --resume continues (optimizer, sampler and torch RNG, step, loss history, the
@@ -356,9 +341,7 @@ def save_checkpoint(policy, tcfg, opt, sampler, step, history, out, train_s=0.0)
                 os.path.join(out, "checkpoint.pt"))
 
 
-# ---------------------------------------------------------------------------------------------
-# The pretrained VLM stand-in (pretrain.py writes it): --vlm cached
-# ---------------------------------------------------------------------------------------------
+# --- The pretrained VLM stand-in (pretrain.py writes it): --vlm cached ------------------------
 
 VLM_FORMAT = "lira-vlm-v3"  # v3: the instruction answered by its cube and the plate, 1 cm bins
 # what the pretrained VLM decides; a policy that loads it must agree on each
@@ -419,9 +402,7 @@ def adapt_vlm(policy: LiraPolicy, mode: str):
         p.requires_grad = mode == "scratch"
 
 
-# ---------------------------------------------------------------------------------------------
-# 4. Closed-loop evaluation
-# ---------------------------------------------------------------------------------------------
+# --- 4. Closed-loop evaluation ----------------------------------------------------------------
 
 def wilson(k: int, n: int, z: float = 1.96):
     """Wilson score 95% interval for k successes in n trials."""
@@ -445,37 +426,7 @@ def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options
     return {**out, "ci95": wilson(out["n_success"], out["n_episodes"])}
 
 
-def grounding_options(seed, env):
-    """The language-grounding control: same scene, the instruction names another cube."""
-    _, info = env.reset(seed=int(seed))
-    return {"target": sim.COLORS[(sim.COLORS.index(info["target"]) + 1) % len(sim.COLORS)]}
-
-
-def evaluate_perturbations(policy, envs, seeds, tcfg, device, categories, levels) -> dict:
-    """{category: {level: evaluate's result}}; the grounding control has one level, "-"."""
-    table = {}
-    for cat in categories:
-        for level in ["-"] if cat == "grounding" else levels:
-            options = grounding_options if cat == "grounding" else (
-                lambda s, e, c=cat, lv=level: {"perturbation": (c, lv)})
-            r = evaluate(policy, envs, seeds, tcfg, device, options,
-                         phase=cat if level == "-" else f"{cat} L{level}")
-            table.setdefault(cat, {})[str(level)] = {k: v for k, v in r.items() if k != "clips"}
-    return table
-
-
-def format_perturbations(table: dict, levels) -> str:
-    lines = [f"{'category':<12}" + "".join(f"{'L' + str(l):>16}" for l in levels)]
-    for cat, row in table.items():
-        cells = [f"{100 * r['success_rate']:5.1f} [{100 * r['ci95'][0]:3.0f},"
-                 f"{100 * r['ci95'][1]:3.0f}]" for r in row.values()]
-        lines.append(f"{cat:<12}" + "".join(f"{c:>16}" for c in cells))
-    return "\n".join(lines)
-
-
-# ---------------------------------------------------------------------------------------------
-# Artifacts
-# ---------------------------------------------------------------------------------------------
+# --- Artifacts --------------------------------------------------------------------------------
 
 def write_loss_curve(history, out: str):
     """loss.csv: every step's loss (Eq. 3) and learning rate."""
@@ -540,43 +491,29 @@ def write_json(obj, path):
     sim.write_atomic(path, write, "the results")
 
 
-# ---------------------------------------------------------------------------------------------
-# 5. The run: demos -> training -> evaluation, artifacts in --out
-# ---------------------------------------------------------------------------------------------
+# --- 5. The run: demos -> training -> evaluation, artifacts in --out --------------------------
 
 @dataclass
 class RunOptions:
     """What a run does besides its two configs: the mode flags, parsed once in main."""
     eval_only: str = ""  # a checkpoint to evaluate with its own model ("" = train one)
     resume: str | None = None  # None = a fresh run, "" = OUT/checkpoint.pt, else that checkpoint
-    compare: bool = False  # train one-to-one and lira on the same demos, into OUT/ROUTING
-    perturb: str = ""  # "" = nominal only; one of sim.CATEGORIES, "grounding" or "all"
-    levels: tuple = (1, 3, 5)  # the perturbation levels evaluated
     finished_ok: bool = False  # resume may find every step trained: then only evaluate (study)
-    diagnose: object = None  # study.py's probe: f(policy) before the nominal episodes, its
-    # returned g() after them, whose dict joins the results
-
-    def __post_init__(self):
-        self.levels, valid = tuple(self.levels), (*sim.CATEGORIES, "grounding", "all")
-        if self.perturb and self.perturb not in valid:
-            raise ValueError(f"--perturb {self.perturb!r}: expected one of {list(valid)}")
-        if not self.levels or any(not 1 <= lv <= 5 for lv in self.levels):
-            raise ValueError(f"--levels {list(self.levels)}: expected levels between 1 and 5")
+    diagnose: object = None  # study.py's probe and suite: f(policy, tcfg, device) before the
+    # nominal episodes returns g(envs, seeds), whose dict after them joins the results
 
 
-def eval_folder(tcfg: TrainConfig, opts: RunOptions = None) -> str:
+def eval_folder(tcfg: TrainConfig, tag: str = "") -> str:
     """Where --eval-only writes: beside a training run's files, never over them, in a folder
     named by what decides the results (OUT/eval-seedS-nE, then each evaluation setting that
-    differs from the default, and the suite)."""
+    differs from the default, then tag)."""
     base, name = TrainConfig.tiny(), f"eval-seed{tcfg.eval_seed}-n{tcfg.eval_episodes}"
     for f in fields(TrainConfig):
         if f.metadata["group"] == "evaluation" and f.name not in ("eval_seed", "eval_episodes",
                                                                   "eval_batch"):
             v = getattr(tcfg, f.name)
             name += f"-{f.name.replace('_', '-')}{v}" if v != getattr(base, f.name) else ""
-    if opts is not None and opts.perturb:
-        name += f"-{opts.perturb}-L{''.join(map(str, opts.levels))}"
-    return os.path.join(tcfg.out, name)
+    return os.path.join(tcfg.out, name + tag)
 
 
 def pick_device(name: str):
@@ -614,79 +551,78 @@ def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool
     return policy, payload
 
 
-def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions, demos=None,
-            demos_s=0.0) -> dict:
-    """Demos (unless given, with the seconds they took) -> training (continued with
-    opts.resume) -> evaluation, artifacts in tcfg.out, which no other run may use meanwhile.
-    Returns metrics."""
+def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> dict:
+    """Demos -> training (continued with opts.resume) -> evaluation, artifacts in tcfg.out,
+    which no other run may use meanwhile. Returns metrics."""
     with claim_folder(tcfg.out):
-        return _run_one(cfg, tcfg, opts, demos, demos_s)
-
-
-def _run_one(cfg, tcfg, opts, demos, demos_s) -> dict:
-    device, resume, t0 = pick_device(tcfg.device), None, time.perf_counter()
-    if opts.resume is not None:
-        policy, resume = load_resume(opts.resume or os.path.join(tcfg.out, "checkpoint.pt"),
-                                     cfg, tcfg, opts.finished_ok)
-    demos = demos or load_or_collect_demos(sim_config(cfg), tcfg)
-    phases = {"demos_s": time.perf_counter() - t0 + demos_s}
-    log(f"[demos] {len(demos['lengths'])} successful episodes of {tcfg.demos}, "
-        f"{int(demos['lengths'].sum())} frames, mean length {demos['lengths'].mean():.1f}, "
-        f"cache {demos['cache']}, {phases['demos_s']:.1f}s")
-    if resume is None:
-        policy = make_policy(cfg, tcfg, demos)
-    else:
-        adapt_vlm(policy, tcfg.vlm)
-    policy.to(device)
-    n_params = lira.count_parameters(policy)
-    n_train = sum(p.numel() for p in policy.parameters() if p.requires_grad)
-    log(f"[model] {type(policy).__name__} routing={cfg.routing} r={cfg.radius} "
-        f"parameters {n_params:,} ({n_train:,} trained, --vlm {tcfg.vlm}) device {device}")
-    t0 = time.perf_counter()
-    data = ChunkDataset(demos, cfg)
-    if tcfg.vlm == "cached":
-        mb = data.cache_features(policy, device)
-        log(f"[features] {data.n} frames through the frozen VLM once, {mb:.0f} MB, "
-            f"{time.perf_counter() - t0:.1f}s")
-    history = train(policy, data, cfg, tcfg, device, tcfg.out, resume)
-    # the training seconds of the steps kept, over every resume (older checkpoints: this one's)
-    phases["train_s"] = train_seconds(resume) + time.perf_counter() - t0
-    metrics = {"routing": cfg.routing, "radius": cfg.radius, "vlm": tcfg.vlm,
-               "parameters": n_params, "trained_parameters": n_train, "train_steps": tcfg.steps,
-               "config": asdict(cfg), "train_config": asdict(tcfg), "versions": versions(),
-               "demo_cache": demos["cache"]}
-    write_loss_curve(history, tcfg.out)
-    metrics.update(evaluate_and_report(policy, cfg, tcfg, opts, device, phases))
-    write_json(metrics, os.path.join(tcfg.out, "metrics.json"))
+        device, resume, t0 = pick_device(tcfg.device), None, time.perf_counter()
+        if opts.resume is not None:
+            policy, resume = load_resume(opts.resume or os.path.join(tcfg.out, "checkpoint.pt"),
+                                         cfg, tcfg, opts.finished_ok)
+        demos = load_or_collect_demos(sim_config(cfg), tcfg)
+        phases = {"demos_s": time.perf_counter() - t0}
+        log(f"[demos] {len(demos['lengths'])} successful episodes of {tcfg.demos}, "
+            f"{int(demos['lengths'].sum())} frames, mean length {demos['lengths'].mean():.1f}, "
+            f"cache {demos['cache']}, {phases['demos_s']:.1f}s")
+        if resume is None:
+            policy = make_policy(cfg, tcfg, demos)
+        adapt_vlm(policy.to(device), tcfg.vlm)
+        n_params = lira.count_parameters(policy)
+        n_train = sum(p.numel() for p in policy.parameters() if p.requires_grad)
+        log(f"[model] {type(policy).__name__} routing={cfg.routing} r={cfg.radius} "
+            f"parameters {n_params:,} ({n_train:,} trained, --vlm {tcfg.vlm}) device {device}")
+        t0, data = time.perf_counter(), ChunkDataset(demos, cfg)
+        if tcfg.vlm == "cached":  # the feature cache: each frame once through the frozen VLM
+            mb = data.cache_features(policy, device)
+            log(f"[features] {data.n} frames through the frozen VLM once, {mb:.0f} MB, "
+                f"{time.perf_counter() - t0:.1f}s")
+        history = train(policy, data, cfg, tcfg, device, tcfg.out, resume)
+        # the training seconds of the steps kept, over every resume
+        phases["train_s"] = (resume or {}).get("train_s", 0.0) + time.perf_counter() - t0
+        metrics = {"routing": cfg.routing, "radius": cfg.radius, "vlm": tcfg.vlm,
+                   "parameters": n_params, "trained_parameters": n_train,
+                   "train_steps": tcfg.steps, "config": asdict(cfg),
+                   "train_config": asdict(tcfg), "versions": versions(),
+                   "demo_cache": demos["cache"]}
+        write_loss_curve(history, tcfg.out)
+        metrics.update(evaluate_and_report(policy, cfg, tcfg, opts, device, phases))
+        write_json(metrics, os.path.join(tcfg.out, "metrics.json"))
     return metrics
 
 
 def evaluate_and_report(policy, cfg, tcfg, opts: RunOptions, device, phases: dict) -> dict:
-    """The nominal evaluation (opts.diagnose open during it) and, with opts.perturb, the suite;
-    writes the gif."""
+    """The nominal evaluation, opts.diagnose open during it; writes the gif."""
     envs = [sim.PickPlaceEnv(sim_config(cfg, tcfg))
             for _ in range(min(tcfg.eval_batch, tcfg.eval_episodes))]
     seeds = list(range(tcfg.eval_seed, tcfg.eval_seed + tcfg.eval_episodes))
     t0 = time.perf_counter()
-    finish = opts.diagnose(policy) if opts.diagnose else None
+    finish = opts.diagnose(policy, tcfg, device) if opts.diagnose else None
     out = evaluate(policy, envs, seeds, tcfg, device, record=True)
     phases["eval_s"] = time.perf_counter() - t0
     write_gif(out.pop("clips"), tcfg.out)
     fails = ", ".join(f"{st} {k}" for st, k in out["failures_by_stage"].items())
     log(f"[eval] failures by the furthest stage reached (and where the hand ended): {fails}")
-    if finish:
-        out.update(finish())
-    if opts.perturb:
-        cats = [*sim.CATEGORIES, "grounding"] if opts.perturb == "all" else [opts.perturb]
-        t0 = time.perf_counter()
-        out["perturbation"] = evaluate_perturbations(
-            policy, envs, seeds[:tcfg.suite_episodes or len(seeds)], tcfg, device, cats,
-            opts.levels)
-        phases["perturb_s"] = time.perf_counter() - t0
-        log("\n" + format_perturbations(out["perturbation"], opts.levels))
+    out.update(finish(envs, seeds) if finish else {})
     for env in envs:
         env.close()
     return {**out, "phases": phases}
+
+
+def evaluate_checkpoint(tcfg: TrainConfig, opts: RunOptions, tag: str = "") -> dict:
+    """--eval-only: the checkpoint's policy, with its own model, into eval_folder(tcfg, tag)."""
+    policy, payload = lira.load_checkpoint(opts.eval_only)
+    if tcfg.n_action_steps > policy.cfg.chunk:
+        raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the "
+                         f"checkpoint's chunk length H = {policy.cfg.chunk}")
+    tcfg, device = replace(tcfg, out=eval_folder(tcfg, tag)), pick_device(tcfg.device)
+    m = {"routing": policy.cfg.routing, "radius": policy.cfg.radius,
+         "checkpoint": opts.eval_only, "parameters": lira.count_parameters(policy),
+         "versions": versions(), "train_steps": int(payload.get("step", 0))}
+    with claim_folder(tcfg.out):
+        m.update(evaluate_and_report(policy.to(device), policy.cfg, tcfg, opts, device, {}))
+        write_json(m, os.path.join(tcfg.out, "metrics.json"))
+    log(f"[eval] results in {tcfg.out}")
+    return m
 
 
 def summary(m: dict) -> str:
@@ -700,60 +636,16 @@ def summary(m: dict) -> str:
 
 
 def run(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> int:
-    """The mode opts chooses: evaluation only; a comparison (one-to-one, then lira, on demos
-    collected once; --resume continues each routing's own checkpoint); or one run."""
-    t_start = time.perf_counter()
+    """One run (--eval-only: one evaluation), then its summary line."""
+    t0 = time.perf_counter()
     if tcfg.threads:
         torch.set_num_threads(tcfg.threads)
-    if opts.eval_only:
-        policy, payload = lira.load_checkpoint(opts.eval_only)
-        if tcfg.n_action_steps > policy.cfg.chunk:
-            raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the "
-                             f"checkpoint's chunk length H = {policy.cfg.chunk}")
-        tcfg = replace(tcfg, out=eval_folder(tcfg, opts))
-        device = pick_device(tcfg.device)
-        m = {"routing": policy.cfg.routing, "radius": policy.cfg.radius,
-             "checkpoint": opts.eval_only, "parameters": lira.count_parameters(policy),
-             "versions": versions(), "train_steps": int(payload.get("step", 0))}
-        with claim_folder(tcfg.out):
-            m.update(evaluate_and_report(policy.to(device), policy.cfg, tcfg, opts, device, {}))
-            write_json(m, os.path.join(tcfg.out, "metrics.json"))
-        log("\n" + summary(m) + f"\n[eval] results in {tcfg.out}")
-        return 0
-    runs = [(cfg, tcfg, opts)]
-    if opts.compare:
-        runs = [(replace(cfg, routing=r), replace(tcfg, out=os.path.join(tcfg.out, r)), opts)
-                for r in ("one-to-one", "lira")]
-        runs = [(c, t, o if os.path.exists(os.path.join(t.out, "checkpoint.pt"))
-                 else replace(o, resume=None)) for c, t, o in runs]
-        for c, t, o in runs:  # a checkpoint the flags do not match: refused before any demo
-            if o.resume is not None:
-                load_resume(os.path.join(t.out, "checkpoint.pt"), c, t)
-    with claim_folder(tcfg.out) if opts.compare else contextlib.nullcontext():
-        return _run_all(cfg, tcfg, opts, runs, t_start)
-
-
-def _run_all(cfg, tcfg, opts, runs, t_start) -> int:
-    t0 = time.perf_counter()
-    demos = load_or_collect_demos(sim_config(cfg), tcfg) if opts.compare else None
-    demos_s, rows = time.perf_counter() - t0, []  # compare: one set of demos for both
-    for c, t, o in runs:
-        if opts.compare:
-            log(f"\n===== {c.routing} =====")
-        rows.append(run_one(c, t, o, demos, demos_s))
-    title = "compare (same demos, same evaluation seeds)" if opts.compare else "summary"
-    log(f"\n===== {title} (total {time.perf_counter() - t_start:.0f}s) =====")
-    for m in rows:
-        log(summary(m))
-    if opts.compare:
-        write_json([{k: v for k, v in m.items() if k != "episodes"} for m in rows],
-                   os.path.join(tcfg.out, "compare.json"))
+    m = evaluate_checkpoint(tcfg, opts) if opts.eval_only else run_one(cfg, tcfg, opts)
+    log(f"\n===== summary (total {time.perf_counter() - t0:.0f}s) =====\n{summary(m)}")
     return 0
 
 
-# ---------------------------------------------------------------------------------------------
-# The command line: flags from the config fields, and a table of what each mode reads
-# ---------------------------------------------------------------------------------------------
+# --- The command line: flags from the config fields, and a table of what each mode reads ------
 
 def show(value) -> str:
     """A value as a command line spells it."""
@@ -765,38 +657,28 @@ def show(value) -> str:
 MODE_FLAGS = {  # train.py's flags that are not config fields: they choose the mode
     "tiny": dict(action="store_true", help="the tiny preset, LiraConfig.tiny() and "
                  "TrainConfig.tiny(); it applies without the flag too"),
-    "compare": dict(action="store_true", help="train one-to-one (VLA-Adapter) and lira on the "
-                    "same demos into OUT/ROUTING and evaluate both on the same seeds"),
     "eval_only": dict(metavar="CHECKPOINT", help="evaluate CHECKPOINT with its own model, "
                       "without demos or training (default: train)"),
-    "perturb": dict(metavar="CATEGORY", help=f"also run the perturbation suite: "
-                    f"{', '.join(sim.CATEGORIES)}, grounding or all (default: none)"),
-    "levels": dict(type=int, nargs="+", metavar="K", help="the suite's levels, from 1 to 5 "
-                   f"(default {show(RunOptions.levels)})"),
     "resume": dict(nargs="?", const="", metavar="CHECKPOINT", help="continue training from "
                    "CHECKPOINT (default OUT/checkpoint.pt), given the flags that started it"),
 }
 # The fields a learner reaches for have a flag of their own, group by group; every other field
 # of the configs is set with --set NAME=VALUE (docs/cli.md lists them all).
 FLAGS = [("common", ("tiny", "seed", "routing", "radius", "layers", "steps", "demos", "out",
-                     "compare", "eval_only", "perturb", "levels", "resume", "threads", "device")),
+                     "eval_only", "resume", "threads", "device")),
          ("model (LiraConfig)", ("queries", "bridge")),
          ("training (TrainConfig)", ("vlm", "vlm_checkpoint", "batch_size", "lr",
                                      "demo_noise", "workers", "cache")),
          ("evaluation (TrainConfig)", ("eval_episodes", "eval_seed", "n_action_steps",
-                                       "suite_episodes", "eval_steps"))]
+                                       "eval_steps"))]
 EVAL_ONLY_READS = {f.name for f in fields(TrainConfig) if f.metadata["group"] == "evaluation"} | {
-    "eval_only", "tiny", "perturb", "levels", "out", "device", "threads", "log_every"}
+    "eval_only", "tiny", "out", "device", "threads", "log_every"}
 
 
 def mode_rules(a) -> list:
     """train.py's table: [(a combination of flags, the flags it does not read, why)]."""
     return [(a.eval_only, set(vars(a)) - EVAL_ONLY_READS,
              "--eval-only takes the model and its training from the checkpoint"),
-            (not a.perturb, {"levels", "suite_episodes"}, "they shape the suite of --perturb"),
-            (a.compare, {"routing"}, "--compare trains both one-to-one and lira"),
-            (a.compare and a.resume, {"resume"}, "--compare resumes each routing from "
-             "OUT/ROUTING/checkpoint.pt: give --resume no path"),
             (a.routing not in (None, "lira"), {"radius"}, "only --routing lira reads r (Eq. 1)")]
 
 
@@ -906,8 +788,7 @@ def parse(args):
     if args.eval_only and not os.path.isfile(args.eval_only):
         raise FileNotFoundError(f"--eval-only {args.eval_only}: no such checkpoint file")
     cfg, tcfg = configs_from_args(args)
-    opts = RunOptions(args.eval_only or "", args.resume, args.compare, args.perturb or "",
-                      args.levels or RunOptions.levels)
+    opts = RunOptions(args.eval_only or "", args.resume)
     check_machine(tcfg, cache=not opts.eval_only)
     if not opts.eval_only:  # an evaluation takes its model from the checkpoint
         check_run(cfg, tcfg)
