@@ -10,11 +10,11 @@ The recipe is the paper's loss alone (Eq. 3) on a VLM stand-in pretrained to say
 are (pretrain.py; docs/tinyvlm-L4.pt). --vlm cached keeps it frozen, its LIRA Queries too, so
 every demo frame's features are computed once and each step trains the decoder alone.
 
-In the order it runs: TrainConfig; 1. demos (sim.cached_demos); 2. the dataset of frames and
-their H-action chunks, and the feature cache; 3. training: train_step, the loop, checkpoints,
-the pretrained VLM; 4. closed-loop evaluation on seeds no training run uses (the perturbation
-suite is study.py's); 5. the run; then the command line. pretrain.py and study.py import this
-file; it imports neither.
+In the order it runs: TrainConfig; 1. demos; 2. the dataset of frames and their H-action
+chunks, and the feature cache; 3. training: train_step, the loop, checkpoints, the pretrained
+VLM; 4. closed-loop evaluation on seeds no training run uses (the perturbation suite is
+study.py's); 5. the run; 6. the command line; then the plumbing pretrain.py and study.py share
+(they import this file; it imports neither).
 """
 from __future__ import annotations
 
@@ -42,7 +42,6 @@ import lira
 import sim
 from lira import LiraConfig, LiraPolicy
 
-
 MAX_SEED = (2**31 - 1) // 100_000 - 1  # the largest --seed whose demo seeds fit in int32
 VLM_MODES = ("cached", "scratch")  # the pretrained VLM frozen, or a VLM trained with the policy
 
@@ -51,21 +50,6 @@ def _opt(default, help: str, group: str = "training", low=None, high=None):
     """A TrainConfig field: its --help line, its flag group and its allowed range."""
     return field(default=default, metadata={"help": help, "group": group, "low": low,
                                             "high": high})
-
-
-def check_ranges(config):
-    """ValueError naming the first field of config whose type or range (_opt) is wrong."""
-    for f in fields(config):
-        v, low = getattr(config, f.name), f.metadata["low"]
-        if f.type == "int" and (isinstance(v, bool) or not isinstance(v, int)):
-            raise ValueError(f"{f.name}={v!r}: expected an integer")
-        if f.type == "float" and (isinstance(v, bool) or not isinstance(v, (int, float))
-                                  or not math.isfinite(v)):
-            raise ValueError(f"{f.name}={v!r}: expected a finite number")
-        high = f.metadata["high"]() if callable(f.metadata["high"]) else f.metadata["high"]
-        if (low is not None and v < low) or (high is not None and v > high):
-            raise ValueError(f"{f.name}={v}: expected a number in [{low}, {high}]"
-                             if high is not None else f"{f.name}={v}: expected >= {low}")
 
 
 @dataclass
@@ -131,26 +115,6 @@ class TrainConfig:
         return range(self.seed * 100_000, self.seed * 100_000 + self.demos)
 
 
-def log(msg: str):
-    print(msg, flush=True)
-
-
-class Progress:
-    """Prints 'phase k/n ... ETA' at most every `every` seconds (and at the end)."""
-
-    def __init__(self, phase: str, total: int, every: float):
-        self.phase, self.total, self.every = phase, total, every
-        self.t0 = self.last = time.perf_counter()
-
-    def __call__(self, done: int, total: int = None, extra: str = ""):
-        total, now = total or self.total, time.perf_counter()
-        if now - self.last < self.every and done < total:
-            return
-        self.last, rate = now, done / max(now - self.t0, 1e-9)
-        eta = (total - done) / rate if rate > 0 else float("nan")
-        log(f"[{self.phase}] {done}/{total} {extra} elapsed {now - self.t0:.0f}s ETA {eta:.0f}s")
-
-
 # --- 1. Demos ---------------------------------------------------------------------------------
 
 def load_or_collect_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig) -> dict:
@@ -161,46 +125,34 @@ def load_or_collect_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig) -> dict:
                                                                tcfg.log_every), log)
 
 
-@contextlib.contextmanager
-def claim_folder(path: str):
-    """Hold an OS lock on path/.lock while a run writes into path: a second run into it is
-    refused; the lock dies with its process, however it ends."""
-    os.makedirs(path, exist_ok=True)
-    lock = sim.try_lock(os.path.join(path, ".lock"))
-    if lock is None:
-        raise ValueError(f"--out {path} is in use by another lira run: wait for it to finish "
-                         f"or choose another --out")
-    try:
-        yield
-    finally:
-        lock.release()
+def sim_config(cfg: LiraConfig, tcfg: TrainConfig = None) -> sim.SimConfig:
+    """The scene at the model's image size; with tcfg, with its evaluation step limit."""
+    sim_cfg = sim.SimConfig(image_size=cfg.image_size)
+    return replace(sim_cfg, max_steps=tcfg.eval_steps) if tcfg and tcfg.eval_steps else sim_cfg
 
 
-# --- 2. The dataset: frames and their action chunks -------------------------------------------
+# --- 2. The dataset: frames and their action chunks, and the feature cache --------------------
 
 class ChunkDataset:
     """Frames of all episodes; a sample is a frame plus the H actions from it (padded by
     repeating the episode's last action past its end)."""
 
     def __init__(self, demos: dict, cfg: LiraConfig):
-        self.d = demos
-        lengths = demos["lengths"]
+        self.d, lengths = demos, demos["lengths"]  # frames of all episodes, concatenated
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
         ends = np.repeat(starts + lengths, lengths)  # (frames,) end of each frame's episode
         frame = np.arange(lengths.sum())
         self.chunk_idx = np.minimum(frame[:, None] + np.arange(cfg.chunk), ends[:, None] - 1)
         self.episode = np.repeat(np.arange(len(lengths)), lengths)  # (frames,)
-        self.starts, self.lengths = starts, lengths  # (episodes,) each
         self.words = lira.tokenize([str(s) for s in demos["instructions"]], cfg.max_words)
-        self.n = int(lengths.sum())
-        self.features = None  # cache_features fills it
+        self.n, self.features = int(lengths.sum()), None  # cache_features fills features
 
     def sample(self, tcfg: TrainConfig, generator: torch.Generator) -> np.ndarray:
         """Frame indices of one training batch (B,), uniform over all frames, from generator."""
         return torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()  # (B,)
 
     def batch(self, idx: np.ndarray) -> dict:
-        d = self.d  # frames of all episodes, concatenated
+        d = self.d
         out = {"proprio": torch.from_numpy(d["proprio"][idx]),  # (B, P)
                "actions": torch.from_numpy(d["actions"][self.chunk_idx[idx]])}  # (B, H, A)
         if self.features is not None:  # --vlm cached: the frozen VLM's, computed once
@@ -219,21 +171,14 @@ class ChunkDataset:
         policy.eval()
         t, r, valid = [], [], []
         for b in range(0, self.n, batch):
-            idx = np.arange(b, min(b + batch, self.n))
-            frames = {"agentview": torch.from_numpy(self.d["agentview"][idx]).to(device),
-                      "wrist": torch.from_numpy(self.d["wrist"][idx]).to(device),
-                      "words": self.words[self.episode[idx]]}
-            task_feats, query_feats, task_valid, _ = policy.features(frames)
+            frames = self.batch(np.arange(b, min(b + batch, self.n)))
+            task_feats, query_feats, task_valid, _ = policy.features(
+                {k: frames[k].to(device) for k in ("agentview", "wrist", "words")})
             t.append(torch.stack(task_feats, 1).half().cpu())  # (b, L, N, D)
             r.append(query_feats.half().cpu()), valid.append(task_valid.cpu())  # (b, L, M, D)
         policy.train()
         self.features = (torch.cat(t), torch.cat(r), torch.cat(valid))
         return sum(x.numel() * x.element_size() for x in self.features) / 2**20
-
-
-def save_atomic(payload: dict, path: str):
-    """torch.save through sim.write_atomic: a temp file, then a rename (a crash loses nothing)."""
-    sim.write_atomic(path, lambda tmp: torch.save(payload, tmp), "the checkpoint")
 
 
 # --- 3. Training ------------------------------------------------------------------------------
@@ -269,11 +214,9 @@ def make_optimizer(policy: nn.Module, tcfg: TrainConfig, device) -> torch.optim.
 
 def train_step(model: nn.Module, opt, batch: dict, lr: float,
                tcfg: TrainConfig, timer=lambda name: contextlib.nullcontext()) -> dict:
-    """One optimisation step, the one the loop runs and study.py --profile times: forward (Eq. 3
-    on the batch), a check that the loss is finite, backward, gradient clipping, AdamW at
-    learning rate lr. timer(name): a context manager around
-    "backward" and "optimizer".
-    Returns forward's info."""
+    """One optimisation step (the loop's, and what study.py --profile times): Eq. 3 on the
+    batch, a check that it is finite, backward, gradient clipping, AdamW at learning rate lr.
+    timer(name): a context manager around "backward" and "optimizer". Returns forward's info."""
     for group in opt.param_groups:
         group["lr"] = lr
     loss, info = model(batch)
@@ -291,7 +234,8 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
 
 def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device, out: str,
           resume: dict = None):
-    """Trains in place; returns the loss history [(step, loss, lr)]."""
+    """Trains in place, a checkpoint every ckpt_every steps; returns the loss history [(step,
+    loss, lr)]. resume: a checkpoint's payload to continue from."""
     t0, seconds_before = time.perf_counter(), (resume or {}).get("train_s", 0.0)
     opt = make_optimizer(policy, tcfg, device)
     sampler = torch.Generator().manual_seed(tcfg.seed * 1000)
@@ -329,19 +273,37 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
 
 
 def save_checkpoint(policy, tcfg, opt, sampler, step, history, out, train_s=0.0):
-    """OUT/checkpoint.pt: the weights and config (what --eval-only loads), and the training
-    state that --resume continues (optimizer, sampler and torch RNG, step, loss history, the
+    """OUT/checkpoint.pt: the weights and config (what --eval-only and LiraPolicy.load read),
+    and the state --resume continues (optimizer, sampler and torch RNG, step, loss history, the
     seconds its steps took)."""
     save_atomic({"format": getattr(policy, "FORMAT", lira.CHECKPOINT_FORMAT),
-                 "config": asdict(policy.cfg),
-                 "state_dict": policy.state_dict(), "train_config": asdict(tcfg),
-                 "optimizer": opt.state_dict(), "step": step, "sampler_state": sampler.get_state(),
-                 "torch_rng": torch.get_rng_state(),
+                 "config": asdict(policy.cfg), "state_dict": policy.state_dict(),
+                 "train_config": asdict(tcfg), "optimizer": opt.state_dict(), "step": step,
+                 "sampler_state": sampler.get_state(), "torch_rng": torch.get_rng_state(),
                  "history": torch.tensor(history, dtype=torch.float64), "train_s": train_s},
                 os.path.join(out, "checkpoint.pt"))
 
 
-# --- The pretrained VLM stand-in (pretrain.py writes it): --vlm cached ------------------------
+def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool = False):
+    """(policy, payload) of a run to continue; refused unless it holds a training state and was
+    started with this model, the flags that decide its demos, and its --vlm. With finished_ok,
+    a checkpoint of all tcfg.steps passes too (a study run cut off in its evaluation)."""
+    policy, payload = lira.load_checkpoint(path, cfg)
+    if not {"optimizer", "train_config", "sampler_state", "history", "step"} <= set(payload):
+        raise ValueError(f"{path}: holds weights but no training state to resume from")
+    done = int(payload["step"])
+    if tcfg.steps < done or (tcfg.steps == done and not finished_ok):
+        raise ValueError(f"--steps {tcfg.steps}: {path} has trained {done} steps "
+                         f"already; give more to continue it")
+    was = {"vlm": "scratch", **payload["train_config"]}  # the default of older runs
+    differ = [f"--{k.replace('_', '-')} {show(was[k])}" for k in ("seed", "demos", "demo_noise",
+              "vlm") if getattr(tcfg, k) != was.get(k)]
+    if differ:
+        raise ValueError(f"{path} was trained with {' '.join(differ)}: resume it with those")
+    return policy, payload
+
+
+# --- The pretrained VLM stand-in (pretrain.py writes it) --------------------------------------
 
 VLM_FORMAT = "lira-vlm-v3"  # v3: the instruction answered by its cube and the plate, 1 cm bins
 # what the pretrained VLM decides; a policy that loads it must agree on each
@@ -350,8 +312,8 @@ VLM_FIELDS = ("image_size", "patch_size", "stem_channels", "keypoints", "film",
 
 
 def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
-    """The pretrained VLM that --vlm cached reads (OUT/vlm.pt of
-    pretrain.py), refused in one line if its config differs from cfg in a VLM_FIELDS field."""
+    """The pretrained VLM that --vlm cached reads (OUT/vlm.pt of pretrain.py), refused in one
+    line if its config differs from cfg in a VLM_FIELDS field."""
     path = tcfg.vlm_checkpoint.replace("{layers}", str(cfg.layers))
     if not os.path.isfile(path):
         raise FileNotFoundError(f"--vlm-checkpoint {path}: no such file; python pretrain.py "
@@ -370,36 +332,28 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
     return {**payload, "path": path}
 
 
-def load_vlm(policy: LiraPolicy, payload: dict):
-    """Its weights, the LIRA Queries included, into policy.vlm."""
-    try:
-        missing, unexpected = policy.vlm.load_state_dict(
-            {k: v.float() for k, v in payload["state_dict"].items()}, strict=False)
-    except RuntimeError as e:  # a shape that differs
-        raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM "
-                         f"({(str(e).strip().splitlines() or ['?'])[-1].strip()})") from None
-    if missing or unexpected:
-        raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM (missing "
-                         f"{missing[:2]}, unexpected {unexpected[:2]})")
-
-
 def make_policy(cfg: LiraConfig, tcfg: TrainConfig, demos: dict) -> LiraPolicy:
-    """A fresh policy to train (torch seeded with tcfg.seed): its VLM the pretrained one unless
-    --vlm scratch, normalised with the demos' statistics, its trained parameters per --vlm."""
+    """A fresh policy to train (torch seeded with tcfg.seed): its VLM the pretrained one (its
+    LIRA Queries included) unless --vlm scratch, normalised with the demos' statistics."""
     torch.manual_seed(tcfg.seed)
     policy = LiraPolicy(cfg)
     if tcfg.vlm != "scratch":
-        load_vlm(policy, vlm_payload(tcfg, cfg))
+        payload = vlm_payload(tcfg, cfg)
+        try:
+            policy.vlm.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()})
+        except RuntimeError as e:  # a key or a shape that differs
+            raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM "
+                             f"({(str(e).strip().splitlines() or ['?'])[-1].strip()})") from None
     policy.set_normalization(demos["actions"], demos["proprio"])
-    adapt_vlm(policy, tcfg.vlm)
-    return policy
+    return adapt_vlm(policy, tcfg.vlm)
 
 
-def adapt_vlm(policy: LiraPolicy, mode: str):
+def adapt_vlm(policy: LiraPolicy, mode: str) -> LiraPolicy:
     """What the action stage trains: the decoder and the proprio projector always; the VLM, its
     LIRA Queries included, with --vlm scratch only (cached keeps the pretrained one frozen)."""
     for p in policy.vlm.parameters():
         p.requires_grad = mode == "scratch"
+    return policy
 
 
 # --- 4. Closed-loop evaluation ----------------------------------------------------------------
@@ -426,21 +380,29 @@ def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options
     return {**out, "ci95": wilson(out["n_success"], out["n_episodes"])}
 
 
-# --- Artifacts --------------------------------------------------------------------------------
-
-def write_loss_curve(history, out: str):
-    """loss.csv: every step's loss (Eq. 3) and learning rate."""
-    with open(os.path.join(out, "loss.csv"), "w", newline="") as f:
-        csv.writer(f).writerows([("step", "loss", "lr"), *history])
+def evaluate_and_report(policy, cfg, tcfg, opts: RunOptions, device, phases: dict) -> dict:
+    """The nominal evaluation, opts.diagnose open during it; writes the gif."""
+    envs = [sim.PickPlaceEnv(sim_config(cfg, tcfg))
+            for _ in range(min(tcfg.eval_batch, tcfg.eval_episodes))]
+    seeds = list(range(tcfg.eval_seed, tcfg.eval_seed + tcfg.eval_episodes))
+    t0 = time.perf_counter()
+    finish = opts.diagnose(policy, tcfg, device) if opts.diagnose else None
+    out = evaluate(policy, envs, seeds, tcfg, device, record=True)
+    phases["eval_s"] = time.perf_counter() - t0
+    write_gif(out.pop("clips"), tcfg.out)
+    fails = ", ".join(f"{st} {k}" for st, k in out["failures_by_stage"].items())
+    log(f"[eval] failures by the furthest stage reached (and where the hand ended): {fails}")
+    out.update(finish(envs, seeds) if finish else {})
+    for env in envs:
+        env.close()
+    return {**out, "phases": phases}
 
 
 def write_gif(clips: dict, out: str, scale: int = 3):
     """Both cameras side by side, instruction and outcome on top; success first, then failure."""
     from PIL import Image, ImageDraw
     frames = []
-    for key in ("success", "failure"):
-        if key not in clips:
-            continue
+    for key in [k for k in ("success", "failure") if k in clips]:
         images, instruction = clips[key]
         for im in images:
             h, w, _ = im.shape
@@ -456,39 +418,34 @@ def write_gif(clips: dict, out: str, scale: int = 3):
                        duration=50, loop=0)
 
 
-@functools.lru_cache(maxsize=None)
-def code_commit() -> str:
-    """The git commit of this checkout ("+dirty" with uncommitted changes to tracked files),
-    or "unknown" outside a git checkout: what a run's results were produced by. Read once, when
-    main() starts, so that a commit made while the run goes on is not taken for its code."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
-                              text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                               capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    if head.returncode != 0:
-        return "unknown"
-    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+def eval_folder(tcfg: TrainConfig, tag: str = "") -> str:
+    """Where --eval-only writes: beside a training run's files, never over them, in a folder
+    named by what decides the results (OUT/eval-seedS-nE, then each evaluation setting that
+    differs from the default, then tag)."""
+    base, name = TrainConfig.tiny(), f"eval-seed{tcfg.eval_seed}-n{tcfg.eval_episodes}"
+    for f in fields(TrainConfig):
+        v = getattr(tcfg, f.name)
+        if f.metadata["group"] == "evaluation" and v != getattr(base, f.name) and f.name not in (
+                "eval_seed", "eval_episodes", "eval_batch"):
+            name += f"-{f.name.replace('_', '-')}{v}"
+    return os.path.join(tcfg.out, name + tag)
 
 
-def versions() -> dict:
-    import mujoco
-    return {"commit": code_commit(), "python": platform.python_version(),
-            "torch": torch.__version__,
-            "mujoco": mujoco.__version__, "numpy": np.__version__, "platform": platform.platform()}
-
-
-def write_json(obj, path):
-    """JSON through sim.write_atomic (NaN is not JSON: it fails loudly, before any write)."""
-    text = json.dumps(obj, indent=1, allow_nan=False)
-
-    def write(tmp):
-        with open(tmp, "w") as f:
-            f.write(text)
-    sim.write_atomic(path, write, "the results")
+def evaluate_checkpoint(tcfg: TrainConfig, opts: RunOptions, tag: str = "") -> dict:
+    """--eval-only: the checkpoint's policy, with its own model, into eval_folder(tcfg, tag)."""
+    policy, payload = lira.load_checkpoint(opts.eval_only)
+    if tcfg.n_action_steps > policy.cfg.chunk:
+        raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the "
+                         f"checkpoint's chunk length H = {policy.cfg.chunk}")
+    tcfg, device = replace(tcfg, out=eval_folder(tcfg, tag)), pick_device(tcfg.device)
+    m = {"routing": policy.cfg.routing, "radius": policy.cfg.radius,
+         "checkpoint": opts.eval_only, "parameters": lira.count_parameters(policy),
+         "versions": versions(), "train_steps": int(payload.get("step", 0))}
+    with claim_folder(tcfg.out):
+        m.update(evaluate_and_report(policy.to(device), policy.cfg, tcfg, opts, device, {}))
+        write_json(m, os.path.join(tcfg.out, "metrics.json"))
+    log(f"[eval] results in {tcfg.out}")
+    return m
 
 
 # --- 5. The run: demos -> training -> evaluation, artifacts in --out --------------------------
@@ -501,54 +458,6 @@ class RunOptions:
     finished_ok: bool = False  # resume may find every step trained: then only evaluate (study)
     diagnose: object = None  # study.py's probe and suite: f(policy, tcfg, device) before the
     # nominal episodes returns g(envs, seeds), whose dict after them joins the results
-
-
-def eval_folder(tcfg: TrainConfig, tag: str = "") -> str:
-    """Where --eval-only writes: beside a training run's files, never over them, in a folder
-    named by what decides the results (OUT/eval-seedS-nE, then each evaluation setting that
-    differs from the default, then tag)."""
-    base, name = TrainConfig.tiny(), f"eval-seed{tcfg.eval_seed}-n{tcfg.eval_episodes}"
-    for f in fields(TrainConfig):
-        if f.metadata["group"] == "evaluation" and f.name not in ("eval_seed", "eval_episodes",
-                                                                  "eval_batch"):
-            v = getattr(tcfg, f.name)
-            name += f"-{f.name.replace('_', '-')}{v}" if v != getattr(base, f.name) else ""
-    return os.path.join(tcfg.out, name + tag)
-
-
-def pick_device(name: str):
-    if name != "auto":
-        return torch.device(name)
-    if torch.cuda.is_available():
-        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-    mps = getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()
-    return torch.device("mps" if mps else "cpu")
-
-
-def sim_config(cfg: LiraConfig, tcfg: TrainConfig = None) -> sim.SimConfig:
-    """The scene at the model's image size; with tcfg, with its evaluation step limit."""
-    sim_cfg = sim.SimConfig(image_size=cfg.image_size)
-    return replace(sim_cfg, max_steps=tcfg.eval_steps) if tcfg and tcfg.eval_steps else sim_cfg
-
-
-def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool = False):
-    """(policy, payload) of a run to continue; refused unless it holds a training state and was
-    started with this model, the flags that decide its demos, and its --vlm. With
-    finished_ok, a checkpoint of all tcfg.steps passes too (a study run cut off in its
-    evaluation: nothing is left to train)."""
-    policy, payload = lira.load_checkpoint(path, cfg)
-    if not {"optimizer", "train_config", "sampler_state", "history", "step"} <= set(payload):
-        raise ValueError(f"{path}: holds weights but no training state to resume from")
-    done = int(payload["step"])
-    if tcfg.steps < done or (tcfg.steps == done and not finished_ok):
-        raise ValueError(f"--steps {tcfg.steps}: {path} has trained {done} steps "
-                         f"already; give more to continue it")
-    was = {"vlm": "scratch", **payload["train_config"]}  # the default of older runs
-    differ = [f"--{k.replace('_', '-')} {show(was[k])}" for k in ("seed", "demos", "demo_noise",
-              "vlm") if getattr(tcfg, k) != was.get(k)]
-    if differ:
-        raise ValueError(f"{path} was trained with {' '.join(differ)}: resume it with those")
-    return policy, payload
 
 
 def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> dict:
@@ -564,9 +473,8 @@ def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> dict:
         log(f"[demos] {len(demos['lengths'])} successful episodes of {tcfg.demos}, "
             f"{int(demos['lengths'].sum())} frames, mean length {demos['lengths'].mean():.1f}, "
             f"cache {demos['cache']}, {phases['demos_s']:.1f}s")
-        if resume is None:
-            policy = make_policy(cfg, tcfg, demos)
-        adapt_vlm(policy.to(device), tcfg.vlm)
+        policy = adapt_vlm(policy if resume else make_policy(cfg, tcfg, demos), tcfg.vlm)
+        policy.to(device)
         n_params = lira.count_parameters(policy)
         n_train = sum(p.numel() for p in policy.parameters() if p.requires_grad)
         log(f"[model] {type(policy).__name__} routing={cfg.routing} r={cfg.radius} "
@@ -590,41 +498,6 @@ def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> dict:
     return metrics
 
 
-def evaluate_and_report(policy, cfg, tcfg, opts: RunOptions, device, phases: dict) -> dict:
-    """The nominal evaluation, opts.diagnose open during it; writes the gif."""
-    envs = [sim.PickPlaceEnv(sim_config(cfg, tcfg))
-            for _ in range(min(tcfg.eval_batch, tcfg.eval_episodes))]
-    seeds = list(range(tcfg.eval_seed, tcfg.eval_seed + tcfg.eval_episodes))
-    t0 = time.perf_counter()
-    finish = opts.diagnose(policy, tcfg, device) if opts.diagnose else None
-    out = evaluate(policy, envs, seeds, tcfg, device, record=True)
-    phases["eval_s"] = time.perf_counter() - t0
-    write_gif(out.pop("clips"), tcfg.out)
-    fails = ", ".join(f"{st} {k}" for st, k in out["failures_by_stage"].items())
-    log(f"[eval] failures by the furthest stage reached (and where the hand ended): {fails}")
-    out.update(finish(envs, seeds) if finish else {})
-    for env in envs:
-        env.close()
-    return {**out, "phases": phases}
-
-
-def evaluate_checkpoint(tcfg: TrainConfig, opts: RunOptions, tag: str = "") -> dict:
-    """--eval-only: the checkpoint's policy, with its own model, into eval_folder(tcfg, tag)."""
-    policy, payload = lira.load_checkpoint(opts.eval_only)
-    if tcfg.n_action_steps > policy.cfg.chunk:
-        raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the "
-                         f"checkpoint's chunk length H = {policy.cfg.chunk}")
-    tcfg, device = replace(tcfg, out=eval_folder(tcfg, tag)), pick_device(tcfg.device)
-    m = {"routing": policy.cfg.routing, "radius": policy.cfg.radius,
-         "checkpoint": opts.eval_only, "parameters": lira.count_parameters(policy),
-         "versions": versions(), "train_steps": int(payload.get("step", 0))}
-    with claim_folder(tcfg.out):
-        m.update(evaluate_and_report(policy.to(device), policy.cfg, tcfg, opts, device, {}))
-        write_json(m, os.path.join(tcfg.out, "metrics.json"))
-    log(f"[eval] results in {tcfg.out}")
-    return m
-
-
 def summary(m: dict) -> str:
     (lo, hi), ph = m["ci95"], m["phases"]
     return (f"{m['routing']:<11} r={m['radius'] if m['routing'] == 'lira' else '-'}  params "
@@ -645,14 +518,7 @@ def run(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> int:
     return 0
 
 
-# --- The command line: flags from the config fields, and a table of what each mode reads ------
-
-def show(value) -> str:
-    """A value as a command line spells it."""
-    if isinstance(value, tuple):
-        return " ".join(map(str, value)) or "none"
-    return "''" if value == "" else str(value)
-
+# --- 6. The command line: a flag per field a learner reaches for, --set for the rest ----------
 
 MODE_FLAGS = {  # train.py's flags that are not config fields: they choose the mode
     "tiny": dict(action="store_true", help="the tiny preset, LiraConfig.tiny() and "
@@ -682,13 +548,86 @@ def mode_rules(a) -> list:
             (a.routing not in (None, "lira"), {"radius"}, "only --routing lira reads r (Eq. 1)")]
 
 
-def refuse_ignored(args, rules: list):
-    """ValueError naming the flags given that the first rule which holds says are not read."""
-    given = {k for k, v in vars(args).items() if v is not None and v is not False}
-    for holds, unread, why in rules:
-        if holds and given & set(unread):
-            flags = " ".join("--" + k.replace("_", "-") for k in sorted(given & set(unread)))
-            raise ValueError(f"{flags} would be ignored: {why}")
+def build_parser() -> Parser:
+    p = Parser(prog="train.py", description="\n\n".join(__doc__.split("\n\n")[:2]),
+               formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False,
+               usage="%(prog)s [FLAGS]: the flags below, each optional")
+    add_flags(p, FLAGS, MODE_FLAGS, (LiraConfig.tiny(), TrainConfig.tiny()))
+    return p
+
+
+def parse(args):
+    """(cfg, tcfg, opts) from the parsed flags, or ValueError (exit 2) saying what to change."""
+    refuse_ignored(args, mode_rules(args))
+    if args.eval_only and not os.path.isfile(args.eval_only):
+        raise FileNotFoundError(f"--eval-only {args.eval_only}: no such checkpoint file")
+    cfg, tcfg = configs_from_args(args)
+    opts = RunOptions(args.eval_only or "", args.resume)
+    check_machine(tcfg, cache=not opts.eval_only)
+    if not opts.eval_only:  # an evaluation takes its model from the checkpoint
+        check_run(cfg, tcfg)
+    return cfg, tcfg, opts
+
+
+def check_run(cfg: LiraConfig, tcfg: TrainConfig):
+    """What a training run needs of the two configs together and of sim.py."""
+    if tcfg.n_action_steps > cfg.chunk:
+        raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the chunk "
+                         f"length H = {cfg.chunk}")
+    if cfg.max_words < sim.MAX_INSTRUCTION_WORDS:
+        raise ValueError(f"max_words={cfg.max_words}: expected at least "
+                         f"{sim.MAX_INSTRUCTION_WORDS} (sim's longest instruction)")
+    if tcfg.vlm != "scratch":
+        vlm_payload(tcfg, cfg)  # refused now, before any demo, if it does not fit
+    if (cfg.action_dim, cfg.proprio_dim) != (sim.ACTION_DIM, sim.PROPRIO_DIM):
+        raise ValueError(f"action_dim={cfg.action_dim}, proprio_dim={cfg.proprio_dim}: "
+                         f"sim.py needs {sim.ACTION_DIM} and {sim.PROPRIO_DIM}")
+
+
+def interrupted_state(out: str, eval_only: bool) -> str:
+    """What an interrupted run left behind, said truthfully."""
+    found = sorted(glob.glob(os.path.join(glob.escape(out), "**", "checkpoint.pt"), recursive=True))
+    if eval_only:
+        return "no results were written (metrics.json comes last); run the command again"
+    if not found:
+        return "no checkpoint had been written yet; run the command again"
+    return f"the last complete checkpoint is intact ({', '.join(found)}); add --resume to continue"
+
+
+def main(argv=None) -> int:
+    code_commit()  # the code this run is made of, before anything can change it
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # --help (0), or a flag argparse refused (2, said in one line)
+        return e.code
+    out = args.out or TrainConfig.tiny().out
+    return exit_code("train.py", lambda: run(*parse(args)),
+                     lambda: interrupted_state(out, bool(args.eval_only)))
+
+
+# --- The plumbing train.py, pretrain.py and study.py share: config checks, flags, exit codes,
+# --- progress lines, locks, atomic writes, what a result was made by --------------------------
+
+def check_ranges(config):
+    """ValueError naming the first field of config whose type or range (_opt) is wrong."""
+    for f in fields(config):
+        v, low = getattr(config, f.name), f.metadata["low"]
+        if f.type == "int" and (isinstance(v, bool) or not isinstance(v, int)):
+            raise ValueError(f"{f.name}={v!r}: expected an integer")
+        if f.type == "float" and (isinstance(v, bool) or not isinstance(v, (int, float))
+                                  or not math.isfinite(v)):
+            raise ValueError(f"{f.name}={v!r}: expected a finite number")
+        high = f.metadata["high"]() if callable(f.metadata["high"]) else f.metadata["high"]
+        if (low is not None and v < low) or (high is not None and v > high):
+            raise ValueError(f"{f.name}={v}: expected a number in [{low}, {high}]"
+                             if high is not None else f"{f.name}={v}: expected >= {low}")
+
+
+def show(value) -> str:
+    """A value as a command line spells it."""
+    if isinstance(value, tuple):
+        return " ".join(map(str, value)) or "none"
+    return "''" if value == "" else str(value)
 
 
 class Parser(argparse.ArgumentParser):
@@ -749,12 +688,13 @@ def add_flags(parser: Parser, groups: list, mode_flags: dict, presets: tuple, sk
             f"{n}={show(v).replace(' ', ',')}" for n, v in parser.settable.items()))
 
 
-def build_parser() -> Parser:
-    p = Parser(prog="train.py", description="\n\n".join(__doc__.split("\n\n")[:2]),
-               formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False,
-               usage="%(prog)s [FLAGS]: the flags below, each optional")
-    add_flags(p, FLAGS, MODE_FLAGS, (LiraConfig.tiny(), TrainConfig.tiny()))
-    return p
+def refuse_ignored(args, rules: list):
+    """ValueError naming the flags given that the first rule which holds says are not read."""
+    given = {k for k, v in vars(args).items() if v is not None and v is not False}
+    for holds, unread, why in rules:
+        if holds and given & set(unread):
+            flags = " ".join("--" + k.replace("_", "-") for k in sorted(given & set(unread)))
+            raise ValueError(f"{flags} would be ignored: {why}")
 
 
 def configs_from_args(args, presets: tuple = None):
@@ -762,6 +702,15 @@ def configs_from_args(args, presets: tuple = None):
     return tuple(replace(p, **{f.name: getattr(args, f.name) for f in fields(p)
                                if getattr(args, f.name, None) is not None})
                  for p in presets or (LiraConfig.tiny(), TrainConfig.tiny()))
+
+
+def pick_device(name: str):
+    if name != "auto":
+        return torch.device(name)
+    if torch.cuda.is_available():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    mps = getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()
+    return torch.device("mps" if mps else "cpu")
 
 
 def check_machine(tcfg: TrainConfig, cache: bool = True):
@@ -780,34 +729,6 @@ def check_machine(tcfg: TrainConfig, cache: bool = True):
             raise NotADirectoryError(f"{flag} {path}: {probe} is a file, expected a directory")
         if not os.access(probe, os.W_OK):
             raise ValueError(f"{flag} {path}: {probe} is not writable")
-
-
-def parse(args):
-    """(cfg, tcfg, opts) from the parsed flags, or ValueError (exit 2) saying what to change."""
-    refuse_ignored(args, mode_rules(args))
-    if args.eval_only and not os.path.isfile(args.eval_only):
-        raise FileNotFoundError(f"--eval-only {args.eval_only}: no such checkpoint file")
-    cfg, tcfg = configs_from_args(args)
-    opts = RunOptions(args.eval_only or "", args.resume)
-    check_machine(tcfg, cache=not opts.eval_only)
-    if not opts.eval_only:  # an evaluation takes its model from the checkpoint
-        check_run(cfg, tcfg)
-    return cfg, tcfg, opts
-
-
-def check_run(cfg: LiraConfig, tcfg: TrainConfig):
-    """What a training run needs of the two configs together and of sim.py."""
-    if tcfg.n_action_steps > cfg.chunk:
-        raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the chunk "
-                         f"length H = {cfg.chunk}")
-    if cfg.max_words < sim.MAX_INSTRUCTION_WORDS:
-        raise ValueError(f"max_words={cfg.max_words}: expected at least "
-                         f"{sim.MAX_INSTRUCTION_WORDS} (sim's longest instruction)")
-    if tcfg.vlm != "scratch":
-        vlm_payload(tcfg, cfg)  # refused now, before any demo, if it does not fit
-    if (cfg.action_dim, cfg.proprio_dim) != (sim.ACTION_DIM, sim.PROPRIO_DIM):
-        raise ValueError(f"action_dim={cfg.action_dim}, proprio_dim={cfg.proprio_dim}: "
-                         f"sim.py needs {sim.ACTION_DIM} and {sim.PROPRIO_DIM}")
 
 
 class Terminated(KeyboardInterrupt):
@@ -845,25 +766,85 @@ def exit_code(prog: str, work, interrupted) -> int:
         signal.signal(signal.SIGTERM, previous)
 
 
-def interrupted_state(out: str, eval_only: bool) -> str:
-    """What an interrupted run left behind, said truthfully."""
-    found = sorted(glob.glob(os.path.join(glob.escape(out), "**", "checkpoint.pt"), recursive=True))
-    if eval_only:
-        return "no results were written (metrics.json comes last); run the command again"
-    if not found:
-        return "no checkpoint had been written yet; run the command again"
-    return f"the last complete checkpoint is intact ({', '.join(found)}); add --resume to continue"
+def log(msg: str):
+    print(msg, flush=True)
 
 
-def main(argv=None) -> int:
-    code_commit()  # the code this run is made of, before anything can change it
+class Progress:
+    """Prints 'phase k/n ... ETA' at most every `every` seconds (and at the end)."""
+
+    def __init__(self, phase: str, total: int, every: float):
+        self.phase, self.total, self.every = phase, total, every
+        self.t0 = self.last = time.perf_counter()
+
+    def __call__(self, done: int, total: int = None, extra: str = ""):
+        total, now = total or self.total, time.perf_counter()
+        if now - self.last < self.every and done < total:
+            return
+        self.last, rate = now, done / max(now - self.t0, 1e-9)
+        eta = (total - done) / rate if rate > 0 else float("nan")
+        log(f"[{self.phase}] {done}/{total} {extra} elapsed {now - self.t0:.0f}s ETA {eta:.0f}s")
+
+
+@contextlib.contextmanager
+def claim_folder(path: str):
+    """Hold an OS lock on path/.lock while a run writes into path: a second run into it is
+    refused; the lock dies with its process, however it ends."""
+    os.makedirs(path, exist_ok=True)
+    lock = sim.try_lock(os.path.join(path, ".lock"))
+    if lock is None:
+        raise ValueError(f"--out {path} is in use by another lira run: wait for it to finish "
+                         f"or choose another --out")
     try:
-        args = build_parser().parse_args(argv)
-    except SystemExit as e:  # --help (0), or a flag argparse refused (2, said in one line)
-        return e.code
-    out = args.out or TrainConfig.tiny().out
-    return exit_code("train.py", lambda: run(*parse(args)),
-                     lambda: interrupted_state(out, bool(args.eval_only)))
+        yield
+    finally:
+        lock.release()
+
+
+def save_atomic(payload: dict, path: str):
+    """torch.save through sim.write_atomic: a temp file, then a rename (a crash loses nothing)."""
+    sim.write_atomic(path, lambda tmp: torch.save(payload, tmp), "the checkpoint")
+
+
+def write_json(obj, path):
+    """JSON through sim.write_atomic (NaN is not JSON: it fails loudly, before any write)."""
+    text = json.dumps(obj, indent=1, allow_nan=False)
+
+    def write(tmp):
+        with open(tmp, "w") as f:
+            f.write(text)
+    sim.write_atomic(path, write, "the results")
+
+
+def write_loss_curve(history, out: str):
+    """loss.csv: every step's loss and learning rate."""
+    with open(os.path.join(out, "loss.csv"), "w", newline="") as f:
+        csv.writer(f).writerows([("step", "loss", "lr"), *history])
+
+
+@functools.lru_cache(maxsize=None)
+def code_commit() -> str:
+    """The git commit of this checkout ("+dirty" with uncommitted changes to tracked files),
+    or "unknown" outside a git checkout: what a run's results were produced by. Read once, when
+    main() starts, so that a commit made while the run goes on is not taken for its code."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
+                              text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    if head.returncode != 0:
+        return "unknown"
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def versions() -> dict:
+    import mujoco
+    return {"commit": code_commit(), "python": platform.python_version(),
+            "torch": torch.__version__, "mujoco": mujoco.__version__, "numpy": np.__version__,
+            "platform": platform.platform()}
 
 
 if __name__ == "__main__":
