@@ -1,16 +1,14 @@
 """LIRA: Local cross-layer Information Routing for vision-language-Action decoding.
 
-The paper's method first, in its order: Sec. 3.1 the depth-aligned interface, Sec. 3.2 local
-cross-layer routing (Eq. 1, 2), Sec. 3.3 action prediction (Eq. 3). Then the policy, the small
-VLM that stands in for the paper's (not the paper's; pretrain.py teaches it where things are),
-and checkpoints.
+The paper's method first, whole, in its order (Sec. 3.1 the depth-aligned interface, Sec. 3.2
+local cross-layer routing, Eq. 1-2, Sec. 3.3 action prediction, Eq. 3), then the policy; apart,
+after them, the generic parts (attention, MLP, a small VLM standing in for the paper's), the
+checkpoints and the report of ``python lira.py``.
 
   camera images + instruction words      M learnable LIRA Query tokens (LiraQuery)
-                 \\                          /
       VLM input [task tokens (N); queries (M)]  ->  VLM layers 0 .. L-1
                                 |  split each layer's hidden state (split_features)
           T^(l) (B, N, D): task tokens      R^(l) (B, M, D): LIRA Queries, every layer l
-                 |                             |
                  |     route_window (Eq. 1): R~^(i) = [R^(l) : |l - i| <= r], clipped, (B, W*M, D)
                  v                             v            proprio -> phi_p -> E^p (B, 1, D)
   X^(0) -> PFB 0 -> PFB 1 -> ... -> PFB L-1 -> LayerNorm, Linear -> chunk a^ (B, H, A)
@@ -24,10 +22,9 @@ Symbols (used in every shape comment):
     D  VLM width                 d  decoder width       W  routed layers |W_r(i)|
     S  sequence length           T^(i) (B, N, D), R (B, L, M, D): the features above
 
-Index convention: the paper indexes layers 1..L, the code 0..L-1: PFB i reads VLM layer i,
-i.e. HF ``hidden_states[i + 1]`` (0 is the embedding output). route_window, gather_queries and
-l1_chunk_loss need torch alone: paste them elsewhere. ``python lira.py`` prints what each PFB
-reads and the parameter counts.
+Index convention: the paper indexes layers 1..L, the code 0..L-1: PFB i reads VLM layer i, HF's
+``hidden_states[i + 1]`` (0 is the embedding output). route_window, gather_queries and
+l1_chunk_loss need torch alone: paste them elsewhere.
 """
 
 from __future__ import annotations
@@ -35,18 +32,17 @@ from __future__ import annotations
 import math
 import os
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
-from typing import Sequence
 
 import numpy as np
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
+from torch import nn
 
-# --- Configuration ---------------------------------------------------------------------------
-
-# Routings as data: PFB i's window, the (centre, r) of route_window, given L and cfg.radius
-# (Table 7's widths, Table 5's query-budget control). Even widths put the extra layer deeper.
+# --- Configuration: the routings as data, one dataclass, two presets -------------------------
+# PFB i's window, the (centre, r) of route_window, given L and cfg.radius (Table 7's widths,
+# Table 5's query-budget control). Even widths put the extra layer deeper.
 ROUTINGS = {
     "one-to-one": lambda i, L, r: (i, 0),  # VLA-Adapter: the matched layer only
     "lira": lambda i, L, r: (i, r),  # Eq. 1: {l : |l - i| <= r}
@@ -56,6 +52,8 @@ ROUTINGS = {
     "last-layer": lambda i, L, r: (L - 1, 0),  # every PFB reads the last layer's M queries
 }
 BRIDGE_FORMS = ("separate", "joint")  # see BridgeAttention
+CHOICES = {"routing": ROUTINGS, "bridge": BRIDGE_FORMS}  # fields that take one of a few values
+ZERO_OK = ("radius", "keypoints")  # int fields that may be 0
 
 
 def _opt(default, help: str):  # a config field and its one-line description (its --help)
@@ -91,58 +89,48 @@ class LiraConfig:
     film: bool = _opt(True, "the instruction modulates the conv stem (FiLM); needs a stem")
     words_first: bool = _opt(True, "VLM input [words; cameras; queries], not [cameras; words; ...]")
 
-    def __post_init__(self):
+    def __post_init__(self):  # each message names the field and what to change
         c = self.stem_channels
         if not isinstance(c, (tuple, list)) or any(type(k) is not int or k < 1 for k in c):
             raise ValueError(f"stem_channels={c!r}: expected positive integers, e.g. (16, 32)")
-        self.stem_channels = tuple(c)
+        self.stem_channels = c = tuple(c)
         for f in fields(self):
             v, lo, allowed = getattr(self, f.name), int(f.name not in ZERO_OK), CHOICES.get(f.name)
-            bad_int = f.type == "int" and (type(v) is not int or v < lo)
-            if bad_int or (allowed and v not in list(allowed)):
-                raise ValueError(f"{f.name}={v!r}: expected " + (f"one of {list(allowed)}"
-                                 if allowed else f"an integer >= {lo}"))
-        for bad, msg in (
-                (self.image_size % self.patch_size or self.patch_size % 2 ** len(c), f"patch_size="
-                 f"{self.patch_size}: expected a divisor of image_size={self.image_size} and a "
-                 f"multiple of the stem's downsampling 2^{len(c)}"),
-                (self.width % self.heads or self.decoder_width % self.decoder_heads,
-                 "width must be divisible by heads and decoder_width by decoder_heads"),
-                ((self.film or self.keypoints) and not c, "film and keypoints act on the conv "
-                 "stem: set stem_channels, or film=False and keypoints=0")):
-            if bad:
-                raise ValueError(msg)
+            if allowed and v not in list(allowed):
+                raise ValueError(f"{f.name}={v!r}: expected one of {list(allowed)}")
+            if f.type == "int" and (type(v) is not int or v < lo):
+                raise ValueError(f"{f.name}={v!r}: expected an integer >= {lo}")
+        if self.image_size % self.patch_size or self.patch_size % 2 ** len(c):
+            raise ValueError(f"patch_size={self.patch_size}: expected a divisor of image_size="
+                             f"{self.image_size}, a multiple of the stem's downsampling 2^{len(c)}")
+        if self.width % self.heads or self.decoder_width % self.decoder_heads:
+            raise ValueError("width must be divisible by heads and decoder_width by decoder_heads")
+        if (self.film or self.keypoints) and not c:
+            raise ValueError("film and keypoints act on the conv stem: set stem_channels, or "
+                             "film=False and keypoints=0")
 
     @classmethod
-    def tiny(cls, **overrides) -> "LiraConfig":
+    def tiny(cls, **overrides) -> LiraConfig:
         """Trains on a laptop CPU in minutes: 64 px, D=64, L=4, M=8, FiLM and words first."""
         return cls(**overrides)
 
     @classmethod
-    def paper_sized(cls, **overrides) -> "LiraConfig":
-        """The paper's sizes, Prismatic's order, no FiLM: M=64, r=1 (Sec. 4.1); Qwen2.5-0.5B's
-        D=896, L=24, 14 heads, MLP 4864 (not its SwiGLU or 2 KV heads); VLA-Adapter's H=8, A=7,
-        P=8, 224 px in 14 px patches, 8 decoder heads; ours d=512, FFN 2048, 32 words
-        (docs/vla-adapter.md)."""
+    def paper_sized(cls, **overrides) -> LiraConfig:
+        """M=64, r=1 (Sec. 4.1); Qwen2.5-0.5B's D, L, heads, MLP; VLA-Adapter's H, A, P, 224 px in
+        14 px patches, 8 decoder heads, no FiLM; ours d, FFN, 32 words (docs/vla-adapter.md)."""
         sizes = dict(image_size=224, patch_size=14, stem_channels=(), keypoints=0, film=False,
-                     words_first=False, max_words=32, width=896, layers=24, heads=14,
-                     mlp_hidden=4864, queries=64, chunk=8, action_dim=7, proprio_dim=8,
-                     decoder_width=512, decoder_heads=8, decoder_mlp_hidden=2048)
+                     words_first=False, max_words=32, width=896, layers=24, heads=14, queries=64,
+                     mlp_hidden=4864, chunk=8, action_dim=7, proprio_dim=8, decoder_width=512,
+                     decoder_heads=8, decoder_mlp_hidden=2048)
         return cls(**{**sizes, **overrides})
 
     grid = property(lambda self: self.image_size // self.patch_size)  # patches per image side
     n_task = property(lambda self: 2 * (self.grid ** 2 + self.keypoints) + self.max_words)  # N
 
 
-ZERO_OK = ("radius", "keypoints")  # int fields that may be 0
-CHOICES = {"routing": ROUTINGS, "bridge": BRIDGE_FORMS}  # fields that take one of a few values
-
-
 # --- Sec. 3.1: the depth-aligned interface: LIRA Query tokens, T^(l) and R^(l) ----------------
-
 class LiraQuery(nn.Module):
     """M learnable LIRA Query tokens appended to the VLM input (Sec. 3.1)."""
-
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.tokens = nn.Parameter(torch.randn(cfg.queries, cfg.width) * 0.02)
@@ -162,12 +150,10 @@ def split_features(hidden_state: torch.Tensor, M: int):
 
 def gather_queries(hidden_states, query_mask: torch.Tensor) -> torch.Tensor:
     """HF hidden states -> the LIRA Query features R (B, L, M, D) that route_window takes.
-
-    hidden_states: the L+1 tensors (B, S, D) of ``output_hidden_states=True``; index 0 (the
-        embeddings) is dropped, so R[:, l] is VLM layer l (0-based).
-    query_mask: bool (B, S), True at each sample's M query positions (the same M in each).
-    Select by mask, not ``h[:, -M:]``: right padding or a stop token shifts the queries. Qwen2
-    and Llama return hidden_states[-1] after the final norm; VLA-Adapter uses it as returned.
+    hidden_states: the L+1 tensors (B, S, D) of ``output_hidden_states=True``; index 0, the
+    embeddings, is dropped: R[:, l] is VLM layer l. query_mask: bool (B, S), True at each sample's
+    M query positions. Select by mask, not ``h[:, -M:]``: right padding or a stop token shifts the
+    queries. Qwen2 and Llama return hidden_states[-1] after the final norm; VLA-Adapter uses it so.
     """
     hs = tuple(hidden_states)[1:]  # drop the embedding output
     if not hs or any(h.dim() != 3 or h.shape != hs[0].shape for h in hs):
@@ -187,7 +173,6 @@ def gather_queries(hidden_states, query_mask: torch.Tensor) -> torch.Tensor:
 
 
 # --- Sec. 3.2, Eq. 1: the routing window (route_window is copyable: torch only) ---------------
-
 def route_window(layers, i, r=1):
     """Eq. 1: the LIRA Query features of the layers {l : |l - i| <= r}, clipped to [0, L-1],
     concatenated on the token axis in ascending layer order.
@@ -236,32 +221,21 @@ def routing_windows(cfg: LiraConfig) -> list:
 
 
 # --- Sec. 3.2, Eq. 2: Bridge Attention, the Parallel Fusion Blocks, the decoder ---------------
-
-def attention(q, k, v, mask=None):
-    """Batch-first attention: q (B, h, Sq, hs), k/v (B, h, Sk, hs), bool mask (True: attend)."""
-    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-
-
 class BridgeAttention(nn.Module):
     """Action Queries X attend to themselves, to [R~^(i); E^p], and to T^(i) behind tanh(g).
-
     The paper names self- and cross-attention only (Sec. 3.1); the three key sets and the gate
     g (0 at init) are VLA-Adapter's. cfg.bridge picks the form, with the same parameters:
     "separate" (default, ours): y = W_o[attn(X,X) + attn(X,[R~;E^p]) + tanh(g) attn(X,T)]: the
         gate shuts T out at init, and a wider window dilutes E^p only, not X or T.
     "joint" (VLA-Adapter's code): one softmax over [X; R~; E^p; T], tanh(g) scaling T's logits:
-        every key set competes.
-    Ours in both: padded words are masked out of T; a LayerNorm on each conditioning input.
-    """
-
+        every key set competes. Ours in both: padded words masked out of T, a LayerNorm on each
+        conditioning input."""
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         d, D = cfg.decoder_width, cfg.width
         self.heads, self.form = cfg.decoder_heads, cfg.bridge
-        self.q = nn.Linear(d, d)
-        self.kv_self = nn.Linear(d, 2 * d)
-        self.kv_query = nn.Linear(D, 2 * d)
-        self.kv_task = nn.Linear(D, 2 * d)
+        self.q, self.kv_self = nn.Linear(d, d), nn.Linear(d, 2 * d)  # kv_*: (k, v) of a key set
+        self.kv_query, self.kv_task = nn.Linear(D, 2 * d), nn.Linear(D, 2 * d)
         self.ln_query, self.ln_task = nn.LayerNorm(D), nn.LayerNorm(D)
         self.gate = nn.Parameter(torch.zeros(1))  # g
         self.proj = nn.Linear(d, d)
@@ -289,18 +263,8 @@ class BridgeAttention(nn.Module):
         return self.proj(y.transpose(1, 2).reshape(B, H, d))  # (B, H, d)
 
 
-class MLP(nn.Module):
-    def __init__(self, dim: int, hidden: int):
-        super().__init__()
-        self.fc, self.proj = nn.Linear(dim, hidden), nn.Linear(hidden, dim)
-
-    def forward(self, x):
-        return self.proj(F.gelu(self.fc(x)))
-
-
 class ParallelFusionBlock(nn.Module):
     """Eq. 2: X^(i) = PFB_i(X^(i-1); T^(i), R~^(i), E^p): Bridge Attention, then an FFN."""
-
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.ln1, self.ln2 = nn.LayerNorm(cfg.decoder_width), nn.LayerNorm(cfg.decoder_width)
@@ -314,12 +278,9 @@ class ParallelFusionBlock(nn.Module):
 
 class ActionDecoder(nn.Module):
     """Action Queries X^(0) -> L PFBs (Eq. 2) -> output head (Sec. 3.3) -> (B, H, A).
-
     windows: per PFB the (centre, r) of its route_window (routing_windows); T^(i) stays
     depth-aligned whatever they are. X^(0) has a distinct learned row per chunk step (ours;
-    VLA-Adapter's starts from H equal rows). The head: a LayerNorm, then a linear map d -> A.
-    """
-
+    VLA-Adapter's starts from H equal rows). The head: a LayerNorm, then a linear map d -> A."""
     def __init__(self, cfg: LiraConfig, windows: Sequence):
         super().__init__()
         self.windows = list(windows)
@@ -331,9 +292,8 @@ class ActionDecoder(nn.Module):
 
     def forward(self, task_feats, query_feats, proprio, task_valid):
         # task_feats: L tensors (B, N, D); query_feats: (B, L, M, D); proprio: (B, P), normalised
-        B = proprio.shape[0]
         e_p = self.proprio(proprio)[:, None]  # (B, 1, D)
-        x = self.action_queries.expand(B, -1, -1)  # (B, H, d)
+        x = self.action_queries.expand(proprio.shape[0], -1, -1)  # (B, H, d)
         for i, (block, (centre, r)) in enumerate(zip(self.blocks, self.windows)):
             routed = route_window(query_feats, centre, r)  # (B, W*M, D): Eq. 1
             cond = torch.cat([routed, e_p], dim=1)  # (B, W*M+1, D)
@@ -342,14 +302,11 @@ class ActionDecoder(nn.Module):
 
 
 # --- Sec. 3.3, Eq. 3: the L1 chunk loss (copyable: torch only) --------------------------------
-
 def l1_chunk_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Eq. 3: E_D[(1/H) sum_h ||a^_{t+h} - a_{t+h}||_1].
-
     pred, target: (B, H, A). The L1 norm sums over the action dimension A, then the mean runs
     over the H chunk steps and the batch. F.l1_loss, which VLA-Adapter's finetune.py uses, also
-    averages over A: the same minimiser, a loss A times smaller.
-    """
+    averages over A: the same minimiser, a loss A times smaller."""
     if pred.shape != target.shape or pred.dim() != 3:
         raise ValueError(f"pred {tuple(pred.shape)} and target {tuple(target.shape)}: expected "
                          f"two (B, H, A) tensors of one shape")
@@ -359,31 +316,24 @@ def l1_chunk_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 # --- The policy: VLM + decoder, normalisation, Eq. 3, step-wise inference ---------------------
-
 class LiraPolicy(nn.Module):
-    """TinyVLM + ActionDecoder, with the normalisation statistics as buffers.
-
-    batch: "agentview", "wrist" uint8 (B, px, px, 3); "proprio" (B, P); "words" (B, max_words)
-    from tokenize, or "instruction" (B str); to train, "actions" (B, H, A). Actions and proprio
-    are z-scored with the training data's statistics, Eq. 3 applies to z-scored actions (ours;
-    VLA-Adapter maps each dimension's q01, q99 to -1, 1). Step-wise use as in LeRobot: reset(),
-    then select_action(obs) once per env step.
-    """
-
+    """TinyVLM + ActionDecoder, the normalisation statistics as buffers. batch: "agentview",
+    "wrist" uint8 (B, px, px, 3); "proprio" (B, P); "words" (B, max_words) from tokenize, or
+    "instruction" (B str); to train, "actions" (B, H, A). Actions and proprio are z-scored with the
+    training data's statistics: Eq. 3 applies to z-scored actions (ours; VLA-Adapter maps each
+    dimension's q01, q99 to -1, 1). Step-wise as in LeRobot: reset(), then select_action(obs)."""
     n_action_steps = 4  # actions executed from each chunk before planning again; load() sets it
 
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.cfg = cfg
-        self.vlm = TinyVLM(cfg)
-        self.decoder = ActionDecoder(cfg, routing_windows(cfg))
+        self.vlm, self.decoder = TinyVLM(cfg), ActionDecoder(cfg, routing_windows(cfg))
         for name, dim in (("action", cfg.action_dim), ("proprio", cfg.proprio_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
         self.apply(init_weights)
-        for cam in self.vlm.cameras:  # FiLM starts as the identity modulation
-            if cam.film is not None:
-                nn.init.zeros_(cam.film.weight), nn.init.zeros_(cam.film.bias)
+        for film in [c.film for c in self.vlm.cameras if c.film is not None]:
+            nn.init.zeros_(film.weight), nn.init.zeros_(film.bias)  # FiLM starts as the identity
         self._queues = None  # select_actions' plans, one list per environment (reset)
 
     def set_normalization(self, actions, proprio):
@@ -397,27 +347,25 @@ class LiraPolicy(nn.Module):
         """The VLM's T^(l) (L tensors (B, N, D)), R (B, L, M, D), task mask (B, N), keypoints."""
         words = batch["words"] if "words" in batch else tokenize(batch["instruction"],
                                                                   self.cfg.max_words)
-        words = words.to(self.action_mean.device)
-        hidden, task_valid, keypoints = self.vlm([batch["agentview"], batch["wrist"]], words)
+        hidden, task_valid, keypoints = self.vlm([batch["agentview"], batch["wrist"]],
+                                                 words.to(self.action_mean.device))
         split = [split_features(h, self.cfg.queries) for h in hidden[1:]]  # drop embeddings
         query_feats = torch.stack([r for _, r in split], dim=1)  # (B, L, M, D)
         return [t for t, _ in split], query_feats, task_valid, keypoints
 
     def chunk(self, batch):
-        """The normalised action chunk (B, H, A), and the features it was decoded from (given
-        as batch "task_feats" (B, L, N, D), "query_feats", "task_valid": train.py's cache)."""
-        if "query_feats" in batch:
-            feats = (batch["task_feats"].unbind(1), batch["query_feats"], batch["task_valid"], None)
-        else:
-            feats = self.features(batch)
+        """The normalised chunk (B, H, A) and the features it is decoded from (or given as batch
+        "task_feats" (B, L, N, D), "query_feats", "task_valid": train.py's cache)."""
+        feats = ((batch["task_feats"].unbind(1), batch["query_feats"], batch["task_valid"], None)
+                 if "query_feats" in batch else self.features(batch))
         task_feats, query_feats, task_valid, _ = feats
         proprio = (batch["proprio"] - self.proprio_mean) / self.proprio_std  # (B, P)
         return self.decoder(task_feats, query_feats, proprio, task_valid), feats  # (B, H, A)
 
     def forward(self, batch):
         """Training: (loss, info), loss = Eq. 3 on the z-scored chunk."""
-        loss = l1_chunk_loss(self.chunk(batch)[0], (batch["actions"] - self.action_mean)
-                             / self.action_std)
+        target = (batch["actions"] - self.action_mean) / self.action_std  # (B, H, A)
+        loss = l1_chunk_loss(self.chunk(batch)[0], target)
         return loss, {"loss": loss.item()}
 
     @torch.no_grad()
@@ -430,18 +378,16 @@ class LiraPolicy(nn.Module):
         self._queues = [[] for _ in range(n)]
 
     @torch.no_grad()
-    def select_actions(self, observations: Sequence[dict], slots: Sequence[int] = None):
-        """One action per observation, float32 (n, A) in the env's units. Environment slot j (of
-        the last reset(n)) has a queue: once empty, the chunk predicted from its observation
-        refills it with n_action_steps actions (one forward for every slot that needs a plan)."""
+    def select_actions(self, observations: Sequence[dict], slots: Sequence[int] | None = None):
+        """One action per observation, float32 (n, A) in the env's units. Slot j of the last
+        reset(n) keeps a queue; one forward plans every empty one: n_action_steps of its chunk."""
         slots, queues = list(range(len(observations)) if slots is None else slots), self._queues
         if queues is None or len(slots) != len(observations) or not all(
                 0 <= j < len(queues) for j in slots):
             raise ValueError(f"slots {slots} for {len(observations)} observations: expected one "
                              f"slot each, below the n of the last reset(n) "
                              f"({'none yet' if queues is None else len(queues)})")
-        need = [k for k, j in enumerate(slots) if not queues[j]]
-        if need:
+        if need := [k for k, j in enumerate(slots) if not queues[j]]:
             batch = observation_batch([observations[k] for k in need], self.action_mean.device)
             for k, chunk in zip(need, self.predict_chunk(batch).cpu().numpy()):  # (H, A) each
                 queues[slots[k]] = list(chunk[:self.n_action_steps])
@@ -454,17 +400,9 @@ class LiraPolicy(nn.Module):
         return self.select_actions([observation])[0]
 
     @classmethod
-    def load(cls, path: str, cfg: LiraConfig = None) -> "LiraPolicy":
-        """The trained policy of a checkpoint, in eval mode (torch alone: no sim, no MuJoCo);
-        with cfg given, one of another config is refused."""
+    def load(cls, path: str, cfg: LiraConfig | None = None) -> LiraPolicy:
+        """A checkpoint's policy in eval mode, torch alone (no sim); a cfg given refuses others."""
         return load_checkpoint(path, cfg)[0]
-
-
-def init_weights(m: nn.Module):
-    if isinstance(m, (nn.Linear, nn.Embedding)):
-        nn.init.normal_(m.weight, std=0.02)
-    if isinstance(m, nn.Linear):
-        nn.init.zeros_(m.bias)
 
 
 def observation_batch(observations: Sequence[dict], device="cpu") -> dict:
@@ -474,32 +412,48 @@ def observation_batch(observations: Sequence[dict], device="cpu") -> dict:
     return {**batch, "instruction": [o["instruction"] for o in observations]}
 
 
-# --- The VLM stand-in (not the paper's): tokens in, L+1 hidden states out, as in HF -----------
-# The paper's VLM (a Prismatic-style ViT + Qwen2.5-0.5B) cannot be downloaded here: this one
-# has its interface, and is trained with the policy or pretrained first (pretrain.py).
+# ==== Generic parts, not the paper's method: attention, MLP, init, the VLM stand-in ===========
+# The paper's VLM (Prismatic-style, on Qwen2.5-0.5B) cannot be downloaded here: TinyVLM has its
+# interface (tokens in, L+1 hidden states out, as in HF); pretrain.py teaches it where things are.
+def attention(q, k, v, mask=None):
+    """Batch-first attention: q (B, h, Sq, hs), k/v (B, h, Sk, hs), bool mask (True: attend)."""
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+
+
+class MLP(nn.Module):
+    def __init__(self, dim: int, hidden: int):
+        super().__init__()
+        self.fc, self.proj = nn.Linear(dim, hidden), nn.Linear(hidden, dim)
+
+    def forward(self, x):
+        return self.proj(F.gelu(self.fc(x)))
+
+
+def init_weights(m: nn.Module):
+    if isinstance(m, (nn.Linear, nn.Embedding)):
+        nn.init.normal_(m.weight, std=0.02)
+    if isinstance(m, nn.Linear):
+        nn.init.zeros_(m.bias)
+
 
 class SelfAttention(nn.Module):
     def __init__(self, dim: int, heads: int):
         super().__init__()
-        self.heads = heads
-        self.qkv, self.proj = nn.Linear(dim, 3 * dim), nn.Linear(dim, dim)
+        self.heads, self.qkv, self.proj = heads, nn.Linear(dim, 3 * dim), nn.Linear(dim, dim)
 
     def forward(self, x, mask=None):
         B, S, C = x.shape
-        q, k, v = self.qkv(x).split(C, dim=2)
-        q, k, v = (t.view(B, S, self.heads, C // self.heads).transpose(1, 2) for t in (q, k, v))
-        y = attention(q, k, v, mask)  # (B, heads, S, hs)
-        return self.proj(y.transpose(1, 2).reshape(B, S, C))  # (B, S, C)
+        q, k, v = (t.view(B, S, self.heads, C // self.heads).transpose(1, 2)
+                   for t in self.qkv(x).split(C, dim=2))  # (B, heads, S, hs) each
+        return self.proj(attention(q, k, v, mask).transpose(1, 2).reshape(B, S, C))  # (B, S, C)
 
 
 class VLMLayer(nn.Module):
     """One pre-norm transformer layer."""
-
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.ln1, self.ln2 = nn.LayerNorm(cfg.width), nn.LayerNorm(cfg.width)
-        self.attn = SelfAttention(cfg.width, cfg.heads)
-        self.mlp = MLP(cfg.width, cfg.mlp_hidden)
+        self.attn, self.mlp = SelfAttention(cfg.width, cfg.heads), MLP(cfg.width, cfg.mlp_hidden)
 
     def forward(self, x, mask):
         x = x + self.attn(self.ln1(x), mask)
@@ -515,14 +469,12 @@ def images_to_float(images: torch.Tensor) -> torch.Tensor:
 
 
 class VisionEncoder(nn.Module):
-    """One camera -> tokens: a conv stem (FiLM-modulated by the instruction: ours), patch
-    tokens, then K spatial-softmax keypoint tokens (the expected (x, y) of K maps: sub-patch
-    positions of small objects). stem_channels=() and keypoints=0: a plain ViT patchify.
-    forward(img (B, 3, px, px), text_summary (B, D)) -> (B, grid^2 + K, D), keypoints (B, K, 2)."""
-
+    """One camera -> tokens (B, grid^2 + K, D) and keypoints (B, K, 2): a conv stem (FiLM by the
+    words: ours), patch tokens, K spatial-softmax keypoint tokens (the expected (x, y) of K maps:
+    sub-patch positions of small objects). No stem and K = 0: a plain ViT patchify."""
     def __init__(self, cfg: LiraConfig):
         super().__init__()
-        chans = (3,) + cfg.stem_channels
+        chans = (3, *cfg.stem_channels)
         self.stem = nn.ModuleList(nn.Conv2d(c_in, c_out, 3, stride=2, padding=1)
                                   for c_in, c_out in zip(chans[:-1], chans[1:]))
         self.film = nn.Linear(cfg.width, 2 * chans[1]) if cfg.film else None
@@ -536,8 +488,7 @@ class VisionEncoder(nn.Module):
             # starts sharp: under a flat softmax the gradient that moves a keypoint is ~1/(h*w)
             self.kp_log_temp = nn.Parameter(torch.tensor(math.log(10.0)))
 
-    def forward(self, img, text_summary):
-        x = img  # (B, 3, px, px)
+    def forward(self, x, text_summary):  # x (B, 3, px, px), text_summary (B, D)
         for j, conv in enumerate(self.stem):
             x = F.relu(conv(x))  # (B, C, px/2^(j+1), px/2^(j+1))
             if j == 0 and self.film is not None:
@@ -555,12 +506,10 @@ class VisionEncoder(nn.Module):
 
 
 class TinyVLM(nn.Module):
-    """[cameras; words; LIRA Query tokens] -> L layers; cfg.words_first (ours) puts the words
-    first, so that the camera tokens attend to them. Causal attention with padded words masked,
-    as in Qwen2.5: the queries, last, see everything. No final norm: all L+1 states are alike.
-    forward -> (hidden: L+1 states (B, N+M, D), index 0 = embeddings, as HF returns them;
-    task_valid (B, N), False at padded words; keypoints, per camera)."""
-
+    """[cameras; words; LIRA Queries] -> L layers, causal with padded words masked as in Qwen2.5
+    (the queries, last, see everything), no final norm; words_first (ours): camera tokens see the
+    words. forward -> (L+1 hidden states (B, N+M, D), 0 = embeddings, as HF returns them;
+    task_valid (B, N), False at padded words; keypoints per camera)."""
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.cfg = cfg
@@ -571,7 +520,6 @@ class TinyVLM(nn.Module):
         self.layers = nn.ModuleList(VLMLayer(cfg) for _ in range(cfg.layers))
 
     def forward(self, images: Sequence[torch.Tensor], words: torch.Tensor):
-        B = words.shape[0]
         word_valid = words != 0  # (B, max_words)
         w = self.word_embed(words)  # (B, max_words, D)
         summary = (w * word_valid[..., None]).sum(1) / word_valid.sum(1, keepdim=True).clamp(min=1)
@@ -581,12 +529,11 @@ class TinyVLM(nn.Module):
         parts = [(w + self.word_pos, word_valid), (image_tokens, image_valid)]
         parts = parts if self.cfg.words_first else parts[::-1]
         task_valid = torch.cat([v for _, v in parts], dim=1)  # (B, N)
-        x = torch.cat([t for t, _ in parts] + [self.query(B)], dim=1)  # (B, S = N+M, D)
+        x = torch.cat([t for t, _ in parts] + [self.query(words.shape[0])], 1)  # (B, S = N+M, D)
         S = x.shape[1]
         valid = F.pad(task_valid, (0, self.cfg.queries), value=True)  # (B, S)
         causal = torch.ones(S, S, dtype=torch.bool, device=x.device).tril()
-        # each position attends to itself, so that no softmax row is all masked (an empty
-        # instruction, words first); padded positions are never keys for anything else
+        # padded words are keys to none but themselves: no softmax row is all masked (empty text)
         mask = (causal[None, None] & valid[:, None, None, :]) | torch.eye(
             S, dtype=torch.bool, device=x.device)  # (B, 1, S, S)
         hidden = [x]
@@ -595,20 +542,14 @@ class TinyVLM(nn.Module):
         return tuple(hidden), task_valid, [kp for _, kp in cams]
 
 
-# A fixed lower-case word vocabulary; other words map to <unk>. The last line holds question
-# words (pretrain.py asks "where does ... sit"); the rest stay so that its size, and so every
-# run's initialisation, stays as measured.
-VOCAB = (
-    "<pad> <unk> "
-    "the a an this that it its of on onto in into to at and then with from over top up down "
-    "put place pick lift move set drop grab take bring carry transfer stack leave lay "
-    "red green blue yellow orange purple white black gray grey pink brown "
-    "cube block box plate dish tray table object one thing item "
-    "please could would you can kindly i want need like me robot now carefully gently "
-    "left right front back near far big small other first "
-    "where does sit sits which leftmost rightmost frontmost backmost nearest gripper hold yes no "
-    "behind middle"
-).split()
+# Lower-case words (others: <unk>); their order and number fix the embedding rows and the init.
+VOCAB = ("<pad> <unk> the a an this that it its of on onto in into to at and then with from over "
+         "top up down put place pick lift move set drop grab take bring carry transfer stack leave "
+         "lay red green blue yellow orange purple white black gray grey pink brown cube block box "
+         "plate dish tray table object one thing item please could would you can kindly i want "
+         "need like me robot now carefully gently left right front back near far big small other "
+         "first where does sit sits which leftmost rightmost frontmost backmost nearest gripper "
+         "hold yes no behind middle").split()
 VOCAB_INDEX = {w: k for k, w in enumerate(VOCAB)}  # word -> id, built once
 
 
@@ -632,41 +573,37 @@ def read_checkpoint(path: str, map_location="cpu", fmt: str = CHECKPOINT_FORMAT)
         raise FileNotFoundError(f"{path}: no such checkpoint file")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001 (whatever fails to unpickle is not a checkpoint)
         raise ValueError(f"{path}: not a lira checkpoint ({type(e).__name__})") from None
     if not isinstance(payload, dict) or payload.get("format") != fmt:
         raise ValueError(f"{path}: not a lira checkpoint (expected format {fmt!r})")
     return payload
 
 
-def load_checkpoint(path: str, cfg: LiraConfig = None):
-    """(policy in eval mode, payload); with cfg given, one of another config is refused. A
-    missing, foreign, damaged or other version's file fails in one line."""
+def load_checkpoint(path: str, cfg: LiraConfig | None = None):
+    """(policy in eval mode, payload); with cfg given, one of another config is refused."""
     payload, names = read_checkpoint(path), [f.name for f in fields(LiraConfig)]
-    saved = payload.get("config")
-    if not isinstance(saved, dict) or not isinstance(payload.get("state_dict"), dict):
+    saved, state = payload.get("config"), payload.get("state_dict")
+    if not isinstance(saved, dict) or not isinstance(state, dict):
         raise ValueError(f"{path}: the checkpoint has no model config or weights: it is damaged")
-    if set(saved) - set(names):
-        raise ValueError(f"{path}: the checkpoint's config has unknown keys "
-                         f"{sorted(set(saved) - set(names))}: written by another version of "
-                         f"lira.py")
+    if unknown := sorted(set(saved) - set(names)):
+        raise ValueError(f"{path}: the checkpoint's config has unknown keys {unknown}: written by "
+                         f"another version of lira.py")
     try:
         saved = LiraConfig(**saved)
     except (ValueError, TypeError) as e:
         raise ValueError(f"{path}: the checkpoint's config is invalid ({e})") from None
     show = lambda v: (" ".join(map(str, v)) or "none") if isinstance(v, tuple) else str(v) or "''"
-    diff = [f"{k}: checkpoint {show(getattr(saved, k))}, expected {show(getattr(cfg, k))}"
-            for k in names if cfg is not None and getattr(saved, k) != getattr(cfg, k)]
-    if diff:
+    if diff := [f"{k}: checkpoint {show(getattr(saved, k))}, expected {show(getattr(cfg, k))}"
+                for k in names if cfg is not None and getattr(saved, k) != getattr(cfg, k)]:
         raise ValueError(f"{path}: checkpoint config does not match: " + "; ".join(diff))
-    policy, state = LiraPolicy(saved), payload["state_dict"]
+    policy = LiraPolicy(saved)
     try:
         policy.load_state_dict(state, strict=True)
     except (RuntimeError, TypeError) as e:  # another version of lira.py wrote it
         last = (str(e).strip().splitlines() or ["?"])[-1].strip()  # torch names the key there
         raise ValueError(f"{path}: weights do not fit this LiraPolicy ({last})") from None
-    bad = [k for k, v in state.items() if v.is_floating_point() and not v.isfinite().all()]
-    if bad:
+    if bad := [k for k, v in state.items() if v.is_floating_point() and not v.isfinite().all()]:
         raise ValueError(f"{path}: non-finite weights in {bad[0]} and {len(bad) - 1} more "
                          f"tensors: the checkpoint is damaged")
     steps = (payload.get("train_config") or {}).get("n_action_steps")
@@ -676,7 +613,6 @@ def load_checkpoint(path: str, cfg: LiraConfig = None):
 
 
 # --- python lira.py: what each PFB reads, and what LIRA costs in parameters -------------------
-
 def routing_table(cfg: LiraConfig) -> list:
     """[(PFB i, routed layers, query tokens, keys attended: X, [R~; E^p] and T)]."""
     ids = torch.arange(cfg.layers).view(1, cfg.layers, 1, 1)  # (1, L, 1, 1): each entry its layer
@@ -699,28 +635,28 @@ def parameter_table(cfg: LiraConfig) -> dict:
     """Parameters per part, counted on the meta device (no memory, works for the paper size)."""
     with torch.device("meta"):
         p = LiraPolicy(cfg)
-    parts = {"vision": [p.vlm.cameras], "words": [p.vlm.word_embed], "LIRA queries": [p.vlm.query],
-             "VLM layers": [p.vlm.layers], "action decoder": [p.decoder]}
-    table = {k: sum(count_parameters(m) for m in v) for k, v in parts.items()}
+    parts = {"vision": p.vlm.cameras, "words": p.vlm.word_embed, "LIRA queries": p.vlm.query,
+             "VLM layers": p.vlm.layers, "action decoder": p.decoder}
+    table = {k: count_parameters(m) for k, m in parts.items()}
     table["words"] += p.vlm.word_pos.numel()
     return {**table, "total": count_parameters(p)}
 
 
 def report(name: str, cfg: LiraConfig):
+    """One-to-one and cfg's routing side by side: routing_table, proprio_share, parameters."""
+    base = replace(cfg, routing="one-to-one")
     print(f"\n=== {name}: D={cfg.width} L={cfg.layers} M={cfg.queries} N={cfg.n_task} "
           f"H={cfg.chunk} A={cfg.action_dim} d={cfg.decoder_width} ===")
-    base = replace(cfg, routing="one-to-one")
-    for label, c in (("one-to-one (VLA-Adapter)", base), (f"lira r={cfg.radius} (Eq. 1)", cfg)):
-        rows, share = routing_table(c), proprio_share(c)
-        print(f"\n{label}\n  {'PFB':>4}  {'VLM layers':<14} {'query tokens':>12}  "
-              f"{'keys attended':>13}  {'E^p share':>9}")
-        for row in (rows if len(rows) <= 8 else rows[:3] + [None] + rows[-3:]):
-            print(f"  {'...':>4}" if row is None else f"  {row[0]:>4}  {str(row[1]):<14} "
-                  f"{row[2]:>12}  {row[3]:>13}  {share[row[0]]:>9.4f}")
+    head = f"  {'VLM layers':<13}{'queries':>8}{'keys':>6}{'E^p share':>10}"
+    print(f"       {'one-to-one (VLA-Adapter)':<39}lira r={cfg.radius} (Eq. 1)\n  PFB{head}{head}")
+    cells = [[f"  {ls!s:<13}{nq:>8}{nk:>6}{s:>10.4f}" for (_, ls, nq, nk), s in
+              zip(routing_table(c), proprio_share(c))] for c in (base, cfg)]
+    rows = [f"  {i:>3}{a}{b}" for i, (a, b) in enumerate(zip(*cells))]
+    print("\n".join(rows if len(rows) <= 8 else rows[:3] + ["  ..."] + rows[-3:]))
     tables = [parameter_table(base), parameter_table(cfg)]
-    print(f"\n  {'parameters':<16} {'one-to-one':>14} {'lira':>14}")
+    print(f"\n  {'parameters':<16}{'one-to-one':>14}{'lira':>14}")
     for part in tables[1]:
-        print(f"  {part:<16} {tables[0][part]:>14,} {tables[1][part]:>14,}")
+        print(f"  {part:<16}{tables[0][part]:>14,}{tables[1][part]:>14,}")
     print("  LIRA adds " + ("no parameter" if tables[0] == tables[1] else "PARAMETERS") + "; E^p "
           "share: 1/(W*M+1), E^p's part of the routed softmax under uniform attention")
 
@@ -728,13 +664,11 @@ def report(name: str, cfg: LiraConfig):
 def main(argv=None):
     import argparse
     p = argparse.ArgumentParser(description="What each PFB reads under one-to-one and LIRA "
-                                "routing, and the parameters of each (decoder timings: python "
-                                "study.py --profile).")
-    p.add_argument("--preset", choices=["tiny", "paper_sized", "both"], default="both",
-                   help="the preset to report (default both)")
-    for name in ("tiny", "paper_sized"):
-        if p.parse_args(argv).preset in (name, "both"):
-            report(name, getattr(LiraConfig, name)())
+                                "routing, and the parameters of each (timings: study.py --profile)")
+    p.add_argument("--preset", choices=["tiny", "paper_sized", "both"], default="both")
+    preset = p.parse_args(argv).preset
+    for name in ("tiny", "paper_sized") if preset == "both" else (preset,):
+        report(name, getattr(LiraConfig, name)())
 
 
 if __name__ == "__main__":
