@@ -361,8 +361,8 @@ READS = ("film", "words_first", "image_size", "patch_size", "stem_channels", "ke
 
 
 def presets() -> tuple:
-    """(LiraConfig, TrainConfig, PretrainConfig) before flags: the tiny VLM in Prismatic's order
-    (cameras first) without FiLM, into runs/vlm-L4."""
+    """(LiraConfig, TrainConfig, PretrainConfig) before flags: the tiny VLM (FiLM, the words
+    first), into runs/vlm-L4."""
     return (LiraConfig.tiny(), TrainConfig.tiny(out="runs/vlm-L4"),
             PretrainConfig())
 

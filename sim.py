@@ -1,5 +1,5 @@
 """A MuJoCo pick-and-place task with two cameras, language, a scripted expert and a seven-category
-perturbation suite (after LIBERO-Plus), on which `train.py` trains and evaluates LIRA.
+perturbation suite (after LIBERO-Plus): `train.py` trains LIRA on it, `study.py` runs the suite.
 
 A grey table, a floating two-finger gripper, three 4 cm cubes (red, green, blue; 50 g; yaw within
 +-45 deg) and a white plate at random non-overlapping positions; the instruction names one cube (a
@@ -1022,7 +1022,7 @@ def claim_collection(path, log=print):
 # The questions use training words and "where does ... sit", so held_out_words stay unseen.
 VQA_SEED = 2_147_400_000  # scene seeds from here: above every demo (train.MAX_SEED) and eval seed
 VQA_HELD_OUT = 50_000  # held-out questions ask about scenes VQA_SEED + VQA_HELD_OUT + j (j < 1000)
-VQA_PROBE, VQA_PROBE_MAX = 60_000, 20_000  # pretrain.layer_probe's scenes: VQA_SEED + VQA_PROBE + j
+VQA_PROBE = 60_000  # pretrain.layer_probe's scenes: VQA_SEED + VQA_PROBE + j
 
 
 def held_out_words() -> list:

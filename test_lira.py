@@ -1,5 +1,6 @@
-"""Tests for lira.py (the model), sim.py (the task), train.py (the loop) and study.py (the study,
-the profiler, the flag reference), in that order, each file's tests in the order of its code.
+"""Tests for lira.py (the model), sim.py (the task), train.py (the loop), pretrain.py (the VLM
+stand-in's pretraining) and study.py (the study, the suite, the attention probe, the profiler,
+the flag reference), in that order, each file's tests in the order of its code.
 Run: python -m pytest -q"""
 
 import argparse
@@ -384,7 +385,7 @@ def test_proprio_share_paper_size():
 
 
 # ---------------------------------------------------------------------------------------------
-# Sec. 3.2: Bridge Attention against a hand-written reference, the gate, the recorded weights
+# Sec. 3.2: Bridge Attention against a hand-written reference, the gate
 # ---------------------------------------------------------------------------------------------
 
 def bridge_inputs(cfg, seed=0):
@@ -469,46 +470,6 @@ def test_gate_at_init_separate_ignores_task_tokens_joint_does_not():
         with torch.no_grad():
             a, b = bridge(x, task, cond, valid), bridge(x, other_task, cond, valid)
         assert torch.equal(a, b) == ignores, (form, (a - b).abs().max().item())
-
-
-def test_attention_mass_by_hand():
-    # (B=1, heads=1, H=2, W*M+1 = 2*2+1): keys [layer 3: 2 keys; layer 4: 2 keys; E^p]
-    w = torch.tensor([[[[0.1, 0.2, 0.3, 0.1, 0.3],
-                        [0.3, 0.0, 0.1, 0.4, 0.2]]]])
-    mass = study.attention_mass(w, [3, 4], M=2)
-    # per-key means [0.2, 0.1, 0.2, 0.25, 0.25]: layer 3 = 0.3, layer 4 = 0.45, E^p = 0.25
-    assert mass["layers"] == pytest.approx({3: 0.3, 4: 0.45}), mass
-    assert mass["proprio"] == pytest.approx(0.25) and mass["total"] == pytest.approx(1.0), mass
-    half = study.attention_mass(w / 2, [3, 4], M=2)  # a branch holding half of a joint softmax
-    assert half["layers"] == pytest.approx({3: 0.15, 4: 0.225}), half
-    assert half["proprio"] == pytest.approx(0.125) and half["total"] == pytest.approx(0.5), half
-    with pytest.raises(ValueError, match="weights"):
-        study.attention_mass(w, [3, 4, 5], M=2)
-
-
-@pytest.mark.parametrize("form", ["separate", "joint"])
-def test_attention_mass_of_recorded_weights(form):
-    """train.routed_weights recomputes the softmax over [R~; E^p] that the reference computes
-    from the block's own q and k (joint: that slice of the one softmax over [X; R~; E^p; T])."""
-    cfg = make_cfg(bridge=form)
-    torch.manual_seed(0)
-    bridge = lira.BridgeAttention(cfg)
-    with torch.no_grad():  # sharp, uneven logits, and the task keys open: far from uniform
-        for layer in (bridge.q, bridge.kv_self, bridge.kv_query, bridge.kv_task):
-            layer.weight.normal_(std=0.3)
-        bridge.gate.fill_(0.8)
-    inputs = bridge_inputs(cfg)  # cond: 2 layers' M queries + E^p
-    with torch.no_grad():
-        got = study.routed_weights(bridge, *inputs)
-        _, ref = bridge_reference(bridge, *inputs, form)
-    assert got.shape == ref.shape == (2, cfg.decoder_heads, cfg.chunk, 2 * cfg.queries + 1)
-    spread = (ref.max(-1).values / ref.min(-1).values).min().item()
-    assert spread > 2, spread  # not uniform: a wrong slice or key set would differ
-    torch.testing.assert_close(got, ref, atol=1e-6, rtol=1e-5)
-    mass = study.attention_mass(got, [1, 2], cfg.queries)
-    total = ref.double().sum(-1).mean().item()  # 1 for the separate softmax, less for joint
-    assert mass["total"] == pytest.approx(total, abs=1e-6), (mass, total)
-    assert (total == pytest.approx(1.0)) == (form == "separate"), total
 
 
 def test_proprio_share_is_what_uniform_attention_gives():
@@ -2015,7 +1976,7 @@ def test_resume_refused_before_any_work(trained, tmp_path, capsys, case):
 
 
 # ---------------------------------------------------------------------------------------------
-# Evaluation and its probes
+# Evaluation
 # ---------------------------------------------------------------------------------------------
 
 def test_wilson_interval_by_hand():
@@ -2087,54 +2048,6 @@ def test_evaluation_records_how_far_each_failure_got(trained):
     assert m["failures_by_stage"] == expect, (m["failures_by_stage"], expect)
     assert sum(expect[st] for st in sim.STAGES[:-1]) == m["n_episodes"] - m["n_success"]
     assert all(e["nearest_cube_at_end"] in sim.COLORS for e in m["episodes"])
-
-
-def test_attention_probe_shares():
-    """AttentionProbe's per-PFB shares are attention_mass of every routed softmax of
-    the forwards it saw (here two, of 3 and 1 frames), with tanh(g) of each gate."""
-    cfg = small_cfg(layers=5)
-    torch.manual_seed(0)
-    policy = make_policy(cfg).eval()
-    with torch.no_grad():  # uneven attention, and gates that differ per PFB
-        for i, block in enumerate(policy.decoder.blocks):
-            block.bridge.q.weight.normal_(std=0.5)
-            block.bridge.kv_query.weight.normal_(std=0.5)
-            block.bridge.gate.fill_(0.1 * (i + 1))
-    probe = study.AttentionProbe(policy)
-    seen = {i: [] for i in range(cfg.layers)}
-    for i, block in enumerate(policy.decoder.blocks):
-        block.bridge.register_forward_hook(
-            lambda m, inp, out, i=i: seen[i].append(study.routed_weights(m, *inp)))
-    policy.predict_chunk(fake_batch(cfg, 3))
-    policy.predict_chunk(fake_batch(cfg, 1, seed=1))
-    att = probe.close()
-    assert att["frames"] == 4 and len(att["pfb"]) == 5
-    for i, m in enumerate(att["pfb"]):
-        layers = lira.routing_table(cfg)[i][1]
-        ref = study.attention_mass(torch.cat(seen[i]), layers, cfg.queries)  # (4, heads, H, .)
-        assert [int(l) for l in m["layers"]] == layers, (i, m["layers"])
-        assert list(m["layers"].values()) == pytest.approx(list(ref["layers"].values()), abs=1e-9), (i, m, ref)
-        assert m["proprio"] == pytest.approx(ref["proprio"], abs=1e-9), (i, m, ref)
-        assert m["gate"] == pytest.approx(np.tanh(0.1 * (i + 1))), (i, m["gate"])
-    assert all(len(b.bridge._forward_hooks) == 1 for b in policy.decoder.blocks)  # the probe's gone
-
-
-def test_ridge_probe_reads_a_layer_that_holds_the_cube_and_not_one_that_does_not():
-    """Layer 0's features hold the named cube's xy (linearly mixed, plus noise), layer 1's are
-    noise: the probe finds the cube from layer 0 to a few mm and never the wrong cube, and
-    from layer 1 does no better than guessing the mean."""
-    rng = np.random.default_rng(0)
-    n, fit = 400, 300
-    cubes = rng.uniform(-0.12, 0.12, (n, 3, 2))
-    named = rng.integers(3, size=n)
-    xy = cubes[np.arange(n), named]  # (n, 2)
-    mix = rng.normal(size=(2, 16))
-    feats = np.stack([xy @ mix + 1e-3 * rng.normal(size=(n, 16)), rng.normal(size=(n, 16))], 1)
-    p = pretrain.ridge_probe(torch.tensor(feats), xy, cubes, named, fit)
-    assert p["frames"] == 100 and len(p["layers"]) == 2
-    assert p["layers"][0]["median_cm"] < 0.5 and p["layers"][0]["wrong_cube"] == 0
-    assert p["layers"][1]["median_cm"] > 0.8 * p["mean_cm"] > 0
-    assert p["layers"][1]["wrong_cube"] > 0.3
 
 
 # ---------------------------------------------------------------------------------------------
@@ -2440,6 +2353,24 @@ def test_the_answer_is_the_bins_of_the_places_named_at_every_layer():
     assert torch.allclose(places, torch.from_numpy(pretrain.bin_centres(logits.argmax(-1).numpy())))
 
 
+def test_ridge_probe_reads_a_layer_that_holds_the_cube_and_not_one_that_does_not():
+    """Layer 0's features hold the named cube's xy (linearly mixed, plus noise), layer 1's are
+    noise: the probe finds the cube from layer 0 to a few mm and never the wrong cube, and
+    from layer 1 does no better than guessing the mean."""
+    rng = np.random.default_rng(0)
+    n, fit = 400, 300
+    cubes = rng.uniform(-0.12, 0.12, (n, 3, 2))
+    named = rng.integers(3, size=n)
+    xy = cubes[np.arange(n), named]  # (n, 2)
+    mix = rng.normal(size=(2, 16))
+    feats = np.stack([xy @ mix + 1e-3 * rng.normal(size=(n, 16)), rng.normal(size=(n, 16))], 1)
+    p = pretrain.ridge_probe(torch.tensor(feats), xy, cubes, named, fit)
+    assert p["frames"] == 100 and len(p["layers"]) == 2
+    assert p["layers"][0]["median_cm"] < 0.5 and p["layers"][0]["wrong_cube"] == 0
+    assert p["layers"][1]["median_cm"] > 0.8 * p["mean_cm"] > 0
+    assert p["layers"][1]["wrong_cube"] > 0.3
+
+
 def action_args(pretrained_vlm, tmp_path, out, *extra):
     return (SMALL_FLAGS + ["--vlm-checkpoint", str(pretrained_vlm / "vlm" / "vlm.pt"), "--cache",
             str(pretrained_vlm / "cache"), "--out", str(tmp_path / out), *extra])
@@ -2662,6 +2593,80 @@ def test_a_committed_study_names_the_commit_that_reproduces_it(name):
                                                                         "proprio_dim": cfg.proprio_dim}}))
     with pytest.raises(ValueError, match=rf"proprio_dim\).*commit {report['commit'][:12]}"):
         study.read_study_report(os.path.dirname(os.path.join(ROOT, "docs", name)), manifest)
+
+
+# ---------------------------------------------------------------------------------------------
+# The attention probe: where each PFB's routed attention goes
+# ---------------------------------------------------------------------------------------------
+
+def test_attention_mass_by_hand():
+    # (B=1, heads=1, H=2, W*M+1 = 2*2+1): keys [layer 3: 2 keys; layer 4: 2 keys; E^p]
+    w = torch.tensor([[[[0.1, 0.2, 0.3, 0.1, 0.3],
+                        [0.3, 0.0, 0.1, 0.4, 0.2]]]])
+    mass = study.attention_mass(w, [3, 4], M=2)
+    # per-key means [0.2, 0.1, 0.2, 0.25, 0.25]: layer 3 = 0.3, layer 4 = 0.45, E^p = 0.25
+    assert mass["layers"] == pytest.approx({3: 0.3, 4: 0.45}), mass
+    assert mass["proprio"] == pytest.approx(0.25) and mass["total"] == pytest.approx(1.0), mass
+    half = study.attention_mass(w / 2, [3, 4], M=2)  # a branch holding half of a joint softmax
+    assert half["layers"] == pytest.approx({3: 0.15, 4: 0.225}), half
+    assert half["proprio"] == pytest.approx(0.125) and half["total"] == pytest.approx(0.5), half
+    with pytest.raises(ValueError, match="weights"):
+        study.attention_mass(w, [3, 4, 5], M=2)
+
+
+@pytest.mark.parametrize("form", ["separate", "joint"])
+def test_attention_mass_of_recorded_weights(form):
+    """study.routed_weights recomputes the softmax over [R~; E^p] that the reference computes
+    from the block's own q and k (joint: that slice of the one softmax over [X; R~; E^p; T])."""
+    cfg = make_cfg(bridge=form)
+    torch.manual_seed(0)
+    bridge = lira.BridgeAttention(cfg)
+    with torch.no_grad():  # sharp, uneven logits, and the task keys open: far from uniform
+        for layer in (bridge.q, bridge.kv_self, bridge.kv_query, bridge.kv_task):
+            layer.weight.normal_(std=0.3)
+        bridge.gate.fill_(0.8)
+    inputs = bridge_inputs(cfg)  # cond: 2 layers' M queries + E^p
+    with torch.no_grad():
+        got = study.routed_weights(bridge, *inputs)
+        _, ref = bridge_reference(bridge, *inputs, form)
+    assert got.shape == ref.shape == (2, cfg.decoder_heads, cfg.chunk, 2 * cfg.queries + 1)
+    spread = (ref.max(-1).values / ref.min(-1).values).min().item()
+    assert spread > 2, spread  # not uniform: a wrong slice or key set would differ
+    torch.testing.assert_close(got, ref, atol=1e-6, rtol=1e-5)
+    mass = study.attention_mass(got, [1, 2], cfg.queries)
+    total = ref.double().sum(-1).mean().item()  # 1 for the separate softmax, less for joint
+    assert mass["total"] == pytest.approx(total, abs=1e-6), (mass, total)
+    assert (total == pytest.approx(1.0)) == (form == "separate"), total
+
+
+def test_attention_probe_shares():
+    """AttentionProbe's per-PFB shares are attention_mass of every routed softmax of
+    the forwards it saw (here two, of 3 and 1 frames), with tanh(g) of each gate."""
+    cfg = small_cfg(layers=5)
+    torch.manual_seed(0)
+    policy = make_policy(cfg).eval()
+    with torch.no_grad():  # uneven attention, and gates that differ per PFB
+        for i, block in enumerate(policy.decoder.blocks):
+            block.bridge.q.weight.normal_(std=0.5)
+            block.bridge.kv_query.weight.normal_(std=0.5)
+            block.bridge.gate.fill_(0.1 * (i + 1))
+    probe = study.AttentionProbe(policy)
+    seen = {i: [] for i in range(cfg.layers)}
+    for i, block in enumerate(policy.decoder.blocks):
+        block.bridge.register_forward_hook(
+            lambda m, inp, out, i=i: seen[i].append(study.routed_weights(m, *inp)))
+    policy.predict_chunk(fake_batch(cfg, 3))
+    policy.predict_chunk(fake_batch(cfg, 1, seed=1))
+    att = probe.close()
+    assert att["frames"] == 4 and len(att["pfb"]) == 5
+    for i, m in enumerate(att["pfb"]):
+        layers = lira.routing_table(cfg)[i][1]
+        ref = study.attention_mass(torch.cat(seen[i]), layers, cfg.queries)  # (4, heads, H, .)
+        assert [int(l) for l in m["layers"]] == layers, (i, m["layers"])
+        assert list(m["layers"].values()) == pytest.approx(list(ref["layers"].values()), abs=1e-9), (i, m, ref)
+        assert m["proprio"] == pytest.approx(ref["proprio"], abs=1e-9), (i, m, ref)
+        assert m["gate"] == pytest.approx(np.tanh(0.1 * (i + 1))), (i, m["gate"])
+    assert all(len(b.bridge._forward_hooks) == 1 for b in policy.decoder.blocks)  # the probe's gone
 
 
 # ---------------------------------------------------------------------------------------------
