@@ -1064,8 +1064,9 @@ def main(argv=None) -> int:
             return run_profile(cfg, tcfg, args.profile_steps or 50, args.profile_demos or 20)
         return run_study(cfg, tcfg, opts)
     out = args.out or presets()[1].out
-    return train.exit_code("study.py", work, lambda: f"finished runs are kept under {out}; the "
-                           f"same command resumes the study")
+    return train.exit_code("study.py", work, lambda: train.interrupted_state("", True) if args.suite
+                           else f"finished runs are kept under {out}; the same command resumes "
+                           f"the study")
 
 
 if __name__ == "__main__":

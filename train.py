@@ -586,9 +586,9 @@ def check_run(cfg: LiraConfig, tcfg: TrainConfig):
 
 def interrupted_state(out: str, eval_only: bool) -> str:
     """What an interrupted run left behind, said truthfully."""
-    found = sorted(glob.glob(os.path.join(glob.escape(out), "**", "checkpoint.pt"), recursive=True))
     if eval_only:
         return "no results were written (metrics.json comes last); run the command again"
+    found = sorted(glob.glob(os.path.join(glob.escape(out), "**", "checkpoint.pt"), recursive=True))
     if not found:
         return "no checkpoint had been written yet; run the command again"
     return f"the last complete checkpoint is intact ({', '.join(found)}); add --resume to continue"
