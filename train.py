@@ -827,17 +827,13 @@ def code_commit() -> str:
     """The git commit of this checkout ("+dirty" with uncommitted changes to tracked files),
     or "unknown" outside a git checkout: what a run's results were produced by. Read once, when
     main() starts, so that a commit made while the run goes on is not taken for its code."""
-    here = os.path.dirname(os.path.abspath(__file__))
     try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
-                              text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                               capture_output=True, text=True, timeout=10)
+        head = subprocess.run(["git", "describe", "--always", "--abbrev=40", "--dirty=+dirty",
+                               "--exclude=*"], cwd=os.path.dirname(os.path.abspath(__file__)),
+                              capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
         return "unknown"
-    if head.returncode != 0:
-        return "unknown"
-    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    return head.stdout.strip() if head.returncode == 0 else "unknown"
 
 
 def versions() -> dict:
