@@ -136,7 +136,7 @@ def evaluate_perturbations(policy, envs, seeds, tcfg, device, categories, levels
             options = grounding_options if cat == "grounding" else (
                 lambda s, e, c=cat, lv=level: {"perturbation": (c, lv)})
             r = train.evaluate(policy, envs, seeds, tcfg, device, options,
-                         phase=cat if level == "-" else f"{cat} L{level}")
+                               phase=cat if level == "-" else f"{cat} L{level}")
             table.setdefault(cat, {})[str(level)] = {k: v for k, v in r.items() if k != "clips"}
     return table
 
