@@ -11,7 +11,9 @@ plate": where are that cube and the plate), "where does the red cube sit", "wher
 plate sit". Each place is one 1 cm bin per axis (position_bins), read by a linear head from
 every layer's pooled LIRA Queries; never an action. The VLM is LiraConfig.tiny()'s, with FiLM
 and the words first: without them a linear probe of its queries placed the named cube 3.6-4.5
-cm off, not 1.0-1.4 (docs/recipe.md).
+cm off, not 1.0-1.4 (docs/recipe.md). That probe (layer_probe: a ridge regression per layer,
+on scenes no demo, evaluation or question uses) is printed here and kept in vlm.pt and
+vqa.json: a policy with --vlm cached reads this VLM unchanged.
 """
 
 from __future__ import annotations
