@@ -203,8 +203,8 @@ def next_batch(data: ChunkDataset, tcfg: TrainConfig, sampler: torch.Generator, 
 
 
 def make_optimizer(policy: nn.Module, tcfg: TrainConfig, device) -> torch.optim.AdamW:
-    """AdamW, one learning rate for all (as the paper); weight decay on the parameters of 2+
-    dims only (not on biases, norms, gates)."""
+    """AdamW (ours: the paper names no optimiser) at one learning rate for every parameter (the
+    paper gives one, 1e-4 with LoRA); weight decay on the parameters of 2+ dims only."""
     params = [p for p in policy.parameters() if p.requires_grad]  # what --vlm trains
     groups = [{"params": [p for p in params if p.dim() >= 2], "weight_decay": tcfg.weight_decay},
               {"params": [p for p in params if p.dim() < 2], "weight_decay": 0.0}]
@@ -473,7 +473,7 @@ def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> dict:
         log(f"[demos] {len(demos['lengths'])} successful episodes of {tcfg.demos}, "
             f"{int(demos['lengths'].sum())} frames, mean length {demos['lengths'].mean():.1f}, "
             f"cache {demos['cache']}, {phases['demos_s']:.1f}s")
-        policy = adapt_vlm(policy if resume else make_policy(cfg, tcfg, demos), tcfg.vlm)
+        policy = (adapt_vlm(policy, tcfg.vlm) if resume else make_policy(cfg, tcfg, demos))
         policy.to(device)
         n_params = lira.count_parameters(policy)
         n_train = sum(p.numel() for p in policy.parameters() if p.requires_grad)
