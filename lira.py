@@ -354,10 +354,18 @@ class LiraPolicy(nn.Module):
         return [t for t, _ in split], query_feats, task_valid, keypoints
 
     def chunk(self, batch):
-        """The normalised chunk (B, H, A) and the features it is decoded from (or given as batch
-        "task_feats" (B, L, N, D), "query_feats", "task_valid": train.py's cache)."""
-        feats = ((batch["task_feats"].unbind(1), batch["query_feats"], batch["task_valid"], None)
-                 if "query_feats" in batch else self.features(batch))
+        """The normalised chunk (B, H, A) and the features it is decoded from. train.py's cache
+        gives them as batch "task_hidden" (B, L+1, N, D), the task tokens entering each layer
+        and leaving the last, and "task_valid"; with "query_feats" R (B, L, M, D) too when the
+        LIRA Queries are frozen, else R comes from TinyVLM.query_features over the cache."""
+        if "task_hidden" in batch:
+            hidden, task_valid = batch["task_hidden"], batch["task_valid"]  # (B, L+1, N, D)
+            query_feats = batch.get("query_feats")
+            if query_feats is None:  # the queries' path alone, through the frozen layers
+                query_feats = self.vlm.query_features(hidden[:, :-1], task_valid)
+            feats = (hidden[:, 1:].unbind(1), query_feats, task_valid, None)  # T^(l): l = 0..L-1
+        else:
+            feats = self.features(batch)
         task_feats, query_feats, task_valid, _ = feats
         proprio = (batch["proprio"] - self.proprio_mean) / self.proprio_std  # (B, P)
         return self.decoder(task_feats, query_feats, proprio, task_valid), feats  # (B, H, A)
@@ -441,11 +449,22 @@ class SelfAttention(nn.Module):
         super().__init__()
         self.heads, self.qkv, self.proj = heads, nn.Linear(dim, 3 * dim), nn.Linear(dim, dim)
 
-    def forward(self, x, mask=None):
+    def forward(self, x, mask=None, prefix_kv=None):
+        """x (B, S, C); prefix_kv: the (k, v) of earlier tokens (B, heads, N, hs), keys before
+        x's own (TinyVLM.query_features); mask (B, 1, S, N+S) then."""
         B, S, C = x.shape
         q, k, v = (t.view(B, S, self.heads, C // self.heads).transpose(1, 2)
                    for t in self.qkv(x).split(C, dim=2))  # (B, heads, S, hs) each
+        if prefix_kv is not None:
+            k, v = torch.cat([prefix_kv[0], k], 2), torch.cat([prefix_kv[1], v], 2)
         return self.proj(attention(q, k, v, mask).transpose(1, 2).reshape(B, S, C))  # (B, S, C)
+
+    def kv(self, x):
+        """The keys and values of tokens x (B, N, C): (B, heads, N, hs) each."""
+        B, N, C = x.shape
+        kv = F.linear(x, self.qkv.weight[C:], self.qkv.bias[C:])  # (B, N, 2C), no queries
+        return tuple(t.view(B, N, self.heads, C // self.heads).transpose(1, 2)
+                     for t in kv.split(C, dim=2))
 
 
 class VLMLayer(nn.Module):
@@ -455,9 +474,13 @@ class VLMLayer(nn.Module):
         self.ln1, self.ln2 = nn.LayerNorm(cfg.width), nn.LayerNorm(cfg.width)
         self.attn, self.mlp = SelfAttention(cfg.width, cfg.heads), MLP(cfg.width, cfg.mlp_hidden)
 
-    def forward(self, x, mask):
-        x = x + self.attn(self.ln1(x), mask)
+    def forward(self, x, mask, prefix_kv=None):
+        x = x + self.attn(self.ln1(x), mask, prefix_kv)
         return x + self.mlp(self.ln2(x))
+
+    def prefix_kv(self, prefix):
+        """The (k, v) that earlier tokens (B, N, D), entering this layer, offer later ones."""
+        return self.attn.kv(self.ln1(prefix))
 
 
 def images_to_float(images: torch.Tensor) -> torch.Tensor:
@@ -540,6 +563,23 @@ class TinyVLM(nn.Module):
         for layer in self.layers:
             hidden.append(layer(hidden[-1], mask))
         return tuple(hidden), task_valid, [kp for _, kp in cams]
+
+    def query_features(self, task_inputs: torch.Tensor, task_valid: torch.Tensor):
+        """The LIRA Queries' path alone: R (B, L, M, D), equal to forward's, from the task
+        tokens' hidden states entering each layer, task_inputs (B, L, N, D). Exact because the
+        layers are causal and the queries come last: no task token ever sees a query, so the
+        task tokens' states do not depend on the queries and can be computed once per frame
+        (train.py's cache), while each step runs only the M queries through the L layers."""
+        B, L, N, _ = task_inputs.shape
+        M = self.cfg.queries
+        causal = torch.ones(M, M, dtype=torch.bool, device=task_inputs.device).tril()  # (M, M)
+        mask = torch.cat([task_valid[:, None, None, :].expand(B, 1, M, N),
+                          causal.expand(B, 1, M, M)], dim=-1)  # (B, 1, M, N+M): forward's rows
+        x, feats = self.query(B), []  # (B, M, D)
+        for l, layer in enumerate(self.layers):
+            x = layer(x, mask, layer.prefix_kv(task_inputs[:, l]))  # (B, M, D)
+            feats.append(x)
+        return torch.stack(feats, dim=1)  # (B, L, M, D)
 
 
 # Lower-case words (others: <unk>); their order and number fix the embedding rows and the init.

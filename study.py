@@ -170,6 +170,78 @@ def diagnostics(levels, suite_episodes: int):
 
 
 # ---------------------------------------------------------------------------------------------
+# What a trained policy's LIRA Queries carry, layer by layer (--inspect)
+# ---------------------------------------------------------------------------------------------
+
+def start_queries(policy: LiraPolicy, tcfg: TrainConfig) -> torch.Tensor:
+    """The LIRA Query tokens (M, D) a run started from: the pretrained VLM's, or, with
+    --lira-queries fresh, those make_policy drew for its seed."""
+    if tcfg.vlm == "cached" and tcfg.lira_queries != "fresh":
+        return train.vlm_payload(tcfg, policy.cfg)["state_dict"]["query.tokens"].float()
+    torch.manual_seed(tcfg.seed)
+    return LiraPolicy(policy.cfg).vlm.query.tokens.detach()
+
+
+def cosine_rows(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Mean cosine similarity of the rows of a and b (n, D), each centred on its own mean row."""
+    a, b = a - a.mean(0), b - b.mean(0)
+    return float(torch.nn.functional.cosine_similarity(a, b, dim=1).mean())
+
+
+@torch.no_grad()
+def inspect_queries(policy: LiraPolicy, tcfg: TrainConfig, device, n: int = 200) -> dict:
+    """On the first frames of n probe scenes (sim.VQA_PROBE's, no demo or evaluation uses them),
+    per VLM layer l, of the pooled R^(l) (mean over the M queries): "adjacent", the mean cosine
+    of layers l and l+1; "kept", the cosine of R^(l) with the run's start queries and with its
+    trained ones (1: unmoved); "probe", pretrain.ridge_probe's named-cube error; and "attention",
+    AttentionProbe's routed-branch shares on these frames; "tokens_moved", ||Q - Q0|| / ||Q0||."""
+    import pretrain
+    env, obs, xy, cubes, named = sim.PickPlaceEnv(train.sim_config(policy.cfg)), [], [], [], []
+    for j in range(n):
+        o, info = env.reset(seed=sim.VQA_SEED + sim.VQA_PROBE + j)
+        obs.append(o), xy.append(info["privileged"][:2])
+        named.append(sim.COLORS.index(info["target"]))
+        cubes.append(np.stack([p[:2] for p in env.cube_positions().values()]))  # (3, 2)
+    env.close()
+    policy.eval().to(device)
+    batch = lira.observation_batch(obs, device)
+    probe = AttentionProbe(policy)
+    trained = policy.features(batch)[1].mean(2).cpu()  # (n, L, D), while the probe is open
+    policy.predict_chunk(batch)
+    attention = probe.close()
+    q0, q = start_queries(policy, tcfg).to(device), policy.vlm.query.tokens.data.clone()
+    policy.vlm.query.tokens.data.copy_(q0)
+    start = policy.features(batch)[1].mean(2).cpu()  # (n, L, D)
+    policy.vlm.query.tokens.data.copy_(q)
+    L = trained.shape[1]
+    ridge = pretrain.ridge_probe(trained, np.stack(xy), np.stack(cubes), np.array(named),
+                                 3 * n // 4)
+    return {"scenes": n, "tokens_moved": float((q - q0).norm() / q0.norm()),
+            "adjacent": [cosine_rows(trained[:, l], trained[:, l + 1]) for l in range(L - 1)],
+            "kept": [cosine_rows(trained[:, l], start[:, l]) for l in range(L)],
+            "probe_cm": [p["median_cm"] for p in ridge["layers"]], "attention": attention}
+
+
+def format_inspect(name: str, r: dict) -> str:
+    row = lambda xs: " ".join(f"{x:.2f}" for x in xs)
+    return (f"[inspect] {name}: query tokens moved {r['tokens_moved']:.2f} of their norm; over "
+            f"{r['scenes']} probe scenes, pooled R^(l) cosine of layers l, l+1: "
+            f"{row(r['adjacent'])}; with the start queries: {row(r['kept'])}; named cube from "
+            f"R^(l) (ridge, cm): {row(r['probe_cm'])}\n" + format_attention(r["attention"]))
+
+
+def inspect_checkpoints(paths: list, device) -> int:
+    """--inspect CKPT...: inspect_queries of each, printed and written to inspect.json beside it."""
+    for path in paths:
+        policy, payload = lira.load_checkpoint(path)
+        tcfg = TrainConfig(**{**asdict(TrainConfig.tiny()), **payload.get("train_config", {})})
+        r = inspect_queries(policy, tcfg, device)
+        log(format_inspect(path, r))
+        write_json(r, os.path.join(os.path.dirname(os.path.abspath(path)), "inspect.json"))
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
 # The routing study: configurations x seeds, resumable
 # ---------------------------------------------------------------------------------------------
 
@@ -908,6 +980,9 @@ STUDY_FLAGS = {  # study.py's flags that are not config fields
                    "(default: run the study)"),
     "against": dict(nargs="+", metavar="RUN", help="the run folders compared with --paired's, "
                     "paired by training seed and episode seed (default none)"),
+    "inspect": dict(nargs="+", metavar="CHECKPOINT", help="what each checkpoint's LIRA Queries "
+                    "carry per layer, on probe scenes (inspect.json beside it; default: run the "
+                    "study)"),
     "write_cli": dict(metavar="PATH", help="write the three scripts' flag reference to PATH "
                       "(docs/cli.md) and exit (default: run the study)"),
 }
@@ -918,7 +993,7 @@ GROUPS = [("study", ("configs", "seeds", "other_seeds", "levels", "suite_episode
               "queries", "bridge", "vlm", "vlm_checkpoint", "batch_size",
               "lr", "demo_noise", "eval_episodes")),
           ("profiler and docs", ("profile", "profile_steps", "profile_demos", "paired",
-                                 "against", "write_cli"))]
+                                 "against", "inspect", "write_cli"))]
 SKIP = ("routing", "radius", "seed")  # the study sets them per run
 SMOKE = {"image_size": 32, "width": 32, "heads": 2, "mlp_hidden": 64, "decoder_width": 32,
          "decoder_heads": 2, "decoder_mlp_hidden": 64, "keypoints": 4, "demos": 3, "steps": 6,
@@ -962,6 +1037,8 @@ def mode_rules(a) -> list:
              "the checkpoint"),
             (a.paired or a.against, set(vars(a)) - {"paired", "against"},
              "--paired compares finished runs and runs nothing"),
+            (a.inspect, set(vars(a)) - {"inspect", "device", "threads"},
+             "--inspect reads the checkpoints' own models and runs nothing"),
             (a.profile, study | evaluation | {"steps", "warmup", "ckpt_every", "log_every"},
              "--profile times demos and training steps and runs no study"),
             (not a.profile, {"profile_steps", "profile_demos"}, "they size --profile"),
@@ -1057,6 +1134,10 @@ def main(argv=None) -> int:
             return 0
         if args.suite:
             return evaluate_suite(args)
+        if args.inspect:
+            if args.threads:
+                torch.set_num_threads(args.threads)
+            return inspect_checkpoints(args.inspect, train.pick_device(args.device or "auto"))
         cfg, tcfg, opts = parse(args)
         if tcfg.threads:
             torch.set_num_threads(tcfg.threads)

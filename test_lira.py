@@ -1746,9 +1746,85 @@ def test_cached_features_are_the_frozen_vlms_and_give_its_loss():
     assert "agentview" not in cached and cached["query_feats"].dtype == torch.float32
     task, query, valid, _ = policy.features(live)
     torch.testing.assert_close(cached["query_feats"], query, atol=2e-3, rtol=2e-3)
-    torch.testing.assert_close(cached["task_feats"], torch.stack(task, 1), atol=2e-3, rtol=2e-3)
+    torch.testing.assert_close(cached["task_hidden"][:, 1:], torch.stack(task, 1), atol=2e-3,
+                               rtol=2e-3)  # T^(l), l = 0..L-1: the hidden states leaving each layer
     assert torch.equal(cached["task_valid"], valid)
     assert policy(cached)[0].item() == pytest.approx(policy(live)[0].item(), rel=1e-3)
+
+
+@pytest.mark.parametrize("layers", [4, 8])
+@pytest.mark.parametrize("routing", ["lira", "one-to-one"])
+def test_query_path_over_the_cache_is_the_full_forward(layers, routing):
+    """--lira-queries tuned/fresh: R^(l) from TinyVLM.query_features over the task tokens'
+    cached hidden states, and the actions decoded from them, equal the full forward's; the
+    gradient of Eq. 3 reaches the query tokens and the decoder and nothing in the VLM."""
+    cfg = LiraConfig.tiny(layers=layers, routing=routing)
+    torch.manual_seed(layers)
+    policy = make_policy(cfg)
+    policy.vlm.query.tokens.data.normal_()  # queries unlike the init, to be seen in R
+    tcfg = train.TrainConfig.tiny(lira_queries="tuned")
+    train.adapt_vlm(policy, tcfg)
+    batch = fake_batch(cfg, 5, seed=layers)
+    batch["instruction"][1], batch["instruction"][3] = "", "put it"  # padded words
+    batch["words"] = lira.tokenize(batch["instruction"], cfg.max_words)
+    hidden, valid, _ = policy.vlm([batch["agentview"], batch["wrist"]], batch["words"])
+    N = cfg.n_task
+    task_hidden = torch.stack([h[:, :N] for h in hidden], 1).detach()  # (B, L+1, N, D)
+    full_R = torch.stack([h[:, N:] for h in hidden[1:]], 1)  # (B, L, M, D)
+    R = policy.vlm.query_features(task_hidden[:, :-1], valid)
+    torch.testing.assert_close(R, full_R, atol=1e-5, rtol=1e-5)
+    cached = {"task_hidden": task_hidden, "task_valid": valid, "proprio": batch["proprio"],
+              "actions": batch["actions"]}
+    torch.testing.assert_close(policy.chunk(cached)[0], policy.chunk(batch)[0], atol=1e-5,
+                               rtol=1e-5)
+    policy.zero_grad()
+    policy(cached)[0].backward()
+    assert policy.vlm.query.tokens.grad is not None and policy.vlm.query.tokens.grad.abs().sum() > 0
+    assert all(p.grad is not None for p in policy.decoder.parameters())
+    assert all(p.grad is None for n, p in policy.vlm.named_parameters() if n != "query.tokens")
+    opt = train.make_optimizer(policy, tcfg, torch.device("cpu"))
+    trained = {id(p) for g in opt.param_groups for p in g["params"]}
+    assert id(policy.vlm.query.tokens) in trained and not any(
+        id(p) in trained for n, p in policy.vlm.named_parameters() if n != "query.tokens")
+
+
+def test_query_path_masks_padded_words_as_the_full_forward_does():
+    """Padded words are keys to no query: whatever the cache holds at their positions, R^(l) is
+    the same, and a sample without padding attends to every task token."""
+    cfg = small_cfg()
+    torch.manual_seed(0)
+    vlm = make_policy(cfg).vlm
+    B, L, N, D = 3, cfg.layers, cfg.n_task, cfg.width
+    task_inputs = torch.randn(B, L, N, D)
+    valid = torch.ones(B, N, dtype=torch.bool)
+    valid[0, 2:cfg.max_words] = False  # words first: sample 0 has two words
+    R = vlm.query_features(task_inputs, valid)
+    changed = task_inputs.clone()
+    changed[0, :, 2:cfg.max_words] = 100.0  # only sample 0's padded positions
+    again = vlm.query_features(changed, valid)
+    torch.testing.assert_close(again, R)
+    changed[1, :, 5] = 100.0  # a valid position of sample 1: seen by its queries
+    assert not torch.allclose(vlm.query_features(changed, valid)[1], R[1])
+
+
+def test_fresh_queries_take_any_M_and_the_lira_queries_modes_train_what_they_say(
+        tmp_path, monkeypatch):
+    """--lira-queries frozen trains the decoder alone; tuned the pretrained tokens too; fresh
+    new ones of any M over the same frozen layers (the pretrained VLM refuses another M else)."""
+    demos = {"actions": np.zeros((4, 4), np.float32), "proprio": np.zeros((4, 4), np.float32)}
+    vlm = lira.read_checkpoint("docs/tinyvlm-L4.pt", fmt=train.VLM_FORMAT)["state_dict"]
+    for mode, M in (("frozen", 8), ("tuned", 8), ("fresh", 24)):
+        tcfg = train.TrainConfig.tiny(lira_queries=mode)
+        policy = train.make_policy(LiraConfig.tiny(queries=M), tcfg, demos)
+        tokens = policy.vlm.query.tokens
+        assert tokens.requires_grad == (mode != "frozen")
+        assert [n for n, p in policy.vlm.named_parameters() if p.requires_grad] == (
+            [] if mode == "frozen" else ["query.tokens"])
+        assert torch.equal(tokens.detach(), vlm["query.tokens"].float()) == (mode != "fresh")
+        assert torch.equal(policy.vlm.layers[0].attn.qkv.weight.detach(),
+                           vlm["layers.0.attn.qkv.weight"].float())
+    with pytest.raises(ValueError, match="--lira-queries fresh takes any M"):
+        train.vlm_payload(train.TrainConfig.tiny(), LiraConfig.tiny(queries=24))
 
 
 # ---------------------------------------------------------------------------------------------

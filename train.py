@@ -44,6 +44,7 @@ from lira import LiraConfig, LiraPolicy
 
 MAX_SEED = (2**31 - 1) // 100_000 - 1  # the largest --seed whose demo seeds fit in int32
 VLM_MODES = ("cached", "scratch")  # the pretrained VLM frozen, or a VLM trained with the policy
+QUERY_MODES = ("frozen", "tuned", "fresh")  # --vlm cached's LIRA Queries (TrainConfig.lira_queries)
 
 
 def _opt(default, help: str, group: str = "training", low=None, high=None):
@@ -74,6 +75,9 @@ class TrainConfig:
                     "frame's features computed once) or scratch (trained with the policy)")
     vlm_checkpoint: str = _opt("docs/tinyvlm-L{layers}.pt", "the pretrained VLM of --vlm cached; "
                                "{layers} is replaced by L")
+    lira_queries: str = _opt("frozen", "--vlm cached's LIRA Queries: frozen (pretrained), tuned "
+                             "(pretrained, then trained by Eq. 3) or fresh (new, any M, trained)")
+    query_lr: float = _opt(0.0, "the LIRA Queries' peak learning rate (0 = --lr)", low=0)
     # --- evaluation ---------------------------------------------------------------------------
     eval_episodes: int = _opt(100, "closed-loop evaluation episodes", "evaluation", 1)
     eval_seed: int = _opt(10_000_000, "first evaluation seed; never a training seed", "evaluation")
@@ -93,6 +97,9 @@ class TrainConfig:
             raise ValueError(f"lr={self.lr}, log_every={self.log_every}: expected numbers > 0")
         if self.vlm not in VLM_MODES:
             raise ValueError(f"vlm={self.vlm!r}: expected one of {list(VLM_MODES)}")
+        if self.lira_queries not in QUERY_MODES:
+            raise ValueError(f"lira_queries={self.lira_queries!r}: expected one of "
+                             f"{list(QUERY_MODES)}")
         if self.demos > 100_000 or self.seed > MAX_SEED:  # demo seeds are int32 for MuJoCo
             raise ValueError(f"demos={self.demos}, seed={self.seed}: expected at most 100000 "
                              f"demos and seed <= {MAX_SEED} (demo seeds seed*100000 + j)")
@@ -157,28 +164,33 @@ class ChunkDataset:
                "actions": torch.from_numpy(d["actions"][self.chunk_idx[idx]])}  # (B, H, A)
         if self.features is not None:  # --vlm cached: the frozen VLM's, computed once
             t, r, valid = self.features
-            return {**out, "task_feats": t[idx].float(), "query_feats": r[idx].float(),
-                    "task_valid": valid[idx]}  # (B, L, N, D), (B, L, M, D), (B, N)
+            out = {**out, "task_hidden": t[idx].float(), "task_valid": valid[idx]}  # (B, L+1, N, D)
+            return out if r is None else {**out, "query_feats": r[idx].float()}  # (B, L, M, D)
         return {**out, "agentview": torch.from_numpy(d["agentview"][idx]),  # (B, S, S, 3) uint8
                 "wrist": torch.from_numpy(d["wrist"][idx]),
                 "words": self.words[self.episode[idx]]}  # (B, max_words)
 
     @torch.no_grad()
-    def cache_features(self, policy: LiraPolicy, device, batch: int = 256) -> float:
-        """--vlm cached: every frame once through the frozen VLM (its LIRA Queries frozen too),
-        T^(l) and R^(l) kept in float16, so that each training step runs the decoder alone.
-        Returns the megabytes kept."""
+    def cache_features(self, policy: LiraPolicy, device, queries: bool = True,
+                       batch: int = 256) -> float:
+        """--vlm cached: every frame once through the frozen VLM, kept in float16: the task
+        tokens' hidden states entering each layer and leaving the last (T^(l) are the last L),
+        and with queries (frozen LIRA Queries) their R^(l) too. Trained queries run their path
+        each step over the cache (TinyVLM.query_features). Returns the megabytes kept."""
         policy.eval()
         t, r, valid = [], [], []
         for b in range(0, self.n, batch):
-            frames = self.batch(np.arange(b, min(b + batch, self.n)))
-            task_feats, query_feats, task_valid, _ = policy.features(
-                {k: frames[k].to(device) for k in ("agentview", "wrist", "words")})
-            t.append(torch.stack(task_feats, 1).half().cpu())  # (b, L, N, D)
-            r.append(query_feats.half().cpu()), valid.append(task_valid.cpu())  # (b, L, M, D)
+            frames = {k: v.to(device) for k, v in self.batch(np.arange(
+                b, min(b + batch, self.n))).items() if k in ("agentview", "wrist", "words")}
+            hidden, task_valid, _ = policy.vlm([frames["agentview"], frames["wrist"]],
+                                               frames["words"])
+            split = [lira.split_features(h, policy.cfg.queries) for h in hidden]  # (T, R) each
+            t.append(torch.stack([h for h, _ in split], 1).half().cpu())  # (b, L+1, N, D)
+            r.append(torch.stack([q for _, q in split[1:]], 1).half().cpu())  # (b, L, M, D)
+            valid.append(task_valid.cpu())
         policy.train()
-        self.features = (torch.cat(t), torch.cat(r), torch.cat(valid))
-        return sum(x.numel() * x.element_size() for x in self.features) / 2**20
+        self.features = (torch.cat(t), torch.cat(r) if queries else None, torch.cat(valid))
+        return sum(x.numel() * x.element_size() for x in self.features if x is not None) / 2**20
 
 
 # --- 3. Training ------------------------------------------------------------------------------
@@ -204,10 +216,15 @@ def next_batch(data: ChunkDataset, tcfg: TrainConfig, sampler: torch.Generator, 
 
 def make_optimizer(policy: nn.Module, tcfg: TrainConfig, device) -> torch.optim.AdamW:
     """AdamW (ours: the paper names no optimiser) at one learning rate for every parameter (the
-    paper gives one, 1e-4 with LoRA); weight decay on the parameters of 2+ dims only."""
-    params = [p for p in policy.parameters() if p.requires_grad]  # what --vlm trains
+    paper gives one, 1e-4 with LoRA), the LIRA Queries' scaled by query_lr / lr when query_lr is
+    set (ours); weight decay on the parameters of 2+ dims only, the queries' too."""
+    queries = {id(p) for p in policy.vlm.query.parameters()}
+    params = [p for p in policy.parameters() if p.requires_grad and id(p) not in queries]
+    scale = tcfg.query_lr / tcfg.lr if tcfg.query_lr else 1.0
     groups = [{"params": [p for p in params if p.dim() >= 2], "weight_decay": tcfg.weight_decay},
-              {"params": [p for p in params if p.dim() < 2], "weight_decay": 0.0}]
+              {"params": [p for p in params if p.dim() < 2], "weight_decay": 0.0},
+              {"params": [p for p in policy.vlm.query.parameters() if p.requires_grad],
+               "weight_decay": tcfg.weight_decay, "lr_scale": scale}]
     fused = device.type in ("cpu", "cuda")  # one kernel for all parameters (same results to 1e-5)
     return torch.optim.AdamW([g for g in groups if g["params"]], lr=tcfg.lr, fused=fused)
 
@@ -218,7 +235,7 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
     batch, a check that it is finite, backward, gradient clipping, AdamW at learning rate lr.
     timer(name): a context manager around "backward" and "optimizer". Returns forward's info."""
     for group in opt.param_groups:
-        group["lr"] = lr
+        group["lr"] = lr * group.get("lr_scale", 1.0)
     loss, info = model(batch)
     if not math.isfinite(info["loss"]):
         raise TrainingFailed(f"the loss is {info['loss']}")
@@ -296,8 +313,9 @@ def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool
         raise ValueError(f"--steps {tcfg.steps}: {path} has trained {done} steps "
                          f"already; give more to continue it")
     was = {"vlm": "scratch", **payload["train_config"]}  # the default of older runs
+    was.setdefault("lira_queries", "frozen")
     differ = [f"--{k.replace('_', '-')} {show(was[k])}" for k in ("seed", "demos", "demo_noise",
-              "vlm") if getattr(tcfg, k) != was.get(k)]
+              "vlm", "lira_queries") if getattr(tcfg, k) != was.get(k)]
     if differ:
         raise ValueError(f"{path} was trained with {' '.join(differ)}: resume it with those")
     return policy, payload
@@ -320,39 +338,47 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
                                 f"--layers {cfg.layers} writes one (then --vlm-checkpoint runs/vlm-"
                                 f"L{cfg.layers}/vlm.pt), or --vlm scratch trains the VLM anew")
     payload = lira.read_checkpoint(path, fmt=VLM_FORMAT)
+    fields_ = [k for k in VLM_FIELDS if k != "queries" or tcfg.lira_queries != "fresh"]
     diff = [f"{k}: checkpoint {show(payload['config'].get(k))}, policy "
-            f"{show(getattr(cfg, k))}" for k in VLM_FIELDS
+            f"{show(getattr(cfg, k))}" for k in fields_
             if payload["config"].get(k) != getattr(cfg, k)]
     rows = payload["state_dict"].get("word_embed.weight", torch.empty(0)).shape[:1]
     if rows != (len(lira.VOCAB),):
         diff.append(f"vocabulary: checkpoint {tuple(rows)} words, lira.VOCAB {len(lira.VOCAB)}")
     if diff:
         raise ValueError(f"{path}: the pretrained VLM does not fit this model: "
-                         + "; ".join(diff) + " (pretrain.py makes one that fits, or --vlm scratch)")
+                         + "; ".join(diff) + " (pretrain.py makes one that fits, or --vlm scratch"
+                         + ("; --lira-queries fresh takes any M)" if "queries" in fields_ else ")"))
     return {**payload, "path": path}
 
 
 def make_policy(cfg: LiraConfig, tcfg: TrainConfig, demos: dict) -> LiraPolicy:
-    """A fresh policy to train (torch seeded with tcfg.seed): its VLM the pretrained one (its
-    LIRA Queries included) unless --vlm scratch, normalised with the demos' statistics."""
+    """A fresh policy to train (torch seeded with tcfg.seed): its VLM the pretrained one unless
+    --vlm scratch, with the pretrained LIRA Queries unless --lira-queries fresh (then the new
+    policy's own, N(0, 0.02)), normalised with the demos' statistics."""
     torch.manual_seed(tcfg.seed)
     policy = LiraPolicy(cfg)
     if tcfg.vlm != "scratch":
         payload = vlm_payload(tcfg, cfg)
+        state = {k: v.float() for k, v in payload["state_dict"].items()}
+        if tcfg.lira_queries == "fresh":
+            state["query.tokens"] = policy.vlm.query.tokens.detach().clone()
         try:
-            policy.vlm.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()})
+            policy.vlm.load_state_dict(state)
         except RuntimeError as e:  # a key or a shape that differs
             raise ValueError(f"{payload['path']}: weights do not fit this TinyVLM "
                              f"({(str(e).strip().splitlines() or ['?'])[-1].strip()})") from None
     policy.set_normalization(demos["actions"], demos["proprio"])
-    return adapt_vlm(policy, tcfg.vlm)
+    return adapt_vlm(policy, tcfg)
 
 
-def adapt_vlm(policy: LiraPolicy, mode: str) -> LiraPolicy:
-    """What the action stage trains: the decoder and the proprio projector always; the VLM, its
-    LIRA Queries included, with --vlm scratch only (cached keeps the pretrained one frozen)."""
+def adapt_vlm(policy: LiraPolicy, tcfg: TrainConfig) -> LiraPolicy:
+    """What the action stage trains: the decoder and the proprio projector always; with --vlm
+    scratch the whole VLM; with --vlm cached its LIRA Queries unless --lira-queries frozen (the
+    paper trains them, and the VLM with LoRA, by the action loss), never its layers."""
     for p in policy.vlm.parameters():
-        p.requires_grad = mode == "scratch"
+        p.requires_grad = tcfg.vlm == "scratch"
+    policy.vlm.query.tokens.requires_grad = tcfg.vlm == "scratch" or tcfg.lira_queries != "frozen"
     return policy
 
 
@@ -473,15 +499,17 @@ def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> dict:
         log(f"[demos] {len(demos['lengths'])} successful episodes of {tcfg.demos}, "
             f"{int(demos['lengths'].sum())} frames, mean length {demos['lengths'].mean():.1f}, "
             f"cache {demos['cache']}, {phases['demos_s']:.1f}s")
-        policy = (adapt_vlm(policy, tcfg.vlm) if resume else make_policy(cfg, tcfg, demos))
+        policy = (adapt_vlm(policy, tcfg) if resume else make_policy(cfg, tcfg, demos))
         policy.to(device)
         n_params = lira.count_parameters(policy)
         n_train = sum(p.numel() for p in policy.parameters() if p.requires_grad)
         log(f"[model] {type(policy).__name__} routing={cfg.routing} r={cfg.radius} "
-            f"parameters {n_params:,} ({n_train:,} trained, --vlm {tcfg.vlm}) device {device}")
+            f"parameters {n_params:,} ({n_train:,} trained, --vlm {tcfg.vlm}"
+            f"{'' if tcfg.vlm == 'scratch' else ', --lira-queries ' + tcfg.lira_queries}) "
+            f"device {device}")
         t0, data = time.perf_counter(), ChunkDataset(demos, cfg)
         if tcfg.vlm == "cached":  # the feature cache: each frame once through the frozen VLM
-            mb = data.cache_features(policy, device)
+            mb = data.cache_features(policy, device, queries=tcfg.lira_queries == "frozen")
             log(f"[features] {data.n} frames through the frozen VLM once, {mb:.0f} MB, "
                 f"{time.perf_counter() - t0:.1f}s")
         history = train(policy, data, cfg, tcfg, device, tcfg.out, resume)
@@ -533,7 +561,7 @@ MODE_FLAGS = {  # train.py's flags that are not config fields: they choose the m
 FLAGS = [("common", ("tiny", "seed", "routing", "radius", "layers", "steps", "demos", "out",
                      "eval_only", "resume", "threads", "device")),
          ("model (LiraConfig)", ("queries", "bridge")),
-         ("training (TrainConfig)", ("vlm", "vlm_checkpoint", "batch_size", "lr",
+         ("training (TrainConfig)", ("vlm", "vlm_checkpoint", "lira_queries", "batch_size", "lr",
                                      "demo_noise", "workers", "cache")),
          ("evaluation (TrainConfig)", ("eval_episodes", "eval_seed", "n_action_steps",
                                        "eval_steps"))]
@@ -545,7 +573,9 @@ def mode_rules(a) -> list:
     """train.py's table: [(a combination of flags, the flags it does not read, why)]."""
     return [(a.eval_only, set(vars(a)) - EVAL_ONLY_READS,
              "--eval-only takes the model and its training from the checkpoint"),
-            (a.routing not in (None, "lira"), {"radius"}, "only --routing lira reads r (Eq. 1)")]
+            (a.routing not in (None, "lira"), {"radius"}, "only --routing lira reads r (Eq. 1)"),
+            (a.vlm == "scratch", {"lira_queries", "query_lr"},
+             "--vlm scratch trains a new VLM, its LIRA Queries with it")]
 
 
 def build_parser() -> Parser:
