@@ -52,12 +52,11 @@ ROUTINGS = {
     "last-layer": lambda i, L, r: (L - 1, 0),  # every PFB reads the last layer's M queries
 }
 BRIDGE_FORMS = ("separate", "joint")  # see BridgeAttention
-CHOICES = {"routing": ROUTINGS, "bridge": BRIDGE_FORMS}  # fields that take one of a few values
 ZERO_OK = ("radius", "keypoints")  # int fields that may be 0
 
 
-def _opt(default, help: str):  # a config field and its one-line description (its --help)
-    return field(default=default, metadata={"help": help})
+def _opt(default, help: str, choices=None):  # a field, its --help line, the values it takes
+    return field(default=default, metadata={"help": help, "choices": choices})
 
 
 @dataclass
@@ -82,9 +81,10 @@ class LiraConfig:
     decoder_width: int = _opt(64, "d, decoder width")
     decoder_heads: int = _opt(4, "decoder attention heads")
     decoder_mlp_hidden: int = _opt(128, "decoder FFN hidden width")
-    routing: str = _opt("lira", "the layers each PFB reads: " + ", ".join(ROUTINGS))
+    routing: str = _opt("lira", "the layers each PFB reads", tuple(ROUTINGS))
     radius: int = _opt(1, "r of Eq. 1 (routing lira only)")
-    bridge: str = _opt("separate", "Bridge Attention: separate softmaxes or one joint softmax")
+    bridge: str = _opt("separate", "Bridge Attention: separate softmaxes or one joint softmax",
+                       BRIDGE_FORMS)
     # --- the VLM stand-in's early fusion of the words (ours, not the paper's) ----------------
     film: bool = _opt(True, "the instruction modulates the conv stem (FiLM); needs a stem")
     words_first: bool = _opt(True, "VLM input [words; cameras; queries], not [cameras; words; ...]")
@@ -95,9 +95,9 @@ class LiraConfig:
             raise ValueError(f"stem_channels={c!r}: expected positive integers, e.g. (16, 32)")
         self.stem_channels = c = tuple(c)
         for f in fields(self):
-            v, lo, allowed = getattr(self, f.name), int(f.name not in ZERO_OK), CHOICES.get(f.name)
-            if allowed and v not in list(allowed):
-                raise ValueError(f"{f.name}={v!r}: expected one of {list(allowed)}")
+            v, allowed, lo = getattr(self, f.name), f.metadata["choices"], int(f.name not in ZERO_OK)
+            if allowed and v not in allowed:
+                raise ValueError(f"{f.name}={v!r}: expected one of {', '.join(allowed)}")
             if f.type == "int" and (type(v) is not int or v < lo):
                 raise ValueError(f"{f.name}={v!r}: expected an integer >= {lo}")
         if self.image_size % self.patch_size or self.patch_size % 2 ** len(c):

@@ -29,10 +29,12 @@ import torch
 import torch.nn as nn
 
 import lira
+import plumbing
 import sim
 import train
 from lira import LiraConfig, LiraPolicy
-from train import TrainConfig, log
+from plumbing import log
+from train import TrainConfig
 
 
 # ---------------------------------------------------------------------------------------------
@@ -108,7 +110,7 @@ class PretrainConfig:
                                len(QUESTION_TYPES), 20_000)  # 1000 scenes
 
     def __post_init__(self):
-        train.check_ranges(self)
+        plumbing.check_ranges(self)
         if self.vqa_lr <= 0:
             raise ValueError(f"vqa_lr={self.vqa_lr}: expected a number > 0")
 
@@ -299,8 +301,8 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
     and the per-layer probe) and OUT/vqa.json."""
     if tcfg.threads:
         torch.set_num_threads(tcfg.threads)
-    with train.claim_folder(tcfg.out):
-        device = train.pick_device(tcfg.device)
+    with plumbing.claim_folder(tcfg.out):
+        device = plumbing.pick_device(tcfg.device)
         step_cfg = replace(tcfg, steps=pcfg.vqa_steps, lr=pcfg.vqa_lr, batch_size=pcfg.vqa_batch)
         ckpt, state = os.path.join(tcfg.out, "checkpoint.pt"), None
         torch.manual_seed(tcfg.seed)
@@ -317,7 +319,7 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
         sim_cfg = train.sim_config(cfg)
         scenes = sim.cached_demos(pcfg.vqa_scenes, sim.VQA_SEED, sim_cfg,
                                   tcfg.demo_noise, tcfg.workers, tcfg.cache,
-                                  train.Progress("scenes", pcfg.vqa_scenes, tcfg.log_every), log)
+                                  plumbing.Progress("scenes", pcfg.vqa_scenes, tcfg.log_every), log)
         held = sim.cached_demos(max(10, pcfg.vqa_eval // 20), sim.VQA_SEED + sim.VQA_HELD_OUT,
                                 sim_cfg, tcfg.demo_noise, tcfg.workers, tcfg.cache, None, log)
         log(f"[pretrain] {int(scenes['lengths'].sum())} frames of {len(scenes['lengths'])} "
@@ -334,14 +336,14 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
         log(format_probe(probe))
         weights = {k: v.half() for k, v in model.vlm.state_dict().items()}  # LIRA Queries included
         head = {k: v.half() for k, v in model.head.state_dict().items()}  # the answers' head
-        train.save_atomic({"format": train.VLM_FORMAT, "config": asdict(cfg), "state_dict": weights,
+        plumbing.save_atomic({"format": train.VLM_FORMAT, "config": asdict(cfg), "state_dict": weights,
                      "head": head, "accuracy": acc, "probe": probe,
                      "pretrain_config": asdict(pcfg), "seed": tcfg.seed},
                     os.path.join(tcfg.out, "vlm.pt"))
-        train.write_loss_curve(history, tcfg.out)
-        train.write_json({"accuracy": acc, "probe": probe, "pretrain_config": asdict(pcfg),
+        plumbing.write_loss_curve(history, tcfg.out)
+        plumbing.write_json({"accuracy": acc, "probe": probe, "pretrain_config": asdict(pcfg),
                           "config": asdict(cfg), "seed": tcfg.seed,
-                          "train_s": time.perf_counter() - t0, "versions": train.versions()},
+                          "train_s": time.perf_counter() - t0, "versions": plumbing.versions()},
                          os.path.join(tcfg.out, "vqa.json"))
         log(f"[pretrain] {tcfg.out}/vlm.pt written ({time.perf_counter() - t0:.0f}s of training)")
     return 0
@@ -369,15 +371,15 @@ def presets() -> tuple:
             PretrainConfig())
 
 
-def build_parser() -> train.Parser:
-    p = train.Parser(prog="pretrain.py", description="\n\n".join(__doc__.split("\n\n")[:2]),
+def build_parser() -> plumbing.Parser:
+    p = plumbing.Parser(prog="pretrain.py", description="\n\n".join(__doc__.split("\n\n")[:2]),
                      formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False,
-                     usage="%(prog)s [FLAGS]: the flags below, each optional")
-    train.add_flags(p, FLAGS, MODE_FLAGS, presets())
+                     usage="%(prog)s [-h] [--FLAG VALUE ...]")
+    plumbing.add_flags(p, FLAGS, MODE_FLAGS, presets())
     p.settable = {n: v for n, v in p.settable.items() if n in READS}
     p._option_string_actions["--set"].help = ("set a field without a flag of its own "
                                               "(repeatable), each by default: " + ", ".join(
-        f"{n}={train.show(v).replace(' ', ',')}" for n, v in p.settable.items()))
+        f"{n}={plumbing.show(v).replace(' ', ',')}" for n, v in p.settable.items()))
     return p
 
 
@@ -386,18 +388,25 @@ def mode_rules(a) -> list:
 
 
 def parse(args):
-    """(cfg, tcfg, pcfg) from the parsed flags, or ValueError saying what to change."""
-    cfg, tcfg, pcfg = train.configs_from_args(args, presets())
+    """(cfg, tcfg, pcfg) from the parsed flags, or ValueError naming the flag to change."""
+    try:
+        return parse_flags(args)
+    except ValueError as e:
+        raise plumbing.flag_error(e, args) from None
+
+
+def parse_flags(args):
+    cfg, tcfg, pcfg = plumbing.configs_from_args(args, presets())
     tcfg = replace(tcfg, out=args.out or f"runs/vlm-L{cfg.layers}")
     if cfg.max_words < vqa_words():
         raise ValueError(f"max_words={cfg.max_words}: expected at least {vqa_words()} (the "
                          f"longest question)")
-    train.check_machine(tcfg)
+    plumbing.check_machine(tcfg)
     return cfg, tcfg, pcfg
 
 
 def main(argv=None) -> int:
-    train.code_commit()
+    plumbing.code_commit()
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help (0), or a flag argparse refused (2, said in one line)
@@ -407,7 +416,7 @@ def main(argv=None) -> int:
     def work():
         cfg, tcfg, pcfg = parse(args)
         return pretrain(cfg, tcfg, pcfg, args.resume)
-    return train.exit_code("pretrain.py", work, lambda: train.interrupted_state(out, False))
+    return plumbing.exit_code("pretrain.py", work, lambda: train.interrupted_state(out, False))
 
 
 if __name__ == "__main__":

@@ -38,11 +38,13 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+import lira
+import plumbing
 import sim
 import train
-import lira
 from lira import LiraConfig, LiraPolicy
-from train import RunOptions, TrainConfig, log, versions, wilson, write_json
+from plumbing import log, versions, write_json
+from train import RunOptions, TrainConfig, wilson
 
 
 # ---------------------------------------------------------------------------------------------
@@ -304,7 +306,7 @@ def command_flags(cfg: LiraConfig, tcfg: TrainConfig, groups=None) -> list:
             if v == b:
                 continue
             if f.name not in own:
-                out += ["--set", f"{f.name}={train.show(v).replace(' ', ',')}"]
+                out += ["--set", f"{f.name}={plumbing.show(v).replace(' ', ',')}"]
             elif isinstance(b, bool):
                 out.append(flag if v else "--no-" + f.name.replace("_", "-"))
             else:
@@ -907,7 +909,7 @@ def profile_decoders(cfg: LiraConfig, batch: int, rounds: int = 15, reps: int = 
 def run_profile(cfg: LiraConfig, tcfg: TrainConfig, steps: int, n_demos: int) -> int:
     """Demo collection per part, the training step per part, then the same number of steps
     through train.train itself (its logging, history and one checkpoint); profile.json."""
-    device = train.pick_device(tcfg.device)
+    device = plumbing.pick_device(tcfg.device)
     n = min(tcfg.demos, n_demos)
     log(f"[profile] demo collection: {n} episodes in process (timed per part), then again with "
         f"{tcfg.workers} workers")
@@ -952,9 +954,9 @@ STUDY_FLAGS = {  # study.py's flags that are not config fields
     "configs": dict(nargs="+", metavar="NAME", help=f"configurations to run: "
                     f"{' '.join(study_configs(1))} (default all)"),
     "seeds": dict(type=int, nargs="+", metavar="K", help="training seeds of one-to-one and lira "
-                  f"(default {train.show(StudyOptions.seeds)})"),
+                  f"(default {plumbing.show(StudyOptions.seeds)})"),
     "other_seeds": dict(type=int, nargs="+", metavar="K", help="training seeds of the other "
-                        f"configurations (default {train.show(StudyOptions.other_seeds)})"),
+                        f"configurations (default {plumbing.show(StudyOptions.other_seeds)})"),
     "report": dict(metavar="DIR", help="where study.json, study.md, study.png and the heatmaps go "
                    "(default OUT)"),
     "report_only": dict(action="store_true", help="rewrite the report from the finished runs "
@@ -962,7 +964,7 @@ STUDY_FLAGS = {  # study.py's flags that are not config fields
     "smoke": dict(action="store_true", help="tiny sizes, steps and episode counts, for tests; "
                   "explicit flags win"),
     "levels": dict(type=int, nargs="+", metavar="K", help="perturbation levels of every run "
-                   f"(default {train.show(StudyOptions.levels)})"),
+                   f"(default {plumbing.show(StudyOptions.levels)})"),
     "suite_episodes": dict(type=int, metavar="N", help="episodes per suite cell, the first of "
                            "the evaluation seeds (0 = all; default "
                            f"{StudyOptions.suite_episodes}, 1 with --smoke)"),
@@ -1014,11 +1016,11 @@ def presets(smoke: bool = False) -> tuple:
                  for p in (cfg, tcfg))
 
 
-def build_parser() -> train.Parser:
-    p = train.Parser(prog="study.py", description="\n\n".join(__doc__.split("\n\n")[:2]),
+def build_parser() -> plumbing.Parser:
+    p = plumbing.Parser(prog="study.py", description="\n\n".join(__doc__.split("\n\n")[:2]),
                      formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False,
-                     usage="%(prog)s [FLAGS]: the flags below, each optional")
-    train.add_flags(p, GROUPS, STUDY_FLAGS, presets(), skip=SKIP)
+                     usage="%(prog)s [-h] [--FLAG VALUE ...]")
+    plumbing.add_flags(p, GROUPS, STUDY_FLAGS, presets(), skip=SKIP)
     p._option_string_actions["--set"].help = ("set a config field without a flag of its own "
                                               "(repeatable; defaults in docs/cli.md): " +
                                               ", ".join(p.settable))
@@ -1079,9 +1081,9 @@ def evaluate_suite(args) -> int:
         raise FileNotFoundError(f"--suite {args.suite}: no such checkpoint file")
     opts = StudyOptions(levels=tuple(args.levels or StudyOptions.levels),
                         suite_episodes=suite_episodes(args))
-    _, tcfg = train.configs_from_args(args, presets(args.smoke))
+    _, tcfg = plumbing.configs_from_args(args, presets(args.smoke))
     tcfg = replace(tcfg, out=args.out or os.path.dirname(os.path.abspath(args.suite)))
-    train.check_machine(tcfg, cache=False)
+    plumbing.check_machine(tcfg, cache=False)
     if tcfg.threads:
         torch.set_num_threads(tcfg.threads)
     tag = f"-suite-L{''.join(map(str, opts.levels))}-n{opts.suite_episodes}"
@@ -1092,8 +1094,15 @@ def evaluate_suite(args) -> int:
 
 
 def parse(args):
-    """(cfg, tcfg, StudyOptions) from the parsed flags, or ValueError naming what to change."""
-    cfg, tcfg = train.configs_from_args(args, presets(args.smoke))
+    """(cfg, tcfg, StudyOptions) from the parsed flags, or ValueError naming the flag to change."""
+    try:
+        return parse_flags(args)
+    except ValueError as e:
+        raise plumbing.flag_error(e, args) from None
+
+
+def parse_flags(args):
+    cfg, tcfg = plumbing.configs_from_args(args, presets(args.smoke))
     names = list(study_configs(cfg.queries))
     unknown = [n for n in args.configs or () if n not in names]
     if unknown:
@@ -1108,20 +1117,20 @@ def parse(args):
     if (args.profile_steps or 1) < 1 or (args.profile_demos or 1) < 1:
         raise ValueError(f"--profile-steps {args.profile_steps} --profile-demos "
                          f"{args.profile_demos}: expected positive integers")
-    train.check_machine(tcfg, cache=not args.report_only)
+    plumbing.check_machine(tcfg, cache=not args.report_only)
     train.check_run(cfg, tcfg)
     return cfg, tcfg, opts
 
 
 def main(argv=None) -> int:
-    train.code_commit()  # the code this study's runs are made of, read before they start
+    plumbing.code_commit()  # the code this study's runs are made of, read before they start
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help (0), or a flag argparse refused (2, said in one line)
         return e.code
 
     def work():
-        train.refuse_ignored(args, mode_rules(args))
+        plumbing.refuse_ignored(args, mode_rules(args))
         if args.write_cli:
             with open(args.write_cli, "w") as f:
                 f.write(cli_markdown())
@@ -1137,7 +1146,7 @@ def main(argv=None) -> int:
         if args.inspect:
             if args.threads:
                 torch.set_num_threads(args.threads)
-            return inspect_checkpoints(args.inspect, train.pick_device(args.device or "auto"))
+            return inspect_checkpoints(args.inspect, plumbing.pick_device(args.device or "auto"))
         cfg, tcfg, opts = parse(args)
         if tcfg.threads:
             torch.set_num_threads(tcfg.threads)
@@ -1145,7 +1154,7 @@ def main(argv=None) -> int:
             return run_profile(cfg, tcfg, args.profile_steps or 50, args.profile_demos or 20)
         return run_study(cfg, tcfg, opts)
     out = args.out or presets()[1].out
-    return train.exit_code("study.py", work, lambda: train.interrupted_state("", True) if args.suite
+    return plumbing.exit_code("study.py", work, lambda: train.interrupted_state("", True) if args.suite
                            else f"finished runs are kept under {out}; the same command resumes "
                            f"the study")
 

@@ -25,6 +25,7 @@ import pytest
 import torch
 
 import lira
+import plumbing
 import pretrain
 import sim
 import study
@@ -1966,7 +1967,7 @@ def test_load_rejects_foreign_files(tmp_path):
     with pytest.raises(FileNotFoundError):
         lira.load_checkpoint(str(tmp_path / "missing.pt"))
     good = tmp_path / "good.pt"
-    train.save_atomic({"format": lira.CHECKPOINT_FORMAT, "config": dataclasses.asdict(make_cfg()),
+    plumbing.save_atomic({"format": lira.CHECKPOINT_FORMAT, "config": dataclasses.asdict(make_cfg()),
                        "state_dict": LiraPolicy(make_cfg()).state_dict()}, str(good))
     with pytest.raises(ValueError, match="width: checkpoint 64, expected 32"):
         lira.load_checkpoint(str(good), make_cfg(width=32))
@@ -2131,30 +2132,36 @@ def test_evaluation_records_how_far_each_failure_got(trained):
 # ---------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("extra,needle", [
-    (["--routing", "diagonal"], "routing"),
-    (["--radius", "-1"], "radius"),
+    (["--routing", "diagonal"], "--routing diagonal: expected one of one-to-one, lira, "),
+    (["--radius", "-1"], "--radius -1: expected an integer >= 0"),
     (["--eval-seed", "0"], "overlap"),
-    (["--eval-seed", "-5"], "eval_seed"),
-    (["--device", "cuda"], "device"),
-    (["--device", "foo"], "device"),
-    (["--set", "ckpt_every=0"], "ckpt_every"),
-    (["--set", "keypoints=-1"], "keypoints"),
-    (["--set", "mlp_hidden=-1"], "mlp_hidden"),
-    (["--set", "stem_channels=0"], "stem_channels"),
-    (["--threads", "-1"], "threads"),
-    (["--threads", str((os.cpu_count() or 1) + 1)], "threads"),
-    (["--eval-episodes", "0"], "eval_episodes"),
-    (["--demo-noise", "-1"], "demo_noise"),
-    (["--demo-noise", "1e300"], "demo_noise"),
-    (["--set", f"max_words={sim.MAX_INSTRUCTION_WORDS - 1}"], "max_words"),
-    (["--set", "weight_decay=nan"], "weight_decay"),
+    (["--eval-seed", "-5"], "--eval-seed -5: expected an integer >= 0"),
+    (["--device", "cuda"], "--device cuda: expected one of"),
+    (["--device", "foo"], "--device foo: expected one of"),
+    (["--set", "ckpt_every=0"], "--set ckpt_every=0: expected an integer >= 1"),
+    (["--set", "keypoints=-1"], "--set keypoints=-1: expected an integer >= 0"),
+    (["--set", "mlp_hidden=-1"], "--set mlp_hidden=-1: expected an integer >= 1"),
+    (["--set", "stem_channels=0"], "--set stem_channels=(0,): expected positive integers"),
+    (["--threads", "-1"], "--threads -1: expected an integer in [0, "),
+    (["--threads", str((os.cpu_count() or 1) + 1)], "--threads"),
+    (["--eval-episodes", "0"], "--eval-episodes 0: expected an integer >= 1"),
+    (["--demo-noise", "-1"], "--demo-noise -1.0: expected a number in [0, 1.0]"),
+    (["--demo-noise", "1e300"], "--demo-noise 1e+300: expected a number in [0, 1.0]"),
+    (["--set", f"max_words={sim.MAX_INSTRUCTION_WORDS - 1}"],
+     f"--set max_words={sim.MAX_INSTRUCTION_WORDS - 1}: expected at least"),
+    (["--set", "weight_decay=nan"], "--set weight_decay=nan: expected a finite number"),
     (["--set", "colour=red"], "--set colour=red: expected NAME=VALUE"),
     (["--set", "routing=lira"], "the others have their own flags"),
-    (["--set", "warmup=x"], "warmup=x: expected a int value, e.g. warmup=200"),
-    (["--lr", "inf"], "lr"),
-    (["--seed", "100000000000000000000"], "seed"),
-    (["--n-action-steps", "9"], "n_action_steps"),
+    (["--set", "warmup=x"], "--set warmup=x: expected an integer, e.g. warmup=200"),
+    (["--lr", "inf"], "--lr inf: expected a finite number"),
+    (["--lr", "0"], "--lr 0.0: expected a number > 0"),
+    (["--steps", "x"], "--steps x: expected an integer"),
+    (["--lira-queries", "all"], "--lira-queries all: expected one of frozen, tuned, fresh"),
+    (["--seed", "100000000000000000000"], "--seed 100000000000000000000: expected an integer <="),
+    (["--n-action-steps", "9"], "--n-action-steps 9: expected at most the chunk length"),
     (["--eval-only", __file__, "--set", "width=64"], "--width"),
+    (["--resume", "/nonexistent/ckpt.pt"], "--resume /nonexistent/ckpt.pt: no checkpoint"),
+    (["--out", "/proc/lira-run"], "--out /proc/lira-run: cannot create a folder in /proc"),
     (["--study"], "--study"),
 ])
 def test_bad_flags_refused_before_any_demo(tmp_path, capsys, extra, needle):
@@ -2202,7 +2209,7 @@ def test_train_refuses_a_flag_its_mode_would_ignore(tmp_path, capsys, extra, nee
 @pytest.mark.parametrize("argv", TRAIN_READ)
 def test_train_accepts_combinations_whose_every_flag_is_read(argv):
     args = train.build_parser().parse_args(argv)
-    train.refuse_ignored(args, train.mode_rules(args))
+    plumbing.refuse_ignored(args, train.mode_rules(args))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -2474,11 +2481,11 @@ def test_cached_vlm_stays_the_pretrained_one_and_routing_adds_no_parameter(pretr
 @pytest.mark.parametrize("extra,needle", [
     (["--vlm", "cached", "--set", "max_words=15"], "max_words"),
     (["--vlm", "cached", "--vlm-checkpoint", "nowhere.pt"], "nowhere.pt"),
-    (["--vlm", "frozen"], "vlm="),
+    (["--vlm", "frozen"], "--vlm frozen: expected one of cached, scratch"),
     (["--lora-rank", "2"], "--lora-rank"),
     (["--vlm", "cached", "--layers", "6", "--vlm-checkpoint", "docs/tinyvlm-L{layers}.pt"],
      "pretrain.py --layers 6"),
-    (["--vlm", "pretrained"], "vlm="),
+    (["--vlm", "pretrained"], "--vlm pretrained: expected one of cached, scratch"),
     (["--vqa-steps", "5"], "--vqa-steps"),
 ])
 def test_bad_vlm_flags_refused_before_any_demo(pretrained_vlm, tmp_path, capsys, extra, needle):
@@ -2502,8 +2509,9 @@ def test_a_vlm_of_another_vocabulary_is_refused_in_one_line(pretrained_vlm, tmp_
 @pytest.mark.parametrize("extra,needle", [
     (["--set", "max_words=10"], "max_words"), (["--set", "film=maybe"], "film"),
     (["--steps", "5"], "--steps"), (["--vlm", "cached"], "--vlm"),
-    (["--vqa-steps", "0"], "vqa_steps"), (["--vqa-scenes", "50001"], "vqa_scenes"),
-    (["--vqa-lr", "0"], "vqa_lr"),
+    (["--vqa-steps", "0"], "--vqa-steps 0: expected an integer >= 1"),
+    (["--vqa-scenes", "50001"], "--vqa-scenes 50001: expected an integer in [1, 50000]"),
+    (["--vqa-lr", "0"], "--vqa-lr 0.0: expected a number > 0"),
     (["--resume", "x.pt"], "x.pt")])
 def test_bad_pretrain_flags_refused_before_any_work(tmp_path, capsys, extra, needle):
     assert pretrain.main(pretrain_args(tmp_path, "bad", *extra)) == 2
@@ -2566,13 +2574,14 @@ def test_study_skips_finished_runs_and_refuses_another_config(tmp_path, capsys, 
         assert r["command"].startswith("python train.py --tiny") and "--layers 8" in r["command"]
         trains, suite = r["command"].split(" && ")  # train.py trains, study.py --suite evaluates
         parsed = train.build_parser().parse_args(trains.split()[2:])  # it reproduces the run
-        train.refuse_ignored(parsed, train.mode_rules(parsed))
-        cfg, tcfg = train.configs_from_args(parsed)
+        plumbing.refuse_ignored(parsed, train.mode_rules(parsed))
+        cfg, tcfg = plumbing.configs_from_args(parsed, (LiraConfig.tiny(),
+                                                              train.TrainConfig.tiny()))
         assert (cfg.routing, cfg.layers, tcfg.steps, tcfg.out) == (
             "last-layer", 8, 6, str(tmp_path / "study" / "last-layer-seed0")), r["command"]
         assert suite.startswith("python study.py --suite"), suite
         parsed = study.build_parser().parse_args(suite.split()[2:])
-        train.refuse_ignored(parsed, study.mode_rules(parsed))
+        plumbing.refuse_ignored(parsed, study.mode_rules(parsed))
         assert parsed.suite == os.path.join(tcfg.out, "checkpoint.pt") and parsed.levels == [1]
         assert (parsed.suite_episodes, parsed.eval_episodes) == (1, 2), suite
         assert set(r["perturbed"]) == set(sim.CATEGORIES) and len(r["attention_mass"]) == 8
@@ -2939,6 +2948,6 @@ def test_every_documented_command_parses(where, script, argv):
     args = parser.parse_args(argv)
     if script != "sim":
         try:
-            train.refuse_ignored(args, module.mode_rules(args))
+            plumbing.refuse_ignored(args, module.mode_rules(args))
         except ValueError as e:
             pytest.fail(f"{where}: python {script}.py {' '.join(argv)}: {e}")

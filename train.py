@@ -20,16 +20,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
-import errno
-import functools
 import glob
-import json
 import math
 import os
-import platform
-import signal
-import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -39,18 +32,20 @@ import torch
 import torch.nn as nn
 
 import lira
+import plumbing
 import sim
 from lira import LiraConfig, LiraPolicy
+from plumbing import Progress, TrainingFailed, log, show
 
 MAX_SEED = (2**31 - 1) // 100_000 - 1  # the largest --seed whose demo seeds fit in int32
 VLM_MODES = ("cached", "scratch")  # the pretrained VLM frozen, or a VLM trained with the policy
 QUERY_MODES = ("frozen", "tuned", "fresh")  # --vlm cached's LIRA Queries (TrainConfig.lira_queries)
 
 
-def _opt(default, help: str, group: str = "training", low=None, high=None):
-    """A TrainConfig field: its --help line, its flag group and its allowed range."""
+def _opt(default, help: str, group: str = "training", low=None, high=None, choices=None):
+    """A TrainConfig field: its --help line, its flag group, its allowed range or values."""
     return field(default=default, metadata={"help": help, "group": group, "low": low,
-                                            "high": high})
+                                            "high": high, "choices": choices})
 
 
 @dataclass
@@ -71,12 +66,14 @@ class TrainConfig:
     warmup: int = _opt(200, "linear warm-up steps, then cosine decay to lr/10", low=0)
     grad_clip: float = _opt(1.0, "gradient-norm clip (0 = off)", low=0)
     ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
-    vlm: str = _opt("cached", "the VLM: cached (pretrain.py's, frozen with its LIRA Queries: each "
-                    "frame's features computed once) or scratch (trained with the policy)")
+    vlm: str = _opt("cached", "the VLM: cached (pretrain.py's, frozen: each frame's task-token "
+                    "features computed once) or scratch (trained with the policy)",
+                    choices=VLM_MODES)
     vlm_checkpoint: str = _opt("docs/tinyvlm-L{layers}.pt", "the pretrained VLM of --vlm cached; "
                                "{layers} is replaced by L")
     lira_queries: str = _opt("frozen", "--vlm cached's LIRA Queries: frozen (pretrained), tuned "
-                             "(pretrained, then trained by Eq. 3) or fresh (new, any M, trained)")
+                             "(pretrained, then trained by Eq. 3) or fresh (new, any M, trained)",
+                             choices=QUERY_MODES)
     query_lr: float = _opt(0.0, "the LIRA Queries' peak learning rate (0 = --lr)", low=0)
     # --- evaluation ---------------------------------------------------------------------------
     eval_episodes: int = _opt(100, "closed-loop evaluation episodes", "evaluation", 1)
@@ -92,20 +89,17 @@ class TrainConfig:
     log_every: float = _opt(5.0, "seconds between progress lines")
 
     def __post_init__(self):
-        check_ranges(self)
-        if self.lr <= 0 or self.log_every <= 0:
-            raise ValueError(f"lr={self.lr}, log_every={self.log_every}: expected numbers > 0")
-        if self.vlm not in VLM_MODES:
-            raise ValueError(f"vlm={self.vlm!r}: expected one of {list(VLM_MODES)}")
-        if self.lira_queries not in QUERY_MODES:
-            raise ValueError(f"lira_queries={self.lira_queries!r}: expected one of "
-                             f"{list(QUERY_MODES)}")
-        if self.demos > 100_000 or self.seed > MAX_SEED:  # demo seeds are int32 for MuJoCo
-            raise ValueError(f"demos={self.demos}, seed={self.seed}: expected at most 100000 "
-                             f"demos and seed <= {MAX_SEED} (demo seeds seed*100000 + j)")
-        if not 0 <= self.eval_seed <= 2**31 - 1 - self.eval_episodes:
-            raise ValueError(f"eval_seed={self.eval_seed}: expected 0 <= eval_seed <= "
-                             f"{2**31 - 1 - self.eval_episodes}")
+        plumbing.check_ranges(self)
+        for name in ("lr", "log_every"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name}={getattr(self, name)}: expected a number > 0")
+        for name, high in (("demos", 100_000), ("seed", MAX_SEED),  # MuJoCo's seeds are int32
+                           ("eval_seed", 2**31 - 1 - self.eval_episodes)):
+            if getattr(self, name) > high:
+                raise ValueError(f"{name}={getattr(self, name)}: expected an integer <= {high} "
+                                 f"(demo seeds seed*100000 + j, episode seeds below 2^31)")
+        if self.eval_seed < 0:
+            raise ValueError(f"eval_seed={self.eval_seed}: expected an integer >= 0")
         train, evals = self.demo_seeds, range(self.eval_seed, self.eval_seed + self.eval_episodes)
         if max(train.start, evals.start) < min(train.stop, evals.stop):
             raise ValueError(f"evaluation seeds {evals.start}..{evals.stop - 1} overlap the "
@@ -194,10 +188,6 @@ class ChunkDataset:
 
 
 # --- 3. Training ------------------------------------------------------------------------------
-
-class TrainingFailed(RuntimeError):
-    """A run that started correctly but cannot go on (a non-finite loss): exit code 1."""
-
 
 def lr_at(step: int, tcfg: TrainConfig) -> float:
     """Linear warm-up, then cosine decay from lr to lr/10."""
@@ -293,7 +283,7 @@ def save_checkpoint(policy, tcfg, opt, sampler, step, history, out, train_s=0.0)
     """OUT/checkpoint.pt: the weights and config (what --eval-only and LiraPolicy.load read),
     and the state --resume continues (optimizer, sampler and torch RNG, step, loss history, the
     seconds its steps took)."""
-    save_atomic({"format": getattr(policy, "FORMAT", lira.CHECKPOINT_FORMAT),
+    plumbing.save_atomic({"format": getattr(policy, "FORMAT", lira.CHECKPOINT_FORMAT),
                  "config": asdict(policy.cfg), "state_dict": policy.state_dict(),
                  "train_config": asdict(tcfg), "optimizer": opt.state_dict(), "step": step,
                  "sampler_state": sampler.get_state(), "torch_rng": torch.get_rng_state(),
@@ -333,6 +323,8 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
     """The pretrained VLM that --vlm cached reads (OUT/vlm.pt of pretrain.py), refused in one
     line if its config differs from cfg in a VLM_FIELDS field."""
     path = tcfg.vlm_checkpoint.replace("{layers}", str(cfg.layers))
+    if tcfg.vlm_checkpoint == TrainConfig.vlm_checkpoint:  # the committed one, from any folder
+        path = os.path.join(plumbing.REPO, path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"--vlm-checkpoint {path}: no such file; python pretrain.py "
                                 f"--layers {cfg.layers} writes one (then --vlm-checkpoint runs/vlm-"
@@ -463,13 +455,13 @@ def evaluate_checkpoint(tcfg: TrainConfig, opts: RunOptions, tag: str = "") -> d
     if tcfg.n_action_steps > policy.cfg.chunk:
         raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the "
                          f"checkpoint's chunk length H = {policy.cfg.chunk}")
-    tcfg, device = replace(tcfg, out=eval_folder(tcfg, tag)), pick_device(tcfg.device)
+    tcfg, device = replace(tcfg, out=eval_folder(tcfg, tag)), plumbing.pick_device(tcfg.device)
     m = {"routing": policy.cfg.routing, "radius": policy.cfg.radius,
          "checkpoint": opts.eval_only, "parameters": lira.count_parameters(policy),
-         "versions": versions(), "train_steps": int(payload.get("step", 0))}
-    with claim_folder(tcfg.out):
+         "versions": plumbing.versions(), "train_steps": int(payload.get("step", 0))}
+    with plumbing.claim_folder(tcfg.out):
         m.update(evaluate_and_report(policy.to(device), policy.cfg, tcfg, opts, device, {}))
-        write_json(m, os.path.join(tcfg.out, "metrics.json"))
+        plumbing.write_json(m, os.path.join(tcfg.out, "metrics.json"))
     log(f"[eval] results in {tcfg.out}")
     return m
 
@@ -489,8 +481,8 @@ class RunOptions:
 def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> dict:
     """Demos -> training (continued with opts.resume) -> evaluation, artifacts in tcfg.out,
     which no other run may use meanwhile. Returns metrics."""
-    with claim_folder(tcfg.out):
-        device, resume, t0 = pick_device(tcfg.device), None, time.perf_counter()
+    with plumbing.claim_folder(tcfg.out):
+        device, resume, t0 = plumbing.pick_device(tcfg.device), None, time.perf_counter()
         if opts.resume is not None:
             policy, resume = load_resume(opts.resume or os.path.join(tcfg.out, "checkpoint.pt"),
                                          cfg, tcfg, opts.finished_ok)
@@ -518,11 +510,11 @@ def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> dict:
         metrics = {"routing": cfg.routing, "radius": cfg.radius, "vlm": tcfg.vlm,
                    "parameters": n_params, "trained_parameters": n_train,
                    "train_steps": tcfg.steps, "config": asdict(cfg),
-                   "train_config": asdict(tcfg), "versions": versions(),
+                   "train_config": asdict(tcfg), "versions": plumbing.versions(),
                    "demo_cache": demos["cache"]}
-        write_loss_curve(history, tcfg.out)
+        plumbing.write_loss_curve(history, tcfg.out)
         metrics.update(evaluate_and_report(policy, cfg, tcfg, opts, device, phases))
-        write_json(metrics, os.path.join(tcfg.out, "metrics.json"))
+        plumbing.write_json(metrics, os.path.join(tcfg.out, "metrics.json"))
     return metrics
 
 
@@ -578,22 +570,33 @@ def mode_rules(a) -> list:
              "--vlm scratch trains a new VLM, its LIRA Queries with it")]
 
 
-def build_parser() -> Parser:
-    p = Parser(prog="train.py", description="\n\n".join(__doc__.split("\n\n")[:2]),
+def build_parser() -> plumbing.Parser:
+    p = plumbing.Parser(prog="train.py", description="\n\n".join(__doc__.split("\n\n")[:2]),
                formatter_class=argparse.RawDescriptionHelpFormatter, allow_abbrev=False,
-               usage="%(prog)s [FLAGS]: the flags below, each optional")
-    add_flags(p, FLAGS, MODE_FLAGS, (LiraConfig.tiny(), TrainConfig.tiny()))
+               usage="%(prog)s [-h] [--FLAG VALUE ...]")
+    plumbing.add_flags(p, FLAGS, MODE_FLAGS, (LiraConfig.tiny(), TrainConfig.tiny()))
     return p
 
 
 def parse(args):
-    """(cfg, tcfg, opts) from the parsed flags, or ValueError (exit 2) saying what to change."""
-    refuse_ignored(args, mode_rules(args))
+    """(cfg, tcfg, opts) from the parsed flags, or ValueError (exit 2) naming the flag to change."""
+    try:
+        return parse_flags(args)
+    except ValueError as e:
+        raise plumbing.flag_error(e, args) from None
+
+
+def parse_flags(args):
+    plumbing.refuse_ignored(args, mode_rules(args))
     if args.eval_only and not os.path.isfile(args.eval_only):
         raise FileNotFoundError(f"--eval-only {args.eval_only}: no such checkpoint file")
-    cfg, tcfg = configs_from_args(args)
+    resume = args.resume or os.path.join(args.out or TrainConfig.out, "checkpoint.pt")
+    if args.resume is not None and not os.path.isfile(resume):  # checked before any lock
+        raise FileNotFoundError(f"--resume{' ' * bool(args.resume)}{args.resume}: no "
+                                f"checkpoint {resume} to continue")
+    cfg, tcfg = plumbing.configs_from_args(args, (LiraConfig.tiny(), TrainConfig.tiny()))
     opts = RunOptions(args.eval_only or "", args.resume)
-    check_machine(tcfg, cache=not opts.eval_only)
+    plumbing.check_machine(tcfg, cache=not opts.eval_only)
     if not opts.eval_only:  # an evaluation takes its model from the checkpoint
         check_run(cfg, tcfg)
     return cfg, tcfg, opts
@@ -625,252 +628,14 @@ def interrupted_state(out: str, eval_only: bool) -> str:
 
 
 def main(argv=None) -> int:
-    code_commit()  # the code this run is made of, before anything can change it
+    plumbing.code_commit()  # the code this run is made of, before anything can change it
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help (0), or a flag argparse refused (2, said in one line)
         return e.code
     out = args.out or TrainConfig.tiny().out
-    return exit_code("train.py", lambda: run(*parse(args)),
+    return plumbing.exit_code("train.py", lambda: run(*parse(args)),
                      lambda: interrupted_state(out, bool(args.eval_only)))
-
-
-# --- The plumbing train.py, pretrain.py and study.py share: config checks, flags, exit codes,
-# --- progress lines, locks, atomic writes, what a result was made by --------------------------
-
-def check_ranges(config):
-    """ValueError naming the first field of config whose type or range (_opt) is wrong."""
-    for f in fields(config):
-        v, low = getattr(config, f.name), f.metadata["low"]
-        if f.type == "int" and (isinstance(v, bool) or not isinstance(v, int)):
-            raise ValueError(f"{f.name}={v!r}: expected an integer")
-        if f.type == "float" and (isinstance(v, bool) or not isinstance(v, (int, float))
-                                  or not math.isfinite(v)):
-            raise ValueError(f"{f.name}={v!r}: expected a finite number")
-        high = f.metadata["high"]() if callable(f.metadata["high"]) else f.metadata["high"]
-        if (low is not None and v < low) or (high is not None and v > high):
-            raise ValueError(f"{f.name}={v}: expected a number in [{low}, {high}]"
-                             if high is not None else f"{f.name}={v}: expected >= {low}")
-
-
-def show(value) -> str:
-    """A value as a command line spells it."""
-    if isinstance(value, tuple):
-        return " ".join(map(str, value)) or "none"
-    return "''" if value == "" else str(value)
-
-
-class Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (exit 2), and --set NAME=VALUE for the config fields
-    without a flag of their own: parsed by the type of the field's default, then set on the
-    namespace as if it had a flag (an unset field stays None: the preset's value)."""
-    settable: dict = {}
-
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-    def parse_args(self, args=None, namespace=None):
-        ns = super().parse_args(args, namespace)
-        for item in ns.__dict__.pop("set", None) or ():
-            name, _, text = item.partition("=")
-            if name not in self.settable:
-                self.error(f"--set {item}: expected NAME=VALUE, NAME one of "
-                           f"{' '.join(self.settable)} (the others have their own flags)")
-            default = self.settable[name]
-            try:
-                if isinstance(default, bool):
-                    value = {"true": True, "false": False}[text.lower()]
-                elif isinstance(default, tuple):
-                    value = () if text == "none" else tuple(int(t) for t in text.split(","))
-                else:
-                    value = type(default)(text)
-            except (KeyError, ValueError):
-                self.error(f"--set {item}: expected a {type(default).__name__} value, e.g. "
-                           f"{name}={show(default).replace(' ', ',')}")
-            setattr(ns, name, value)
-        return ns
-
-
-def add_flags(parser: Parser, groups: list, mode_flags: dict, presets: tuple, skip=()):
-    """A flag for each name of groups [(title, names)]: a mode flag, or a field of the preset
-    dataclasses (underscores -> dashes; help from the field's metadata, with the value it has
-    in the preset); an unset flag parses to None. Every other field: --set NAME=VALUE."""
-    values = {f.name: (f, getattr(p, f.name)) for p in presets for f in fields(p)}
-    for title, names in groups:
-        group = parser.add_argument_group(title)
-        for name in names:
-            flag = "--" + name.replace("_", "-")
-            if name in mode_flags:
-                group.add_argument(flag, dest=name, **mode_flags[name])
-                continue
-            f, value = values[name]
-            text = f"{f.metadata['help']} (default {show(value)})".replace("%", "%%")
-            if isinstance(value, bool):
-                group.add_argument(flag, action=argparse.BooleanOptionalAction, help=text)
-            else:
-                group.add_argument(flag, type=type(value), metavar=type(value).__name__.upper(),
-                                   help=text)
-    own = {n for _, names in groups for n in names}
-    parser.settable = {n: v for n, (_, v) in values.items() if n not in own and n not in skip}
-    parser.add_argument_group("every other field").add_argument(
-        "--set", action="append", metavar="NAME=VALUE", help="set a config field without a "
-        "flag of its own (repeatable; a tuple as 16,32 or none), each by default: " + ", ".join(
-            f"{n}={show(v).replace(' ', ',')}" for n, v in parser.settable.items()))
-
-
-def refuse_ignored(args, rules: list):
-    """ValueError naming the flags given that the first rule which holds says are not read."""
-    given = {k for k, v in vars(args).items() if v is not None and v is not False}
-    for holds, unread, why in rules:
-        if holds and given & set(unread):
-            flags = " ".join("--" + k.replace("_", "-") for k in sorted(given & set(unread)))
-            raise ValueError(f"{flags} would be ignored: {why}")
-
-
-def configs_from_args(args, presets: tuple = None):
-    """(LiraConfig, TrainConfig): the presets (default the tiny ones) with the flags given."""
-    return tuple(replace(p, **{f.name: getattr(args, f.name) for f in fields(p)
-                               if getattr(args, f.name, None) is not None})
-                 for p in presets or (LiraConfig.tiny(), TrainConfig.tiny()))
-
-
-def pick_device(name: str):
-    if name != "auto":
-        return torch.device(name)
-    if torch.cuda.is_available():
-        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-    mps = getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()
-    return torch.device("mps" if mps else "cpu")
-
-
-def check_machine(tcfg: TrainConfig, cache: bool = True):
-    """Refuse, before any work, a device this machine lacks and an --out (and with cache a
-    --cache) that cannot be created or written."""
-    cuda = [f"cuda:{k}" for k in range(torch.cuda.device_count())]
-    mps = getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()
-    here = ["auto", "cpu", *(["cuda", *cuda] if cuda else []), *(["mps"] if mps else [])]
-    if tcfg.device not in here:
-        raise ValueError(f"device={tcfg.device!r}: expected one of {', '.join(here)} here")
-    for flag, path in [("--out", tcfg.out)] + [("--cache", tcfg.cache)] * cache:
-        probe = os.path.abspath(path)
-        while not os.path.exists(probe):
-            probe = os.path.dirname(probe)
-        if not os.path.isdir(probe):
-            raise NotADirectoryError(f"{flag} {path}: {probe} is a file, expected a directory")
-        if not os.access(probe, os.W_OK):
-            raise ValueError(f"{flag} {path}: {probe} is not writable")
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM (a scheduler, `timeout`, `kill`): handled as Ctrl-C is, with exit code 143."""
-
-
-def _terminate(signum, frame):
-    raise Terminated()
-
-
-def exit_code(prog: str, work, interrupted) -> int:
-    """work()'s exit code: 0 done; 1 the run failed (a non-finite loss, a write that failed);
-    2 bad input, refused before any expensive work; 130 Ctrl-C and 143 SIGTERM, finished work
-    kept, and interrupted() says what is left. Every failure is one line on stderr."""
-    previous = signal.signal(signal.SIGTERM, _terminate)
-    try:
-        return work()
-    except (ValueError, FileNotFoundError, NotADirectoryError, FileExistsError) as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 2
-    except TrainingFailed as e:
-        print(f"{prog}: failed: {e}", file=sys.stderr)
-        return 1
-    except OSError as e:  # a full disk, a folder removed mid-run, ...
-        full = "; the disk is full: free some space" if e.errno == errno.ENOSPC else ""
-        what = e.strerror if e.errno else str(e)
-        where = f" ({e.filename})" if e.filename else ""
-        print(f"{prog}: failed: {what}{where}{full}; {interrupted()}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt as e:
-        word, code = ("terminated", 143) if isinstance(e, Terminated) else ("interrupted", 130)
-        print(f"\n{prog}: {word}; {interrupted()}", file=sys.stderr)
-        return code
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def log(msg: str):
-    print(msg, flush=True)
-
-
-class Progress:
-    """Prints 'phase k/n ... ETA' at most every `every` seconds (and at the end)."""
-
-    def __init__(self, phase: str, total: int, every: float):
-        self.phase, self.total, self.every = phase, total, every
-        self.t0 = self.last = time.perf_counter()
-
-    def __call__(self, done: int, total: int = None, extra: str = ""):
-        total, now = total or self.total, time.perf_counter()
-        if now - self.last < self.every and done < total:
-            return
-        self.last, rate = now, done / max(now - self.t0, 1e-9)
-        eta = (total - done) / rate if rate > 0 else float("nan")
-        log(f"[{self.phase}] {done}/{total} {extra} elapsed {now - self.t0:.0f}s ETA {eta:.0f}s")
-
-
-@contextlib.contextmanager
-def claim_folder(path: str):
-    """Hold an OS lock on path/.lock while a run writes into path: a second run into it is
-    refused; the lock dies with its process, however it ends."""
-    os.makedirs(path, exist_ok=True)
-    lock = sim.try_lock(os.path.join(path, ".lock"))
-    if lock is None:
-        raise ValueError(f"--out {path} is in use by another lira run: wait for it to finish "
-                         f"or choose another --out")
-    try:
-        yield
-    finally:
-        lock.release()
-
-
-def save_atomic(payload: dict, path: str):
-    """torch.save through sim.write_atomic: a temp file, then a rename (a crash loses nothing)."""
-    sim.write_atomic(path, lambda tmp: torch.save(payload, tmp), "the checkpoint")
-
-
-def write_json(obj, path):
-    """JSON through sim.write_atomic (NaN is not JSON: it fails loudly, before any write)."""
-    text = json.dumps(obj, indent=1, allow_nan=False)
-
-    def write(tmp):
-        with open(tmp, "w") as f:
-            f.write(text)
-    sim.write_atomic(path, write, "the results")
-
-
-def write_loss_curve(history, out: str):
-    """loss.csv: every step's loss and learning rate."""
-    with open(os.path.join(out, "loss.csv"), "w", newline="") as f:
-        csv.writer(f).writerows([("step", "loss", "lr"), *history])
-
-
-@functools.lru_cache(maxsize=None)
-def code_commit() -> str:
-    """The git commit of this checkout ("+dirty" with uncommitted changes to tracked files),
-    or "unknown" outside a git checkout: what a run's results were produced by. Read once, when
-    main() starts, so that a commit made while the run goes on is not taken for its code."""
-    try:
-        head = subprocess.run(["git", "describe", "--always", "--abbrev=40", "--dirty=+dirty",
-                               "--exclude=*"], cwd=os.path.dirname(os.path.abspath(__file__)),
-                              capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return head.stdout.strip() if head.returncode == 0 else "unknown"
-
-
-def versions() -> dict:
-    import mujoco
-    return {"commit": code_commit(), "python": platform.python_version(),
-            "torch": torch.__version__, "mujoco": mujoco.__version__, "numpy": np.__version__,
-            "platform": platform.platform()}
 
 
 if __name__ == "__main__":

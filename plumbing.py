@@ -1,0 +1,308 @@
+"""plumbing.py: what train.py, pretrain.py and study.py share, none of it the method: config
+range checks, the flag generator and --set, one-line errors and exit codes, signals, progress
+lines, run-folder locks, atomic writes, and what a result was made by (the code commit,
+versions). It imports sim (its locks and atomic file writes) and torch, never lira or train.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import errno
+import functools
+import json
+import math
+import os
+import platform
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import fields, replace
+
+import numpy as np
+import torch
+
+import sim
+
+REPO = os.path.dirname(os.path.abspath(__file__))  # where the committed files (docs/) live
+
+
+class TrainingFailed(RuntimeError):
+    """A run that started correctly but cannot go on (a non-finite loss): exit code 1."""
+
+
+def check_ranges(config):
+    """ValueError naming the first field of config whose type, range or value (its metadata:
+    low, high, choices) is wrong, as "name=value: expected ..." (flag_error names the flag)."""
+    for f in fields(config):
+        v, low, choices = getattr(config, f.name), f.metadata["low"], f.metadata.get("choices")
+        kind = {"int": "an integer", "float": "a number"}.get(f.type)
+        if f.type == "int" and (isinstance(v, bool) or not isinstance(v, int)):
+            raise ValueError(f"{f.name}={v!r}: expected an integer")
+        if f.type == "float" and (isinstance(v, bool) or not isinstance(v, (int, float))
+                                  or not math.isfinite(v)):
+            raise ValueError(f"{f.name}={v!r}: expected a finite number")
+        if choices and v not in choices:
+            raise ValueError(f"{f.name}={v!r}: expected one of {', '.join(choices)}")
+        high = f.metadata["high"]() if callable(f.metadata["high"]) else f.metadata["high"]
+        if (low is not None and v < low) or (high is not None and v > high):
+            raise ValueError(f"{f.name}={v}: expected {kind} in [{low}, {high}]"
+                             if high is not None else f"{f.name}={v}: expected {kind} >= {low}")
+
+
+def flag_error(e: ValueError, args) -> ValueError:
+    """A config's "name=value: ..." message as the command line spells it: "--name value: ..."
+    for a field with a flag of its own, "--set name=value: ..." for the others."""
+    head, sep, rest = str(e).partition(": ")
+    name, eq, value = head.partition("=")
+    if not (sep and eq and name.isidentifier()):
+        return e
+    value = value.strip("'")
+    own = name in vars(args) and name not in getattr(args, "_settable", ())
+    return ValueError((f"--{name.replace('_', '-')} {value}" if own else f"--set {name}={value}")
+                      + ": " + rest)
+
+
+def show(value) -> str:
+    """A value as a command line spells it."""
+    if isinstance(value, tuple):
+        return " ".join(map(str, value)) or "none"
+    return "''" if value == "" else str(value)
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit 2), and --set NAME=VALUE for the config fields
+    without a flag of their own: parsed by the type of the field's default, then set on the
+    namespace as if it had a flag (an unset field stays None: the preset's value)."""
+    settable: dict = {}
+
+    def error(self, message):
+        """argparse's refusals in the configs' phrasing: "--flag value: expected ..."."""
+        m = re.fullmatch(r"argument (\S+): invalid choice: '(.*)' \(choose from (.*)\)", message)
+        if m:
+            message = f"{m[1]} {m[2]}: expected one of {m[3].replace(chr(39), '')}"
+        m = re.fullmatch(r"argument (\S+): invalid (int|float) value: '(.*)'", message)
+        if m:
+            message = f"{m[1]} {m[3]}: expected {'an integer' if m[2] == 'int' else 'a number'}"
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+    def parse_args(self, args=None, namespace=None):
+        ns = super().parse_args(args, namespace)
+        for item in ns.__dict__.pop("set", None) or ():
+            name, _, text = item.partition("=")
+            if name not in self.settable:
+                self.error(f"--set {item}: expected NAME=VALUE, NAME one of "
+                           f"{' '.join(self.settable)} (the others have their own flags)")
+            default = self.settable[name]
+            try:
+                if isinstance(default, bool):
+                    value = {"true": True, "false": False}[text.lower()]
+                elif isinstance(default, tuple):
+                    value = () if text == "none" else tuple(int(t) for t in text.split(","))
+                else:
+                    value = type(default)(text)
+            except (KeyError, ValueError):
+                kind = {bool: "true or false", int: "an integer", float: "a number",
+                        tuple: "integers as 16,32, or none"}.get(type(default), "a string")
+                self.error(f"--set {item}: expected {kind}, e.g. "
+                           f"{name}={show(default).replace(' ', ',')}")
+            setattr(ns, name, value)
+        ns._settable = tuple(self.settable)  # flag_error: these fields are set with --set
+        return ns
+
+
+def add_flags(parser: Parser, groups: list, mode_flags: dict, presets: tuple, skip=()):
+    """A flag for each name of groups [(title, names)]: a mode flag, or a field of the preset
+    dataclasses (underscores -> dashes; help from the field's metadata, with the value it has
+    in the preset); an unset flag parses to None. Every other field: --set NAME=VALUE."""
+    values = {f.name: (f, getattr(p, f.name)) for p in presets for f in fields(p)}
+    for title, names in groups:
+        group = parser.add_argument_group(title)
+        for name in names:
+            flag = "--" + name.replace("_", "-")
+            if name in mode_flags:
+                group.add_argument(flag, dest=name, **mode_flags[name])
+                continue
+            f, value = values[name]
+            text = f"{f.metadata['help']} (default {show(value)})".replace("%", "%%")
+            if isinstance(value, bool):
+                group.add_argument(flag, action=argparse.BooleanOptionalAction, help=text)
+            elif f.metadata.get("choices"):
+                group.add_argument(flag, choices=f.metadata["choices"], help=text)
+            else:
+                group.add_argument(flag, type=type(value), metavar=type(value).__name__.upper(),
+                                   help=text)
+    own = {n for _, names in groups for n in names}
+    parser.settable = {n: v for n, (_, v) in values.items() if n not in own and n not in skip}
+    parser.add_argument_group("every other field").add_argument(
+        "--set", action="append", metavar="NAME=VALUE", help="set a config field without a "
+        "flag of its own (repeatable; a tuple as 16,32 or none), each by default: " + ", ".join(
+            f"{n}={show(v).replace(' ', ',')}" for n, v in parser.settable.items()))
+
+
+def refuse_ignored(args, rules: list):
+    """ValueError naming the flags given that the first rule which holds says are not read."""
+    given = {k for k, v in vars(args).items() if v is not None and v is not False
+             and not k.startswith("_")}
+    for holds, unread, why in rules:
+        if holds and given & set(unread):
+            flags = " ".join("--" + k.replace("_", "-") for k in sorted(given & set(unread)))
+            raise ValueError(f"{flags} would be ignored: {why}")
+
+
+def configs_from_args(args, presets: tuple):
+    """The preset dataclasses (e.g. LiraConfig.tiny(), TrainConfig.tiny()) with the flags given;
+    a value a config refuses is reported by its flag (flag_error)."""
+    try:
+        return tuple(replace(p, **{f.name: getattr(args, f.name) for f in fields(p)
+                                   if getattr(args, f.name, None) is not None})
+                     for p in presets)
+    except ValueError as e:
+        raise flag_error(e, args) from None
+
+
+def pick_device(name: str):
+    if name != "auto":
+        return torch.device(name)
+    if torch.cuda.is_available():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    mps = getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()
+    return torch.device("mps" if mps else "cpu")
+
+
+def check_machine(tcfg, cache: bool = True):
+    """Refuse, before any work, a device this machine lacks and an --out (and with cache a
+    --cache) that cannot be created or written."""
+    cuda = [f"cuda:{k}" for k in range(torch.cuda.device_count())]
+    mps = getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()
+    here = ["auto", "cpu", *(["cuda", *cuda] if cuda else []), *(["mps"] if mps else [])]
+    if tcfg.device not in here:
+        raise ValueError(f"device={tcfg.device!r}: expected one of {', '.join(here)} here")
+    for flag, path in [("--out", tcfg.out)] + [("--cache", tcfg.cache)] * cache:
+        probe = os.path.abspath(path)
+        while not os.path.exists(probe):
+            probe = os.path.dirname(probe)
+        if not os.path.isdir(probe):
+            raise NotADirectoryError(f"{flag} {path}: {probe} is a file, expected a directory")
+        if not os.access(probe, os.W_OK):
+            raise ValueError(f"{flag} {path}: {probe} is not writable")
+        try:  # what the OS refuses that os.access allows (/proc, a read-only mount)
+            os.rmdir(tempfile.mkdtemp(dir=probe, prefix=".lira-probe-"))
+        except OSError as e:
+            raise ValueError(f"{flag} {path}: cannot create a folder in {probe} "
+                             f"({e.strerror or e})") from None
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (a scheduler, `timeout`, `kill`): handled as Ctrl-C is, with exit code 143."""
+
+
+def _terminate(signum, frame):
+    raise Terminated()
+
+
+def exit_code(prog: str, work, interrupted) -> int:
+    """work()'s exit code: 0 done; 1 the run failed (a non-finite loss, a write that failed);
+    2 bad input, refused before any expensive work; 130 Ctrl-C and 143 SIGTERM, finished work
+    kept, and interrupted() says what is left. Every failure is one line on stderr."""
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        return work()
+    except (ValueError, FileNotFoundError, NotADirectoryError, FileExistsError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except TrainingFailed as e:
+        print(f"{prog}: failed: {e}", file=sys.stderr)
+        return 1
+    except OSError as e:  # a full disk, a folder removed mid-run, ...
+        full = "; the disk is full: free some space" if e.errno == errno.ENOSPC else ""
+        what = e.strerror if e.errno else str(e)
+        where = f" ({e.filename})" if e.filename else ""
+        print(f"{prog}: failed: {what}{where}{full}; {interrupted()}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt as e:
+        word, code = ("terminated", 143) if isinstance(e, Terminated) else ("interrupted", 130)
+        print(f"\n{prog}: {word}; {interrupted()}", file=sys.stderr)
+        return code
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def log(msg: str):
+    print(msg, flush=True)
+
+
+class Progress:
+    """Prints 'phase k/n ... ETA' at most every `every` seconds (and at the end)."""
+
+    def __init__(self, phase: str, total: int, every: float):
+        self.phase, self.total, self.every = phase, total, every
+        self.t0 = self.last = time.perf_counter()
+
+    def __call__(self, done: int, total: int = None, extra: str = ""):
+        total, now = total or self.total, time.perf_counter()
+        if now - self.last < self.every and done < total:
+            return
+        self.last, rate = now, done / max(now - self.t0, 1e-9)
+        eta = (total - done) / rate if rate > 0 else float("nan")
+        log(f"[{self.phase}] {done}/{total} {extra} elapsed {now - self.t0:.0f}s ETA {eta:.0f}s")
+
+
+@contextlib.contextmanager
+def claim_folder(path: str):
+    """Hold an OS lock on path/.lock while a run writes into path: a second run into it is
+    refused; the lock dies with its process, however it ends."""
+    os.makedirs(path, exist_ok=True)
+    lock = sim.try_lock(os.path.join(path, ".lock"))
+    if lock is None:
+        raise ValueError(f"--out {path} is in use by another lira run: wait for it to finish "
+                         f"or choose another --out")
+    try:
+        yield
+    finally:
+        lock.release()
+
+
+def save_atomic(payload: dict, path: str):
+    """torch.save through sim.write_atomic: a temp file, then a rename (a crash loses nothing)."""
+    sim.write_atomic(path, lambda tmp: torch.save(payload, tmp), "the checkpoint")
+
+
+def write_json(obj, path):
+    """JSON through sim.write_atomic (NaN is not JSON: it fails loudly, before any write)."""
+    text = json.dumps(obj, indent=1, allow_nan=False)
+
+    def write(tmp):
+        with open(tmp, "w") as f:
+            f.write(text)
+    sim.write_atomic(path, write, "the results")
+
+
+def write_loss_curve(history, out: str):
+    """loss.csv: every step's loss and learning rate."""
+    with open(os.path.join(out, "loss.csv"), "w", newline="") as f:
+        csv.writer(f).writerows([("step", "loss", "lr"), *history])
+
+
+@functools.lru_cache(maxsize=None)
+def code_commit() -> str:
+    """The git commit of this checkout ("+dirty" with uncommitted changes to tracked files),
+    or "unknown" outside a git checkout: what a run's results were produced by. Read once, when
+    main() starts, so that a commit made while the run goes on is not taken for its code."""
+    try:
+        head = subprocess.run(["git", "describe", "--always", "--abbrev=40", "--dirty=+dirty",
+                               "--exclude=*"], cwd=os.path.dirname(os.path.abspath(__file__)),
+                              capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head.stdout.strip() if head.returncode == 0 else "unknown"
+
+
+def versions() -> dict:
+    import mujoco
+    return {"commit": code_commit(), "python": platform.python_version(),
+            "torch": torch.__version__, "mujoco": mujoco.__version__, "numpy": np.__version__,
+            "platform": platform.platform()}
