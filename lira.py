@@ -20,7 +20,11 @@ Symbols (used in every shape comment):
     M  LIRA Query tokens         N  task tokens (image patches + keypoints + words)
     H  action chunk length       A  action dim          P  proprio dim
     D  VLM width                 d  decoder width       W  routed layers |W_r(i)|
-    S  sequence length           T^(i) (B, N, D), R (B, L, M, D): the features above
+    S  sequence length (tokens)  px image side          C  channels    heads, hs  heads, head size
+
+Tiny preset (L = 4, M = 8, D = 64): R (B, 4, 8, 64) -> PFB 1 reads layers [0, 1, 2] -> R~^(1)
+(B, 24, 64). LIRA differs from VLA-Adapter in one line, ActionDecoder.forward's route_window
+call (one-to-one's r = 0 returns layer i's M queries alone).
 
 Index convention: the paper indexes layers 1..L, the code 0..L-1: PFB i reads VLM layer i, HF's
 ``hidden_states[i + 1]`` (0 is the embedding output). route_window, gather_queries and
@@ -95,7 +99,8 @@ class LiraConfig:
             raise ValueError(f"stem_channels={c!r}: expected positive integers, e.g. (16, 32)")
         self.stem_channels = c = tuple(c)
         for f in fields(self):
-            v, allowed, lo = getattr(self, f.name), f.metadata["choices"], int(f.name not in ZERO_OK)
+            v, allowed = getattr(self, f.name), f.metadata["choices"]
+            lo = int(f.name not in ZERO_OK)
             if allowed and v not in allowed:
                 raise ValueError(f"{f.name}={v!r}: expected one of {', '.join(allowed)}")
             if f.type == "int" and (type(v) is not int or v < lo):
@@ -116,8 +121,10 @@ class LiraConfig:
 
     @classmethod
     def paper_sized(cls, **overrides) -> LiraConfig:
-        """M=64, r=1 (Sec. 4.1); Qwen2.5-0.5B's D, L, heads, MLP; VLA-Adapter's H, A, P, 224 px in
-        14 px patches, 8 decoder heads, no FiLM; ours d, FFN, 32 words (docs/vla-adapter.md)."""
+        """M=64, r=1 (Sec. 4.1); Qwen2.5-0.5B's D, L, heads, MLP width; VLA-Adapter's H, A, P,
+        224 px in 14 px patches, 8 decoder heads, no FiLM; ours d, FFN, 32 words
+        (docs/vla-adapter.md). VLM layers of 286.6 M parameters, not Qwen's 357.9 M: a GELU MLP
+        (-4.4 M a layer against SwiGLU), full multi-head k, v (+1.4 M against 2 of 14 heads)."""
         sizes = dict(image_size=224, patch_size=14, stem_channels=(), keypoints=0, film=False,
                      words_first=False, max_words=32, width=896, layers=24, heads=14, queries=64,
                      mlp_hidden=4864, chunk=8, action_dim=7, proprio_dim=8, decoder_width=512,
@@ -130,7 +137,9 @@ class LiraConfig:
 
 # --- Sec. 3.1: the depth-aligned interface: LIRA Query tokens, T^(l) and R^(l) ----------------
 class LiraQuery(nn.Module):
-    """M learnable LIRA Query tokens appended to the VLM input (Sec. 3.1)."""
+    """M learnable LIRA Query tokens appended to the VLM input (Sec. 3.1). The paper trains them
+    (and the VLM, LoRA) by the action loss; train.py's --lira-queries frozen (default) keeps
+    pretrain.py's, tuned and fresh train them by Eq. 3 (TinyVLM.query_features)."""
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.tokens = nn.Parameter(torch.randn(cfg.queries, cfg.width) * 0.02)
@@ -295,7 +304,7 @@ class ActionDecoder(nn.Module):
         e_p = self.proprio(proprio)[:, None]  # (B, 1, D)
         x = self.action_queries.expand(proprio.shape[0], -1, -1)  # (B, H, d)
         for i, (block, (centre, r)) in enumerate(zip(self.blocks, self.windows)):
-            routed = route_window(query_feats, centre, r)  # (B, W*M, D): Eq. 1
+            routed = route_window(query_feats, centre, r)  # (B, W*M, D): Eq. 1, LIRA's line
             cond = torch.cat([routed, e_p], dim=1)  # (B, W*M+1, D)
             x = block(x, task_feats[i], cond, task_valid)  # Eq. 2
         return self.head(self.ln_out(x))  # (B, H, d) -> (B, H, A)
@@ -354,10 +363,9 @@ class LiraPolicy(nn.Module):
         return [t for t, _ in split], query_feats, task_valid, keypoints
 
     def chunk(self, batch):
-        """The normalised chunk (B, H, A) and the features it is decoded from. train.py's cache
-        gives them as batch "task_hidden" (B, L+1, N, D), the task tokens entering each layer
-        and leaving the last, and "task_valid"; with "query_feats" R (B, L, M, D) too when the
-        LIRA Queries are frozen, else R comes from TinyVLM.query_features over the cache."""
+        """The normalised chunk (B, H, A) and its features. train.py's cache gives "task_hidden"
+        (B, L+1, N, D), the task tokens entering each layer and leaving the last, "task_valid",
+        and R as "query_feats" (B, L, M, D) if the queries are frozen, else query_features."""
         if "task_hidden" in batch:
             hidden, task_valid = batch["task_hidden"], batch["task_valid"]  # (B, L+1, N, D)
             query_feats = batch.get("query_feats")
@@ -416,7 +424,7 @@ class LiraPolicy(nn.Module):
 def observation_batch(observations: Sequence[dict], device="cpu") -> dict:
     """Env observations (dicts of numpy arrays and an instruction) as one batch."""
     batch = {k: torch.from_numpy(np.stack([o[k] for o in observations])).to(device)
-             for k in ("agentview", "wrist", "proprio")}  # (B, S, S, 3) uint8 each; (B, P)
+             for k in ("agentview", "wrist", "proprio")}  # (B, px, px, 3) uint8 each; (B, P)
     return {**batch, "instruction": [o["instruction"] for o in observations]}
 
 
@@ -449,22 +457,21 @@ class SelfAttention(nn.Module):
         super().__init__()
         self.heads, self.qkv, self.proj = heads, nn.Linear(dim, 3 * dim), nn.Linear(dim, dim)
 
+    def split(self, t):  # (B, S, C) -> (B, heads, S, hs)
+        return t.view(*t.shape[:2], self.heads, -1).transpose(1, 2)
+
     def forward(self, x, mask=None, prefix_kv=None):
-        """x (B, S, C); prefix_kv: the (k, v) of earlier tokens (B, heads, N, hs), keys before
-        x's own (TinyVLM.query_features); mask (B, 1, S, N+S) then."""
-        B, S, C = x.shape
-        q, k, v = (t.view(B, S, self.heads, C // self.heads).transpose(1, 2)
-                   for t in self.qkv(x).split(C, dim=2))  # (B, heads, S, hs) each
+        """x (B, S, C); prefix_kv: (k, v) (B, heads, N, hs) of N earlier tokens, keys before x's."""
+        q, k, v = map(self.split, self.qkv(x).chunk(3, dim=-1))  # (B, heads, S, hs) each
         if prefix_kv is not None:
             k, v = torch.cat([prefix_kv[0], k], 2), torch.cat([prefix_kv[1], v], 2)
-        return self.proj(attention(q, k, v, mask).transpose(1, 2).reshape(B, S, C))  # (B, S, C)
+        return self.proj(attention(q, k, v, mask).transpose(1, 2).flatten(2))  # (B, S, C)
 
     def kv(self, x):
-        """The keys and values of tokens x (B, N, C): (B, heads, N, hs) each."""
-        B, N, C = x.shape
-        kv = F.linear(x, self.qkv.weight[C:], self.qkv.bias[C:])  # (B, N, 2C), no queries
-        return tuple(t.view(B, N, self.heads, C // self.heads).transpose(1, 2)
-                     for t in kv.split(C, dim=2))
+        """The (k, v) of tokens x (B, N, C), (B, heads, N, hs) each: qkv without its queries."""
+        C = x.shape[-1]
+        kv = F.linear(x, self.qkv.weight[C:], self.qkv.bias[C:])  # (B, N, 2C)
+        return tuple(map(self.split, kv.chunk(2, dim=-1)))
 
 
 class VLMLayer(nn.Module):
@@ -529,10 +536,10 @@ class VisionEncoder(nn.Module):
 
 
 class TinyVLM(nn.Module):
-    """[cameras; words; LIRA Queries] -> L layers, causal with padded words masked as in Qwen2.5
-    (the queries, last, see everything), no final norm; words_first (ours): camera tokens see the
-    words. forward -> (L+1 hidden states (B, N+M, D), 0 = embeddings, as HF returns them;
-    task_valid (B, N), False at padded words; keypoints per camera)."""
+    """[words; agentview, wrist (grid^2 patches, then K keypoints, each); LIRA Queries]
+    (words_first, ours; else cameras first) -> L layers, causal, padded words masked as in
+    Qwen2.5, no final norm. forward -> (L+1 hidden states (B, N+M, D), 0 = embeddings, as HF
+    returns them; task_valid (B, N), False at padded words; keypoints per camera)."""
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.cfg = cfg
@@ -565,11 +572,9 @@ class TinyVLM(nn.Module):
         return tuple(hidden), task_valid, [kp for _, kp in cams]
 
     def query_features(self, task_inputs: torch.Tensor, task_valid: torch.Tensor):
-        """The LIRA Queries' path alone: R (B, L, M, D), equal to forward's, from the task
-        tokens' hidden states entering each layer, task_inputs (B, L, N, D). Exact because the
-        layers are causal and the queries come last: no task token ever sees a query, so the
-        task tokens' states do not depend on the queries and can be computed once per frame
-        (train.py's cache), while each step runs only the M queries through the L layers."""
+        """R (B, L, M, D), forward's, from the task tokens' states entering each layer,
+        task_inputs (B, L, N, D): causal layers, queries last, so no task token sees a query and
+        their states can be cached once per frame (train.py); the M queries alone run here."""
         B, L, N, _ = task_inputs.shape
         M = self.cfg.queries
         causal = torch.ones(M, M, dtype=torch.bool, device=task_inputs.device).tril()  # (M, M)

@@ -137,7 +137,7 @@ class QuestionSet:
     def batch(self, sample) -> dict:
         frames, questions = sample
         xy = np.stack([a for _, _, a in questions])  # (B, 2) m
-        return {"agentview": torch.from_numpy(self.d["agentview"][frames]),  # (B, S, S, 3)
+        return {"agentview": torch.from_numpy(self.d["agentview"][frames]),  # (B, px, px, 3)
                 "wrist": torch.from_numpy(self.d["wrist"][frames]),
                 "words": lira.tokenize([q for _, q, _ in questions], self.cfg.max_words),
                 "targets": torch.from_numpy(position_bins(xy)),  # (B, 2) bin ids

@@ -160,7 +160,7 @@ class ChunkDataset:
             t, r, valid = self.features
             out = {**out, "task_hidden": t[idx].float(), "task_valid": valid[idx]}  # (B, L+1, N, D)
             return out if r is None else {**out, "query_feats": r[idx].float()}  # (B, L, M, D)
-        return {**out, "agentview": torch.from_numpy(d["agentview"][idx]),  # (B, S, S, 3) uint8
+        return {**out, "agentview": torch.from_numpy(d["agentview"][idx]),  # (B, px, px, 3) uint8
                 "wrist": torch.from_numpy(d["wrist"][idx]),
                 "words": self.words[self.episode[idx]]}  # (B, max_words)
 
