@@ -2171,6 +2171,44 @@ def test_bad_flags_refused_before_any_demo(tmp_path, capsys, extra, needle):
     assert not (tmp_path / "bad").exists(), "the run folder was made before the check"
 
 
+def test_errors_name_the_flag_in_one_phrasing(tmp_path, capsys):
+    """An int field refused by LiraConfig and one refused by TrainConfig read alike; argparse
+    knows the fixed choices; the usage line is conventional."""
+    for flag, value in (("--layers", "0"), ("--steps", "-1")):
+        assert train.main(small_args(tmp_path, "bad", flag, value)) == 2
+        one_line_error(capsys, f"{flag} {value}: expected an integer >= 1")
+    parser = train.build_parser()
+    for flag, choices in (("--routing", tuple(lira.ROUTINGS)), ("--bridge", lira.BRIDGE_FORMS),
+                          ("--vlm", train.VLM_MODES), ("--lira-queries", train.QUERY_MODES)):
+        assert tuple(parser._option_string_actions[flag].choices) == choices, flag
+    assert parser.format_usage().startswith("usage: train.py [-h] [--FLAG VALUE ...]")
+
+
+def test_resume_of_a_missing_checkpoint_is_refused_before_the_folders_lock(tmp_path, capsys):
+    """--resume names its missing file even while another run holds --out's lock (the lock is
+    not even asked for)."""
+    (tmp_path / "busy").mkdir()
+    proc = hold_lock(tmp_path / "busy" / ".lock")
+    try:
+        assert train.main(small_args(tmp_path, "busy", "--resume", str(tmp_path / "no.pt"))) == 2
+        one_line_error(capsys, f"--resume {tmp_path / 'no.pt'}: no checkpoint")
+        assert train.main(small_args(tmp_path, "busy", "--resume")) == 2  # OUT/checkpoint.pt
+        one_line_error(capsys, "--resume: no checkpoint", "checkpoint.pt to continue")
+    finally:
+        proc.kill(), proc.wait()
+
+
+def test_the_committed_vlm_is_found_from_any_folder(tmp_path, monkeypatch):
+    """The default --vlm-checkpoint is the repository's docs/tinyvlm-L{layers}.pt, whatever the
+    working directory; a path given on the command line is the user's, relative to theirs."""
+    monkeypatch.chdir(tmp_path)
+    payload = train.vlm_payload(train.TrainConfig.tiny(), LiraConfig.tiny())
+    assert payload["path"] == os.path.join(ROOT, "docs", "tinyvlm-L4.pt")
+    with pytest.raises(FileNotFoundError, match="--vlm-checkpoint docs/tinyvlm-L4.pt: no such"):
+        train.vlm_payload(train.TrainConfig.tiny(vlm_checkpoint="docs/tinyvlm-L4.pt"),
+                          LiraConfig.tiny())
+
+
 def test_bad_output_paths_refused(tmp_path, capsys):
     afile = tmp_path / "afile"
     afile.write_text("keep me")
