@@ -251,11 +251,9 @@ class BridgeAttention(nn.Module):
 
     def keys(self, x, task, cond):
         """q (B, heads, H, hs), then the (k, v) of X, of [R~; E^p] and of T, (B, heads, S, hs)."""
-        def split(t):
-            B, S, C = t.shape
-            return t.view(B, S, self.heads, C // self.heads).transpose(1, 2)  # (B, heads, S, hs)
         kv = (self.kv_self(x), self.kv_query(self.ln_query(cond)), self.kv_task(self.ln_task(task)))
-        return split(self.q(x)), [tuple(split(t) for t in y.chunk(2, dim=-1)) for y in kv]
+        return split_heads(self.q(x), self.heads), [
+            tuple(split_heads(t, self.heads) for t in y.chunk(2, dim=-1)) for y in kv]
 
     def forward(self, x, task, cond, task_valid):
         # x (B, H, d); task T^(i) (B, N, D); cond [R~^(i); E^p] (B, W*M+1, D); task_valid (B, N)
@@ -367,11 +365,10 @@ class LiraPolicy(nn.Module):
         (B, L+1, N, D), the task tokens entering each layer and leaving the last, "task_valid",
         and R as "query_feats" (B, L, M, D) if the queries are frozen, else query_features."""
         if "task_hidden" in batch:
-            hidden, task_valid = batch["task_hidden"], batch["task_valid"]  # (B, L+1, N, D)
-            query_feats = batch.get("query_feats")
-            if query_feats is None:  # the queries' path alone, through the frozen layers
-                query_feats = self.vlm.query_features(hidden[:, :-1], task_valid)
-            feats = (hidden[:, 1:].unbind(1), query_feats, task_valid, None)  # T^(l): l = 0..L-1
+            hidden, valid = batch["task_hidden"], batch["task_valid"]  # (B, L+1, N, D), (B, N)
+            R = batch["query_feats"] if "query_feats" in batch else self.vlm.query_features(
+                hidden[:, :-1], valid)  # (B, L, M, D); T^(l), l = 0..L-1, leave the layers:
+            feats = (hidden[:, 1:].unbind(1), R, valid, None)
         else:
             feats = self.features(batch)
         task_feats, query_feats, task_valid, _ = feats
@@ -436,6 +433,10 @@ def attention(q, k, v, mask=None):
     return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
 
 
+def split_heads(t: torch.Tensor, heads: int) -> torch.Tensor:
+    return t.view(*t.shape[:2], heads, -1).transpose(1, 2)  # (B, S, C) -> (B, heads, S, hs)
+
+
 class MLP(nn.Module):
     def __init__(self, dim: int, hidden: int):
         super().__init__()
@@ -457,12 +458,9 @@ class SelfAttention(nn.Module):
         super().__init__()
         self.heads, self.qkv, self.proj = heads, nn.Linear(dim, 3 * dim), nn.Linear(dim, dim)
 
-    def split(self, t):  # (B, S, C) -> (B, heads, S, hs)
-        return t.view(*t.shape[:2], self.heads, -1).transpose(1, 2)
-
     def forward(self, x, mask=None, prefix_kv=None):
         """x (B, S, C); prefix_kv: (k, v) (B, heads, N, hs) of N earlier tokens, keys before x's."""
-        q, k, v = map(self.split, self.qkv(x).chunk(3, dim=-1))  # (B, heads, S, hs) each
+        q, k, v = (split_heads(t, self.heads) for t in self.qkv(x).chunk(3, dim=-1))
         if prefix_kv is not None:
             k, v = torch.cat([prefix_kv[0], k], 2), torch.cat([prefix_kv[1], v], 2)
         return self.proj(attention(q, k, v, mask).transpose(1, 2).flatten(2))  # (B, S, C)
@@ -471,7 +469,7 @@ class SelfAttention(nn.Module):
         """The (k, v) of tokens x (B, N, C), (B, heads, N, hs) each: qkv without its queries."""
         C = x.shape[-1]
         kv = F.linear(x, self.qkv.weight[C:], self.qkv.bias[C:])  # (B, N, 2C)
-        return tuple(map(self.split, kv.chunk(2, dim=-1)))
+        return tuple(split_heads(t, self.heads) for t in kv.chunk(2, dim=-1))
 
 
 class VLMLayer(nn.Module):
