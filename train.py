@@ -7,14 +7,17 @@
     python train.py --tiny --set warmup=100     # any field without a flag of its own
 
 The recipe is the paper's loss alone (Eq. 3) on a VLM stand-in pretrained to say where things
-are (pretrain.py; docs/tinyvlm-L4.pt). --vlm cached keeps it frozen, its LIRA Queries too, so
-every demo frame's features are computed once and each step trains the decoder alone.
+are (pretrain.py; docs/tinyvlm-L4.pt). --vlm cached keeps its layers frozen, so every demo
+frame's task-token features are computed once; --lira-queries frozen (the default) freezes its
+LIRA Queries too, and each step trains the decoder alone; tuned and fresh train the queries by
+Eq. 3 as the paper does, each step running them alone through the frozen layers. The paper
+also trains the VLM itself (LoRA): here only --vlm scratch trains a VLM, from scratch.
 
 In the order it runs: TrainConfig; 1. demos; 2. the dataset of frames and their H-action
 chunks, and the feature cache; 3. training: train_step, the loop, checkpoints, the pretrained
 VLM; 4. closed-loop evaluation on seeds no training run uses (the perturbation suite is
-study.py's); 5. the run; 6. the command line; then the plumbing pretrain.py and study.py share
-(they import this file; it imports neither).
+study.py's); 5. the run; 6. the command line. The plumbing it shares with pretrain.py and
+study.py (flags, exit codes, locks, atomic writes) is plumbing.py's.
 """
 from __future__ import annotations
 
