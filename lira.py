@@ -465,12 +465,6 @@ class SelfAttention(nn.Module):
             k, v = torch.cat([prefix_kv[0], k], 2), torch.cat([prefix_kv[1], v], 2)
         return self.proj(attention(q, k, v, mask).transpose(1, 2).flatten(2))  # (B, S, C)
 
-    def kv(self, x):
-        """The (k, v) of tokens x (B, N, C), (B, heads, N, hs) each: qkv without its queries."""
-        C = x.shape[-1]
-        kv = F.linear(x, self.qkv.weight[C:], self.qkv.bias[C:])  # (B, N, 2C)
-        return tuple(split_heads(t, self.heads) for t in kv.chunk(2, dim=-1))
-
 
 class VLMLayer(nn.Module):
     """One pre-norm transformer layer."""
@@ -484,8 +478,10 @@ class VLMLayer(nn.Module):
         return x + self.mlp(self.ln2(x))
 
     def prefix_kv(self, prefix):
-        """The (k, v) that earlier tokens (B, N, D), entering this layer, offer later ones."""
-        return self.attn.kv(self.ln1(prefix))
+        """The (k, v) (B, heads, N, hs) that tokens (B, N, D) entering it offer later tokens."""
+        C, qkv = prefix.shape[-1], self.attn.qkv
+        kv = F.linear(self.ln1(prefix), qkv.weight[C:], qkv.bias[C:])  # (B, N, 2C): no queries
+        return tuple(split_heads(t, self.attn.heads) for t in kv.chunk(2, dim=-1))
 
 
 def images_to_float(images: torch.Tensor) -> torch.Tensor:
@@ -558,27 +554,26 @@ class TinyVLM(nn.Module):
         parts = parts if self.cfg.words_first else parts[::-1]
         task_valid = torch.cat([v for _, v in parts], dim=1)  # (B, N)
         x = torch.cat([t for t, _ in parts] + [self.query(words.shape[0])], 1)  # (B, S = N+M, D)
-        S = x.shape[1]
-        valid = F.pad(task_valid, (0, self.cfg.queries), value=True)  # (B, S)
-        causal = torch.ones(S, S, dtype=torch.bool, device=x.device).tril()
-        # padded words are keys to none but themselves: no softmax row is all masked (empty text)
-        mask = (causal[None, None] & valid[:, None, None, :]) | torch.eye(
-            S, dtype=torch.bool, device=x.device)  # (B, 1, S, S)
-        hidden = [x]
+        hidden, mask = [x], self.mask(task_valid)  # (B, 1, S, S)
         for layer in self.layers:
             hidden.append(layer(hidden[-1], mask))
         return tuple(hidden), task_valid, [kp for _, kp in cams]
+
+    def mask(self, task_valid):
+        """Causal attention over [task tokens; queries], padded words keys to none but themselves
+        (no softmax row is all masked, even for an empty text): bool (B, 1, S, S), True: attend."""
+        valid = F.pad(task_valid, (0, self.cfg.queries), value=True)  # (B, S)
+        S = valid.shape[1]
+        causal = torch.ones(S, S, dtype=torch.bool, device=valid.device).tril()
+        return (causal & valid[:, None, None, :]) | torch.eye(S, dtype=torch.bool,
+                                                              device=valid.device)
 
     def query_features(self, task_inputs: torch.Tensor, task_valid: torch.Tensor):
         """R (B, L, M, D), forward's, from the task tokens' states entering each layer,
         task_inputs (B, L, N, D): causal layers, queries last, so no task token sees a query and
         their states can be cached once per frame (train.py); the M queries alone run here."""
-        B, L, N, _ = task_inputs.shape
-        M = self.cfg.queries
-        causal = torch.ones(M, M, dtype=torch.bool, device=task_inputs.device).tril()  # (M, M)
-        mask = torch.cat([task_valid[:, None, None, :].expand(B, 1, M, N),
-                          causal.expand(B, 1, M, M)], dim=-1)  # (B, 1, M, N+M): forward's rows
-        x, feats = self.query(B), []  # (B, M, D)
+        mask = self.mask(task_valid)[:, :, -self.cfg.queries:]  # (B, 1, M, N+M): the queries' rows
+        x, feats = self.query(task_inputs.shape[0]), []  # (B, M, D)
         for l, layer in enumerate(self.layers):
             x = layer(x, mask, layer.prefix_kv(task_inputs[:, l]))  # (B, M, D)
             feats.append(x)
