@@ -1,8 +1,7 @@
 """LIRA: Local cross-layer Information Routing for vision-language-Action decoding.
 
-The paper's method first, whole, in its order (Sec. 3.1 the depth-aligned interface, Sec. 3.2
-local cross-layer routing, Eq. 1-2, Sec. 3.3 action prediction, Eq. 3), then the policy; apart,
-after them, the generic parts (attention, MLP, a small VLM standing in for the paper's), the
+The paper's method first, whole, in its order (Sec. 3.1; Sec. 3.2, Eq. 1-2; Sec. 3.3, Eq. 3),
+then the policy; after them, apart, the generic parts (attention, MLP, the VLM stand-in), the
 checkpoints and the report of ``python lira.py``.
 
   camera images + instruction words      M learnable LIRA Query tokens (LiraQuery)
@@ -121,10 +120,10 @@ class LiraConfig:
 
     @classmethod
     def paper_sized(cls, **overrides) -> LiraConfig:
-        """M=64, r=1 (Sec. 4.1); Qwen2.5-0.5B's D, L, heads, MLP width; VLA-Adapter's H, A, P,
-        224 px in 14 px patches, 8 decoder heads, no FiLM; ours d, FFN, 32 words
-        (docs/vla-adapter.md). VLM layers of 286.6 M parameters, not Qwen's 357.9 M: a GELU MLP
-        (-4.4 M a layer against SwiGLU), full multi-head k, v (+1.4 M against 2 of 14 heads)."""
+        """M=64, r=1 (Sec. 4.1); Qwen2.5-0.5B's D, L, heads, MLP width; VLA-Adapter's H, A, P, 224
+        px in 14 px patches, 8 decoder heads; ours d, FFN, 32 words (docs/vla-adapter.md). VLM
+        layers of 286.6 M parameters, not Qwen's 357.9 M: a GELU MLP (-4.4 M a layer against
+        SwiGLU), full multi-head k, v (+1.4 M a layer against Qwen's 2 of 14 heads)."""
         sizes = dict(image_size=224, patch_size=14, stem_channels=(), keypoints=0, film=False,
                      words_first=False, max_words=32, width=896, layers=24, heads=14, queries=64,
                      mlp_hidden=4864, chunk=8, action_dim=7, proprio_dim=8, decoder_width=512,
@@ -137,9 +136,8 @@ class LiraConfig:
 
 # --- Sec. 3.1: the depth-aligned interface: LIRA Query tokens, T^(l) and R^(l) ----------------
 class LiraQuery(nn.Module):
-    """M learnable LIRA Query tokens appended to the VLM input (Sec. 3.1). The paper trains them
-    (and the VLM, LoRA) by the action loss; train.py's --lira-queries frozen (default) keeps
-    pretrain.py's, tuned and fresh train them by Eq. 3 (TinyVLM.query_features)."""
+    """M learnable LIRA Query tokens appended to the VLM input (Sec. 3.1). train.py's default
+    keeps pretrain.py's frozen; --lira-queries tuned or fresh trains them by Eq. 3, as the paper."""
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.tokens = nn.Parameter(torch.randn(cfg.queries, cfg.width) * 0.02)
@@ -161,9 +159,8 @@ def gather_queries(hidden_states, query_mask: torch.Tensor) -> torch.Tensor:
     """HF hidden states -> the LIRA Query features R (B, L, M, D) that route_window takes.
     hidden_states: the L+1 tensors (B, S, D) of ``output_hidden_states=True``; index 0, the
     embeddings, is dropped: R[:, l] is VLM layer l. query_mask: bool (B, S), True at each sample's
-    M query positions. Select by mask, not ``h[:, -M:]``: right padding or a stop token shifts the
-    queries. Qwen2 and Llama return hidden_states[-1] after the final norm; VLA-Adapter uses it so.
-    """
+    M query positions. Select by mask, not ``h[:, -M:]``: right padding or a stop token shifts
+    the queries. Qwen2 and Llama return hidden_states[-1] after the final norm, as VLA-Adapter."""
     hs = tuple(hidden_states)[1:]  # drop the embedding output
     if not hs or any(h.dim() != 3 or h.shape != hs[0].shape for h in hs):
         raise ValueError("hidden_states: expected L+1 >= 2 tensors of one (B, S, D) shape")
@@ -237,8 +234,7 @@ class BridgeAttention(nn.Module):
     "separate" (default, ours): y = W_o[attn(X,X) + attn(X,[R~;E^p]) + tanh(g) attn(X,T)]: the
         gate shuts T out at init, and a wider window dilutes E^p only, not X or T.
     "joint" (VLA-Adapter's code): one softmax over [X; R~; E^p; T], tanh(g) scaling T's logits:
-        every key set competes. Ours in both: padded words masked out of T, a LayerNorm on each
-        conditioning input."""
+        every key set competes. Ours in both: padded words masked, a LayerNorm per input."""
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         d, D = cfg.decoder_width, cfg.width
@@ -275,8 +271,7 @@ class ParallelFusionBlock(nn.Module):
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         self.ln1, self.ln2 = nn.LayerNorm(cfg.decoder_width), nn.LayerNorm(cfg.decoder_width)
-        self.bridge = BridgeAttention(cfg)
-        self.ffn = MLP(cfg.decoder_width, cfg.decoder_mlp_hidden)
+        self.bridge, self.ffn = BridgeAttention(cfg), MLP(cfg.decoder_width, cfg.decoder_mlp_hidden)
 
     def forward(self, x, task, cond, task_valid):
         x = x + self.bridge(self.ln1(x), task, cond, task_valid)
@@ -284,10 +279,9 @@ class ParallelFusionBlock(nn.Module):
 
 
 class ActionDecoder(nn.Module):
-    """Action Queries X^(0) -> L PFBs (Eq. 2) -> output head (Sec. 3.3) -> (B, H, A).
-    windows: per PFB the (centre, r) of its route_window (routing_windows); T^(i) stays
-    depth-aligned whatever they are. X^(0) has a distinct learned row per chunk step (ours;
-    VLA-Adapter's starts from H equal rows). The head: a LayerNorm, then a linear map d -> A."""
+    """Action Queries X^(0) -> L PFBs (Eq. 2) -> a LayerNorm and a linear head (Sec. 3.3) ->
+    (B, H, A). windows: per PFB the (centre, r) of its route_window; T^(i) stays depth-aligned.
+    X^(0) has a learned row per chunk step (ours; VLA-Adapter's starts from H equal rows)."""
     def __init__(self, cfg: LiraConfig, windows: Sequence):
         super().__init__()
         self.windows = list(windows)
@@ -310,9 +304,8 @@ class ActionDecoder(nn.Module):
 
 # --- Sec. 3.3, Eq. 3: the L1 chunk loss (copyable: torch only) --------------------------------
 def l1_chunk_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Eq. 3: E_D[(1/H) sum_h ||a^_{t+h} - a_{t+h}||_1].
-    pred, target: (B, H, A). The L1 norm sums over the action dimension A, then the mean runs
-    over the H chunk steps and the batch. F.l1_loss, which VLA-Adapter's finetune.py uses, also
+    """Eq. 3: E_D[(1/H) sum_h ||a^_{t+h} - a_{t+h}||_1], pred, target (B, H, A): the L1 norm sums
+    over A, the mean runs over H and the batch. F.l1_loss (VLA-Adapter's finetune.py) also
     averages over A: the same minimiser, a loss A times smaller."""
     if pred.shape != target.shape or pred.dim() != 3:
         raise ValueError(f"pred {tuple(pred.shape)} and target {tuple(target.shape)}: expected "
@@ -324,11 +317,10 @@ def l1_chunk_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 # --- The policy: VLM + decoder, normalisation, Eq. 3, step-wise inference ---------------------
 class LiraPolicy(nn.Module):
-    """TinyVLM + ActionDecoder, the normalisation statistics as buffers. batch: "agentview",
-    "wrist" uint8 (B, px, px, 3); "proprio" (B, P); "words" (B, max_words) from tokenize, or
-    "instruction" (B str); to train, "actions" (B, H, A). Actions and proprio are z-scored with the
-    training data's statistics: Eq. 3 applies to z-scored actions (ours; VLA-Adapter maps each
-    dimension's q01, q99 to -1, 1). Step-wise as in LeRobot: reset(), then select_action(obs)."""
+    """TinyVLM + ActionDecoder, normalisation statistics as buffers. batch: "agentview", "wrist"
+    uint8 (B, px, px, 3); "proprio" (B, P); "words" (B, max_words) or "instruction" (B str); to
+    train, "actions" (B, H, A), z-scored with proprio by the training data's statistics (ours;
+    VLA-Adapter maps q01, q99 to -1, 1). Step-wise as in LeRobot: reset(), select_action(obs)."""
     n_action_steps = 4  # actions executed from each chunk before planning again; load() sets it
 
     def __init__(self, cfg: LiraConfig):
@@ -361,30 +353,29 @@ class LiraPolicy(nn.Module):
         return [t for t, _ in split], query_feats, task_valid, keypoints
 
     def chunk(self, batch):
-        """The normalised chunk (B, H, A) and its features. train.py's cache gives "task_hidden"
-        (B, L+1, N, D), the task tokens entering each layer and leaving the last, "task_valid",
-        and R as "query_feats" (B, L, M, D) if the queries are frozen, else query_features."""
+        """The normalised chunk (B, H, A). train.py's cache gives "task_hidden" (B, L+1, N, D),
+        the task tokens entering each layer and leaving the last, "task_valid", and R as
+        "query_feats" (B, L, M, D) if the queries are frozen, else query_features computes R."""
         if "task_hidden" in batch:
             hidden, valid = batch["task_hidden"], batch["task_valid"]  # (B, L+1, N, D), (B, N)
             R = batch["query_feats"] if "query_feats" in batch else self.vlm.query_features(
-                hidden[:, :-1], valid)  # (B, L, M, D); T^(l), l = 0..L-1, leave the layers:
-            feats = (hidden[:, 1:].unbind(1), R, valid, None)
+                hidden[:, :-1], valid)  # (B, L, M, D)
+            task_feats = hidden[:, 1:].unbind(1)  # T^(l), l = 0..L-1: the states leaving layer l
         else:
-            feats = self.features(batch)
-        task_feats, query_feats, task_valid, _ = feats
+            task_feats, R, valid, _ = self.features(batch)
         proprio = (batch["proprio"] - self.proprio_mean) / self.proprio_std  # (B, P)
-        return self.decoder(task_feats, query_feats, proprio, task_valid), feats  # (B, H, A)
+        return self.decoder(task_feats, R, proprio, valid)  # (B, H, A)
 
     def forward(self, batch):
         """Training: (loss, info), loss = Eq. 3 on the z-scored chunk."""
         target = (batch["actions"] - self.action_mean) / self.action_std  # (B, H, A)
-        loss = l1_chunk_loss(self.chunk(batch)[0], target)
+        loss = l1_chunk_loss(self.chunk(batch), target)
         return loss, {"loss": loss.item()}
 
     @torch.no_grad()
     def predict_chunk(self, obs) -> torch.Tensor:
         """Inference: a batch (see above) -> actions (B, H, A) in raw units."""
-        return self.chunk(obs)[0] * self.action_std + self.action_mean
+        return self.chunk(obs) * self.action_std + self.action_mean
 
     def reset(self, n: int = 1):
         """At the start of an episode (of n environments stepped in lockstep): drop the plans."""
@@ -398,8 +389,7 @@ class LiraPolicy(nn.Module):
         if queues is None or len(slots) != len(observations) or not all(
                 0 <= j < len(queues) for j in slots):
             raise ValueError(f"slots {slots} for {len(observations)} observations: expected one "
-                             f"slot each, below the n of the last reset(n) "
-                             f"({'none yet' if queues is None else len(queues)})")
+                             f"each, below the last reset(n)'s n ({queues and len(queues)})")
         if need := [k for k, j in enumerate(slots) if not queues[j]]:
             batch = observation_batch([observations[k] for k in need], self.action_mean.device)
             for k, chunk in zip(need, self.predict_chunk(batch).cpu().numpy()):  # (H, A) each
@@ -493,9 +483,8 @@ def images_to_float(images: torch.Tensor) -> torch.Tensor:
 
 
 class VisionEncoder(nn.Module):
-    """One camera -> tokens (B, grid^2 + K, D) and keypoints (B, K, 2): a conv stem (FiLM by the
-    words: ours), patch tokens, K spatial-softmax keypoint tokens (the expected (x, y) of K maps:
-    sub-patch positions of small objects). No stem and K = 0: a plain ViT patchify."""
+    """One camera -> tokens (B, grid^2 + K, D), keypoints (B, K, 2): a conv stem (FiLM by the words,
+    ours), patches, K spatial-softmax keypoints (sub-patch places). No stem, K = 0: ViT patchify."""
     def __init__(self, cfg: LiraConfig):
         super().__init__()
         chans = (3, *cfg.stem_channels)
@@ -559,9 +548,8 @@ class TinyVLM(nn.Module):
             hidden.append(layer(hidden[-1], mask))
         return tuple(hidden), task_valid, [kp for _, kp in cams]
 
-    def mask(self, task_valid):
-        """Causal attention over [task tokens; queries], padded words keys to none but themselves
-        (no softmax row is all masked, even for an empty text): bool (B, 1, S, S), True: attend."""
+    def mask(self, task_valid):  # bool (B, 1, S, S), True: attend
+        """Causal, padded words keys to none but themselves (no row all masked: empty texts)."""
         valid = F.pad(task_valid, (0, self.cfg.queries), value=True)  # (B, S)
         S = valid.shape[1]
         causal = torch.ones(S, S, dtype=torch.bool, device=valid.device).tril()
@@ -592,8 +580,7 @@ VOCAB_INDEX = {w: k for k, w in enumerate(VOCAB)}  # word -> id, built once
 
 
 def tokenize(texts: Sequence[str], max_words: int) -> torch.Tensor:
-    """Lower case, punctuation dropped, words over VOCAB (unknown -> <unk>), truncated or padded
-    with <pad> (id 0) to max_words: (B, max_words) int64."""
+    """Lower case, no punctuation, VOCAB ids (else <unk>), truncated or padded: (B, max_words)."""
     out = torch.zeros(len(texts), max_words, dtype=torch.long)
     for b, text in enumerate(texts):
         words = re.findall(r"[a-z]+", text.lower())[:max_words]

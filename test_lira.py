@@ -1776,7 +1776,7 @@ def test_query_path_over_the_cache_is_the_full_forward(layers, routing):
     torch.testing.assert_close(R, full_R, atol=1e-5, rtol=1e-5)
     cached = {"task_hidden": task_hidden, "task_valid": valid, "proprio": batch["proprio"],
               "actions": batch["actions"]}
-    torch.testing.assert_close(policy.chunk(cached)[0], policy.chunk(batch)[0], atol=1e-5,
+    torch.testing.assert_close(policy.chunk(cached), policy.chunk(batch), atol=1e-5,
                                rtol=1e-5)
     policy.zero_grad()
     policy(cached)[0].backward()
