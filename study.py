@@ -232,6 +232,35 @@ def format_inspect(name: str, r: dict) -> str:
             f"R^(l) (ridge, cm): {row(r['probe_cm'])}\n" + format_attention(r["attention"]))
 
 
+def query_drift(cfg: LiraConfig, tcfg: TrainConfig, marks: list) -> int:
+    """--drift STEP...: the run's first steps (its demos, policy, cache and batches, as train.py
+    makes them), inspect_queries at each step of marks: how far the LIRA Queries and what
+    R^(l) says move while the decoder is young. OUT/drift.json."""
+    device = plumbing.pick_device(tcfg.device)
+    demos = train.load_or_collect_demos(train.sim_config(cfg), tcfg)
+    policy = train.make_policy(cfg, tcfg, demos).to(device)
+    data = train.ChunkDataset(demos, cfg)
+    if tcfg.vlm == "cached":  # as train.run_one
+        data.cache_features(policy, device, queries=tcfg.lira_queries == "frozen")
+    opt, sampler = train.make_optimizer(policy, tcfg, device), torch.Generator().manual_seed(
+        tcfg.seed * 1000)  # train.train's sampler: the same batches
+    rows = []
+    for step in range(max(marks) + 1):
+        if step in marks:
+            r = inspect_queries(policy, tcfg, device)
+            rows.append({"step": step, **{k: v for k, v in r.items() if k != "attention"}})
+            log(f"[drift] step {step}: " + format_inspect(tcfg.lira_queries, r).split("\n")[0]
+                .split(": ", 1)[1])
+            policy.train()
+        if step < max(marks):
+            train.train_step(policy, opt, train.next_batch(data, tcfg, sampler, device),
+                             train.lr_at(step, tcfg), tcfg)
+    os.makedirs(tcfg.out, exist_ok=True)
+    write_json({"drift": rows, "config": asdict(cfg), "train_config": asdict(tcfg),
+                "versions": versions()}, os.path.join(tcfg.out, "drift.json"))
+    return 0
+
+
 def inspect_checkpoints(paths: list, device) -> int:
     """--inspect CKPT...: inspect_queries of each, printed and written to inspect.json beside it."""
     for path in paths:
@@ -982,9 +1011,10 @@ STUDY_FLAGS = {  # study.py's flags that are not config fields
                    "(default: run the study)"),
     "against": dict(nargs="+", metavar="RUN", help="the run folders compared with --paired's, "
                     "paired by training seed and episode seed (default none)"),
+    "drift": dict(type=int, nargs="+", metavar="STEP", help="inspect a run's LIRA Queries at "
+                  "each STEP of its start, to OUT/drift.json (default: none)"),
     "inspect": dict(nargs="+", metavar="CHECKPOINT", help="what each checkpoint's LIRA Queries "
-                    "carry per layer, on probe scenes (inspect.json beside it; default: run the "
-                    "study)"),
+                    "carry per layer, to inspect.json beside it (default: none)"),
     "write_cli": dict(metavar="PATH", help="write the three scripts' flag reference to PATH "
                       "(docs/cli.md) and exit (default: run the study)"),
 }
@@ -992,10 +1022,10 @@ GROUPS = [("study", ("configs", "seeds", "other_seeds", "levels", "suite_episode
                      "report", "report_only", "smoke")),
           ("common", ("layers", "steps", "demos", "out", "threads", "device", "workers", "cache")),
           ("the runs' recipe (LiraConfig, TrainConfig)", (
-              "queries", "bridge", "vlm", "vlm_checkpoint", "batch_size",
+              "queries", "bridge", "vlm", "vlm_checkpoint", "lira_queries", "batch_size",
               "lr", "demo_noise", "eval_episodes")),
           ("profiler and docs", ("profile", "profile_steps", "profile_demos", "paired",
-                                 "against", "inspect", "write_cli"))]
+                                 "against", "inspect", "drift", "write_cli"))]
 SKIP = ("routing", "radius", "seed")  # the study sets them per run
 SMOKE = {"image_size": 32, "width": 32, "heads": 2, "mlp_hidden": 64, "decoder_width": 32,
          "decoder_heads": 2, "decoder_mlp_hidden": 64, "keypoints": 4, "demos": 3, "steps": 6,
@@ -1044,6 +1074,7 @@ def mode_rules(a) -> list:
             (a.profile, study | evaluation | {"steps", "warmup", "ckpt_every", "log_every"},
              "--profile times demos and training steps and runs no study"),
             (not a.profile, {"profile_steps", "profile_demos"}, "they size --profile"),
+            (a.drift, study | evaluation, "--drift trains the first steps of one run only"),
             (a.report_only, {"threads", "device", "workers", "cache", "log_every"},
              "--report-only rewrites the report and runs nothing")]
 
@@ -1152,6 +1183,8 @@ def main(argv=None) -> int:
             torch.set_num_threads(tcfg.threads)
         if args.profile:
             return run_profile(cfg, tcfg, args.profile_steps or 50, args.profile_demos or 20)
+        if args.drift:
+            return query_drift(replace(cfg, layers=args.layers or 4), tcfg, args.drift)
         return run_study(cfg, tcfg, opts)
     out = args.out or presets()[1].out
     return plumbing.exit_code("study.py", work, lambda: train.interrupted_state("", True) if args.suite

@@ -2878,6 +2878,22 @@ def test_attention_by_distance_on_a_known_case():
 # The profiler
 # ---------------------------------------------------------------------------------------------
 
+def test_drift_and_inspect_follow_the_lira_queries(tmp_path):
+    """study.py --drift: at step 0 the queries are their start (moved 0, R^(l) unchanged); a
+    trained run's queries move. --inspect reads a checkpoint the same way, beside it."""
+    out = tmp_path / "drift"
+    assert study.main(["--smoke", "--drift", "0", "2", "--out", str(out), "--cache",
+                       str(tmp_path / "cache")]) == 0
+    rows = json.loads((out / "drift.json").read_text())["drift"]
+    assert [r["step"] for r in rows] == [0, 2]
+    assert rows[0]["tokens_moved"] == 0 and rows[0]["kept"] == pytest.approx([1.0] * 4)
+    assert rows[1]["tokens_moved"] > 0 and len(rows[1]["probe_cm"]) == len(rows[1]["kept"]) == 4
+    assert train.main(small_args(tmp_path, "run")) == 0
+    assert study.main(["--inspect", str(tmp_path / "run" / "checkpoint.pt")]) == 0
+    r = json.loads((tmp_path / "run" / "inspect.json").read_text())
+    assert r["tokens_moved"] > 0 and len(r["attention"]["pfb"]) == LiraConfig.tiny().layers
+
+
 def test_profile_command_reports_every_part_and_times_the_loops_step(tmp_path, monkeypatch):
     """study.py --profile times train.train_step, the function the training loop calls: every
     step it times (5 warm-up + 2) and every step of the train() run after it go through it;
