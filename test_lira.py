@@ -1808,6 +1808,39 @@ def test_query_path_masks_padded_words_as_the_full_forward_does():
     assert not torch.allclose(vlm.query_features(changed, valid)[1], R[1])
 
 
+def test_trained_queries_same_seed_same_losses_and_resume_continues_them(tmp_path):
+    """--lira-queries tuned over the cache: the same seed gives the same losses; 3 steps, a
+    checkpoint, then 3 more from it equal 6 steps straight (the queries' optimizer state too)."""
+    cfg, rng = LiraConfig.tiny(), np.random.default_rng(0)
+    demos = tiny_demos([5, 6])
+    for cam in ("agentview", "wrist"):
+        demos[cam] = rng.integers(0, 256, (11, cfg.image_size, cfg.image_size, 3), dtype=np.uint8)
+    demos["proprio"] = rng.normal(size=(11, cfg.proprio_dim)).astype(np.float32)
+    tcfg = train.TrainConfig.tiny(lira_queries="tuned", steps=6, batch_size=4, warmup=2,
+                                  ckpt_every=3, log_every=1e9)
+
+    def run(out, steps, resume=None):
+        policy = train.make_policy(cfg, tcfg, demos) if resume is None else train.adapt_vlm(
+            lira.load_checkpoint(str(out / "checkpoint.pt"))[0], tcfg)
+        data = train.ChunkDataset(demos, cfg)
+        data.cache_features(policy, torch.device("cpu"), queries=False)
+        payload = None if resume is None else torch.load(out / "checkpoint.pt", weights_only=True)
+        history = train.train(policy, data, cfg, replace_steps(tcfg, steps), torch.device("cpu"),
+                              str(out), payload)
+        return [h[1] for h in history], policy.vlm.query.tokens.detach().clone()
+
+    def replace_steps(t, n):
+        return dataclasses.replace(t, steps=n)
+    for d in ("a", "b", "c"):
+        (tmp_path / d).mkdir()
+    straight, q_straight = run(tmp_path / "a", 6)
+    again, _ = run(tmp_path / "b", 6)
+    assert straight == again
+    run(tmp_path / "c", 3)
+    resumed, q_resumed = run(tmp_path / "c", 6, resume=True)
+    assert resumed == pytest.approx(straight, rel=1e-6) and torch.allclose(q_resumed, q_straight)
+
+
 def test_fresh_queries_take_any_M_and_the_lira_queries_modes_train_what_they_say(
         tmp_path, monkeypatch):
     """--lira-queries frozen trains the decoder alone; tuned the pretrained tokens too; fresh
