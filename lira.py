@@ -19,16 +19,15 @@ Symbols (used in every shape comment):
     M  LIRA Query tokens         N  task tokens (image patches + keypoints + words)
     H  action chunk length       A  action dim          P  proprio dim
     D  VLM width                 d  decoder width       W  routed layers |W_r(i)|
-    S  sequence length (tokens)  px image side          C  channels    heads, hs  heads, head size
+    S  sequence length (tokens)  px image side          C  a width     K  keypoints per camera
+    heads, hs  attention heads, head size               grid  patches per image side
 
 Tiny preset (L = 4, M = 8, D = 64): R (B, 4, 8, 64) -> PFB 1 reads layers [0, 1, 2] -> R~^(1)
-(B, 24, 64). LIRA differs from VLA-Adapter in one line, ActionDecoder.forward's route_window
-call (one-to-one's r = 0 returns layer i's M queries alone).
+(B, 24, 64). LIRA's routing differs from VLA-Adapter's in one line, ActionDecoder.forward's
+route_window call (one-to-one's r = 0 returns layer i's M queries alone).
 
-Index convention: the paper indexes layers 1..L, the code 0..L-1: PFB i reads VLM layer i, HF's
-``hidden_states[i + 1]`` (0 is the embedding output). route_window, gather_queries and
-l1_chunk_loss need torch alone: paste them elsewhere.
-"""
+Layers are 1..L in the paper, 0..L-1 here: PFB i reads layer i, HF's ``hidden_states[i + 1]``
+(0: the embeddings). route_window, gather_queries, l1_chunk_loss need torch alone: paste them."""
 
 from __future__ import annotations
 
@@ -107,11 +106,12 @@ class LiraConfig:
         if self.image_size % self.patch_size or self.patch_size % 2 ** len(c):
             raise ValueError(f"patch_size={self.patch_size}: expected a divisor of image_size="
                              f"{self.image_size}, a multiple of the stem's downsampling 2^{len(c)}")
-        if self.width % self.heads or self.decoder_width % self.decoder_heads:
-            raise ValueError("width must be divisible by heads and decoder_width by decoder_heads")
+        for w, h in (("width", "heads"), ("decoder_width", "decoder_heads")):
+            if getattr(self, w) % getattr(self, h):
+                raise ValueError(f"{h}={getattr(self, h)}: expected a divisor of {w}")
         if (self.film or self.keypoints) and not c:
-            raise ValueError("film and keypoints act on the conv stem: set stem_channels, or "
-                             "film=False and keypoints=0")
+            raise ValueError("stem_channels=none: expected channels (film and keypoints act on the "
+                             "conv stem), or film=false and keypoints=0")
 
     @classmethod
     def tiny(cls, **overrides) -> LiraConfig:
@@ -419,7 +419,7 @@ def observation_batch(observations: Sequence[dict], device="cpu") -> dict:
 # The paper's VLM (Prismatic-style, on Qwen2.5-0.5B) cannot be downloaded here: TinyVLM has its
 # interface (tokens in, L+1 hidden states out, as in HF); pretrain.py teaches it where things are.
 def attention(q, k, v, mask=None):
-    """Batch-first attention: q (B, h, Sq, hs), k/v (B, h, Sk, hs), bool mask (True: attend)."""
+    """q (B, heads, S_q, hs), k and v (B, heads, S_k, hs), bool mask (True: attend)."""
     return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
 
 

@@ -149,7 +149,9 @@ def refuse_ignored(args, rules: list):
              and not k.startswith("_")}
     for holds, unread, why in rules:
         if holds and given & set(unread):
-            flags = " ".join("--" + k.replace("_", "-") for k in sorted(given & set(unread)))
+            own = lambda k: k not in getattr(args, "_settable", ())  # else set with --set
+            flags = " ".join("--" + k.replace("_", "-") if own(k) else f"--set {k}"
+                             for k in sorted(given & set(unread)))
             raise ValueError(f"{flags} would be ignored: {why}")
 
 

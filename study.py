@@ -290,10 +290,11 @@ class StudyOptions:
     def __post_init__(self):
         self.levels = tuple(self.levels)
         if not self.levels or any(not 1 <= lv <= 5 for lv in self.levels):
-            raise ValueError(f"--levels {list(self.levels)}: expected levels between 1 and 5")
+            raise ValueError(f"--levels {' '.join(map(str, self.levels))}: expected levels "
+                             f"between 1 and 5")
         if isinstance(self.suite_episodes, bool) or not isinstance(self.suite_episodes, int) \
                 or self.suite_episodes < 0:
-            raise ValueError(f"suite_episodes={self.suite_episodes!r}: expected an integer >= 0")
+            raise ValueError(f"--suite-episodes {self.suite_episodes}: expected an integer >= 0")
 
 
 def study_configs(M: int) -> dict:
@@ -1011,8 +1012,8 @@ STUDY_FLAGS = {  # study.py's flags that are not config fields
                    "(default: run the study)"),
     "against": dict(nargs="+", metavar="RUN", help="the run folders compared with --paired's, "
                     "paired by training seed and episode seed (default none)"),
-    "drift": dict(type=int, nargs="+", metavar="STEP", help="inspect a run's LIRA Queries at "
-                  "each STEP of its start, to OUT/drift.json (default: none)"),
+    "drift": dict(type=int, nargs="+", metavar="STEP", help="a run's (--layers, seed 0) LIRA "
+                  "Queries at each STEP of its start, to OUT/drift.json (default: none)"),
     "inspect": dict(nargs="+", metavar="CHECKPOINT", help="what each checkpoint's LIRA Queries "
                     "carry per layer, to inspect.json beside it (default: none)"),
     "write_cli": dict(metavar="PATH", help="write the three scripts' flag reference to PATH "
@@ -1143,11 +1144,19 @@ def parse_flags(args):
                         tuple(args.other_seeds or StudyOptions.other_seeds), args.report or "",
                         args.report_only, tuple(args.levels or StudyOptions.levels),
                         suite_episodes(args))
-    for s in opts.seeds + opts.other_seeds:
-        replace(tcfg, seed=s)  # validates every seed before any work
-    if (args.profile_steps or 1) < 1 or (args.profile_demos or 1) < 1:
-        raise ValueError(f"--profile-steps {args.profile_steps} --profile-demos "
-                         f"{args.profile_demos}: expected positive integers")
+    for flag, seeds in (("--seeds", opts.seeds), ("--other-seeds", opts.other_seeds)):
+        for s in seeds:  # validates every seed before any work
+            try:
+                replace(tcfg, seed=s)
+            except ValueError as e:
+                raise ValueError(f"{flag} {s}: {str(e).partition(': ')[2]}") from None
+    if any(s < 0 for s in args.drift or ()):
+        raise ValueError(f"--drift {' '.join(map(str, args.drift))}: expected steps >= 0")
+    if min(args.profile_steps or 1, args.profile_demos or 1) < 1 or 0 in (args.profile_steps,
+                                                                         args.profile_demos):
+        bad = [f"--{k.replace('_', '-')} {v}" for k, v in (("profile_steps", args.profile_steps),
+               ("profile_demos", args.profile_demos)) if v is not None and v < 1]
+        raise ValueError(f"{' '.join(bad)}: expected a positive integer")
     plumbing.check_machine(tcfg, cache=not args.report_only)
     train.check_run(cfg, tcfg)
     return cfg, tcfg, opts
@@ -1184,7 +1193,7 @@ def main(argv=None) -> int:
         if args.profile:
             return run_profile(cfg, tcfg, args.profile_steps or 50, args.profile_demos or 20)
         if args.drift:
-            return query_drift(replace(cfg, layers=args.layers or 4), tcfg, args.drift)
+            return query_drift(cfg, tcfg, args.drift)
         return run_study(cfg, tcfg, opts)
     out = args.out or presets()[1].out
     return plumbing.exit_code("study.py", work, lambda: train.interrupted_state("", True) if args.suite

@@ -152,7 +152,8 @@ def interrupt_when(cmd, marker, sig, meanwhile=None, timeout=90):
     ({"routing": "diagonal"}, "routing"),
     ({"radius": -1}, "radius"),
     ({"patch_size": 15}, "patch_size"),
-    ({"width": 62}, "divisible"),
+    ({"width": 62}, "heads=4: expected a divisor of width"),
+    ({"decoder_heads": 3}, "decoder_heads=3: expected a divisor of decoder_width"),
     ({"bridge": "fused"}, "bridge"),
 ])
 def test_config_validation(kw, needle):
@@ -2138,7 +2139,7 @@ def test_suite_evaluates_a_checkpoint_beside_it_with_the_probe(trained, capsys):
 @pytest.mark.parametrize("extra,needle", [
     (["--suite", "/nonexistent/ckpt.pt"], "no such checkpoint"),
     (["--suite", __file__, "--steps", "5"], "--steps"), (["--suite", __file__, "--levels", "6"], "levels"),
-    (["--suite", __file__, "--suite-episodes", "-1"], "suite_episodes")])
+    (["--suite", __file__, "--suite-episodes", "-1"], "--suite-episodes -1: expected an integer >= 0")])
 def test_bad_suite_flags_refused_in_one_line(tmp_path, capsys, extra, needle):
     assert study.main(extra + ["--out", str(tmp_path / "o")]) == 2
     one_line_error(capsys, needle)
@@ -2192,7 +2193,7 @@ def test_evaluation_records_how_far_each_failure_got(trained):
     (["--lira-queries", "all"], "--lira-queries all: expected one of frozen, tuned, fresh"),
     (["--seed", "100000000000000000000"], "--seed 100000000000000000000: expected an integer <="),
     (["--n-action-steps", "9"], "--n-action-steps 9: expected at most the chunk length"),
-    (["--eval-only", __file__, "--set", "width=64"], "--width"),
+    (["--eval-only", __file__, "--set", "width=64"], "--set width"),
     (["--resume", "/nonexistent/ckpt.pt"], "--resume /nonexistent/ckpt.pt: no checkpoint"),
     (["--out", "/proc/lira-run"], "--out /proc/lira-run: cannot create a folder in /proc"),
     (["--study"], "--study"),
@@ -2526,8 +2527,9 @@ def test_ridge_probe_reads_a_layer_that_holds_the_cube_and_not_one_that_does_not
 
 
 def action_args(pretrained_vlm, tmp_path, out, *extra):
-    return (SMALL_FLAGS + ["--vlm-checkpoint", str(pretrained_vlm / "vlm" / "vlm.pt"), "--cache",
-            str(pretrained_vlm / "cache"), "--out", str(tmp_path / out), *extra])
+    vlm = [] if "scratch" in extra else ["--vlm-checkpoint", str(pretrained_vlm / "vlm" / "vlm.pt")]
+    return (SMALL_FLAGS + vlm + ["--cache", str(pretrained_vlm / "cache"), "--out",
+                                 str(tmp_path / out), *extra])
 
 
 def test_cached_vlm_stays_the_pretrained_one_and_routing_adds_no_parameter(pretrained_vlm,
@@ -2919,8 +2921,9 @@ def test_drift_and_inspect_follow_the_lira_queries(tmp_path):
                        str(tmp_path / "cache")]) == 0
     rows = json.loads((out / "drift.json").read_text())["drift"]
     assert [r["step"] for r in rows] == [0, 2]
-    assert rows[0]["tokens_moved"] == 0 and rows[0]["kept"] == pytest.approx([1.0] * 4)
-    assert rows[1]["tokens_moved"] > 0 and len(rows[1]["probe_cm"]) == len(rows[1]["kept"]) == 4
+    L = study.presets(smoke=True)[0].layers  # the study's L unless --layers
+    assert rows[0]["tokens_moved"] == 0 and rows[0]["kept"] == pytest.approx([1.0] * L)
+    assert rows[1]["tokens_moved"] > 0 and len(rows[1]["probe_cm"]) == len(rows[1]["kept"]) == L
     assert train.main(small_args(tmp_path, "run")) == 0
     assert study.main(["--inspect", str(tmp_path / "run" / "checkpoint.pt")]) == 0
     r = json.loads((tmp_path / "run" / "inspect.json").read_text())

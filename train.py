@@ -332,7 +332,10 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
         raise FileNotFoundError(f"--vlm-checkpoint {path}: no such file; python pretrain.py "
                                 f"--layers {cfg.layers} writes one (then --vlm-checkpoint runs/vlm-"
                                 f"L{cfg.layers}/vlm.pt), or --vlm scratch trains the VLM anew")
-    payload = lira.read_checkpoint(path, fmt=VLM_FORMAT)
+    try:
+        payload = lira.read_checkpoint(path, fmt=VLM_FORMAT)
+    except ValueError as e:
+        raise ValueError(f"--vlm-checkpoint {e}") from None
     fields_ = [k for k in VLM_FIELDS if k != "queries" or tcfg.lira_queries != "fresh"]
     diff = [f"{k}: checkpoint {show(payload['config'].get(k))}, policy "
             f"{show(getattr(cfg, k))}" for k in fields_
@@ -341,7 +344,7 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
     if rows != (len(lira.VOCAB),):
         diff.append(f"vocabulary: checkpoint {tuple(rows)} words, lira.VOCAB {len(lira.VOCAB)}")
     if diff:
-        raise ValueError(f"{path}: the pretrained VLM does not fit this model: "
+        raise ValueError(f"--vlm-checkpoint {path}: the pretrained VLM does not fit this model: "
                          + "; ".join(diff) + " (pretrain.py makes one that fits, or --vlm scratch"
                          + ("; --lira-queries fresh takes any M)" if "queries" in fields_ else ")"))
     return {**payload, "path": path}
@@ -456,7 +459,7 @@ def evaluate_checkpoint(tcfg: TrainConfig, opts: RunOptions, tag: str = "") -> d
     """--eval-only: the checkpoint's policy, with its own model, into eval_folder(tcfg, tag)."""
     policy, payload = lira.load_checkpoint(opts.eval_only)
     if tcfg.n_action_steps > policy.cfg.chunk:
-        raise ValueError(f"n_action_steps={tcfg.n_action_steps}: expected at most the "
+        raise ValueError(f"--n-action-steps {tcfg.n_action_steps}: expected at most the "
                          f"checkpoint's chunk length H = {policy.cfg.chunk}")
     tcfg, device = replace(tcfg, out=eval_folder(tcfg, tag)), plumbing.pick_device(tcfg.device)
     m = {"routing": policy.cfg.routing, "radius": policy.cfg.radius,
@@ -569,8 +572,10 @@ def mode_rules(a) -> list:
     return [(a.eval_only, set(vars(a)) - EVAL_ONLY_READS,
              "--eval-only takes the model and its training from the checkpoint"),
             (a.routing not in (None, "lira"), {"radius"}, "only --routing lira reads r (Eq. 1)"),
-            (a.vlm == "scratch", {"lira_queries", "query_lr"},
-             "--vlm scratch trains a new VLM, its LIRA Queries with it")]
+            (a.vlm == "scratch", {"lira_queries", "query_lr", "vlm_checkpoint"},
+             "--vlm scratch trains a new VLM, its LIRA Queries with it"),
+            (a.lira_queries in (None, "frozen"), {"query_lr"},
+             "the LIRA Queries are frozen: --lira-queries tuned or fresh trains them")]
 
 
 def build_parser() -> plumbing.Parser:
