@@ -62,7 +62,7 @@ TRAIN_TEMPLATES = (
     "put the {color} cube on the plate", "place the {color} cube onto the plate",
     "pick up the {color} cube and put it on the plate", "move the {color} cube onto the plate")
 # The most words of any instruction the suite writes (`all_instructions`): a smaller budget would
-# truncate; a larger one costs VLM tokens (20 made the tiny policy learn far worse; see README).
+# truncate; a larger one costs VLM tokens.
 MAX_INSTRUCTION_WORDS = 12
 
 # Geometry (m, kg). The cube "radius" is its half diagonal, used for spacing.
