@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import datetime
 import errno
 import functools
 import json
@@ -196,6 +197,119 @@ def check_machine(tcfg, cache: bool = True):
         except OSError as e:
             raise ValueError(f"{flag} {path}: cannot create a folder in {probe} "
                              f"({e.strerror or e})") from None
+
+
+# --- Data-parallel training: ranks 1.. are helper processes of the run's own (rank 0) ---------
+
+def procs_for(tcfg, device) -> int:
+    """The processes a run trains in: tcfg.procs, or (0) min(2, --threads or the cores) on a
+    CPU, 1 on a GPU, lowered to a divisor of the batch (TrainConfig refuses a --procs that is
+    not one)."""
+    if tcfg.procs:
+        return tcfg.procs
+    n = min(2, tcfg.threads or os.cpu_count() or 1) if device.type == "cpu" else 1
+    return max(k for k in range(1, n + 1) if tcfg.batch_size % k == 0)
+
+
+@contextlib.contextmanager
+def ranks(world: int, helper, args: tuple, threads: int):
+    """A data-parallel group of world processes for the block: this one is rank 0 (at threads
+    torch threads meanwhile), ranks 1.. run helper(*args) at one thread each in fresh processes
+    (spawn: nothing of this one's state but args), silent: rank 0 reports for the run. On
+    leaving, a helper waiting in my_share() is told to stop; if one died, TrainingFailed."""
+    if world == 1:
+        yield
+        return
+    store = os.path.join(tempfile.mkdtemp(prefix="lira-ranks-"), "store")  # the rendezvous file
+    ctx, before = torch.multiprocessing.get_context("spawn"), torch.get_num_threads()
+    helpers = [ctx.Process(target=_rank, args=(rank, world, store, helper, args), daemon=True)
+               for rank in range(1, world)]
+    for h in helpers:
+        h.start()
+    finished = False
+    try:
+        _join(0, world, store)
+        torch.set_num_threads(threads)
+        yield
+        torch.distributed.broadcast_object_list([None])  # my_share(): no more work
+        finished = True
+    except RuntimeError:  # the group broke: say so in one line if a helper died
+        time.sleep(0.5)  # its exit code lands a moment after its sockets close
+        if dead := [(k + 1, h.exitcode) for k, h in enumerate(helpers) if h.exitcode is not None]:
+            raise TrainingFailed(f"data-parallel process {dead[0][0]} of {world} stopped (exit "
+                                 f"code {dead[0][1]}); --procs 1 trains in one process") from None
+        raise
+    finally:
+        torch.set_num_threads(before)
+        for h in helpers:
+            h.join(timeout=30) if finished else h.terminate()
+        if torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+    if bad := [h.exitcode for h in helpers if h.exitcode]:
+        raise TrainingFailed(f"a data-parallel process ended with exit code {bad[0]}")
+
+
+def _join(rank: int, world: int, store: str):
+    torch.distributed.init_process_group("gloo", init_method=f"file://{store}", rank=rank,
+                                         world_size=world, timeout=datetime.timedelta(hours=2))
+
+
+def _rank(rank, world, store, helper, args):
+    torch.set_num_threads(1)
+    sys.stdout = sys.stderr = open(os.devnull, "w")
+    try:
+        _join(rank, world, store)
+        helper(*args)
+    except BaseException:  # noqa: BLE001 (rank 0 sees the group break and says what happened)
+        os._exit(1)
+    torch.distributed.destroy_process_group()
+
+
+def rank_and_world() -> tuple:
+    """(this process's rank, the group's size), (0, 1) without a group."""
+    if not torch.distributed.is_initialized():
+        return 0, 1
+    return torch.distributed.get_rank(), torch.distributed.get_world_size()
+
+
+def share_out(items: list) -> list:
+    """Rank 0: sends the helpers their shares of items (rank k: items[k::world]); returns its own."""
+    torch.distributed.broadcast_object_list([items])
+    return items[::torch.distributed.get_world_size()]
+
+
+def my_share():
+    """A helper: its share of the next share_out's items, or None when rank 0 leaves ranks()."""
+    box = [None]
+    torch.distributed.broadcast_object_list(box)
+    rank, world = rank_and_world()
+    return None if box[0] is None else box[0][rank::world]
+
+
+def hand_back(result: list):
+    """A helper: its results of my_share's items, to rank 0's collect()."""
+    torch.distributed.gather_object(result)
+
+
+def collect() -> list:
+    """Rank 0: the helpers' hand_back results, joined."""
+    results = [None] * torch.distributed.get_world_size()
+    torch.distributed.gather_object([], results)
+    return [r for part in results[1:] for r in part]
+
+
+def average_over_ranks(module, value: float) -> float:
+    """Data-parallel: module's gradients and value averaged over the processes in one all-reduce
+    (each process's mean over its share -> the global batch's mean), then value; without a
+    group, value alone."""
+    if not torch.distributed.is_initialized():
+        return value
+    grads = [p.grad for p in module.parameters() if p.grad is not None]
+    flat = torch.cat([g.flatten() for g in grads] + [torch.tensor([value])])  # (n + 1,)
+    torch.distributed.all_reduce(flat)
+    flat /= torch.distributed.get_world_size()
+    torch._foreach_copy_(grads, [x.view_as(g) for x, g in zip(flat[:-1].split([g.numel() for g in grads]), grads)])
+    return flat[-1].item()
 
 
 class Terminated(KeyboardInterrupt):

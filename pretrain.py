@@ -303,7 +303,8 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
         torch.set_num_threads(tcfg.threads)
     with plumbing.claim_folder(tcfg.out):
         device = plumbing.pick_device(tcfg.device)
-        step_cfg = replace(tcfg, steps=pcfg.vqa_steps, lr=pcfg.vqa_lr, batch_size=pcfg.vqa_batch)
+        step_cfg = replace(tcfg, steps=pcfg.vqa_steps, lr=pcfg.vqa_lr, batch_size=pcfg.vqa_batch,
+                           procs=1)  # QuestionSet is not shared out over processes
         ckpt, state = os.path.join(tcfg.out, "checkpoint.pt"), None
         torch.manual_seed(tcfg.seed)
         model = GroundingModel(cfg)
@@ -366,8 +367,9 @@ READS = ("film", "words_first", "image_size", "patch_size", "stem_channels", "ke
 
 def presets() -> tuple:
     """(LiraConfig, TrainConfig, PretrainConfig) before flags: the tiny VLM (FiLM, the words
-    first), into runs/vlm-L4."""
-    return (LiraConfig.tiny(), TrainConfig.tiny(out="runs/vlm-L4"),
+    first), into runs/vlm-L4, with the warm-up and the last weights (no average) that made
+    docs/tinyvlm-L{4,8}.pt."""
+    return (LiraConfig.tiny(), TrainConfig.tiny(out="runs/vlm-L4", warmup=200, ema=0.0),
             PretrainConfig())
 
 

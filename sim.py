@@ -839,12 +839,17 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
                 clips[kind] = (frames[j], obs[j]["instruction"])
         if progress is not None:
             progress(len(results), sum(r["success"] for r in results))
+    return {**summarise(results), "clips": clips}
+
+
+def summarise(results: list) -> dict:
+    """rollout's figures of its per-episode dicts (of one rollout, or of several joined)."""
     k, failed = sum(r["success"] for r in results), [r for r in results if not r["success"]]
     stages = {st: sum(r["best_stage"] == st for r in failed) for st in STAGES[:-1]}
     stages["hand_at_another_cube"] = sum(r["nearest_cube_at_end"] != r["target"] for r in failed)
     return {"success_rate": k / max(len(results), 1), "n_episodes": len(results), "n_success": k,
             "mean_length": float(np.mean([r["steps"] for r in results])) if results else 0.0,
-            "failures_by_stage": stages, "episodes": results, "clips": clips}
+            "failures_by_stage": stages, "episodes": results}
 
 
 def _run_episodes(args):

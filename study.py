@@ -1,6 +1,5 @@
-"""study.py: the routing study (configurations x seeds, each run the whole perturbation suite),
-its statistics, report and figures; the perturbation suite and the attention probe; the
-profiler; the flag reference docs/cli.md.
+"""study.py: the routing study (configurations x seeds, each under the perturbation suite), its
+statistics, report, figures; the suite, the attention probe, the profiler; docs/cli.md.
 
     python study.py --report runs/study     # the whole study, on today's recipe
     python study.py --configs lira one-to-one --seeds 0 1 --other-seeds 0   # a part of it

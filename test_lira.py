@@ -1603,7 +1603,8 @@ def flags(script=train, **kw) -> list:
 
 
 SMALL_RUN = dict(demos=3, steps=10, batch_size=4, eval_episodes=2, eval_batch=2, workers=1,
-                 ckpt_every=3, warmup=2, log_every=100, eval_steps=20, vlm="scratch")
+                 ckpt_every=3, warmup=2, log_every=100, eval_steps=20, vlm="scratch", procs=1,
+                 lr=2e-3)
 SMALL_FLAGS = flags(**SMALL, **SMALL_RUN)
 EVAL_FLAGS = flags(eval_episodes=2, eval_batch=2, eval_steps=20, log_every=100)
 
@@ -1818,7 +1819,7 @@ def test_trained_queries_same_seed_same_losses_and_resume_continues_them(tmp_pat
         demos[cam] = rng.integers(0, 256, (11, cfg.image_size, cfg.image_size, 3), dtype=np.uint8)
     demos["proprio"] = rng.normal(size=(11, cfg.proprio_dim)).astype(np.float32)
     tcfg = train.TrainConfig.tiny(lira_queries="tuned", steps=6, batch_size=4, warmup=2,
-                                  ckpt_every=3, log_every=1e9)
+                                  ckpt_every=3, log_every=1e9, procs=1)
 
     def run(out, steps, resume=None):
         policy = train.make_policy(cfg, tcfg, demos) if resume is None else train.adapt_vlm(
@@ -1904,7 +1905,7 @@ def test_the_loop_learns_and_its_seed_decides_the_batches(trained, tmp_path):
         with torch.no_grad():
             before = policy(every_frame)[1]["loss"]
         tcfg = train.TrainConfig(seed=seed, steps=steps, batch_size=8, warmup=2, ckpt_every=steps,
-                                 log_every=1e9)
+                                 log_every=1e9, procs=1)
         history = train.train(policy, data, cfg, tcfg, torch.device("cpu"), str(tmp_path / f"{seed}-{steps}"))
         with torch.no_grad():
             after = policy(every_frame)[1]["loss"]
@@ -1969,7 +1970,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(trained, capsy
 # ---------------------------------------------------------------------------------------------
 
 CHECKPOINT_KEYS = {"format", "config", "state_dict", "train_config", "optimizer", "step",
-                   "sampler_state", "torch_rng", "history", "train_s"}
+                   "sampler_state", "torch_rng", "history", "train_s", "trained_weights"}
 
 
 def test_checkpoint_round_trip(tmp_path):
@@ -1980,7 +1981,7 @@ def test_checkpoint_round_trip(tmp_path):
     tcfg = train.TrainConfig(out=str(tmp_path))
     opt = train.make_optimizer(policy, tcfg, torch.device("cpu"))
     train.save_checkpoint(policy, tcfg, opt, torch.Generator(), 7, [(7, 1.0, 1e-3)],
-                          str(tmp_path))
+                          str(tmp_path), 0.0, train.EMA(policy, tcfg.ema))
     loaded, payload = lira.load_checkpoint(str(tmp_path / "checkpoint.pt"), cfg)
     assert set(payload) == CHECKPOINT_KEYS and payload["step"] == 7, sorted(payload)
     batch = fake_batch(cfg, 3)
@@ -2061,6 +2062,71 @@ def test_same_seed_same_loss_curve_and_resume_after_interrupt(trained, monkeypat
     assert train.main(args + ["--resume"]) == 0
     got = read_losses(trained / "interrupted")
     assert got == ref, (got, ref)
+    a, b = (torch.load(trained / r / "checkpoint.pt", weights_only=True) for r in ("run", "interrupted"))
+    for key in ("state_dict", "trained_weights"):  # the average and the trained weights resume too
+        assert all(torch.equal(x, y) for x, y in zip(*(
+            p[key].values() if key == "state_dict" else p[key] for p in (a, b)))), key
+
+
+def test_the_weights_average_is_what_is_saved_and_evaluated(tmp_path):
+    """EMA: the average follows decay min(ema, (1+t)/(10+t)); the checkpoint's state_dict (what
+    --eval-only and LiraPolicy.load read) is the average, "trained_weights" the weights training
+    goes on from; with ema 0, the last weights and no "trained_weights"."""
+    cfg = make_cfg()
+    torch.manual_seed(0)
+    policy = make_policy(cfg)
+    tcfg = train.TrainConfig(out=str(tmp_path), ema=0.5)
+    ema = train.EMA(policy, tcfg.ema)
+    expect = [p.detach().clone() for p in ema.params]
+    for t in range(3):
+        with torch.no_grad():
+            for p in ema.params:
+                p.add_(1.0)
+        beta = min(0.5, (1 + t) / (10 + t))
+        expect = [beta * e + (1 - beta) * p.detach() for e, p in zip(expect, ema.params)]
+        ema.update(t)
+    assert all(torch.allclose(a, e) for a, e in zip(ema.average, expect))
+    opt, before = train.make_optimizer(policy, tcfg, torch.device("cpu")), [p.detach().clone() for p in ema.params]
+    train.save_checkpoint(policy, tcfg, opt, torch.Generator(), 3, [(3, 1.0, 1e-3)], str(tmp_path), 0, ema)
+    payload = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert all(torch.equal(a, p) for a, p in zip(payload["trained_weights"], ema.params))
+    saved = lira.load_checkpoint(str(tmp_path / "checkpoint.pt"))[0]
+    trained_names = [n for n, p in policy.named_parameters() if p.requires_grad]
+    assert all(torch.equal(dict(saved.named_parameters())[n], a)
+               for n, a in zip(trained_names, ema.average))
+    assert all(torch.equal(p, b) for p, b in zip(ema.params, before))  # swapped back
+    train.save_checkpoint(policy, train.TrainConfig(ema=0.0), opt, torch.Generator(), 3,
+                          [(3, 1.0, 1e-3)], str(tmp_path), 0, train.EMA(policy, 0.0))
+    payload = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert "trained_weights" not in payload
+    assert torch.equal(payload["state_dict"][trained_names[0]], ema.params[0])
+
+
+def test_two_processes_train_as_one_and_repeat(trained):
+    """--procs 2: each process takes half of the same global batch and the gradients are
+    averaged, so the loss curve is the one-process curve up to float rounding, and the same seed
+    gives the same curve again; its checkpoint resumes in one process."""
+    ref = read_losses(trained / "run")
+    runs = []
+    for name in ("ddp-a", "ddp-b"):
+        assert train.main(small_args(trained, name, "--procs", "2")) == 0
+        runs.append(read_losses(trained / name))
+    assert runs[0] == runs[1], runs
+    assert [s for s, _ in runs[0]] == [s for s, _ in ref]
+    assert [l for _, l in runs[0]] == pytest.approx([l for _, l in ref], rel=1e-4, abs=1e-5)
+    a, b = (torch.load(trained / r / "checkpoint.pt", weights_only=True)["state_dict"]
+            for r in ("run", "ddp-a"))
+    assert all(torch.allclose(a[k], b[k], atol=1e-4) for k in a if a[k].is_floating_point())
+    m = json.loads((trained / "ddp-a" / "metrics.json").read_text())  # evaluated in two halves
+    assert [e["seed"] for e in m["episodes"]] == [10_000_000, 10_000_001] and m["processes"] == 2
+    assert train.main(small_args(trained, "ddp-a", "--procs", "1", "--steps", "12", "--resume")) == 0
+    assert [s for s, _ in read_losses(trained / "ddp-a")] == list(range(1, 13))
+
+
+def test_procs_must_divide_the_batch(tmp_path, capsys):
+    assert train.main(small_args(tmp_path, "p3", "--procs", "3")) == 2
+    one_line_error(capsys, "--procs 3: expected a divisor of --batch-size 4")
+    assert not (tmp_path / "p3").exists()
 
 
 def test_resume_from_other_config_exit_2(trained, capsys):
@@ -2186,7 +2252,7 @@ def test_evaluation_records_how_far_each_failure_got(trained):
     (["--set", "weight_decay=nan"], "--set weight_decay=nan: expected a finite number"),
     (["--set", "colour=red"], "--set colour=red: expected NAME=VALUE"),
     (["--set", "routing=lira"], "the others have their own flags"),
-    (["--set", "warmup=x"], "--set warmup=x: expected an integer, e.g. warmup=200"),
+    (["--set", "warmup=x"], "--set warmup=x: expected an integer, e.g. warmup=100"),
     (["--lr", "inf"], "--lr inf: expected a finite number"),
     (["--lr", "0"], "--lr 0.0: expected a number > 0"),
     (["--steps", "x"], "--steps x: expected an integer"),
@@ -2330,12 +2396,14 @@ PHASES = {  # phase -> (extra flags, the output line that shows it started, what
     "eval": (["--eval-episodes", "5000", "--set", "log_every=0.3"], "/5000 success",
              "no results were written"),
 }
+PHASES["train-2-procs"] = (PHASES["train"][0] + ["--procs", "2"], *PHASES["train"][1:])
 
 
 @pytest.mark.parametrize("phase,sig,code,word", [
     ("demos", signal.SIGINT, 130, "interrupted"), ("demos", signal.SIGTERM, 143, "terminated"),
     ("train", signal.SIGINT, 130, "interrupted"), ("train", signal.SIGTERM, 143, "terminated"),
-    ("eval", signal.SIGTERM, 143, "terminated")])
+    ("train-2-procs", signal.SIGINT, 130, "interrupted"),
+    ("train-2-procs", signal.SIGTERM, 143, "terminated"), ("eval", signal.SIGTERM, 143, "terminated")])
 def test_ctrl_c_and_sigterm_in_every_phase(trained, tmp_path, capsys, phase, sig, code, word):
     """Ctrl-C (130) and SIGTERM (143), each sent once the phase has started: one line saying
     what is on disk, no traceback, no process left (demo workers included), no lock left, no
@@ -2352,7 +2420,7 @@ def test_ctrl_c_and_sigterm_in_every_phase(trained, tmp_path, capsys, phase, sig
                "--threads", "1", *extra]
 
     def second_run(proc):
-        if phase == "train":
+        if phase.startswith("train"):
             assert train.main(SMALL_FLAGS + ["--cache", str(cache), "--out", str(out)]) == 2
             one_line_error(capsys, str(out), "in use by another lira run")
 
@@ -2365,7 +2433,7 @@ def test_ctrl_c_and_sigterm_in_every_phase(trained, tmp_path, capsys, phase, sig
         list(cache.iterdir())
     if phase == "demos":
         assert not list(cache.glob("*.npz")), "a partial cache was left"
-    if phase == "train":
+    if phase.startswith("train"):
         assert str(out / "checkpoint.pt") in err, err
         _, payload = lira.load_checkpoint(str(out / "checkpoint.pt"))  # complete and loadable
         assert payload["step"] >= 3 and payload["step"] % 3 == 0, payload["step"]

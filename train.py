@@ -62,12 +62,16 @@ class TrainConfig:
     workers: int = _opt(2, "processes collecting demos", low=0)
     cache: str = _opt(".cache/demos", "demo cache directory")
     # --- optimisation -----------------------------------------------------------------------
-    steps: int = _opt(7000, "training steps", "common", 1)
-    batch_size: int = _opt(32, "frames per training batch", low=1)
-    lr: float = _opt(2e-3, "peak AdamW learning rate")
+    steps: int = _opt(2500, "training steps", "common", 1)
+    batch_size: int = _opt(64, "frames per batch, all processes together", low=1)
+    lr: float = _opt(3e-3, "peak AdamW learning rate")
     weight_decay: float = _opt(0.01, "AdamW weight decay of the matrices", low=0)
-    warmup: int = _opt(200, "linear warm-up steps, then cosine decay to lr/10", low=0)
+    warmup: int = _opt(100, "linear warm-up steps, then cosine decay to lr/10", low=0)
     grad_clip: float = _opt(1.0, "gradient-norm clip (0 = off)", low=0)
+    ema: float = _opt(0.998, "decay of the weights' moving average evaluated and saved (0 = the "
+                      "last weights)", low=0, high=0.9999)
+    procs: int = _opt(0, "data-parallel training processes, each its share of a batch (0 = "
+                      "min(2, --threads or the cores) on a CPU, 1 on a GPU)", "common", 0)
     ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
     vlm: str = _opt("cached", "the VLM: cached (pretrain.py's, frozen: each frame's task-token "
                     "features computed once) or scratch (trained with the policy)",
@@ -101,6 +105,9 @@ class TrainConfig:
             if getattr(self, name) > high:
                 raise ValueError(f"{name}={getattr(self, name)}: expected an integer <= {high} "
                                  f"(demo seeds seed*100000 + j, episode seeds below 2^31)")
+        if self.procs and self.batch_size % self.procs:
+            raise ValueError(f"procs={self.procs}: expected a divisor of --batch-size "
+                             f"{self.batch_size} (each process takes an equal share)")
         if self.eval_seed < 0:
             raise ValueError(f"eval_seed={self.eval_seed}: expected an integer >= 0")
         train, evals = self.demo_seeds, range(self.eval_seed, self.eval_seed + self.eval_episodes)
@@ -110,8 +117,9 @@ class TrainConfig:
 
     @classmethod
     def tiny(cls, **overrides) -> "TrainConfig":
-        """What `python train.py --tiny` runs: 500 demos, 7000 steps on the cached pretrained VLM,
-        100 evaluation episodes."""
+        """What `python train.py --tiny` runs: 500 demos, 2500 steps of 64 frames on the cached
+        pretrained VLM (two processes on a machine with two cores), the weights' average
+        evaluated on 100 episodes."""
         return cls(**overrides)
 
     @property
@@ -151,9 +159,19 @@ class ChunkDataset:
         self.words = lira.tokenize([str(s) for s in demos["instructions"]], cfg.max_words)
         self.n, self.features = int(lengths.sum()), None  # cache_features fills features
 
-    def sample(self, tcfg: TrainConfig, generator: torch.Generator) -> np.ndarray:
-        """Frame indices of one training batch (B,), uniform over all frames, from generator."""
-        return torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()  # (B,)
+    def sample(self, tcfg: TrainConfig, generator: torch.Generator, rank=0, world=1):
+        """Frame indices of one training batch (B,), uniform over all frames, from generator;
+        with world data-parallel processes, rank's share (B / world,): every rank draws the same
+        global batch, so the seed fixes it whatever the number of processes."""
+        return torch.randint(self.n, (tcfg.batch_size,), generator=generator).numpy()[rank::world]
+
+    def for_helpers(self) -> "ChunkDataset":
+        """What the other data-parallel ranks receive: with the feature cache, without images."""
+        helper = object.__new__(ChunkDataset)
+        helper.__dict__.update(self.__dict__)
+        if self.features is not None:
+            helper.d = {k: self.d[k] for k in ("proprio", "actions")}
+        return helper
 
     def batch(self, idx: np.ndarray) -> dict:
         d = self.d
@@ -200,9 +218,11 @@ def lr_at(step: int, tcfg: TrainConfig) -> float:
     return tcfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
 
 
-def next_batch(data: ChunkDataset, tcfg: TrainConfig, sampler: torch.Generator, device) -> dict:
-    """One training batch on device, its frames drawn from sampler."""
-    batch = data.batch(data.sample(tcfg, sampler))
+def next_batch(data: ChunkDataset, tcfg: TrainConfig, sampler: torch.Generator, device,
+               rank=0, world=1) -> dict:
+    """One training batch on device, its frames drawn from sampler (rank's share of it)."""
+    batch = data.batch(data.sample(tcfg, sampler, rank, world) if world > 1 else
+                       data.sample(tcfg, sampler))  # pretrain.py's QuestionSet: one process
     return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v
             for k, v in batch.items()}
 
@@ -225,16 +245,18 @@ def make_optimizer(policy: nn.Module, tcfg: TrainConfig, device) -> torch.optim.
 def train_step(model: nn.Module, opt, batch: dict, lr: float,
                tcfg: TrainConfig, timer=lambda name: contextlib.nullcontext()) -> dict:
     """One optimisation step (the loop's, and what study.py --profile times): Eq. 3 on the
-    batch, a check that it is finite, backward, gradient clipping, AdamW at learning rate lr.
-    timer(name): a context manager around "backward" and "optimizer". Returns forward's info."""
+    batch, backward, (data-parallel) the gradients and loss averaged over the processes, a check
+    that the loss is finite, gradient clipping, AdamW at learning rate lr. timer(name): a
+    context manager around "backward" and "optimizer". Returns forward's info."""
     for group in opt.param_groups:
         group["lr"] = lr * group.get("lr_scale", 1.0)
     loss, info = model(batch)
-    if not math.isfinite(info["loss"]):
-        raise TrainingFailed(f"the loss is {info['loss']}")
     with timer("backward"):
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        info["loss"] = plumbing.average_over_ranks(model, info["loss"])
+    if not math.isfinite(info["loss"]):
+        raise TrainingFailed(f"the loss is {info['loss']}")
     with timer("optimizer"):
         if tcfg.grad_clip > 0:
             nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
@@ -242,12 +264,49 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
     return info
 
 
+class EMA:
+    """The weights evaluated and saved (ours, as in Diffusion Policy and many robot-learning
+    recipes; the paper names none): a moving average of the trained ones, updated after each
+    step t with decay min(tcfg.ema, (1 + t) / (10 + t)); ema = 0 keeps the last weights."""
+    def __init__(self, policy: nn.Module, decay: float, resume: dict = None):
+        self.params, self.decay = [p for p in policy.parameters() if p.requires_grad], decay
+        self.average = [p.detach().clone() for p in self.params]
+        if resume is not None and "trained_weights" in resume:  # the weights training goes on from
+            torch._foreach_copy_([p.data for p in self.params], resume["trained_weights"])
+
+    def update(self, step: int):
+        if not self.decay:
+            return
+        beta = min(self.decay, (1 + step) / (10 + step))
+        torch._foreach_lerp_(self.average, [p.detach() for p in self.params], 1 - beta)
+
+    def swap(self):
+        """The policy's weights <-> the average (twice: back as they were)."""
+        for p, a in zip(self.params, self.average):
+            p.data, a.data = a.data, p.data
+
+
+def train_helper(cfg: LiraConfig, state: dict, tcfg: TrainConfig, data: ChunkDataset,
+                 resume: dict):
+    """Rank 1.. of a data-parallel run (plumbing.ranks starts it): rank 0's policy, its share of
+    each batch, no files; then its share of the nominal evaluation episodes, as rank 0 asks."""
+    policy = adapt_vlm(LiraPolicy(cfg), tcfg)
+    policy.load_state_dict(state)
+    train(policy, data, cfg, tcfg, torch.device("cpu"), None, resume)
+    envs = [sim.PickPlaceEnv(sim_config(cfg, tcfg)) for _ in range(tcfg.eval_batch)]
+    while (seeds := plumbing.my_share()) is not None:
+        plumbing.hand_back(evaluate(policy, envs[:len(seeds)], seeds, tcfg, "cpu")["episodes"])
+
+
 def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device, out: str,
           resume: dict = None):
-    """Trains in place, a checkpoint every ckpt_every steps; returns the loss history [(step,
-    loss, lr)]. resume: a checkpoint's payload to continue from."""
+    """Trains in place, a checkpoint every ckpt_every steps into out (None: a helper rank,
+    which writes nothing); returns the loss history [(step, loss, lr)]. resume: a checkpoint's
+    payload to continue from. In a data-parallel group (plumbing.ranks), every rank draws the
+    same global batch, takes its share and averages the gradients with the others."""
+    rank, world = plumbing.rank_and_world()
     t0, seconds_before = time.perf_counter(), (resume or {}).get("train_s", 0.0)
-    opt = make_optimizer(policy, tcfg, device)
+    ema, opt = EMA(policy, tcfg.ema, resume), make_optimizer(policy, tcfg, device)
     sampler = torch.Generator().manual_seed(tcfg.seed * 1000)
     start, history = 0, []
     if resume is not None:
@@ -263,35 +322,48 @@ def train(policy, data: ChunkDataset, cfg: LiraConfig, tcfg: TrainConfig, device
     for step in range(start, tcfg.steps):
         lr = lr_at(step, tcfg)
         try:
-            info = train_step(policy, opt, next_batch(data, tcfg, sampler, device), lr, tcfg)
+            info = train_step(policy, opt, next_batch(data, tcfg, sampler, device, rank, world),
+                              lr, tcfg)
         except TrainingFailed as e:
             kept = (f"the last good checkpoint (step {last_saved}) is kept in {out}"
                     if last_saved else "no checkpoint was written")
             raise TrainingFailed(f"step {step + 1}: {e}; stopped, {kept}. Lower --lr or check "
                                  f"the flags") from None
+        ema.update(step)
         done = step + 1
         history.append((done, info["loss"], lr))
         if time.perf_counter() - progress.last >= tcfg.log_every or done == tcfg.steps:
             ms = 1e3 * (time.perf_counter() - progress.t0) / (done - start)  # since the (re)start
             progress(done - start, tcfg.steps - start, f"step {done}/{tcfg.steps} loss "
-                     f"{np.mean([h[1] for h in history[-50:]]):.4f} lr {lr:.2e} {ms:.0f} ms/step")
-        if done % tcfg.ckpt_every == 0 or done == tcfg.steps:
+                     f"{np.mean([h[1] for h in history[-50:]]):.4f} lr {lr:.2e} {ms:.0f} ms/step"
+                     + (f" ({world} processes)" if world > 1 else ""))
+        if out and (done % tcfg.ckpt_every == 0 or done == tcfg.steps):
             save_checkpoint(policy, tcfg, opt, sampler, done, history, out,
-                            seconds_before + time.perf_counter() - t0)
+                            seconds_before + time.perf_counter() - t0, ema)
             last_saved = done
+    if tcfg.ema:
+        ema.swap()  # the policy evaluated is the average
     return history
 
 
-def save_checkpoint(policy, tcfg, opt, sampler, step, history, out, train_s=0.0):
-    """OUT/checkpoint.pt: the weights and config (what --eval-only and LiraPolicy.load read),
-    and the state --resume continues (optimizer, sampler and torch RNG, step, loss history, the
-    seconds its steps took)."""
-    plumbing.save_atomic({"format": getattr(policy, "FORMAT", lira.CHECKPOINT_FORMAT),
+def save_checkpoint(policy, tcfg, opt, sampler, step, history, out, train_s=0.0, ema=None):
+    """OUT/checkpoint.pt: the weights (with ema on, their average) and config (what --eval-only
+    and LiraPolicy.load read), and the state --resume continues (the trained weights, optimizer,
+    sampler and torch RNG, step, loss history, the seconds its steps took)."""
+    trained = ({"trained_weights": [p.detach().clone() for p in ema.params]}
+               if ema is not None and ema.decay else {})
+    if trained:
+        ema.swap()
+    try:
+        plumbing.save_atomic({**trained, "format": getattr(policy, "FORMAT", lira.CHECKPOINT_FORMAT),
                  "config": asdict(policy.cfg), "state_dict": policy.state_dict(),
                  "train_config": asdict(tcfg), "optimizer": opt.state_dict(), "step": step,
                  "sampler_state": sampler.get_state(), "torch_rng": torch.get_rng_state(),
                  "history": torch.tensor(history, dtype=torch.float64), "train_s": train_s},
                 os.path.join(out, "checkpoint.pt"))
+    finally:
+        if trained:
+            ema.swap()
 
 
 def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool = False):
@@ -395,12 +467,20 @@ def wilson(k: int, n: int, z: float = 1.96):
 def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options_for=None,
              record: bool = False, phase: str = "eval") -> dict:
     """sim.rollout with the policy's select_actions (a batched forward on every re-plan), and
-    a Wilson interval."""
+    a Wilson interval. On rank 0 of a data-parallel group, nominal episodes (no options_for)
+    are shared out: the progress lines count this process's share, the results all."""
     policy.eval()
     policy.n_action_steps = tcfg.n_action_steps
-    progress = Progress(phase, len(seeds), tcfg.log_every)
-    out = sim.rollout(envs, seeds, policy, options_for, record,
+    rank, world = plumbing.rank_and_world()
+    shared = options_for is None and rank == 0 and world > 1
+    mine = plumbing.share_out(seeds) if shared else seeds
+    progress = Progress(phase, len(mine), tcfg.log_every)
+    out = sim.rollout(envs, mine, policy, options_for, record,
                       lambda done, k: progress(done, extra=f"success {k}/{done}"))
+    if shared:  # every episode, in the order of seeds
+        order = {s: k for k, s in enumerate(seeds)}
+        episodes = sorted(out["episodes"] + plumbing.collect(), key=lambda e: order[e["seed"]])
+        out = {**sim.summarise(episodes), "clips": out["clips"]}
     return {**out, "ci95": wilson(out["n_success"], out["n_episodes"])}
 
 
@@ -510,16 +590,20 @@ def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> dict:
             mb = data.cache_features(policy, device, queries=tcfg.lira_queries == "frozen")
             log(f"[features] {data.n} frames through the frozen VLM once, {mb:.0f} MB, "
                 f"{time.perf_counter() - t0:.1f}s")
-        history = train(policy, data, cfg, tcfg, device, tcfg.out, resume)
-        # the training seconds of the steps kept, over every resume
-        phases["train_s"] = (resume or {}).get("train_s", 0.0) + time.perf_counter() - t0
-        metrics = {"routing": cfg.routing, "radius": cfg.radius, "vlm": tcfg.vlm,
-                   "parameters": n_params, "trained_parameters": n_train,
-                   "train_steps": tcfg.steps, "config": asdict(cfg),
-                   "train_config": asdict(tcfg), "versions": plumbing.versions(),
-                   "demo_cache": demos["cache"]}
-        plumbing.write_loss_curve(history, tcfg.out)
-        metrics.update(evaluate_and_report(policy, cfg, tcfg, opts, device, phases))
+        world = plumbing.procs_for(tcfg, device)  # data-parallel: helpers train and evaluate
+        with plumbing.ranks(world, train_helper, (cfg, policy.state_dict(), tcfg,
+                            data.for_helpers(), resume), max(1, (tcfg.threads or os.cpu_count()
+                                                                 or 1) // world)):
+            history = train(policy, data, cfg, tcfg, device, tcfg.out, resume)
+            # the training seconds of the steps kept, over every resume
+            phases["train_s"] = (resume or {}).get("train_s", 0.0) + time.perf_counter() - t0
+            metrics = {"routing": cfg.routing, "radius": cfg.radius, "vlm": tcfg.vlm,
+                       "parameters": n_params, "trained_parameters": n_train,
+                       "train_steps": tcfg.steps, "processes": world, "config": asdict(cfg),
+                       "train_config": asdict(tcfg), "versions": plumbing.versions(),
+                       "demo_cache": demos["cache"]}
+            plumbing.write_loss_curve(history, tcfg.out)
+            metrics.update(evaluate_and_report(policy, cfg, tcfg, opts, device, phases))
         plumbing.write_json(metrics, os.path.join(tcfg.out, "metrics.json"))
     return metrics
 
@@ -557,7 +641,7 @@ MODE_FLAGS = {  # train.py's flags that are not config fields: they choose the m
 # The fields a learner reaches for have a flag of their own, group by group; every other field
 # of the configs is set with --set NAME=VALUE (docs/cli.md lists them all).
 FLAGS = [("common", ("tiny", "seed", "routing", "radius", "layers", "steps", "demos", "out",
-                     "eval_only", "resume", "threads", "device")),
+                     "eval_only", "resume", "threads", "procs", "device")),
          ("model (LiraConfig)", ("queries", "bridge")),
          ("training (TrainConfig)", ("vlm", "vlm_checkpoint", "lira_queries", "batch_size", "lr",
                                      "demo_noise", "workers", "cache")),
