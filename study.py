@@ -875,18 +875,32 @@ def profile_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig, n: int) -> dict:
             "episodes": n}
 
 
+DECODER_PARTS = {  # --profile's split of the decoder forward: its modules, per PFB
+    "task k, v": ("ln_task", "kv_task"), "window k, v": ("ln_query", "kv_query"),
+    "X q, k, v": ("q", "kv_self"), "out proj": ("proj",), "FFN": ("ffn",), "block LNs": ("ln1", "ln2")}
+
+
 def profile_training(cfg: LiraConfig, tcfg: TrainConfig, data: train.ChunkDataset, steps: int,
                      device) -> dict:
-    """Milliseconds per training step, split into data, vision, VLM, decoder, heads+loss,
-    backward and optimizer (means: medians would hide the data stalls). The step timed is
-    train.train_step, the loop's own, with the loop's optimiser (train.make_optimizer)."""
+    """Milliseconds per training step, split into data, vision, VLM (both absent with --vlm
+    cached: its features are cached first, as train.py does), decoder, heads+loss, backward and
+    optimizer (means: medians would hide the data stalls), and the decoder's forward split by
+    DECODER_PARTS. The step timed is train.train_step, the loop's own, with the loop's
+    optimiser (train.make_optimizer)."""
     policy = train.make_policy(cfg, tcfg, data.d).to(device)
+    if tcfg.vlm == "cached" and data.features is None:
+        data.cache_features(policy, device, queries=tcfg.lira_queries == "frozen")
     sw = Stopwatch()
     for cam in policy.vlm.cameras:
         sw.hook(cam, "vision")
     sw.hook(policy.vlm, "vlm+vision")
     sw.hook(policy.decoder, "decoder")
     sw.hook(policy, "forward")
+    for block in policy.decoder.blocks:
+        sw.hook(block.bridge, "bridge")
+        for part, names in DECODER_PARTS.items():
+            for name in names:
+                sw.hook(getattr(block.bridge, name, None) or getattr(block, name), part)
     opt = train.make_optimizer(policy, tcfg, device)
     sampler, warm = torch.Generator().manual_seed(0), 5
     for step in range(steps + warm):
@@ -898,11 +912,15 @@ def profile_training(cfg: LiraConfig, tcfg: TrainConfig, data: train.ChunkDatase
         train.train_step(policy, opt, batch, tcfg.lr, tcfg, timer=sw)
     wall = 1e3 * (time.perf_counter() - t_start) / steps
     t = {k: 1e3 * v / steps for k, v in sw.total.items()}
-    split = {"data": t["data"], "vision": t["vision"], "vlm": t["vlm+vision"] - t["vision"],
-             "decoder": t["decoder"], "heads+loss": t["forward"] - t["vlm+vision"] - t["decoder"]}
+    vision, vlm = t.get("vision", 0.0), t.get("vlm+vision", 0.0)
+    split = {"data": t["data"], **({"vision": vision, "vlm": vlm - vision} if vlm else {}),
+             "decoder": t["decoder"], "heads+loss": t["forward"] - vlm - t["decoder"]}
     split.update({"backward": t["backward"], "optimizer": t["optimizer"]})
     split["other"] = wall - sum(split.values())
-    return {"ms_per_step": wall, "split_ms": split, "steps": steps,
+    parts = {k: t[k] for k in DECODER_PARTS}  # the bridge's own operations, then the rest
+    parts["attention ops"] = t["bridge"] - sum(parts[k] for k in list(DECODER_PARTS)[:4])
+    parts["rest"] = t["decoder"] - sum(parts.values())
+    return {"ms_per_step": wall, "split_ms": split, "decoder_parts_ms": parts, "steps": steps,
             "batch_size": tcfg.batch_size, "threads": torch.get_num_threads()}
 
 
@@ -952,7 +970,9 @@ def run_profile(cfg: LiraConfig, tcfg: TrainConfig, steps: int, n_demos: int) ->
     prof = profile_training(cfg, tcfg, data, steps, device)
     for k, v in prof["split_ms"].items():
         log(f"  {k:<14} {v:7.2f} ms")
-    log(f"  {'total':<14} {prof['ms_per_step']:7.2f} ms/step")
+    log(f"  {'total':<14} {prof['ms_per_step']:7.2f} ms/step; the decoder forward per part:")
+    for k, v in prof["decoder_parts_ms"].items():
+        log(f"  {k:<14} {v:7.2f} ms")
     with tempfile.TemporaryDirectory() as tmp:
         policy = train.make_policy(cfg, tcfg, data.d).to(device)
         short = replace(tcfg, steps=steps, warmup=1, ckpt_every=steps, log_every=1e9)

@@ -3018,6 +3018,10 @@ def test_profile_command_reports_every_part_and_times_the_loops_step(tmp_path, m
     # counted twice passes it) and, besides loop overhead, all of it (a part left out falls short)
     left = step - sum(parts.values())
     assert -1e-6 * step <= left < 0.15 * step, (left, step, split)
+    # the decoder's parts: disjoint too (the remainders, attention ops and the rest, stay > 0)
+    dec = prof["train_step"]["decoder_parts_ms"]
+    assert set(dec) == set(study.DECODER_PARTS) | {"attention ops", "rest"}, dec
+    assert all(v > 0 for v in dec.values()), dec
     demo = prof["demos"]["per_frame_ms"]
     assert {"physics", "render", "expert", "reset", "save+reload", "workers_wall"} <= set(demo)
     assert all(v > 0 for v in demo.values()), demo

@@ -62,7 +62,7 @@ class TrainConfig:
     workers: int = _opt(2, "processes collecting demos", low=0)
     cache: str = _opt(".cache/demos", "demo cache directory")
     # --- optimisation -----------------------------------------------------------------------
-    steps: int = _opt(2500, "training steps", "common", 1)
+    steps: int = _opt(3500, "training steps", "common", 1)
     batch_size: int = _opt(64, "frames per batch, all processes together", low=1)
     lr: float = _opt(3e-3, "peak AdamW learning rate")
     weight_decay: float = _opt(0.01, "AdamW weight decay of the matrices", low=0)
@@ -117,9 +117,9 @@ class TrainConfig:
 
     @classmethod
     def tiny(cls, **overrides) -> "TrainConfig":
-        """What `python train.py --tiny` runs: 500 demos, 2500 steps of 64 frames on the cached
+        """What `python train.py --tiny` runs: 500 demos, 3500 steps of 64 frames on the cached
         pretrained VLM (two processes on a machine with two cores), the weights' average
-        evaluated on 100 episodes."""
+        evaluated on 100 episodes (docs/recipe.md, Time, measures the schedule)."""
         return cls(**overrides)
 
     @property
