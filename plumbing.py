@@ -11,6 +11,7 @@ import csv
 import datetime
 import errno
 import functools
+import glob
 import json
 import math
 import os
@@ -21,7 +22,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import fields, replace
+from dataclasses import field, fields, replace
 
 import numpy as np
 import torch
@@ -422,3 +423,20 @@ def versions() -> dict:
     return {"commit": code_commit(), "python": platform.python_version(),
             "torch": torch.__version__, "mujoco": mujoco.__version__, "numpy": np.__version__,
             "platform": platform.platform()}
+
+
+def opt(default, help: str, group: str = "training", low=None, high=None, choices=None):
+    """A config field (TrainConfig's, pretrain.py's): its --help line, its flag group, its
+    allowed range or values."""
+    return field(default=default, metadata={"help": help, "group": group, "low": low,
+                                            "high": high, "choices": choices})
+
+
+def interrupted_state(out: str, eval_only: bool) -> str:
+    """What an interrupted run left behind, said truthfully."""
+    if eval_only:
+        return "no results were written (metrics.json comes last); run the command again"
+    found = sorted(glob.glob(os.path.join(glob.escape(out), "**", "checkpoint.pt"), recursive=True))
+    if not found:
+        return "no checkpoint had been written yet; run the command again"
+    return f"the last complete checkpoint is intact ({', '.join(found)}); add --resume to continue"

@@ -101,12 +101,12 @@ def instruction_target(instruction: str) -> str:
 @dataclass
 class PretrainConfig:
     """What pretrain.py adds to TrainConfig: the questions and their optimisation."""
-    vqa_scenes: int = train._opt(300, "expert episodes (scene seeds sim.VQA_SEED + j) asked "
+    vqa_scenes: int = plumbing.opt(300, "expert episodes (scene seeds sim.VQA_SEED + j) asked "
                                  "about", "pretraining", 1, sim.VQA_HELD_OUT)
-    vqa_steps: int = train._opt(3000, "pretraining steps", "pretraining", 1)
-    vqa_batch: int = train._opt(64, "questions per pretraining batch", "pretraining", 1)
-    vqa_lr: float = train._opt(2e-3, "peak AdamW learning rate of the pretraining", "pretraining")
-    vqa_eval: int = train._opt(600, "held-out questions, n/3 of each type", "pretraining",
+    vqa_steps: int = plumbing.opt(3000, "pretraining steps", "pretraining", 1)
+    vqa_batch: int = plumbing.opt(64, "questions per pretraining batch", "pretraining", 1)
+    vqa_lr: float = plumbing.opt(2e-3, "peak AdamW learning rate of the pretraining", "pretraining")
+    vqa_eval: int = plumbing.opt(600, "held-out questions, n/3 of each type", "pretraining",
                                len(QUESTION_TYPES), 20_000)  # 1000 scenes
 
     def __post_init__(self):
@@ -418,7 +418,7 @@ def main(argv=None) -> int:
     def work():
         cfg, tcfg, pcfg = parse(args)
         return pretrain(cfg, tcfg, pcfg, args.resume)
-    return plumbing.exit_code("pretrain.py", work, lambda: train.interrupted_state(out, False))
+    return plumbing.exit_code("pretrain.py", work, lambda: plumbing.interrupted_state(out, False))
 
 
 if __name__ == "__main__":

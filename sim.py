@@ -42,6 +42,7 @@ import contextlib
 import dataclasses
 import hashlib
 import json
+import math
 import multiprocessing
 import re
 import signal
@@ -840,6 +841,37 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
         if progress is not None:
             progress(len(results), sum(r["success"] for r in results))
     return {**summarise(results), "clips": clips}
+
+
+def wilson(k: int, n: int, z: float = 1.96):
+    """Wilson score 95% interval for k successes in n trials."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def write_gif(clips: dict, path: str, scale: int = 3):
+    """rollout's clips as a GIF at path: both cameras side by side, the instruction and the
+    outcome on top; success first, then failure. Nothing is written without clips."""
+    from PIL import Image, ImageDraw
+    frames = []
+    for key in [k for k in ("success", "failure") if k in clips]:
+        images, instruction = clips[key]
+        for im in images:
+            h, w, _ = im.shape
+            canvas = Image.new("RGB", (w * scale, h * scale + 28), "black")
+            canvas.paste(Image.fromarray(im).resize((w * scale, h * scale), Image.NEAREST), (0, 28))
+            draw = ImageDraw.Draw(canvas)
+            draw.text((4, 2), instruction, fill="white")
+            draw.text((4, 14), f"{key} (agentview | wrist)",
+                      fill=(90, 230, 90) if key == "success" else (240, 90, 90))
+            frames.append(canvas)
+    if frames:
+        frames[0].save(path, save_all=True, append_images=frames[1:],
+                       duration=50, loop=0)
 
 
 def summarise(results: list) -> dict:

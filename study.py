@@ -43,7 +43,7 @@ import sim
 import train
 from lira import LiraConfig, LiraPolicy
 from plumbing import log, versions, write_json
-from train import RunOptions, TrainConfig, wilson
+from train import RunOptions, TrainConfig
 
 
 # ---------------------------------------------------------------------------------------------
@@ -580,10 +580,10 @@ def study_stats(records: list, names: list) -> dict:
                     got[0], got[1] = got[0] + x["successes"], got[1] + x["episodes"]
         grounding = [sum(r["grounding"][f] for r in runs if r.get("grounding"))
                      for f in ("successes", "episodes")]
-        row = {"seeds": [r["seed"] for r in runs], "nominal": [k, e, *wilson(k, e)],
+        row = {"seeds": [r["seed"] for r in runs], "nominal": [k, e, *sim.wilson(k, e)],
                "per_category": cats, "grounding": grounding,
                "nominal_per_seed": [r["nominal"]["successes"] / r["nominal"]["episodes"] for r in runs],
-               "suite": [ks, es, *wilson(ks, es)] if es else None,
+               "suite": [ks, es, *sim.wilson(ks, es)] if es else None,
                "suite_per_seed": [x.count("1") / len(x) for x in suite if x]}
         if n != "one-to-one" and base:
             nom = {r["seed"]: np.array([int(c) for c in r["nominal_outcomes"]]) for r in runs}
@@ -1215,7 +1215,7 @@ def main(argv=None) -> int:
             return query_drift(cfg, tcfg, args.drift)
         return run_study(cfg, tcfg, opts)
     out = args.out or presets()[1].out
-    return plumbing.exit_code("study.py", work, lambda: train.interrupted_state("", True) if args.suite
+    return plumbing.exit_code("study.py", work, lambda: plumbing.interrupted_state("", True) if args.suite
                            else f"finished runs are kept under {out}; the same command resumes "
                            f"the study")
 

@@ -1877,7 +1877,7 @@ def test_smoke_run_writes_every_artifact(trained):
     assert m["n_episodes"] == len(episodes) == 2, (m["n_episodes"], len(episodes))
     assert m["n_success"] == sum(e["success"] for e in episodes), m["n_success"]
     assert m["success_rate"] == m["n_success"] / m["n_episodes"], m["success_rate"]
-    assert m["ci95"] == pytest.approx(train.wilson(m["n_success"], m["n_episodes"])), m["ci95"]
+    assert m["ci95"] == pytest.approx(sim.wilson(m["n_success"], m["n_episodes"])), m["ci95"]
     assert m["mean_length"] == pytest.approx(np.mean([e["steps"] for e in episodes]))
     assert [e["seed"] for e in episodes] == [10_000_000, 10_000_001]  # disjoint from training seeds
     assert {"demos_s", "train_s", "eval_s"} <= set(m["phases"])
@@ -2158,10 +2158,10 @@ def test_resume_refused_before_any_work(trained, tmp_path, capsys, case):
 
 def test_wilson_interval_by_hand():
     # p = 1/2, n = 10: centre 1/2, half-width 1.96 sqrt(0.025 + 0.0096) / 1.38416 = 0.2634
-    assert train.wilson(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    assert sim.wilson(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
     # k = 0, n = 2: centre = half-width = (1.96^2 / 4) / (1 + 1.96^2 / 2) = 0.3288
-    assert train.wilson(0, 2) == pytest.approx((0.0, 0.6576), abs=1e-4)
-    assert train.wilson(2, 2) == pytest.approx((0.3424, 1.0), abs=1e-4)
+    assert sim.wilson(0, 2) == pytest.approx((0.0, 0.6576), abs=1e-4)
+    assert sim.wilson(2, 2) == pytest.approx((0.3424, 1.0), abs=1e-4)
 
 
 def test_eval_only_writes_beside_the_run_never_over_it(trained, capsys):

@@ -23,12 +23,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import glob
 import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -45,55 +44,49 @@ VLM_MODES = ("cached", "scratch")  # the pretrained VLM frozen, or a VLM trained
 QUERY_MODES = ("frozen", "tuned", "fresh")  # --vlm cached's LIRA Queries (TrainConfig.lira_queries)
 
 
-def _opt(default, help: str, group: str = "training", low=None, high=None, choices=None):
-    """A TrainConfig field: its --help line, its flag group, its allowed range or values."""
-    return field(default=default, metadata={"help": help, "group": group, "low": low,
-                                            "high": high, "choices": choices})
-
-
 @dataclass
 class TrainConfig:
     """Demos, training, evaluation. Class defaults are the tiny preset (TrainConfig.tiny())."""
     # --- seeds and data ---------------------------------------------------------------------
-    seed: int = _opt(0, "seeds torch, the sampler and the demos (seed*100000 + j)", "common", 0)
-    demos: int = _opt(500, "scripted-expert episodes to train on", "common", 1)
-    demo_noise: float = _opt(0.3, "std of the noise on executed demo actions (DART)", low=0,
+    seed: int = plumbing.opt(0, "seeds torch, the sampler and the demos (seed*100000 + j)", "common", 0)
+    demos: int = plumbing.opt(500, "scripted-expert episodes to train on", "common", 1)
+    demo_noise: float = plumbing.opt(0.3, "std of the noise on executed demo actions (DART)", low=0,
                              high=1.0)
-    workers: int = _opt(2, "processes collecting demos", low=0)
-    cache: str = _opt(".cache/demos", "demo cache directory")
+    workers: int = plumbing.opt(2, "processes collecting demos", low=0)
+    cache: str = plumbing.opt(".cache/demos", "demo cache directory")
     # --- optimisation -----------------------------------------------------------------------
-    steps: int = _opt(3500, "training steps", "common", 1)
-    batch_size: int = _opt(64, "frames per batch, all processes together", low=1)
-    lr: float = _opt(3e-3, "peak AdamW learning rate")
-    weight_decay: float = _opt(0.01, "AdamW weight decay of the matrices", low=0)
-    warmup: int = _opt(100, "linear warm-up steps, then cosine decay to lr/10", low=0)
-    grad_clip: float = _opt(1.0, "gradient-norm clip (0 = off)", low=0)
-    ema: float = _opt(0.998, "decay of the weights' moving average evaluated and saved (0 = the "
+    steps: int = plumbing.opt(3500, "training steps", "common", 1)
+    batch_size: int = plumbing.opt(64, "frames per batch, all processes together", low=1)
+    lr: float = plumbing.opt(3e-3, "peak AdamW learning rate")
+    weight_decay: float = plumbing.opt(0.01, "AdamW weight decay of the matrices", low=0)
+    warmup: int = plumbing.opt(100, "linear warm-up steps, then cosine decay to lr/10", low=0)
+    grad_clip: float = plumbing.opt(1.0, "gradient-norm clip (0 = off)", low=0)
+    ema: float = plumbing.opt(0.998, "decay of the weights' moving average evaluated and saved (0 = the "
                       "last weights)", low=0, high=0.9999)
-    procs: int = _opt(0, "data-parallel training processes, each its share of a batch (0 = "
+    procs: int = plumbing.opt(0, "data-parallel training processes, each its share of a batch (0 = "
                       "min(2, --threads or the cores) on a CPU, 1 on a GPU)", "common", 0)
-    ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
-    vlm: str = _opt("cached", "the VLM: cached (pretrain.py's, frozen: each frame's task-token "
+    ckpt_every: int = plumbing.opt(500, "steps between checkpoints (and one at the end)", low=1)
+    vlm: str = plumbing.opt("cached", "the VLM: cached (pretrain.py's, frozen: each frame's task-token "
                     "features computed once) or scratch (trained with the policy)",
                     choices=VLM_MODES)
-    vlm_checkpoint: str = _opt("docs/tinyvlm-L{layers}.pt", "the pretrained VLM of --vlm cached; "
+    vlm_checkpoint: str = plumbing.opt("docs/tinyvlm-L{layers}.pt", "the pretrained VLM of --vlm cached; "
                                "{layers} is replaced by L")
-    lira_queries: str = _opt("frozen", "--vlm cached's LIRA Queries: frozen (pretrained), tuned "
+    lira_queries: str = plumbing.opt("frozen", "--vlm cached's LIRA Queries: frozen (pretrained), tuned "
                              "(pretrained, then trained by Eq. 3) or fresh (new, any M, trained)",
                              choices=QUERY_MODES)
-    query_lr: float = _opt(0.0, "the LIRA Queries' peak learning rate (0 = --lr)", low=0)
+    query_lr: float = plumbing.opt(0.0, "the LIRA Queries' peak learning rate (0 = --lr)", low=0)
     # --- evaluation ---------------------------------------------------------------------------
-    eval_episodes: int = _opt(100, "closed-loop evaluation episodes", "evaluation", 1)
-    eval_seed: int = _opt(10_000_000, "first evaluation seed; never a training seed", "evaluation")
-    n_action_steps: int = _opt(4, "actions executed from each predicted chunk", "evaluation", 1)
-    eval_batch: int = _opt(25, "environments stepped in lockstep", "evaluation", 1)
-    eval_steps: int = _opt(0, "step limit of an episode (0 = sim's max_steps)", "evaluation", 0)
+    eval_episodes: int = plumbing.opt(100, "closed-loop evaluation episodes", "evaluation", 1)
+    eval_seed: int = plumbing.opt(10_000_000, "first evaluation seed; never a training seed", "evaluation")
+    n_action_steps: int = plumbing.opt(4, "actions executed from each predicted chunk", "evaluation", 1)
+    eval_batch: int = plumbing.opt(25, "environments stepped in lockstep", "evaluation", 1)
+    eval_steps: int = plumbing.opt(0, "step limit of an episode (0 = sim's max_steps)", "evaluation", 0)
     # --- where it runs ------------------------------------------------------------------------
-    device: str = _opt("auto", "auto (cuda, mps, cpu), cpu, cuda, cuda:K or mps", "common")
-    out: str = _opt("runs/tiny", "directory of the run's artifacts", "common")
-    threads: int = _opt(0, "torch threads (0 = torch's default)", "common", 0,
+    device: str = plumbing.opt("auto", "auto (cuda, mps, cpu), cpu, cuda, cuda:K or mps", "common")
+    out: str = plumbing.opt("runs/tiny", "directory of the run's artifacts", "common")
+    threads: int = plumbing.opt(0, "torch threads (0 = torch's default)", "common", 0,
                         lambda: os.cpu_count() or 1)
-    log_every: float = _opt(5.0, "seconds between progress lines")
+    log_every: float = plumbing.opt(5.0, "seconds between progress lines")
 
     def __post_init__(self):
         plumbing.check_ranges(self)
@@ -454,16 +447,6 @@ def adapt_vlm(policy: LiraPolicy, tcfg: TrainConfig) -> LiraPolicy:
 
 # --- 4. Closed-loop evaluation ----------------------------------------------------------------
 
-def wilson(k: int, n: int, z: float = 1.96):
-    """Wilson score 95% interval for k successes in n trials."""
-    if n == 0:
-        return (float("nan"), float("nan"))
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (max(0.0, centre - half), min(1.0, centre + half))
-
-
 def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options_for=None,
              record: bool = False, phase: str = "eval") -> dict:
     """sim.rollout with the policy's select_actions (a batched forward on every re-plan), and
@@ -481,7 +464,7 @@ def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options
         order = {s: k for k, s in enumerate(seeds)}
         episodes = sorted(out["episodes"] + plumbing.collect(), key=lambda e: order[e["seed"]])
         out = {**sim.summarise(episodes), "clips": out["clips"]}
-    return {**out, "ci95": wilson(out["n_success"], out["n_episodes"])}
+    return {**out, "ci95": sim.wilson(out["n_success"], out["n_episodes"])}
 
 
 def evaluate_and_report(policy, cfg, tcfg, opts: RunOptions, device, phases: dict) -> dict:
@@ -493,33 +476,13 @@ def evaluate_and_report(policy, cfg, tcfg, opts: RunOptions, device, phases: dic
     finish = opts.diagnose(policy, tcfg, device) if opts.diagnose else None
     out = evaluate(policy, envs, seeds, tcfg, device, record=True)
     phases["eval_s"] = time.perf_counter() - t0
-    write_gif(out.pop("clips"), tcfg.out)
+    sim.write_gif(out.pop("clips"), os.path.join(tcfg.out, "rollout.gif"))
     fails = ", ".join(f"{st} {k}" for st, k in out["failures_by_stage"].items())
     log(f"[eval] failures by the furthest stage reached (and where the hand ended): {fails}")
     out.update(finish(envs, seeds) if finish else {})
     for env in envs:
         env.close()
     return {**out, "phases": phases}
-
-
-def write_gif(clips: dict, out: str, scale: int = 3):
-    """Both cameras side by side, instruction and outcome on top; success first, then failure."""
-    from PIL import Image, ImageDraw
-    frames = []
-    for key in [k for k in ("success", "failure") if k in clips]:
-        images, instruction = clips[key]
-        for im in images:
-            h, w, _ = im.shape
-            canvas = Image.new("RGB", (w * scale, h * scale + 28), "black")
-            canvas.paste(Image.fromarray(im).resize((w * scale, h * scale), Image.NEAREST), (0, 28))
-            draw = ImageDraw.Draw(canvas)
-            draw.text((4, 2), instruction, fill="white")
-            draw.text((4, 14), f"{key} (agentview | wrist)",
-                      fill=(90, 230, 90) if key == "success" else (240, 90, 90))
-            frames.append(canvas)
-    if frames:
-        frames[0].save(os.path.join(out, "rollout.gif"), save_all=True, append_images=frames[1:],
-                       duration=50, loop=0)
 
 
 def eval_folder(tcfg: TrainConfig, tag: str = "") -> str:
@@ -709,16 +672,6 @@ def check_run(cfg: LiraConfig, tcfg: TrainConfig):
                          f"sim.py needs {sim.ACTION_DIM} and {sim.PROPRIO_DIM}")
 
 
-def interrupted_state(out: str, eval_only: bool) -> str:
-    """What an interrupted run left behind, said truthfully."""
-    if eval_only:
-        return "no results were written (metrics.json comes last); run the command again"
-    found = sorted(glob.glob(os.path.join(glob.escape(out), "**", "checkpoint.pt"), recursive=True))
-    if not found:
-        return "no checkpoint had been written yet; run the command again"
-    return f"the last complete checkpoint is intact ({', '.join(found)}); add --resume to continue"
-
-
 def main(argv=None) -> int:
     plumbing.code_commit()  # the code this run is made of, before anything can change it
     try:
@@ -727,7 +680,7 @@ def main(argv=None) -> int:
         return e.code
     out = args.out or TrainConfig.tiny().out
     return plumbing.exit_code("train.py", lambda: run(*parse(args)),
-                     lambda: interrupted_state(out, bool(args.eval_only)))
+                     lambda: plumbing.interrupted_state(out, bool(args.eval_only)))
 
 
 if __name__ == "__main__":
