@@ -28,6 +28,11 @@ Spaces, gymnasium-shaped without gymnasium (`Box`, `Text`, `Dict`, each with con
 Success: the named cube at rest on the plate (xy within plate radius - 1 cm of its centre, height
 within 1 cm of resting on it), untouched by the fingers; held over it is not success. Reward, staged
 for debugging: STAGES.index(stage) / 4. `terminated = is_success`; `truncated` after `max_steps`.
+
+Two steps (`SimConfig(task="two-step")`, the LIBERO-Long analogue): the instruction names two
+cubes and their order ("put the red cube on the plate, then the blue cube"); the plate is wider
+(TWO_STEP_PLATE_RADIUS) and success is both at rest on it. `env.target` is the cube of the step
+in progress, `info["steps_done"]` the steps completed (0, 1, 2), the step limit 2 x max_steps.
 """
 
 import os
@@ -62,6 +67,12 @@ STAGES = ("none", "reached", "grasped", "lifted", "placed")  # reward = index / 
 TRAIN_TEMPLATES = (
     "put the {color} cube on the plate", "place the {color} cube onto the plate",
     "pick up the {color} cube and put it on the plate", "move the {color} cube onto the plate")
+TASKS = ("pick-place", "two-step")  # SimConfig.task: one cube onto the plate, or two in order
+TWO_STEP_TEMPLATES = (
+    "put the {color} cube on the plate, then the {second} cube",
+    "place the {color} cube onto the plate and then the {second} cube",
+    "first the {color} cube, then the {second} cube, onto the plate",
+    "move the {color} cube to the plate, then the {second} one")
 # The most words of any instruction the suite writes (`all_instructions`): a smaller budget would
 # truncate; a larger one costs VLM tokens.
 MAX_INSTRUCTION_WORDS = 12
@@ -72,6 +83,11 @@ CUBE_MASS = 0.05
 CUBE_RADIUS = CUBE_HALF * np.sqrt(2.0)
 PLATE_RADIUS = 0.065
 PLATE_HALF_HEIGHT = 0.006
+# Two steps: the cubes go to two spots SPOT_OFFSET either side of the plate's centre along x (the
+# fingers open along y, clear of the other cube), each released within SPOT_RADIUS of its spot;
+# the plate keeps the cube's footprint within the success circle, as RELEASE_RADIUS does.
+SPOT_OFFSET, SPOT_RADIUS = 0.045, 0.012
+TWO_STEP_PLATE_RADIUS = 0.09  # >= SPOT_OFFSET + SPOT_RADIUS + 1 cm + CUBE_HALF + GRIP_MARGIN
 FINGER_OPEN = 0.038  # per finger; open gap 7.6 cm fits a 45-deg cube (5.7 cm) with margin
 RGBA = {"red": (0.90, 0.08, 0.08, 1), "green": (0.08, 0.75, 0.12, 1), "blue": (0.10, 0.22, 0.95, 1),
         "yellow": (0.95, 0.85, 0.10, 1), "purple": (0.55, 0.12, 0.75, 1),
@@ -157,33 +173,62 @@ PERTURBATIONS = {
 }
 
 
+# the language category's five levels for two steps, as PERTURBATIONS["language"]; {other1}: the
+# cube not named
+TWO_STEP_LANGUAGE = _levels(("template", "color_words"),
+    (("transfer the {color} cube to the plate, then the {second} cube",
+      "set the {color} cube on the plate, after it the {second} cube",
+      "grab the {color} cube for the plate, next the {second} cube"), None),
+    (("put the {color} block on the dish, then the {second} block",
+      "place the {color} box onto the dish, then the {second} box",
+      "move the {color} block to the platter, then the {second} block"),
+     {"red": "crimson", "green": "emerald", "blue": "azure"}),
+    (("please put the {color} cube on the plate, then the {second} cube",
+      "could you put the {color} cube, then the {second}, on the plate",
+      "i want the {color} cube, then the {second} cube, on the plate"), None),
+    (("onto the plate: the {color} cube first, the {second} cube second",
+      "the plate gets the {color} cube first and the {second} cube next",
+      "{second} cube second, {color} cube first, both onto the plate"), None),
+    (("not the {other1} cube: the {color}, then the {second}, on the plate",
+      "the {other1} cube stays; plate the {color} cube, then the {second} cube",
+      "skip {other1}: the {color} cube first, then the {second}, onto the plate"), None))
+
+
 def instruction_words(text: str) -> list:
     """The words of an instruction by the rule the policy's tokenizer uses (`lira.tokenize`)."""
     return re.findall(r"[a-z]+", text.lower())
 
 
-def _format_instruction(template, target, color_words=None):
-    """The one place a template becomes an instruction; {other1}, {other2}: the cubes not named."""
-    others = dict(zip(("other1", "other2"), (c for c in COLORS if c != target)))
-    return template.format(color=(color_words or {}).get(target, target), **others)
+def _format_instruction(template, target, color_words=None, second=None):
+    """The one place a template becomes an instruction: {color} the cube named (first), {second}
+    the second of two steps; {other1}, {other2}: the cubes not named."""
+    name = lambda c: (color_words or {}).get(c, c)
+    others = dict(zip(("other1", "other2"), (c for c in COLORS if c not in (target, second))))
+    return template.format(color=name(target), **({"second": name(second)} if second else {}),
+                           **others)
 
 
-def all_instructions(level=None) -> list:
+def all_instructions(level=None, task="pick-place") -> list:
     """Every instruction `reset` can write at a "language" level (0: training's; None: all six)."""
     if level is None:
-        return [text for lv in range(6) for text in all_instructions(lv)]
+        return [text for lv in range(6) for text in all_instructions(lv, task)]
     _check(_is_int(level) and 0 <= level <= 5, f"level={level!r}: expected an integer 0..5 "
            "(0 = the training templates) or None for all")
-    row = PERTURBATIONS["language"][level - 1] if level else {"template": TRAIN_TEMPLATES}
-    return [_format_instruction(t, c, row.get("color_words"))
-            for t in row["template"] for c in COLORS]
+    _check(task in TASKS, f"task={task!r}: expected one of {TASKS}")
+    two = task == "two-step"
+    rows = TWO_STEP_LANGUAGE if two else PERTURBATIONS["language"]
+    row = rows[level - 1] if level else {"template": TWO_STEP_TEMPLATES if two else TRAIN_TEMPLATES}
+    pairs = [(a, b) for a in COLORS for b in COLORS if a != b] if two else [(c, None) for c in COLORS]
+    return [_format_instruction(t, a, row.get("color_words"), b)
+            for t in row["template"] for a, b in pairs]
 
 
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     # --- observations and episodes ---
     image_size: int = 64  # both cameras, square
-    max_steps: int = 120  # truncated after
+    max_steps: int = 120  # truncated after max_steps per pick-and-place step (`step_limit`)
+    task: str = "pick-place"  # TASKS: one cube, or two in the order named ("two-step")
     control_hz: int = 20  # each step = round(1 / (control_hz * timestep)) physics steps
     render: bool = True  # False: obs images are omitted (fast expert / privileged runs)
     # --- physics and control ---
@@ -231,6 +276,12 @@ class SimConfig:
                    f"{name}={v}: expected a field of view strictly between 0 and 180 deg")
         for name in ("gap_m", "home_jitter_m"):
             _check((v := getattr(self, name)) >= 0, f"{name}={v}: expected >= 0 m")
+        _check(self.task in TASKS, f"task={self.task!r}: expected one of {TASKS}")
+
+    n_steps = property(lambda self: 2 if self.task == "two-step" else 1)  # pick-and-places
+    step_limit = property(lambda self: self.max_steps * self.n_steps)  # truncated after
+    plate_radius = property(lambda self: TWO_STEP_PLATE_RADIUS if self.n_steps == 2
+                            else PLATE_RADIUS)
 
 
 def action_to_ee_target(mocap_pos, ee_pos, action, cfg):
@@ -312,7 +363,7 @@ def _scene_xml(cfg):
     <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -0.4" material="floor"/>
     <geom name="table" type="box" size="0.26 0.34 0.02" pos="0 0 -0.02" material="table"/>
     <body name="plate" mocap="true" pos="0 0 0">
-      <geom name="plate" type="cylinder" size="{PLATE_RADIUS} {PLATE_HALF_HEIGHT}" pos="0 0 {PLATE_HALF_HEIGHT}" rgba="0.95 0.95 0.95 1"/>
+      <geom name="plate" type="cylinder" size="{cfg.plate_radius} {PLATE_HALF_HEIGHT}" pos="0 0 {PLATE_HALF_HEIGHT}" rgba="0.95 0.95 0.95 1"/>
     </body>
     <body name="hand_target" mocap="true" pos="{home}"/>
     <body name="hand" pos="{home}" gravcomp="1">
@@ -368,7 +419,7 @@ def _layout(rng, cfg, n_distractors=0, same_color_shape=False, tight=False, outs
     cubes = [f"cube_{c}" for c in COLORS]
     names = ["plate", *cubes, *[f"cube_{c}" for c in DISTRACTOR_COLORS[:n_distractors]]]
     names += ["cylinder"] if same_color_shape else []
-    radii = [PLATE_RADIUS] + [CUBE_RADIUS] * (len(names) - 1)
+    radii = [cfg.plate_radius] + [CUBE_RADIUS] * (len(names) - 1)
     # out of region: the plate and the cubes (so whichever is named is outside too)
     flags = [outside and (n == "plate" or n in cubes) for n in names]
     outer = cfg.outside_region_m if outside else cfg.region_m
@@ -545,6 +596,7 @@ class PickPlaceEnv:
         self._nominal = {k: v.copy() for k, v in self._perturbable().items()}
         self._renderer = mujoco.Renderer(m, cfg.image_size, cfg.image_size) if cfg.render else None
         self.target = self.instruction = self.seed = self.perturbation = None  # None: no episode
+        self.targets = ()  # the cubes named, in order; target is the one of the step in progress
         self.t, self._done, self._seed_rng = 0, True, None  # _seed_rng: for reset(seed=None)
         image = Box(0, 255, (cfg.image_size, cfg.image_size, 3), np.uint8)
         self.observation_space = Dict(
@@ -563,7 +615,7 @@ class PickPlaceEnv:
 
     def reset(self, seed=None, options=None):
         # the last episode ends here, so that a reset that fails leaves none to step
-        self._done, self.target, self.instruction = True, None, None
+        self._done, self.target, self.instruction, self.targets = True, None, None, ()
         _check(options is None or isinstance(options, dict), f"options={options!r}: expected a "
                "dict such as {'perturbation': ('camera', 3)}, or None")
         options = options or {}
@@ -598,14 +650,20 @@ class PickPlaceEnv:
         # the nominal scene from the seed; a perturbation draws from its own stream
         rng = np.random.default_rng(seed)
         jitter = rng.uniform(-cfg.home_jitter_m, cfg.home_jitter_m, size=3)
-        scene = {"hand": np.array(cfg.home) + jitter, "target": COLORS[rng.integers(len(COLORS))],
-                 "template": TRAIN_TEMPLATES[rng.integers(len(TRAIN_TEMPLATES))],
-                 "color_words": None, "objects": _layout(rng, cfg), "grip_start": 0.0}
+        scene = {"hand": np.array(cfg.home) + jitter, "target": COLORS[rng.integers(len(COLORS))]}
+        two = cfg.n_steps == 2  # its draws follow the first cube's, one-step scenes are unchanged
+        scene["second"] = [c for c in COLORS if c != scene["target"]][rng.integers(2)] if two else None
+        templates = TWO_STEP_TEMPLATES if two else TRAIN_TEMPLATES
+        scene.update(template=templates[rng.integers(len(templates))], color_words=None,
+                     objects=_layout(rng, cfg), grip_start=0.0)
         if target is not None:  # drawn all the same, so the rest of the scene is the seed's
+            if scene["second"] == target:
+                scene["second"] = scene["target"]
             scene["target"] = target
         if category is not None:  # its own stream, which the noise category's draws continue
             prng = np.random.default_rng([seed, 1 + CATEGORIES.index(category), level])
-            setting = _sample_setting(PERTURBATIONS[category][level - 1], prng)
+            rows = TWO_STEP_LANGUAGE if two and category == "language" else PERTURBATIONS[category]
+            setting = _sample_setting(rows[level - 1], prng)
             APPLY[category](self, scene, setting, prng)
             self._noise_rng = prng
         target = scene["target"]
@@ -632,7 +690,11 @@ class PickPlaceEnv:
 
         self.seed, self.t, self._done = seed, 0, False
         self.target, self.perturbation = target, (category, level) if category else None
-        self.instruction = _format_instruction(scene["template"], target, scene["color_words"])
+        self.targets = (target, scene["second"]) if two else (target,)
+        x, y, _ = objects[f"cube_{target}"]  # two steps: the first spot on the first cube's side
+        self._spot_side = 1.0 if x >= objects["plate"][0] else -1.0
+        self.instruction = _format_instruction(scene["template"], target, scene["color_words"],
+                                               scene["second"])
         return self._observe(), self._info(False)
 
     def step(self, action):
@@ -650,11 +712,15 @@ class PickPlaceEnv:
         d.ctrl[:] = 0.0 if self._grip_closed else FINGER_OPEN
         mujoco.mj_step(self.model, d, nstep=round(1 / (self.cfg.control_hz * self.cfg.timestep)))
         self.t += 1
-        success = self.is_success()
-        truncated = self.t >= self.cfg.max_steps and not success
+        done = self.steps_done()
+        self.target = self.targets[min(done, len(self.targets) - 1)]
+        success = done == len(self.targets)
+        truncated = self.t >= self.cfg.step_limit and not success
         self._done = success or truncated
-        obs, info = self._observe(), self._info(success)
-        return obs, STAGES.index(info["stage"]) / 4.0, success, truncated, info
+        obs, info = self._observe(), self._info(success, done)
+        reward = (4 * min(done, len(self.targets) - 1) + STAGES.index(info["stage"])) / (
+            4.0 * len(self.targets))  # one step: STAGES.index(stage) / 4
+        return obs, reward, success, truncated, info
 
     def close(self):
         if self._renderer is not None:
@@ -683,6 +749,24 @@ class PickPlaceEnv:
         self._require_episode()
         return {c: self.data.xpos[self.model.body(f"cube_{c}").id].copy() for c in COLORS}
 
+    def steps_done(self) -> int:
+        """The pick-and-place steps completed, in order: the named cubes at rest on the plate."""
+        self._require_episode()
+        return next((k for k, c in enumerate(self.targets) if not self.is_success(c)),
+                    len(self.targets))
+
+    def release_point(self):
+        """(xyz on the plate's top, radius): where the expert releases env.target. One step: the
+        plate's centre, RELEASE_RADIUS; two: the first cube's spot on its side, the second's
+        opposite where the first cube lies, SPOT_RADIUS. The plate as privileged_state has it."""
+        plate = self.privileged_state()[3:].astype(np.float64)
+        if len(self.targets) == 1:
+            return plate, RELEASE_RADIUS
+        if self.target == self.targets[0]:
+            return plate + [self._spot_side * SPOT_OFFSET, 0.0, 0.0], SPOT_RADIUS
+        side = np.sign(self.cube_positions()[self.targets[0]][0] - plate[0]) or 1.0
+        return plate - [side * SPOT_OFFSET, 0.0, 0.0], SPOT_RADIUS
+
     def plate_top(self):
         """Centre of the plate's top surface (m)."""
         self._require_episode()
@@ -708,7 +792,7 @@ class PickPlaceEnv:
     def on_plate(self, color=None):
         """The cube lies on the plate (position only; `is_success` also needs release and rest)."""
         cube, plate = self.cube_positions()[color or self.target], self.plate_top()
-        return (np.linalg.norm(cube[:2] - plate[:2]) < PLATE_RADIUS - 0.01
+        return (np.linalg.norm(cube[:2] - plate[:2]) < self.cfg.plate_radius - 0.01
                 and abs(cube[2] - (plate[2] + CUBE_HALF)) < 0.01)
 
     def is_success(self, color=None):
@@ -737,7 +821,7 @@ class PickPlaceEnv:
             obs["agentview"], obs["wrist"] = agentview, self._render("wrist")
         return obs
 
-    def _info(self, success):
+    def _info(self, success, steps_done=0):
         cube, stage = self.cube_positions()[self.target], "none"
         if success:
             stage = "placed"
@@ -746,6 +830,7 @@ class PickPlaceEnv:
         elif np.linalg.norm(self.ee_pos() - cube) < 0.02:
             stage = "reached"
         return {"is_success": success, "stage": stage, "target": self.target,
+                "steps_done": steps_done,
                 "privileged": self.privileged_state(), "seed": self.seed,
                 "perturbation": self.perturbation}
 
@@ -774,14 +859,15 @@ def expert_action(env) -> np.ndarray:
     """float32 (4,): above the cube, down, close, lift, above the plate, down, open, retreat. Its
     gates come from geometry (`grasp_ready`, RELEASE_RADIUS), not mm: a policy imitating it with a
     position estimate 1-2 cm off still closes and releases."""
-    cube, plate = np.split(env.privileged_state().astype(np.float64), 2)  # (3,) each
+    cube = env.privileged_state()[:3].astype(np.float64)  # the cube of the step in progress
+    plate, release = env.release_point()  # (3,), m: the plate's centre, or two steps' spot
     hand, gap = env.ee_pos(), env.finger_gap()
     close = env.grasped()  # holding the cube: keep it closed unless releasing it below
     if close:
         err = np.linalg.norm(plate[:2] - hand[:2])
         place_z = plate[2] + CUBE_HALF + 0.004
-        if err > RELEASE_RADIUS:
-            lift_first = hand[2] < TRAVEL_Z - 0.01 and err > RELEASE_RADIUS + 0.01
+        if err > release:
+            lift_first = hand[2] < TRAVEL_Z - 0.01 and err > release + 0.01
             goal = np.array([*(hand[:2] if lift_first else plate[:2]), TRAVEL_Z])
         else:
             goal = np.array([*plate[:2], place_z])
@@ -817,7 +903,8 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
         obs = [env.reset(seed=s, options=options_for(s, env) if options_for else None)[0]
                for env, s in zip(envs, wave)]
         n = len(wave)
-        frames, done, best, infos = [[] for _ in range(n)], [None] * n, [0] * n, [None] * n
+        frames, done, infos = [[] for _ in range(n)], [None] * n, [None] * n
+        best, steps = [0] * n, [0] * n  # the furthest stage (of the step in progress), steps done
         policy.reset(n)
         while any(d is None for d in done):
             live = [j for j in range(n) if done[j] is None]
@@ -827,6 +914,7 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
                     frames[j].append(np.concatenate([obs[j]["agentview"], obs[j]["wrist"]], 1))
                 obs[j], _, terminated, truncated, infos[j] = envs[j].step(action)
                 best[j] = max(best[j], STAGES.index(infos[j]["stage"]))
+                steps[j] = max(steps[j], infos[j]["steps_done"])
                 if terminated or truncated:
                     done[j] = bool(terminated)
         for j, (env, seed) in enumerate(zip(envs, wave)):  # each env still holds its last state
@@ -835,6 +923,7 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
             results.append({"seed": seed, "success": done[j], "steps": env.t,
                             "instruction": env.instruction, "target": env.target,
                             "best_stage": STAGES[best[j]], "final_stage": infos[j]["stage"],
+                            "steps_done": steps[j],
                             "nearest_cube_at_end": nearest})
             if record and (kind := "success" if done[j] else "failure") not in clips:
                 clips[kind] = (frames[j], obs[j]["instruction"])
@@ -1076,9 +1165,10 @@ def build_parser():
     parser.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
     parser.add_argument("--out", default="runs/sim", help="for sim_grid.png (default runs/sim)")
     for f in dataclasses.fields(SimConfig):
-        if f.type in (int, float):
+        if f.type in (int, float, str):
             parser.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=f.type,
-                                default=f.default, help=f"SimConfig.{f.name} (default {f.default})")
+                                default=f.default, choices=TASKS if f.name == "task" else None,
+                                help=f"SimConfig.{f.name} (default {f.default})")
     return parser
 
 
@@ -1095,7 +1185,7 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     from PIL import Image, ImageDraw
 
-    print(f"expert success over {args.episodes} seeds from {args.seed} (render off)")
+    print(f"{cfg.task}: expert success over {args.episodes} seeds from {args.seed} (render off)")
     for name, perturbation in [("nominal", None)] + [(f"{c} 5", (c, 5)) for c in CATEGORIES]:
         eps = collect_demos(args.episodes, args.seed, dataclasses.replace(cfg, render=False),
                             options={"perturbation": perturbation})

@@ -1356,6 +1356,65 @@ def test_every_instruction_fits_the_word_budget():
         sim.all_instructions(6)
 
 
+SIM_TWO = sim.SimConfig(render=False, task="two-step")
+
+
+def test_two_step_expert_places_both_cubes_in_the_order_named():
+    """The two-step family: the expert puts the first cube named on the plate, then the second;
+    env.target follows the step in progress, steps_done counts up 0, 1, 2, reward rises to 1."""
+    env = sim.PickPlaceEnv(SIM_TWO)
+    assert env.cfg.step_limit == 2 * env.cfg.max_steps and env.cfg.plate_radius > sim.PLATE_RADIUS
+    for seed in (10_000_000, 10_000_001, 10_000_002):
+        obs, info = env.reset(seed=seed)
+        first, second = env.targets
+        assert first != second and info["steps_done"] == 0 and env.target == first
+        words = sim.instruction_words(obs["instruction"])
+        assert words.index(first) < words.index(second), obs["instruction"]
+        seen, done = [], False
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(sim.expert_action(env))
+            seen.append((info["steps_done"], env.target))
+            done = terminated or truncated
+        assert terminated and info["is_success"] and reward == 1.0, (seed, env.t)
+        assert [k for k, _ in seen] == sorted(k for k, _ in seen), "steps_done went back"
+        assert {k for k, _ in seen} == {0, 1, 2}
+        assert all(t == (first if k == 0 else second) for k, t in seen)
+        assert all(env.on_plate(c) for c in (first, second))
+
+
+def test_two_step_success_needs_both_cubes_resting_on_the_plate():
+    env = sim.PickPlaceEnv(SIM_TWO)
+    env.reset(seed=5)
+    first, second = env.targets
+    plate = env.plate_top()
+    place_cube(env, first, plate + [sim.SPOT_OFFSET, 0, sim.CUBE_HALF])
+    assert env.steps_done() == 1 and env.is_success(first) and not env.is_success(second)
+    place_cube(env, second, plate + [-sim.SPOT_OFFSET, 0, sim.CUBE_HALF])
+    assert env.steps_done() == 2
+    place_cube(env, first, plate + [0.15, 0.15, sim.CUBE_HALF])  # the first knocked off
+    assert env.steps_done() == 0, "the second alone is not a step done: the order counts"
+    # the wider plate is this family's only: one step keeps PLATE_RADIUS
+    assert sim.SimConfig().plate_radius == sim.PLATE_RADIUS
+
+
+def test_two_step_instructions_fit_and_hold_out_their_language():
+    train = set(sim.all_instructions(0, "two-step"))
+    assert len(train) == len(sim.TWO_STEP_TEMPLATES) * 6  # ordered pairs of the three colours
+    for level in range(6):
+        for text in sim.all_instructions(level, "two-step"):
+            assert len(sim.instruction_words(text)) <= sim.MAX_INSTRUCTION_WORDS, text
+            assert level == 0 or text not in train, text
+    env = sim.PickPlaceEnv(SIM_TWO)
+    for level in range(6):
+        for seed in range(4):
+            obs, _ = env.reset(seed=seed, options={
+                "perturbation": ("language", level) if level else None, "target": "green"})
+            assert obs["instruction"] in sim.all_instructions(level, "two-step"), obs["instruction"]
+            assert env.targets[0] == "green" and env.targets[1] != "green"
+    with pytest.raises(ValueError, match="task"):
+        sim.SimConfig(task="three-step")
+
+
 def test_counterfactual_target_changes_which_cube_counts():
     env = sim.PickPlaceEnv(SIM_FAST)
     obs, info = env.reset(seed=6)
