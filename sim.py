@@ -773,7 +773,8 @@ class PickPlaceEnv:
         return self.data.mocap_pos[self._plate_mocap] + np.array([0.0, 0.0, 2 * PLATE_HALF_HEIGHT])
 
     def privileged_state(self):
-        """float32 (6,): named target cube centre xyz, plate top-surface centre xyz (m)."""
+        """float32 (6,): env.target's centre xyz (two steps: the step in progress's cube), the
+        plate's top-surface centre xyz (m)."""
         cube = self.cube_positions()[self.target]
         return np.concatenate([cube, self.plate_top()]).astype(np.float32)
 
@@ -858,7 +859,8 @@ def grasp_ready(env, cube, hand) -> bool:
 def expert_action(env) -> np.ndarray:
     """float32 (4,): above the cube, down, close, lift, above the plate, down, open, retreat. Its
     gates come from geometry (`grasp_ready`, RELEASE_RADIUS), not mm: a policy imitating it with a
-    position estimate 1-2 cm off still closes and releases."""
+    position estimate 1-2 cm off still closes and releases. Two steps: the same for env.target,
+    released at env.release_point() (its spot, SPOT_RADIUS), then the same for the second."""
     cube = env.privileged_state()[:3].astype(np.float64)  # the cube of the step in progress
     plate, release = env.release_point()  # (3,), m: the plate's centre, or two steps' spot
     hand, gap = env.ee_pos(), env.finger_gap()
