@@ -925,7 +925,7 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
             results.append({"seed": seed, "success": done[j], "steps": env.t,
                             "instruction": env.instruction, "target": env.target,
                             "best_stage": STAGES[best[j]], "final_stage": infos[j]["stage"],
-                            "steps_done": steps[j],
+                            "steps_done": steps[j], "n_steps": len(env.targets),
                             "nearest_cube_at_end": nearest})
             if record and (kind := "success" if done[j] else "failure") not in clips:
                 clips[kind] = (frames[j], obs[j]["instruction"])
@@ -970,7 +970,10 @@ def summarise(results: list) -> dict:
     k, failed = sum(r["success"] for r in results), [r for r in results if not r["success"]]
     stages = {st: sum(r["best_stage"] == st for r in failed) for st in STAGES[:-1]}
     stages["hand_at_another_cube"] = sum(r["nearest_cube_at_end"] != r["target"] for r in failed)
+    n_steps = max([r.get("n_steps", 1) for r in results], default=1)  # two steps: 2
     return {"success_rate": k / max(len(results), 1), "n_episodes": len(results), "n_success": k,
+            "step_success": [sum(r.get("steps_done", r["success"]) >= s for r in results)
+                             for s in range(1, n_steps + 1)],  # episodes with s steps done
             "mean_length": float(np.mean([r["steps"] for r in results])) if results else 0.0,
             "failures_by_stage": stages, "episodes": results}
 

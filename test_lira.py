@@ -2271,6 +2271,27 @@ def test_bad_suite_flags_refused_in_one_line(tmp_path, capsys, extra, needle):
     assert not (tmp_path / "o").exists()
 
 
+def test_two_step_task_trains_and_reports_each_step(tmp_path, capsys):
+    """--task two-step: two-step demos (two cubes named), each step's success in the metrics and
+    the summary line; --eval-only evaluates the task the checkpoint was trained on."""
+    assert train.main(small_args(tmp_path, "two", "--task", "two-step")) == 0
+    m = json.loads((tmp_path / "two" / "metrics.json").read_text())
+    assert m["train_config"]["task"] == "two-step" and len(m["steps_ci95"]) == 2
+    assert m["step_success"] == [sum(e["steps_done"] >= k for e in m["episodes"]) for k in (1, 2)]
+    assert all(e["n_steps"] == 2 and e["steps_done"] in (0, 1, 2) for e in m["episodes"])
+    assert "step 1 " in capsys.readouterr().out
+    demos = train.load_or_collect_demos(train.sim_config(small_cfg(), train.TrainConfig(
+        task="two-step")), train.TrainConfig(cache=str(tmp_path / "cache"), demos=3, log_every=100))
+    assert all("then" in str(t) or "first" in str(t) or "both" in str(t) or "and" in str(t)
+               for t in demos["instructions"]), demos["instructions"]
+    assert train.main(["--eval-only", str(tmp_path / "two" / "checkpoint.pt"), "--out",
+                       str(tmp_path / "two"), *EVAL_FLAGS]) == 0
+    folder = tmp_path / "two" / "eval-seed10000000-n2-eval-steps20"
+    assert len(json.loads((folder / "metrics.json").read_text())["steps_ci95"]) == 2
+    # one step reports its success alone
+    assert "step 1 " not in train.summary({**m, "steps_ci95": m["steps_ci95"][:1]})
+
+
 def test_eval_only_of_a_missing_checkpoint_exit_2(tmp_path, capsys):
     assert train.main(["--eval-only", "/nonexistent/ckpt.pt", "--out", str(tmp_path)]) == 2
     one_line_error(capsys, "no such checkpoint")

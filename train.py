@@ -49,6 +49,8 @@ class TrainConfig:
     """Demos, training, evaluation. Class defaults are the tiny preset (TrainConfig.tiny())."""
     # --- seeds and data ---------------------------------------------------------------------
     seed: int = plumbing.opt(0, "seeds torch, the sampler and the demos (seed*100000 + j)", "common", 0)
+    task: str = plumbing.opt("pick-place", "sim's task: pick-place (one cube) or two-step (two, "
+                             "in the order named: docs/two-step.md)", "common", choices=sim.TASKS)
     demos: int = plumbing.opt(500, "scripted-expert episodes to train on", "common", 1)
     demo_noise: float = plumbing.opt(0.3, "std of the noise on executed demo actions (DART)", low=0,
                              high=1.0)
@@ -80,7 +82,8 @@ class TrainConfig:
     eval_seed: int = plumbing.opt(10_000_000, "first evaluation seed; never a training seed", "evaluation")
     n_action_steps: int = plumbing.opt(4, "actions executed from each predicted chunk", "evaluation", 1)
     eval_batch: int = plumbing.opt(25, "environments stepped in lockstep", "evaluation", 1)
-    eval_steps: int = plumbing.opt(0, "step limit of an episode (0 = sim's max_steps)", "evaluation", 0)
+    eval_steps: int = plumbing.opt(0, "an episode's step limit per pick-and-place (0 = sim's "
+                                   "max_steps)", "evaluation", 0)
     # --- where it runs ------------------------------------------------------------------------
     device: str = plumbing.opt("auto", "auto (cuda, mps, cpu), cpu, cuda, cuda:K or mps", "common")
     out: str = plumbing.opt("runs/tiny", "directory of the run's artifacts", "common")
@@ -130,10 +133,10 @@ def load_or_collect_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig) -> dict:
                                                                tcfg.log_every), log)
 
 
-def sim_config(cfg: LiraConfig, tcfg: TrainConfig = None) -> sim.SimConfig:
-    """The scene at the model's image size; with tcfg, with its evaluation step limit."""
-    sim_cfg = sim.SimConfig(image_size=cfg.image_size)
-    return replace(sim_cfg, max_steps=tcfg.eval_steps) if tcfg and tcfg.eval_steps else sim_cfg
+def sim_config(cfg: LiraConfig, tcfg: TrainConfig = None, evaluation=False) -> sim.SimConfig:
+    """The scene at the model's image size, of tcfg's task; for evaluation, its step limit."""
+    sim_cfg = sim.SimConfig(image_size=cfg.image_size, task=tcfg.task if tcfg else "pick-place")
+    return replace(sim_cfg, max_steps=tcfg.eval_steps) if evaluation and tcfg.eval_steps else sim_cfg
 
 
 # --- 2. The dataset: frames and their action chunks, and the feature cache --------------------
@@ -286,7 +289,7 @@ def train_helper(cfg: LiraConfig, state: dict, tcfg: TrainConfig, data: ChunkDat
     policy = adapt_vlm(LiraPolicy(cfg), tcfg)
     policy.load_state_dict(state)
     train(policy, data, cfg, tcfg, torch.device("cpu"), None, resume)
-    envs = [sim.PickPlaceEnv(sim_config(cfg, tcfg)) for _ in range(tcfg.eval_batch)]
+    envs = [sim.PickPlaceEnv(sim_config(cfg, tcfg, True)) for _ in range(tcfg.eval_batch)]
     while (seeds := plumbing.my_share()) is not None:
         plumbing.hand_back(evaluate(policy, envs[:len(seeds)], seeds, tcfg, "cpu")["episodes"])
 
@@ -372,8 +375,9 @@ def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool
                          f"already; give more to continue it")
     was = {"vlm": "scratch", **payload["train_config"]}  # the default of older runs
     was.setdefault("lira_queries", "frozen")
-    differ = [f"--{k.replace('_', '-')} {show(was[k])}" for k in ("seed", "demos", "demo_noise",
-              "vlm", "lira_queries") if getattr(tcfg, k) != was.get(k)]
+    was.setdefault("task", "pick-place")
+    differ = [f"--{k.replace('_', '-')} {show(was[k])}" for k in ("seed", "task", "demos",
+              "demo_noise", "vlm", "lira_queries") if getattr(tcfg, k) != was.get(k)]
     if differ:
         raise ValueError(f"{path} was trained with {' '.join(differ)}: resume it with those")
     return policy, payload
@@ -464,12 +468,13 @@ def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options
         order = {s: k for k, s in enumerate(seeds)}
         episodes = sorted(out["episodes"] + plumbing.collect(), key=lambda e: order[e["seed"]])
         out = {**sim.summarise(episodes), "clips": out["clips"]}
-    return {**out, "ci95": sim.wilson(out["n_success"], out["n_episodes"])}
+    steps = [(k, n, sim.wilson(n, out["n_episodes"])) for k, n in enumerate(out["step_success"], 1)]
+    return {**out, "ci95": sim.wilson(out["n_success"], out["n_episodes"]), "steps_ci95": steps}
 
 
 def evaluate_and_report(policy, cfg, tcfg, opts: RunOptions, device, phases: dict) -> dict:
     """The nominal evaluation, opts.diagnose open during it; writes the gif."""
-    envs = [sim.PickPlaceEnv(sim_config(cfg, tcfg))
+    envs = [sim.PickPlaceEnv(sim_config(cfg, tcfg, True))
             for _ in range(min(tcfg.eval_batch, tcfg.eval_episodes))]
     seeds = list(range(tcfg.eval_seed, tcfg.eval_seed + tcfg.eval_episodes))
     t0 = time.perf_counter()
@@ -504,7 +509,9 @@ def evaluate_checkpoint(tcfg: TrainConfig, opts: RunOptions, tag: str = "") -> d
     if tcfg.n_action_steps > policy.cfg.chunk:
         raise ValueError(f"--n-action-steps {tcfg.n_action_steps}: expected at most the "
                          f"checkpoint's chunk length H = {policy.cfg.chunk}")
-    tcfg, device = replace(tcfg, out=eval_folder(tcfg, tag)), plumbing.pick_device(tcfg.device)
+    task = payload.get("train_config", {}).get("task", "pick-place")  # the task it learned
+    tcfg = replace(tcfg, out=eval_folder(tcfg, tag), task=task)
+    device = plumbing.pick_device(tcfg.device)
     m = {"routing": policy.cfg.routing, "radius": policy.cfg.radius,
          "checkpoint": opts.eval_only, "parameters": lira.count_parameters(policy),
          "versions": plumbing.versions(), "train_steps": int(payload.get("step", 0))}
@@ -535,7 +542,7 @@ def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> dict:
         if opts.resume is not None:
             policy, resume = load_resume(opts.resume or os.path.join(tcfg.out, "checkpoint.pt"),
                                          cfg, tcfg, opts.finished_ok)
-        demos = load_or_collect_demos(sim_config(cfg), tcfg)
+        demos = load_or_collect_demos(sim_config(cfg, tcfg), tcfg)
         phases = {"demos_s": time.perf_counter() - t0}
         log(f"[demos] {len(demos['lengths'])} successful episodes of {tcfg.demos}, "
             f"{int(demos['lengths'].sum())} frames, mean length {demos['lengths'].mean():.1f}, "
@@ -578,7 +585,9 @@ def summary(m: dict) -> str:
             f"{ph.get('demos_s', 0):6.1f}s  train {ph.get('train_s', 0):6.1f}s  eval "
             f"{ph.get('eval_s', 0):6.1f}s  success {m['n_success']}/{m['n_episodes']} = "
             f"{100 * m['success_rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]  mean length "
-            f"{m['mean_length']:.1f}")
+            f"{m['mean_length']:.1f}" + "".join(  # two steps: each step's success
+                f"  step {k} {n}/{m['n_episodes']} [{100 * a:.1f}, {100 * b:.1f}]" for k, n, (a, b)
+                in m["steps_ci95"] if len(m["steps_ci95"]) > 1))
 
 
 def run(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> int:
@@ -603,7 +612,7 @@ MODE_FLAGS = {  # train.py's flags that are not config fields: they choose the m
 }
 # The fields a learner reaches for have a flag of their own, group by group; every other field
 # of the configs is set with --set NAME=VALUE (docs/cli.md lists them all).
-FLAGS = [("common", ("tiny", "seed", "routing", "radius", "layers", "steps", "demos", "out",
+FLAGS = [("common", ("tiny", "task", "seed", "routing", "radius", "layers", "steps", "demos", "out",
                      "eval_only", "resume", "threads", "procs", "device")),
          ("model (LiraConfig)", ("queries", "bridge")),
          ("training (TrainConfig)", ("vlm", "vlm_checkpoint", "lira_queries", "batch_size", "lr",
