@@ -691,8 +691,8 @@ class PickPlaceEnv:
         self.seed, self.t, self._done = seed, 0, False
         self.target, self.perturbation = target, (category, level) if category else None
         self.targets = (target, scene["second"]) if two else (target,)
-        x, y, _ = objects[f"cube_{target}"]  # two steps: the first spot on the first cube's side
-        self._spot_side = 1.0 if x >= objects["plate"][0] else -1.0
+        # two steps: the first cube's spot is on its own side of the plate, along x
+        self._spot_side = 1.0 if objects[f"cube_{target}"][0] >= objects["plate"][0] else -1.0
         self.instruction = _format_instruction(scene["template"], target, scene["color_words"],
                                                scene["second"])
         return self._observe(), self._info(False)
