@@ -102,12 +102,12 @@ def instruction_target(instruction: str) -> str:
 class PretrainConfig:
     """What pretrain.py adds to TrainConfig: the questions and their optimisation."""
     vqa_scenes: int = plumbing.opt(300, "expert episodes (scene seeds sim.VQA_SEED + j) asked "
-                                 "about", "pretraining", 1, sim.VQA_HELD_OUT)
+                                  "about", "pretraining", 1, sim.VQA_HELD_OUT)
     vqa_steps: int = plumbing.opt(3000, "pretraining steps", "pretraining", 1)
     vqa_batch: int = plumbing.opt(64, "questions per pretraining batch", "pretraining", 1)
     vqa_lr: float = plumbing.opt(2e-3, "peak AdamW learning rate of the pretraining", "pretraining")
     vqa_eval: int = plumbing.opt(600, "held-out questions, n/3 of each type", "pretraining",
-                               len(QUESTION_TYPES), 20_000)  # 1000 scenes
+                                len(QUESTION_TYPES), 20_000)  # 1000 scenes
 
     def __post_init__(self):
         plumbing.check_ranges(self)

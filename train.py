@@ -42,54 +42,55 @@ from plumbing import Progress, TrainingFailed, log, show
 MAX_SEED = (2**31 - 1) // 100_000 - 1  # the largest --seed whose demo seeds fit in int32
 VLM_MODES = ("cached", "scratch")  # the pretrained VLM frozen, or a VLM trained with the policy
 QUERY_MODES = ("frozen", "tuned", "fresh")  # --vlm cached's LIRA Queries (TrainConfig.lira_queries)
+_opt = plumbing.opt  # a field with its --help line, flag group and allowed values
 
 
 @dataclass
 class TrainConfig:
     """Demos, training, evaluation. Class defaults are the tiny preset (TrainConfig.tiny())."""
     # --- seeds and data ---------------------------------------------------------------------
-    seed: int = plumbing.opt(0, "seeds torch, the sampler and the demos (seed*100000 + j)", "common", 0)
-    task: str = plumbing.opt("pick-place", "sim's task: pick-place (one cube) or two-step (two, "
+    seed: int = _opt(0, "seeds torch, the sampler and the demos (seed*100000 + j)", "common", 0)
+    task: str = _opt("pick-place", "sim's task: pick-place (one cube) or two-step (two, "
                              "in the order named: docs/two-step.md)", "common", choices=sim.TASKS)
-    demos: int = plumbing.opt(500, "scripted-expert episodes to train on", "common", 1)
-    demo_noise: float = plumbing.opt(0.3, "std of the noise on executed demo actions (DART)", low=0,
+    demos: int = _opt(500, "scripted-expert episodes to train on", "common", 1)
+    demo_noise: float = _opt(0.3, "std of the noise on executed demo actions (DART)", low=0,
                              high=1.0)
-    workers: int = plumbing.opt(2, "processes collecting demos", low=0)
-    cache: str = plumbing.opt(".cache/demos", "demo cache directory")
+    workers: int = _opt(2, "processes collecting demos", low=0)
+    cache: str = _opt(".cache/demos", "demo cache directory")
     # --- optimisation -----------------------------------------------------------------------
-    steps: int = plumbing.opt(3500, "training steps", "common", 1)
-    batch_size: int = plumbing.opt(64, "frames per batch, all processes together", low=1)
-    lr: float = plumbing.opt(3e-3, "peak AdamW learning rate")
-    weight_decay: float = plumbing.opt(0.01, "AdamW weight decay of the matrices", low=0)
-    warmup: int = plumbing.opt(100, "linear warm-up steps, then cosine decay to lr/10", low=0)
-    grad_clip: float = plumbing.opt(1.0, "gradient-norm clip (0 = off)", low=0)
-    ema: float = plumbing.opt(0.998, "decay of the weights' moving average evaluated and saved (0 = the "
+    steps: int = _opt(3500, "training steps", "common", 1)
+    batch_size: int = _opt(64, "frames per batch, all processes together", low=1)
+    lr: float = _opt(3e-3, "peak AdamW learning rate")
+    weight_decay: float = _opt(0.01, "AdamW weight decay of the matrices", low=0)
+    warmup: int = _opt(100, "linear warm-up steps, then cosine decay to lr/10", low=0)
+    grad_clip: float = _opt(1.0, "gradient-norm clip (0 = off)", low=0)
+    ema: float = _opt(0.998, "decay of the weights' moving average evaluated and saved (0 = the "
                       "last weights)", low=0, high=0.9999)
-    procs: int = plumbing.opt(0, "data-parallel training processes, each its share of a batch (0 = "
+    procs: int = _opt(0, "data-parallel training processes, each its share of a batch (0 = "
                       "min(2, --threads or the cores) on a CPU, 1 on a GPU)", "common", 0)
-    ckpt_every: int = plumbing.opt(500, "steps between checkpoints (and one at the end)", low=1)
-    vlm: str = plumbing.opt("cached", "the VLM: cached (pretrain.py's, frozen: each frame's task-token "
+    ckpt_every: int = _opt(500, "steps between checkpoints (and one at the end)", low=1)
+    vlm: str = _opt("cached", "the VLM: cached (pretrain.py's, frozen: each frame's task-token "
                     "features computed once) or scratch (trained with the policy)",
                     choices=VLM_MODES)
-    vlm_checkpoint: str = plumbing.opt("docs/tinyvlm-L{layers}.pt", "the pretrained VLM of --vlm cached; "
+    vlm_checkpoint: str = _opt("docs/tinyvlm-L{layers}.pt", "the pretrained VLM of --vlm cached; "
                                "{layers} is replaced by L")
-    lira_queries: str = plumbing.opt("frozen", "--vlm cached's LIRA Queries: frozen (pretrained), tuned "
+    lira_queries: str = _opt("frozen", "--vlm cached's LIRA Queries: frozen (pretrained), tuned "
                              "(pretrained, then trained by Eq. 3) or fresh (new, any M, trained)",
                              choices=QUERY_MODES)
-    query_lr: float = plumbing.opt(0.0, "the LIRA Queries' peak learning rate (0 = --lr)", low=0)
+    query_lr: float = _opt(0.0, "the LIRA Queries' peak learning rate (0 = --lr)", low=0)
     # --- evaluation ---------------------------------------------------------------------------
-    eval_episodes: int = plumbing.opt(100, "closed-loop evaluation episodes", "evaluation", 1)
-    eval_seed: int = plumbing.opt(10_000_000, "first evaluation seed; never a training seed", "evaluation")
-    n_action_steps: int = plumbing.opt(4, "actions executed from each predicted chunk", "evaluation", 1)
-    eval_batch: int = plumbing.opt(25, "environments stepped in lockstep", "evaluation", 1)
-    eval_steps: int = plumbing.opt(0, "an episode's step limit per pick-and-place (0 = sim's "
+    eval_episodes: int = _opt(100, "closed-loop evaluation episodes", "evaluation", 1)
+    eval_seed: int = _opt(10_000_000, "first evaluation seed; never a training seed", "evaluation")
+    n_action_steps: int = _opt(4, "actions executed from each predicted chunk", "evaluation", 1)
+    eval_batch: int = _opt(25, "environments stepped in lockstep", "evaluation", 1)
+    eval_steps: int = _opt(0, "an episode's step limit per pick-and-place (0 = sim's "
                                    "max_steps)", "evaluation", 0)
     # --- where it runs ------------------------------------------------------------------------
-    device: str = plumbing.opt("auto", "auto (cuda, mps, cpu), cpu, cuda, cuda:K or mps", "common")
-    out: str = plumbing.opt("runs/tiny", "directory of the run's artifacts", "common")
-    threads: int = plumbing.opt(0, "torch threads (0 = torch's default)", "common", 0,
+    device: str = _opt("auto", "auto (cuda, mps, cpu), cpu, cuda, cuda:K or mps", "common")
+    out: str = _opt("runs/tiny", "directory of the run's artifacts", "common")
+    threads: int = _opt(0, "torch threads (0 = torch's default)", "common", 0,
                         lambda: os.cpu_count() or 1)
-    log_every: float = plumbing.opt(5.0, "seconds between progress lines")
+    log_every: float = _opt(5.0, "seconds between progress lines")
 
     def __post_init__(self):
         plumbing.check_ranges(self)
@@ -136,7 +137,9 @@ def load_or_collect_demos(sim_cfg: sim.SimConfig, tcfg: TrainConfig) -> dict:
 def sim_config(cfg: LiraConfig, tcfg: TrainConfig = None, evaluation=False) -> sim.SimConfig:
     """The scene at the model's image size, of tcfg's task; for evaluation, its step limit."""
     sim_cfg = sim.SimConfig(image_size=cfg.image_size, task=tcfg.task if tcfg else "pick-place")
-    return replace(sim_cfg, max_steps=tcfg.eval_steps) if evaluation and tcfg.eval_steps else sim_cfg
+    if evaluation and tcfg.eval_steps:
+        sim_cfg = replace(sim_cfg, max_steps=tcfg.eval_steps)
+    return sim_cfg
 
 
 # --- 2. The dataset: frames and their action chunks, and the feature cache --------------------
@@ -468,7 +471,8 @@ def evaluate(policy, envs: list, seeds: list, tcfg: TrainConfig, device, options
         order = {s: k for k, s in enumerate(seeds)}
         episodes = sorted(out["episodes"] + plumbing.collect(), key=lambda e: order[e["seed"]])
         out = {**sim.summarise(episodes), "clips": out["clips"]}
-    steps = [(k, n, sim.wilson(n, out["n_episodes"])) for k, n in enumerate(out["step_success"], 1)]
+    steps = [(k, n, sim.wilson(n, out["n_episodes"]))  # episodes with k steps done
+             for k, n in enumerate(out["step_success"], 1)]
     return {**out, "ci95": sim.wilson(out["n_success"], out["n_episodes"]), "steps_ci95": steps}
 
 
@@ -580,14 +584,16 @@ def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> dict:
 
 def summary(m: dict) -> str:
     (lo, hi), ph = m["ci95"], m["phases"]
-    return (f"{m['routing']:<11} r={m['radius'] if m['routing'] == 'lira' else '-'}  params "
+    line = (f"{m['routing']:<11} r={m['radius'] if m['routing'] == 'lira' else '-'}  params "
             f"{m['parameters']:>9,}  steps {m['train_steps']:>6}  demos "
             f"{ph.get('demos_s', 0):6.1f}s  train {ph.get('train_s', 0):6.1f}s  eval "
             f"{ph.get('eval_s', 0):6.1f}s  success {m['n_success']}/{m['n_episodes']} = "
             f"{100 * m['success_rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]  mean length "
-            f"{m['mean_length']:.1f}" + "".join(  # two steps: each step's success
-                f"  step {k} {n}/{m['n_episodes']} [{100 * a:.1f}, {100 * b:.1f}]" for k, n, (a, b)
-                in m["steps_ci95"] if len(m["steps_ci95"]) > 1))
+            f"{m['mean_length']:.1f}")
+    if len(steps := m.get("steps_ci95", [])) > 1:  # two steps: each step's success
+        line += "".join(f"  step {k} {n}/{m['n_episodes']} [{100 * a:.1f}, {100 * b:.1f}]"
+                        for k, n, (a, b) in steps)
+    return line
 
 
 def run(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> int:
