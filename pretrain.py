@@ -74,7 +74,9 @@ def grounding_question(kind, cubes, plate, instruction, target, rng):
 
 def frame_questions(demos, frames, rng, kinds=None):
     """[(kind, question, xy)] for frame indices of a cached_demos dict: a kind drawn per frame
-    (instruction 1/2, cube 3/8, plate 1/8; or kinds[j]), asked about that frame."""
+    (instruction 1/2, cube 3/8, plate 1/8; or kinds[j]), asked about that frame. The instruction
+    is answered by the cube of the step in progress (step_target): the one it names, or of two
+    steps the first until it rests on the plate, then the second."""
     episode = np.repeat(np.arange(len(demos["lengths"])), demos["lengths"])
     out = []
     for j, f in enumerate(frames):
@@ -82,16 +84,15 @@ def frame_questions(demos, frames, rng, kinds=None):
         cubes = dict(zip(sim.COLORS, demos["cubes"][f].reshape(3, 3).astype(np.float64)))
         instruction = str(demos["instructions"][episode[f]])
         out.append((kind, *grounding_question(kind, cubes, demos["privileged"][f, 3:6], instruction,
-                                              instruction_target(instruction), rng)))
+                                              step_target(demos, f), rng)))
     return out
 
 
-def instruction_target(instruction: str) -> str:
-    """The cube a training instruction names."""
-    named = [c for c in sim.COLORS if c in sim.instruction_words(instruction)]
-    if len(named) != 1:
-        raise ValueError(f"instruction {instruction!r}: expected exactly one of {sim.COLORS} in it")
-    return named[0]
+def step_target(demos, f: int) -> str:
+    """The colour of the cube frame f's step is about: the one at its privileged state's
+    position (sim's env.target when the frame was recorded)."""
+    cubes = demos["cubes"][f].reshape(3, 3)  # red, green, blue centres
+    return sim.COLORS[int(np.linalg.norm(cubes - demos["privileged"][f, :3], axis=1).argmin())]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -310,14 +311,16 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
         model = GroundingModel(cfg)
         if resume:
             state = lira.read_checkpoint(ckpt, fmt=GroundingModel.FORMAT)
-            if state["config"] != asdict(cfg) or state["train_config"]["seed"] != tcfg.seed:
-                raise ValueError(f"{ckpt} was pretrained with other model flags or --seed: "
-                                 f"resume it with those")
+            was = state["train_config"]
+            if (state["config"] != asdict(cfg) or was["seed"] != tcfg.seed
+                    or was.get("task", "pick-place") != tcfg.task):
+                raise ValueError(f"{ckpt} was pretrained with other model flags, --seed or "
+                                 f"--task: resume it with those")
             if pcfg.vqa_steps <= int(state["step"]):
                 raise ValueError(f"--vqa-steps {pcfg.vqa_steps}: {ckpt} has trained "
                                  f"{int(state['step'])} steps already; give more to continue it")
             model.load_state_dict(state["state_dict"])
-        sim_cfg = train.sim_config(cfg)
+        sim_cfg = train.sim_config(cfg, tcfg)  # --task two-step: its scenes and instructions
         scenes = sim.cached_demos(pcfg.vqa_scenes, sim.VQA_SEED, sim_cfg,
                                   tcfg.demo_noise, tcfg.workers, tcfg.cache,
                                   plumbing.Progress("scenes", pcfg.vqa_scenes, tcfg.log_every), log)
@@ -333,17 +336,17 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
             "answer (and how often nearer another cube):\n" + format_answers(acc))
         probe_policy = LiraPolicy(cfg).to(device)
         probe_policy.vlm.load_state_dict(model.vlm.state_dict())
-        probe = layer_probe(probe_policy, train.sim_config(cfg), device, 400)
+        probe = layer_probe(probe_policy, sim_cfg, device, 400)
         log(format_probe(probe))
         weights = {k: v.half() for k, v in model.vlm.state_dict().items()}  # LIRA Queries included
         head = {k: v.half() for k, v in model.head.state_dict().items()}  # the answers' head
         plumbing.save_atomic({"format": train.VLM_FORMAT, "config": asdict(cfg), "state_dict": weights,
                      "head": head, "accuracy": acc, "probe": probe,
-                     "pretrain_config": asdict(pcfg), "seed": tcfg.seed},
+                     "pretrain_config": asdict(pcfg), "seed": tcfg.seed, "task": tcfg.task},
                     os.path.join(tcfg.out, "vlm.pt"))
         plumbing.write_loss_curve(history, tcfg.out)
         plumbing.write_json({"accuracy": acc, "probe": probe, "pretrain_config": asdict(pcfg),
-                          "config": asdict(cfg), "seed": tcfg.seed,
+                          "config": asdict(cfg), "seed": tcfg.seed, "task": tcfg.task,
                           "train_s": time.perf_counter() - t0, "versions": plumbing.versions()},
                          os.path.join(tcfg.out, "vqa.json"))
         log(f"[pretrain] {tcfg.out}/vlm.pt written ({time.perf_counter() - t0:.0f}s of training)")
@@ -357,7 +360,8 @@ def pretrain(cfg: LiraConfig, tcfg: TrainConfig, pcfg: PretrainConfig, resume: b
 
 MODE_FLAGS = {"resume": dict(action="store_true", help="continue OUT/checkpoint.pt, given the "
                              "flags that started it")}
-FLAGS = [("common", ("layers", "seed", "out", "resume", "threads", "device", "workers", "cache")),
+FLAGS = [("common", ("layers", "task", "seed", "out", "resume", "threads", "device", "workers",
+                     "cache")),
          ("pretraining (PretrainConfig)", ("vqa_scenes", "vqa_steps", "vqa_batch", "vqa_lr",
                                            "vqa_eval"))]
 READS = ("film", "words_first", "image_size", "patch_size", "stem_channels", "keypoints",
