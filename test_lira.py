@@ -1382,6 +1382,22 @@ def test_two_step_expert_places_both_cubes_in_the_order_named():
         assert all(env.on_plate(c) for c in (first, second))
 
 
+def test_two_step_questions_ask_for_the_cube_of_the_step_in_progress():
+    """pretrain.py --task two-step: an instruction question is answered by the first cube named
+    until it rests on the plate, then by the second (step_target)."""
+    (ep,) = sim.collect_demos(1, 10_000_000, SIM_TWO)
+    first, second = (c for c in sim.instruction_words(ep["instruction"]) if c in sim.COLORS)
+    demos = {"lengths": np.array([ep["length"]]), "instructions": np.array([ep["instruction"]]),
+             "cubes": ep["cubes"], "privileged": ep["privileged"]}
+    targets = [pretrain.step_target(demos, f) for f in range(ep["length"])]
+    switch = targets.index(second)
+    assert set(targets[:switch]) == {first} and set(targets[switch:]) == {second}
+    qs = pretrain.frame_questions(demos, [0, ep["length"] - 1], np.random.default_rng(0),
+                                  kinds=["instruction", "instruction"])
+    assert np.allclose(qs[0][2], ep["cubes"][0].reshape(3, 3)[sim.COLORS.index(first)][:2])
+    assert np.allclose(qs[1][2], ep["cubes"][-1].reshape(3, 3)[sim.COLORS.index(second)][:2])
+
+
 def test_two_step_success_needs_both_cubes_resting_on_the_plate():
     env = sim.PickPlaceEnv(SIM_TWO)
     env.reset(seed=5)
