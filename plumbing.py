@@ -17,6 +17,7 @@ import math
 import os
 import platform
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -221,7 +222,9 @@ def ranks(world: int, helper, args: tuple, threads: int):
     if world == 1:
         yield
         return
-    store = os.path.join(tempfile.mkdtemp(prefix="lira-ranks-"), "store")  # the rendezvous file
+    shm = "/dev/shm" if os.path.isdir("/dev/shm") else None  # memory, not disk, where there is one
+    folder = tempfile.mkdtemp(prefix="lira-ranks-", dir=shm)
+    store = os.path.join(folder, "store")  # the rendezvous file; the gradients' slots beside it
     ctx, before = torch.multiprocessing.get_context("spawn"), torch.get_num_threads()
     helpers = [ctx.Process(target=_rank, args=(rank, world, store, helper, args), daemon=True)
                for rank in range(1, world)]
@@ -246,6 +249,8 @@ def ranks(world: int, helper, args: tuple, threads: int):
             h.join(timeout=30) if finished else h.terminate()
         if torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
+        _SLOTS.clear()
+        shutil.rmtree(folder, ignore_errors=True)
     if bad := [h.exitcode for h in helpers if h.exitcode]:
         raise TrainingFailed(f"a data-parallel process ended with exit code {bad[0]}")
 
@@ -253,6 +258,7 @@ def ranks(world: int, helper, args: tuple, threads: int):
 def _join(rank: int, world: int, store: str):
     torch.distributed.init_process_group("gloo", init_method=f"file://{store}", rank=rank,
                                          world_size=world, timeout=datetime.timedelta(hours=2))
+    _SLOTS["folder"] = os.path.dirname(store)
 
 
 def _rank(rank, world, store, helper, args):
@@ -300,17 +306,50 @@ def collect() -> list:
 
 
 def average_over_ranks(module, value: float) -> float:
-    """Data-parallel: module's gradients and value averaged over the processes in one all-reduce
-    (each process's mean over its share -> the global batch's mean), then value; without a
-    group, value alone."""
+    """Data-parallel: module's gradients and value summed over the processes (each process's
+    mean over its share; the sum / world is the global batch's mean), then value; without a
+    group, value alone. On a CPU the sum goes through shared memory (_sum_in_slots), elsewhere
+    through one all-reduce: the same floats for two processes (a + b either way)."""
     if not torch.distributed.is_initialized():
         return value
     grads = [p.grad for p in module.parameters() if p.grad is not None]
     flat = torch.cat([g.flatten() for g in grads] + [torch.tensor([value])])  # (n + 1,)
-    torch.distributed.all_reduce(flat)
+    if flat.device.type == "cpu" and "folder" in _SLOTS:
+        flat = _sum_in_slots(flat)
+    else:
+        torch.distributed.all_reduce(flat)
     flat /= torch.distributed.get_world_size()
     torch._foreach_copy_(grads, [x.view_as(g) for x, g in zip(flat[:-1].split([g.numel() for g in grads]), grads)])
     return flat[-1].item()
+
+
+_SLOTS = {}  # this process's group: its folder, then the shared slots and the next one's index
+
+
+def _sum_in_slots(flat: torch.Tensor) -> torch.Tensor:
+    """The sum over the ranks of flat (n,), through a file in shared memory: each rank writes its
+    row of a slot, one barrier, each adds the rows in rank order, so every rank gets the same
+    floats. Two slots alternate: a rank writing the next step's row cannot overwrite one that
+    another still reads (it passed the barrier after that rank's read). Gloo's all-reduce of
+    the same 0.8 MB took 2.4 ms here against a 0.2 ms barrier, and slowed both ranks' compute."""
+    rank, world = rank_and_world()
+    n = flat.numel()
+    if _SLOTS.get("n") != n:
+        path = os.path.join(_SLOTS["folder"], f"grads-{n}")
+        if rank == 0:
+            with open(path, "wb") as f:
+                f.truncate(2 * world * n * 4)  # float32 zeros
+        torch.distributed.barrier()
+        slots = torch.from_file(path, shared=True, size=2 * world * n).view(2, world, n)
+        _SLOTS.update(n=n, slots=slots, next=0)
+    slot = _SLOTS["slots"][_SLOTS["next"]]  # (world, n)
+    _SLOTS["next"] ^= 1
+    slot[rank].copy_(flat)
+    torch.distributed.barrier()
+    total = slot[0].clone()
+    for row in slot[1:]:
+        total += row
+    return total
 
 
 class Terminated(KeyboardInterrupt):

@@ -2198,6 +2198,33 @@ def test_two_processes_train_as_one_and_repeat(trained):
     assert [s for s, _ in read_losses(trained / "ddp-a")] == list(range(1, 13))
 
 
+def _rows(rank: int, step: int, n: int = 1001) -> torch.Tensor:  # a rank's gradients at a step
+    return torch.randn(n, generator=torch.Generator().manual_seed(100 * step + rank)) * 1e3 ** rank
+
+
+def _slots_helper(steps: int):  # rank 1: the same sums as rank 0, each checked against gloo's
+    for step in range(steps):
+        mine = _rows(1, step)
+        summed, reduced = plumbing._sum_in_slots(mine.clone()), mine.clone()
+        torch.distributed.all_reduce(reduced)
+        if not torch.equal(summed, reduced):
+            raise AssertionError(step)  # the process exits 1: rank 0's ranks() raises
+    assert plumbing.my_share() is None
+
+
+def test_gradients_summed_in_shared_memory_equal_gloos_all_reduce():
+    """The two ranks' sum through the alternating shared slots is, step after step, bit for bit
+    what gloo's all-reduce gives, on both ranks; the slots' folder is gone afterwards."""
+    with plumbing.ranks(2, _slots_helper, (5,), threads=1):
+        folder = plumbing._SLOTS["folder"]
+        for step in range(5):
+            summed = plumbing._sum_in_slots(_rows(0, step).clone())
+            reduced = _rows(0, step).clone()
+            torch.distributed.all_reduce(reduced)
+            assert torch.equal(summed, reduced) and torch.equal(summed, _rows(0, step) + _rows(1, step))
+    assert not os.path.exists(folder) and not plumbing._SLOTS
+
+
 def test_procs_must_divide_the_batch(tmp_path, capsys):
     assert train.main(small_args(tmp_path, "p3", "--procs", "3")) == 2
     one_line_error(capsys, "--procs 3: expected a divisor of --batch-size 4")
