@@ -898,7 +898,8 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
     slots) -> actions (len(slots), ACTION_DIM) for the live envs (slot j = envs[j]).
     options_for(seed, env) -> reset options; progress(done, successes) after each wave. Returns
     {"success_rate", "n_success", "n_episodes", "mean_length", "failures_by_stage", "episodes": a
-    dict per seed, "clips": with record, a success's and a failure's frames}."""
+    dict per seed (its stages, steps done, the cube nearest the hand and those on the plate at
+    the end), "clips": with record, a success's and a failure's frames}."""
     results, clips = [], {}
     for w0 in range(0, len(seeds), len(envs)):
         wave = [int(s) for s in seeds[w0:w0 + len(envs)]]
@@ -926,7 +927,8 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
                             "instruction": env.instruction, "target": env.target,
                             "best_stage": STAGES[best[j]], "final_stage": infos[j]["stage"],
                             "steps_done": steps[j], "n_steps": len(env.targets),
-                            "nearest_cube_at_end": nearest})
+                            "targets": list(env.targets), "nearest_cube_at_end": nearest,
+                            "on_plate_at_end": [c for c in COLORS if env.on_plate(c)]})
             if record and (kind := "success" if done[j] else "failure") not in clips:
                 clips[kind] = (frames[j], obs[j]["instruction"])
         if progress is not None:
@@ -970,6 +972,8 @@ def summarise(results: list) -> dict:
     k, failed = sum(r["success"] for r in results), [r for r in results if not r["success"]]
     stages = {st: sum(r["best_stage"] == st for r in failed) for st in STAGES[:-1]}
     stages["hand_at_another_cube"] = sum(r["nearest_cube_at_end"] != r["target"] for r in failed)
+    stages["other_cube_on_plate"] = sum(any(c not in r["targets"][:r["steps_done"] + 1] for c in
+                                            r["on_plate_at_end"]) for r in failed)  # not yet due
     n_steps = max([r.get("n_steps", 1) for r in results], default=1)  # two steps: 2
     return {"success_rate": k / max(len(results), 1), "n_episodes": len(results), "n_success": k,
             "step_success": [sum(r.get("steps_done", r["success"]) >= s for r in results)

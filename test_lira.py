@@ -1540,7 +1540,10 @@ def test_rollout_counts_what_an_oracle_policy_does():
     assert out["failures_by_stage"] == {"none": 2, "reached": 0, "grasped": 0, "lifted": 0,
                                         "hand_at_another_cube": sum(
                                             e["nearest_cube_at_end"] != e["target"]
-                                            for e in failed)}, out["failures_by_stage"]
+                                            for e in failed),
+                                        "other_cube_on_plate": 0}, out["failures_by_stage"]
+    assert all(e["on_plate_at_end"] == [] and e["targets"] == [e["target"]] for e in failed)
+    assert all(e["on_plate_at_end"] == [e["target"]] for e in out["episodes"] if e["success"])
     assert out["mean_length"] == pytest.approx(np.mean([e["steps"] for e in out["episodes"]]))
     for env in envs:
         env.close()
@@ -2345,6 +2348,8 @@ def test_evaluation_records_how_far_each_failure_got(trained):
     failed = [e for e in m["episodes"] if not e["success"]]
     expect = {st: sum(e["best_stage"] == st for e in failed) for st in sim.STAGES[:-1]}
     expect["hand_at_another_cube"] = sum(e["nearest_cube_at_end"] != e["target"] for e in failed)
+    expect["other_cube_on_plate"] = sum(any(c != e["target"] for c in e["on_plate_at_end"])
+                                        for e in failed)  # one step: any cube but the named one
     assert m["failures_by_stage"] == expect, (m["failures_by_stage"], expect)
     assert sum(expect[st] for st in sim.STAGES[:-1]) == m["n_episodes"] - m["n_success"]
     assert all(e["nearest_cube_at_end"] in sim.COLORS for e in m["episodes"])
