@@ -54,6 +54,7 @@ ROUTINGS = {
     "last-layer": lambda i, L, r: (L - 1, 0),  # every PFB reads the last layer's M queries
 }
 BRIDGE_FORMS = ("separate", "joint")  # see BridgeAttention
+FILM_WORDS = ("mean", "attention")  # see TinyVLM.word_summary
 ZERO_OK = ("radius", "keypoints")  # int fields that may be 0
 
 
@@ -89,6 +90,8 @@ class LiraConfig:
                        BRIDGE_FORMS)
     # --- the VLM stand-in's early fusion of the words (ours, not the paper's) ----------------
     film: bool = _opt(True, "the instruction modulates the conv stem (FiLM); needs a stem")
+    film_words: str = _opt("mean", "what FiLM reads of the words: their mean, or an attention-"
+                           "pooled sum that can tell their order", FILM_WORDS)
     words_first: bool = _opt(True, "VLM input [words; cameras; queries], not [cameras; words; ...]")
 
     def __post_init__(self):  # each message names the field and what to change
@@ -531,11 +534,13 @@ class TinyVLM(nn.Module):
         self.word_pos = nn.Parameter(torch.randn(cfg.max_words, cfg.width) * 0.02)
         self.query = LiraQuery(cfg)
         self.layers = nn.ModuleList(VLMLayer(cfg) for _ in range(cfg.layers))
+        attend = cfg.film and cfg.film_words == "attention"  # u: 0 at init, the words' mean
+        self.film_query = nn.Parameter(torch.zeros(cfg.width)) if attend else None
 
     def forward(self, images: Sequence[torch.Tensor], words: torch.Tensor):
         word_valid = words != 0  # (B, max_words)
         w = self.word_embed(words)  # (B, max_words, D)
-        summary = (w * word_valid[..., None]).sum(1) / word_valid.sum(1, keepdim=True).clamp(min=1)
+        summary = self.word_summary(w, word_valid)  # (B, D)
         cams = [enc(images_to_float(img), summary) for enc, img in zip(self.cameras, images)]
         image_tokens = torch.cat([c for c, _ in cams], 1)  # (B, 2*(grid^2+K), D)
         image_valid = torch.ones(image_tokens.shape[:2], dtype=torch.bool, device=w.device)
@@ -547,6 +552,16 @@ class TinyVLM(nn.Module):
         for layer in self.layers:
             hidden.append(layer(hidden[-1], mask))
         return tuple(hidden), task_valid, [kp for _, kp in cams]
+
+    def word_summary(self, w, word_valid):
+        """What FiLM reads of the words w (B, max_words, D): their mean (film_words="mean"), the
+        same for "the red cube, then the blue cube" as for "the blue cube, then the red cube";
+        or ("attention", ours) sum_j a_j w_j, a = softmax_j((w_j + word_pos_j) . u) over the
+        valid words, one learned u: where each word stands can change what the stem sees."""
+        if self.film_query is None:
+            return (w * word_valid[..., None]).sum(1) / word_valid.sum(1, keepdim=True).clamp(min=1)
+        scores = ((w + self.word_pos) @ self.film_query).masked_fill(~word_valid, -1e9)  # (B, W)
+        return (scores.softmax(-1)[..., None] * w * word_valid[..., None]).sum(1)  # (B, D)
 
     def mask(self, task_valid):  # bool (B, 1, S, S), True: attend
         """Causal, padded words keys to none but themselves (no row all masked: empty texts)."""

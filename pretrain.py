@@ -364,7 +364,7 @@ FLAGS = [("common", ("layers", "task", "seed", "out", "resume", "threads", "devi
                      "cache")),
          ("pretraining (PretrainConfig)", ("vqa_scenes", "vqa_steps", "vqa_batch", "vqa_lr",
                                            "vqa_eval"))]
-READS = ("film", "words_first", "image_size", "patch_size", "stem_channels", "keypoints",
+READS = ("film", "film_words", "words_first", "image_size", "patch_size", "stem_channels", "keypoints",
          "max_words", "width", "heads", "mlp_hidden", "queries", "demo_noise", "weight_decay",
          "warmup", "grad_clip", "ckpt_every", "log_every")  # what pretrain reads through --set
 

@@ -209,6 +209,29 @@ def test_word_order_decides_whether_camera_tokens_see_the_instruction(words_firs
     assert all(torch.isfinite(h).all() for h in h0)
 
 
+def test_film_reads_the_words_mean_or_an_order_aware_attention_pooled_sum():
+    """film_words="mean": the same summary for the two orders of two cubes; "attention" (u = 0)
+    starts as the mean, and once u moves tells the orders apart; empty texts stay finite."""
+    texts = ["put the red cube on the plate, then the blue cube",
+             "put the blue cube on the plate, then the red cube", ""]
+    summaries = {}
+    for form in lira.FILM_WORDS:
+        torch.manual_seed(0)  # the same word embeddings for both forms
+        vlm = lira.TinyVLM(small_cfg(film_words=form))
+        words = lira.tokenize(texts, vlm.cfg.max_words)
+        w, valid = vlm.word_embed(words), words != 0
+        with torch.no_grad():
+            summaries[form] = vlm.word_summary(w, valid)
+            if form == "attention":
+                assert torch.allclose(summaries[form], summaries["mean"], atol=1e-6)
+                vlm.film_query.normal_()
+                summaries[form] = vlm.word_summary(w, valid)
+        assert torch.isfinite(summaries[form]).all()
+    assert torch.allclose(summaries["mean"][0], summaries["mean"][1], atol=1e-6)
+    assert (summaries["attention"][0] - summaries["attention"][1]).abs().max() > 1e-3
+    assert lira.TinyVLM(small_cfg()).film_query is None  # the default adds no parameter
+
+
 def test_split_features_splits_off_the_last_M_and_refuses_M_outside_the_sequence():
     h = torch.randn(2, 5, 3)  # (B, N+M, D): S = 5
     task, queries = lira.split_features(h, 2)
@@ -2812,7 +2835,8 @@ def test_committed_vlm_checkpoint_fits_today_and_answers_held_out_questions(tmp_
     path = os.path.join(ROOT, "docs", f"tinyvlm-L{layers}.pt")
     assert os.path.getsize(path) <= 2 * 2**20
     payload = lira.read_checkpoint(path, fmt=train.VLM_FORMAT)
-    cfg = LiraConfig(**{k: payload["config"][k] for k in train.VLM_FIELDS})  # what it fixes
+    was = {"film_words": "mean", **payload["config"]}  # written before film_words existed
+    cfg = LiraConfig(**{k: was[k] for k in train.VLM_FIELDS})  # what it fixes
     model = pretrain.GroundingModel(cfg)
     model.vlm.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()}, strict=True)
     model.head.load_state_dict({k: v.float() for k, v in payload["head"].items()})

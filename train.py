@@ -390,7 +390,7 @@ def load_resume(path: str, cfg: LiraConfig, tcfg: TrainConfig, finished_ok: bool
 
 VLM_FORMAT = "lira-vlm-v3"  # v3: the instruction answered by its cube and the plate, 1 cm bins
 # what the pretrained VLM decides; a policy that loads it must agree on each
-VLM_FIELDS = ("image_size", "patch_size", "stem_channels", "keypoints", "film",
+VLM_FIELDS = ("image_size", "patch_size", "stem_channels", "keypoints", "film", "film_words",
               "max_words", "words_first", "width", "layers", "heads", "mlp_hidden", "queries")
 
 
@@ -409,9 +409,9 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
     except ValueError as e:
         raise ValueError(f"--vlm-checkpoint {e}") from None
     fields_ = [k for k in VLM_FIELDS if k != "queries" or tcfg.lira_queries != "fresh"]
-    diff = [f"{k}: checkpoint {show(payload['config'].get(k))}, policy "
-            f"{show(getattr(cfg, k))}" for k in fields_
-            if payload["config"].get(k) != getattr(cfg, k)]
+    was = {"film_words": "mean", **payload["config"]}  # the default of older checkpoints
+    diff = [f"{k}: checkpoint {show(was.get(k))}, policy {show(getattr(cfg, k))}"
+            for k in fields_ if was.get(k) != getattr(cfg, k)]
     rows = payload["state_dict"].get("word_embed.weight", torch.empty(0)).shape[:1]
     if rows != (len(lira.VOCAB),):
         diff.append(f"vocabulary: checkpoint {tuple(rows)} words, lira.VOCAB {len(lira.VOCAB)}")
