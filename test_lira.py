@@ -2827,20 +2827,23 @@ def test_ctrl_c_in_pretraining_then_resume(pretrained_vlm, tmp_path):
     assert read_losses(out)[-1][0] == step + 3
 
 
-@pytest.mark.parametrize("layers", [4, 8])
-def test_committed_vlm_checkpoint_fits_today_and_answers_held_out_questions(tmp_path, layers):
-    """docs/tinyvlm-L{layers}.pt: at most 2 MB, loads strictly into today's TinyVLM (its LIRA
-    Queries included), and places the named cube of 240 held-out questions as well as it did
-    when it was written (its best layer's median error within 0.5 cm of the recorded one)."""
-    path = os.path.join(ROOT, "docs", f"tinyvlm-L{layers}.pt")
+@pytest.mark.parametrize("name", ["tinyvlm-L4", "tinyvlm-L8", "tinyvlm-two-L4"])
+def test_committed_vlm_checkpoint_fits_today_and_answers_held_out_questions(tmp_path, name):
+    """docs/NAME.pt: at most 2 MB, loads strictly into today's TinyVLM (its LIRA Queries
+    included), and places the instruction's cube of 240 held-out questions of its task as well
+    as it did when it was written (its best layer's median error within 0.5 cm of the recorded
+    one)."""
+    path = os.path.join(ROOT, "docs", f"{name}.pt")
     assert os.path.getsize(path) <= 2 * 2**20
     payload = lira.read_checkpoint(path, fmt=train.VLM_FORMAT)
     was = {"film_words": "mean", **payload["config"]}  # written before film_words existed
     cfg = LiraConfig(**{k: was[k] for k in train.VLM_FIELDS})  # what it fixes
+    assert (payload.get("task", "pick-place") == "two-step") == ("two" in name)
     model = pretrain.GroundingModel(cfg)
     model.vlm.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()}, strict=True)
     model.head.load_state_dict({k: v.float() for k, v in payload["head"].items()})
-    held = sim.cached_demos(12, sim.VQA_SEED + sim.VQA_HELD_OUT, train.sim_config(cfg), 0.3, 1,
+    sim_cfg = sim.SimConfig(image_size=cfg.image_size, task=payload.get("task", "pick-place"))
+    held = sim.cached_demos(12, sim.VQA_SEED + sim.VQA_HELD_OUT, sim_cfg, 0.3, 1,
                             str(tmp_path / "cache"), None, lambda m: None)
     acc = pretrain.question_accuracy(model, held, 240, 1, torch.device("cpu"))
     best = min(m["median_cm"] for m in acc["instruction"]["layers"])
