@@ -535,7 +535,7 @@ class TinyVLM(nn.Module):
         self.query = LiraQuery(cfg)
         self.layers = nn.ModuleList(VLMLayer(cfg) for _ in range(cfg.layers))
         attend = cfg.film and cfg.film_words == "attention"  # u: 0 at init, the words' mean
-        self.film_query = nn.Parameter(torch.zeros(cfg.width)) if attend else None
+        self.film_query = nn.Parameter(torch.zeros(cfg.width)) if attend else None  # u
 
     def forward(self, images: Sequence[torch.Tensor], words: torch.Tensor):
         word_valid = words != 0  # (B, max_words)
@@ -554,10 +554,9 @@ class TinyVLM(nn.Module):
         return tuple(hidden), task_valid, [kp for _, kp in cams]
 
     def word_summary(self, w, word_valid):
-        """What FiLM reads of the words w (B, max_words, D): their mean (film_words="mean"), the
-        same for "the red cube, then the blue cube" as for "the blue cube, then the red cube";
-        or ("attention", ours) sum_j a_j w_j, a = softmax_j((w_j + word_pos_j) . u) over the
-        valid words, one learned u: where each word stands can change what the stem sees."""
+        """FiLM's input from the words w (B, max_words, D): their mean, blind to their order
+        ("red, then blue" = "blue, then red"); or (film_words="attention", ours) sum_j a_j w_j,
+        a = softmax_j((w_j + word_pos_j) . u) over the valid words, one learned u."""
         if self.film_query is None:
             return (w * word_valid[..., None]).sum(1) / word_valid.sum(1, keepdim=True).clamp(min=1)
         scores = ((w + self.word_pos) @ self.film_query).masked_fill(~word_valid, -1e9)  # (B, W)
