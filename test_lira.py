@@ -2827,7 +2827,7 @@ def test_ctrl_c_in_pretraining_then_resume(pretrained_vlm, tmp_path):
     assert read_losses(out)[-1][0] == step + 3
 
 
-@pytest.mark.parametrize("name", ["tinyvlm-L4", "tinyvlm-L8", "tinyvlm-two-L4"])
+@pytest.mark.parametrize("name", ["tinyvlm-L4", "tinyvlm-L8", "tinyvlm-two-L4", "tinyvlm-two-L8"])
 def test_committed_vlm_checkpoint_fits_today_and_answers_held_out_questions(tmp_path, name):
     """docs/NAME.pt: at most 2 MB, loads strictly into today's TinyVLM (its LIRA Queries
     included), and places the instruction's cube of 240 held-out questions of its task as well
