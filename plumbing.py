@@ -330,8 +330,8 @@ def _sum_in_slots(flat: torch.Tensor) -> torch.Tensor:
     """The sum over the ranks of flat (n,), through a file in shared memory: each rank writes its
     row of a slot, one barrier, each adds the rows in rank order, so every rank gets the same
     floats. Two slots alternate: a rank writing the next step's row cannot overwrite one that
-    another still reads (it passed the barrier after that rank's read). Gloo's all-reduce of
-    the same 0.8 MB took 2.4 ms here against a 0.2 ms barrier, and slowed both ranks' compute."""
+    another still reads (it passed the barrier after that rank's read). Faster here than gloo's
+    all-reduce of the same floats over loopback (docs/recipe.md, Time)."""
     rank, world = rank_and_world()
     n = flat.numel()
     if _SLOTS.get("n") != n:
