@@ -2772,6 +2772,8 @@ def test_cached_vlm_stays_the_pretrained_one_and_routing_adds_no_parameter(pretr
 
 @pytest.mark.parametrize("extra,needle", [
     (["--vlm", "cached", "--set", "max_words=15"], "max_words"),
+    (["--vlm", "cached", "--set", "film_words=attention"],
+     "film_words: checkpoint mean, policy attention (--set film_words=mean fits it)"),
     (["--vlm", "cached", "--vlm-checkpoint", "nowhere.pt"], "nowhere.pt"),
     (["--vlm", "frozen"], "--vlm frozen: expected one of cached, scratch"),
     (["--lora-rank", "2"], "--lora-rank"),

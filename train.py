@@ -410,8 +410,10 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
         raise ValueError(f"--vlm-checkpoint {e}") from None
     fields_ = [k for k in VLM_FIELDS if k != "queries" or tcfg.lira_queries != "fresh"]
     was = {"film_words": "mean", **payload["config"]}  # the default of older checkpoints
+    flag = lambda k, v: f" ({'--layers ' if k == 'layers' else f'--set {k}='}{v} fits it)" if (
+        type(v) in (int, str)) else ""  # the flag that fits the policy to the checkpoint
     diff = [f"{k}: checkpoint {show(was.get(k))}, policy {show(getattr(cfg, k))}"
-            for k in fields_ if was.get(k) != getattr(cfg, k)]
+            + flag(k, was.get(k)) for k in fields_ if was.get(k) != getattr(cfg, k)]
     rows = payload["state_dict"].get("word_embed.weight", torch.empty(0)).shape[:1]
     if rows != (len(lira.VOCAB),):
         diff.append(f"vocabulary: checkpoint {tuple(rows)} words, lira.VOCAB {len(lira.VOCAB)}")
