@@ -158,13 +158,15 @@ def refuse_ignored(args, rules: list):
             raise ValueError(f"{flags} would be ignored: {why}")
 
 
-def configs_from_args(args, presets: tuple):
-    """The preset dataclasses (e.g. LiraConfig.tiny(), TrainConfig.tiny()) with the flags given;
-    a value a config refuses is reported by its flag (flag_error)."""
+def configs_from_args(args, presets: tuple, implied: dict = None):
+    """The preset dataclasses (e.g. LiraConfig.tiny(), TrainConfig.tiny()) with the flags given,
+    and implied's values (a task's own defaults) for fields that no flag gives; a value a config
+    refuses is reported by its flag (flag_error)."""
+    value = lambda k: implied.get(k) if getattr(args, k, None) is None else getattr(args, k)
+    implied = implied or {}
     try:
-        return tuple(replace(p, **{f.name: getattr(args, f.name) for f in fields(p)
-                                   if getattr(args, f.name, None) is not None})
-                     for p in presets)
+        return tuple(replace(p, **{f.name: value(f.name) for f in fields(p)
+                                   if value(f.name) is not None}) for p in presets)
     except ValueError as e:
         raise flag_error(e, args) from None
 

@@ -3,6 +3,7 @@
     python pretrain.py                     # docs/tinyvlm-L4.pt's recipe: -> runs/vlm-L4/vlm.pt
     python pretrain.py --layers 8          # -> runs/vlm-L8/vlm.pt
     python train.py --tiny --vlm-checkpoint runs/vlm-L4/vlm.pt   # a policy on top of it
+    python pretrain.py --task two-step     # docs/tinyvlm-two-L4.pt's: -> runs/vlm-two-L4/vlm.pt
 
 The paper fine-tunes a pretrained VLM that arrives able to read "the red cube"; none can be
 downloaded here. So TinyVLM is pretrained on questions about frames of scripted episodes (scene
@@ -402,8 +403,9 @@ def parse(args):
 
 
 def parse_flags(args):
-    cfg, tcfg, pcfg = plumbing.configs_from_args(args, presets())
-    tcfg = replace(tcfg, out=args.out or f"runs/vlm-L{cfg.layers}")
+    implied = {k: v for k, v in train.TASK_DEFAULTS.get(args.task, {}).items() if k in READS}
+    cfg, tcfg, pcfg = plumbing.configs_from_args(args, presets(), implied)  # two-step: FiLM attends
+    tcfg = replace(tcfg, out=args.out or train.pretrain_out(tcfg.task, cfg.layers))
     if cfg.max_words < vqa_words():
         raise ValueError(f"max_words={cfg.max_words}: expected at least {vqa_words()} (the "
                          f"longest question)")
@@ -417,7 +419,7 @@ def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help (0), or a flag argparse refused (2, said in one line)
         return e.code
-    out = args.out or f"runs/vlm-L{args.layers or LiraConfig.layers}"
+    out = args.out or train.pretrain_out(args.task, args.layers or LiraConfig.layers)
 
     def work():
         cfg, tcfg, pcfg = parse(args)

@@ -368,6 +368,8 @@ def study_record(name: str, cfg: LiraConfig, tcfg: TrainConfig, opts: StudyOptio
         "config": name, "routing": cfg.routing, "radius": cfg.radius, "queries": cfg.queries,
         "layers": cfg.layers, "seed": tcfg.seed, "command": run_command(cfg, tcfg, opts),
         "nominal": counts(metrics), "nominal_outcomes": outcomes(metrics),
+        **({"nominal_steps": "".join(str(e["steps_done"]) for e in metrics["episodes"])}
+           if tcfg.task == "two-step" else {}),  # per episode the steps completed: 0, 1, 2
         "perturbed": {c: {lv: counts(r) for lv, r in row.items()} for c, row in pert.items()
                       if c != "grounding"},
         "perturbed_outcomes": {c: {lv: outcomes(r) for lv, r in row.items()}
@@ -564,6 +566,9 @@ def study_stats(records: list, names: list) -> dict:
     base = {r["seed"]: np.array([int(c) for c in r["nominal_outcomes"]]) for r in by.get("one-to-one", [])}
     base_suite = {r["seed"]: np.array([int(c) for c in suite_outcomes(r)])
                   for r in by.get("one-to-one", [])}
+    step1_outcomes = lambda runs: {r["seed"]: np.array([c != "0" for c in r["nominal_steps"]],
+                                                        dtype=int) for r in runs}
+    base1 = step1_outcomes([r for r in by.get("one-to-one", []) if "nominal_steps" in r])
     stats = {}
     for n, runs in by.items():
         if not runs:
@@ -585,6 +590,12 @@ def study_stats(records: list, names: list) -> dict:
                "nominal_per_seed": [r["nominal"]["successes"] / r["nominal"]["episodes"] for r in runs],
                "suite": [ks, es, *sim.wilson(ks, es)] if es else None,
                "suite_per_seed": [x.count("1") / len(x) for x in suite if x]}
+        if all("nominal_steps" in r for r in runs):  # two-step: Step 1 as the nominal is Step 2
+            k1 = sum(sum(c != "0" for c in r["nominal_steps"]) for r in runs)
+            row["step1"] = [k1, e, *sim.wilson(k1, e)]
+            row["step1_per_seed"] = [np.mean([c != "0" for c in r["nominal_steps"]]) for r in runs]
+            if n != "one-to-one" and base1:
+                row["diff_step1"] = paired_bootstrap(base1, step1_outcomes(runs))
         if n != "one-to-one" and base:
             nom = {r["seed"]: np.array([int(c) for c in r["nominal_outcomes"]]) for r in runs}
             sui = {r["seed"]: np.array([int(c) for c in suite_outcomes(r)]) for r in runs}
@@ -669,6 +680,17 @@ def format_study(stats: dict) -> str:
                      f"{diff(r.get('diff_nominal'))} | {sui} | "
                      f"{' / '.join(pct(x) for x in r['suite_per_seed'])} | "
                      f"{diff(r.get('diff_suite'))} |")
+    if any("step1" in r for r in stats.values()):  # the two-step task: the nominal is Step 2
+        lines += ["", "Two-step task: the nominal success above is Step 2 (both cubes on the plate); "
+                  "Step 1 is the first cube on it.",
+                  "", "| configuration | Step 1 (pooled, Wilson 95%) | per seed | vs one-to-one "
+                  "(paired, bootstrap 95%) |", "|---|---|---|---|"]
+        for n, r in stats.items():
+            if "step1" in r:
+                k, e, lo, hi = r["step1"]
+                lines.append(f"| {n} | {k}/{e} = {pct(k / e)} [{pct(lo)}, {pct(hi)}] | "
+                             f"{' / '.join(pct(x) for x in r['step1_per_seed'])} | "
+                             f"{diff(r.get('diff_step1'))} |")
     cats = sorted({c for r in stats.values() for c in r["per_category"]}, key=sim.CATEGORIES.index)
     if cats:
         lines += ["", "| configuration | " + " | ".join(cats) + " | grounding control |",
@@ -1040,7 +1062,8 @@ STUDY_FLAGS = {  # study.py's flags that are not config fields
 }
 GROUPS = [("study", ("configs", "seeds", "other_seeds", "levels", "suite_episodes", "suite",
                      "report", "report_only", "smoke")),
-          ("common", ("layers", "steps", "demos", "out", "threads", "device", "workers", "cache")),
+          ("common", ("task", "layers", "steps", "demos", "out", "threads", "device", "workers",
+                      "cache")),
           ("the runs' recipe (LiraConfig, TrainConfig)", (
               "queries", "bridge", "vlm", "vlm_checkpoint", "lira_queries", "batch_size",
               "lr", "demo_noise", "eval_episodes")),
@@ -1153,7 +1176,8 @@ def parse(args):
 
 
 def parse_flags(args):
-    cfg, tcfg = plumbing.configs_from_args(args, presets(args.smoke))
+    cfg, tcfg = plumbing.configs_from_args(args, presets(args.smoke),
+                                           train.TASK_DEFAULTS.get(args.task, {}))
     names = list(study_configs(cfg.queries))
     unknown = [n for n in args.configs or () if n not in names]
     if unknown:

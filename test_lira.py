@@ -2361,6 +2361,49 @@ def test_two_step_task_trains_and_reports_each_step(tmp_path, capsys):
     assert "step 1 " not in train.summary({**m, "steps_ci95": m["steps_ci95"][:1]})
 
 
+def test_two_step_defaults_to_its_own_vlm_unless_a_flag_says_otherwise():
+    """--task two-step reads docs/tinyvlm-two-L{layers}.pt with film_words=attention, in
+    train.py, study.py and pretrain.py alike; a flag given wins; pick-place keeps its own."""
+    def train_parse(*argv):
+        cfg, tcfg, _ = train.parse(train.build_parser().parse_args(list(argv)))
+        return cfg.film_words, tcfg.vlm_checkpoint
+    assert train_parse("--task", "two-step") == ("attention", "docs/tinyvlm-two-L{layers}.pt")
+    assert train_parse() == ("mean", "docs/tinyvlm-L{layers}.pt")
+    assert train_parse("--task", "two-step", "--set", "film_words=mean", "--vlm-checkpoint",
+                       "docs/tinyvlm-L4.pt") == ("mean", "docs/tinyvlm-L4.pt")
+    cfg, tcfg, _ = study.parse(study.build_parser().parse_args(["--task", "two-step"]))
+    assert (cfg.film_words, tcfg.vlm_checkpoint, cfg.layers) == (
+        "attention", "docs/tinyvlm-two-L{layers}.pt", 8)
+    cfg, tcfg, _ = pretrain.parse(pretrain.build_parser().parse_args(["--task", "two-step"]))
+    assert (cfg.film_words, tcfg.out) == ("attention", "runs/vlm-two-L4")
+    with pytest.raises(FileNotFoundError, match="python pretrain.py --task two-step --layers 6 "
+                       "writes one .then --vlm-checkpoint runs/vlm-two-L6/vlm.pt"):
+        train.parse(train.build_parser().parse_args(["--task", "two-step", "--layers", "6"]))
+
+
+def test_a_two_step_study_reports_step_1_paired_beside_step_2():
+    """study_stats pools Step 1 from each run's nominal_steps and pairs it by seed and episode,
+    as it pairs the nominal success (Step 2)."""
+    def run(config, seed, steps):
+        return {"config": config, "seed": seed, "nominal_steps": steps,
+                "nominal_outcomes": "".join("1" if c == "2" else "0" for c in steps),
+                "nominal": {"successes": steps.count("2"), "episodes": len(steps)},
+                "perturbed": {}, "perturbed_outcomes": {}, "grounding": None}
+    records = [run("one-to-one", 0, "0112"), run("one-to-one", 1, "2200"),
+               run("lira", 0, "2212"), run("lira", 1, "2100")]
+    stats = study.study_stats(records, ["one-to-one", "lira"])
+    assert stats["one-to-one"]["step1"][:2] == [5, 8] and stats["lira"]["step1"][:2] == [6, 8]
+    assert stats["lira"]["step1_per_seed"] == [1.0, 0.5]
+    diff = stats["lira"]["diff_step1"]
+    assert diff[0] == pytest.approx(1 / 8) and diff[3] == 2, diff  # (6 - 5) / 8, 2 paired seeds
+    assert stats["lira"]["nominal"][:2] == [4, 8]
+    text = study.format_study(stats)
+    assert "| lira | 6/8 = 75.0 [" in text and "Step 2 (both cubes on the plate)" in text
+    one_step = [{k: v for k, v in r.items() if k != "nominal_steps"} for r in records]
+    assert "step1" not in study.study_stats(one_step, ["one-to-one", "lira"])["lira"]
+    assert "Step 1" not in study.format_study(study.study_stats(one_step, ["lira"]))
+
+
 def test_eval_only_of_a_missing_checkpoint_exit_2(tmp_path, capsys):
     assert train.main(["--eval-only", "/nonexistent/ckpt.pt", "--out", str(tmp_path)]) == 2
     one_line_error(capsys, "no such checkpoint")

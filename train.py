@@ -39,6 +39,10 @@ import sim
 from lira import LiraConfig, LiraPolicy
 from plumbing import Progress, TrainingFailed, log, show
 
+# --task two-step's own defaults, where no flag gives the field: the VLM pretrained on its
+# instructions, whose FiLM reads the words in their order (docs/two-step.md)
+TASK_DEFAULTS = {"two-step": {"vlm_checkpoint": "docs/tinyvlm-two-L{layers}.pt",
+                              "film_words": "attention"}}
 MAX_SEED = (2**31 - 1) // 100_000 - 1  # the largest --seed whose demo seeds fit in int32
 VLM_MODES = ("cached", "scratch")  # the pretrained VLM frozen, or a VLM trained with the policy
 QUERY_MODES = ("frozen", "tuned", "fresh")  # --vlm cached's LIRA Queries (TrainConfig.lira_queries)
@@ -50,8 +54,9 @@ class TrainConfig:
     """Demos, training, evaluation. Class defaults are the tiny preset (TrainConfig.tiny())."""
     # --- seeds and data ---------------------------------------------------------------------
     seed: int = _opt(0, "seeds torch, the sampler and the demos (seed*100000 + j)", "common", 0)
-    task: str = _opt("pick-place", "sim's task: pick-place (one cube) or two-step (two, "
-                             "in the order named: docs/two-step.md)", "common", choices=sim.TASKS)
+    task: str = _opt("pick-place", "sim's task: pick-place (one cube) or two-step (two, in the "
+                     "order named, on docs/tinyvlm-two-L{layers}.pt with --set film_words=attention "
+                     "unless flags say otherwise: docs/two-step.md)", "common", choices=sim.TASKS)
     demos: int = _opt(500, "scripted-expert episodes to train on", "common", 1)
     demo_noise: float = _opt(0.3, "std of the noise on executed demo actions (DART)", low=0,
                              high=1.0)
@@ -398,12 +403,15 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
     """The pretrained VLM that --vlm cached reads (OUT/vlm.pt of pretrain.py), refused in one
     line if its config differs from cfg in a VLM_FIELDS field."""
     path = tcfg.vlm_checkpoint.replace("{layers}", str(cfg.layers))
-    if tcfg.vlm_checkpoint == TrainConfig.vlm_checkpoint:  # the committed one, from any folder
+    committed = {TrainConfig.vlm_checkpoint, *(d["vlm_checkpoint"] for d in TASK_DEFAULTS.values())}
+    if tcfg.vlm_checkpoint in committed:  # a committed one, read from any folder
         path = os.path.join(plumbing.REPO, path)
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"--vlm-checkpoint {path}: no such file; python pretrain.py "
-                                f"--layers {cfg.layers} writes one (then --vlm-checkpoint runs/vlm-"
-                                f"L{cfg.layers}/vlm.pt), or --vlm scratch trains the VLM anew")
+        task = " --task two-step" * (tcfg.task == "two-step")
+        raise FileNotFoundError(f"--vlm-checkpoint {path}: no such file; python pretrain.py"
+                                f"{task} --layers {cfg.layers} writes one (then --vlm-checkpoint "
+                                f"{pretrain_out(tcfg.task, cfg.layers)}/vlm.pt), or --vlm scratch "
+                                f"trains the VLM anew")
     try:
         payload = lira.read_checkpoint(path, fmt=VLM_FORMAT)
     except ValueError as e:
@@ -422,6 +430,11 @@ def vlm_payload(tcfg: TrainConfig, cfg: LiraConfig) -> dict:
                          + "; ".join(diff) + " (pretrain.py makes one that fits, or --vlm scratch"
                          + ("; --lira-queries fresh takes any M)" if "queries" in fields_ else ")"))
     return {**payload, "path": path}
+
+
+def pretrain_out(task: str, layers: int) -> str:
+    """pretrain.py's default --out for a task's VLM at L layers."""
+    return f"runs/vlm-{'two-' * (task == 'two-step')}L{layers}"
 
 
 def make_policy(cfg: LiraConfig, tcfg: TrainConfig, demos: dict) -> LiraPolicy:
@@ -666,7 +679,8 @@ def parse_flags(args):
     if args.resume is not None and not os.path.isfile(resume):  # checked before any lock
         raise FileNotFoundError(f"--resume{' ' * bool(args.resume)}{args.resume}: no "
                                 f"checkpoint {resume} to continue")
-    cfg, tcfg = plumbing.configs_from_args(args, (LiraConfig.tiny(), TrainConfig.tiny()))
+    cfg, tcfg = plumbing.configs_from_args(args, (LiraConfig.tiny(), TrainConfig.tiny()),
+                                           TASK_DEFAULTS.get(args.task, {}))
     opts = RunOptions(args.eval_only or "", args.resume)
     plumbing.check_machine(tcfg, cache=not opts.eval_only)
     if not opts.eval_only:  # an evaluation takes its model from the checkpoint
