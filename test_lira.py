@@ -2295,7 +2295,7 @@ def test_wilson_interval_by_hand():
 def test_eval_only_writes_beside_the_run_never_over_it(trained, capsys):
     run = trained / "run"
     before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
-    assert train.main(["--eval-only", str(run / "checkpoint.pt"), "--out", str(run), *EVAL_FLAGS]) == 0
+    assert train.main(["--eval-only", str(run / "checkpoint.pt"), *EVAL_FLAGS]) == 0  # OUT: its folder
     folder = run / "eval-seed10000000-n2-eval-steps20"  # named by the settings that decide it
     assert str(folder) == train.eval_folder(train.TrainConfig(out=str(run), eval_episodes=2,
                                                               eval_steps=20))

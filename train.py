@@ -627,7 +627,8 @@ MODE_FLAGS = {  # train.py's flags that are not config fields: they choose the m
     "tiny": dict(action="store_true", help="the tiny preset, LiraConfig.tiny() and "
                  "TrainConfig.tiny(); it applies without the flag too"),
     "eval_only": dict(metavar="CHECKPOINT", help="evaluate CHECKPOINT with its own model, "
-                      "without demos or training (default: train)"),
+                      "without demos or training, into OUT/eval-... (OUT: the checkpoint's "
+                      "folder unless --out; default: train)"),
     "resume": dict(nargs="?", const="", metavar="CHECKPOINT", help="continue training from "
                    "CHECKPOINT (default OUT/checkpoint.pt), given the flags that started it"),
 }
@@ -681,6 +682,7 @@ def parse_flags(args):
                                 f"checkpoint {resume} to continue")
     cfg, tcfg = plumbing.configs_from_args(args, (LiraConfig.tiny(), TrainConfig.tiny()),
                                            TASK_DEFAULTS.get(args.task, {}))
+    tcfg = replace(tcfg, out=default_out(args))
     opts = RunOptions(args.eval_only or "", args.resume)
     plumbing.check_machine(tcfg, cache=not opts.eval_only)
     if not opts.eval_only:  # an evaluation takes its model from the checkpoint
@@ -703,15 +705,21 @@ def check_run(cfg: LiraConfig, tcfg: TrainConfig):
                          f"sim.py needs {sim.ACTION_DIM} and {sim.PROPRIO_DIM}")
 
 
+def default_out(args) -> str:
+    """--out, else the checkpoint's folder for --eval-only, else TrainConfig's runs/tiny."""
+    if args.out:
+        return args.out
+    return os.path.dirname(os.path.abspath(args.eval_only)) if args.eval_only else TrainConfig.out
+
+
 def main(argv=None) -> int:
     plumbing.code_commit()  # the code this run is made of, before anything can change it
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help (0), or a flag argparse refused (2, said in one line)
         return e.code
-    out = args.out or TrainConfig.tiny().out
     return plumbing.exit_code("train.py", lambda: run(*parse(args)),
-                     lambda: plumbing.interrupted_state(out, bool(args.eval_only)))
+                     lambda: plumbing.interrupted_state(default_out(args), bool(args.eval_only)))
 
 
 if __name__ == "__main__":
