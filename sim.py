@@ -83,6 +83,7 @@ CUBE_MASS = 0.05
 CUBE_RADIUS = CUBE_HALF * np.sqrt(2.0)
 PLATE_RADIUS = 0.065
 PLATE_HALF_HEIGHT = 0.006
+TABLE_HALF = (0.26, 0.34)  # the table top's half extents in x, y; its top at z = 0
 # Two steps: the cubes go to two spots SPOT_OFFSET either side of the plate's centre along x (the
 # fingers open along y, clear of the other cube), each released within SPOT_RADIUS of its spot;
 # the plate keeps the cube's footprint within the success circle, as RELEASE_RADIUS does.
@@ -361,7 +362,7 @@ def _scene_xml(cfg):
     <light name="sun" directional="true" castshadow="false" pos="0 0 2" dir="-0.3 0.2 -1" diffuse="0.45 0.45 0.45" specular="0 0 0"/>
     <camera name="agentview" pos="0.3 0 0.5" fovy="{cfg.camera_fovy_deg}"/>
     <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -0.4" material="floor"/>
-    <geom name="table" type="box" size="0.26 0.34 0.02" pos="0 0 -0.02" material="table"/>
+    <geom name="table" type="box" size="{TABLE_HALF[0]} {TABLE_HALF[1]} 0.02" pos="0 0 -0.02" material="table"/>
     <body name="plate" mocap="true" pos="0 0 0">
       <geom name="plate" type="cylinder" size="{cfg.plate_radius} {PLATE_HALF_HEIGHT}" pos="0 0 {PLATE_HALF_HEIGHT}" rgba="0.95 0.95 0.95 1"/>
     </body>
@@ -907,7 +908,7 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
                for env, s in zip(envs, wave)]
         n = len(wave)
         frames, done, infos = [[] for _ in range(n)], [None] * n, [None] * n
-        best, steps = [0] * n, [0] * n  # the furthest stage (of the step in progress), steps done
+        best, steps = [0] * n, [0] * n  # the furthest step done, its successor's furthest stage
         policy.reset(n)
         while any(d is None for d in done):
             live = [j for j in range(n) if done[j] is None]
@@ -916,8 +917,11 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
                 if record:
                     frames[j].append(np.concatenate([obs[j]["agentview"], obs[j]["wrist"]], 1))
                 obs[j], _, terminated, truncated, infos[j] = envs[j].step(action)
-                best[j] = max(best[j], STAGES.index(infos[j]["stage"]))
-                steps[j] = max(steps[j], infos[j]["steps_done"])
+                k = infos[j]["steps_done"]
+                if k > steps[j]:  # a step completed: the next one's stages start from none
+                    steps[j], best[j] = k, 0
+                if k == steps[j]:  # not while a cube placed earlier is off the plate again
+                    best[j] = max(best[j], STAGES.index(infos[j]["stage"]))
                 if terminated or truncated:
                     done[j] = bool(terminated)
         for j, (env, seed) in enumerate(zip(envs, wave)):  # each env still holds its last state
@@ -928,7 +932,8 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
                             "best_stage": STAGES[best[j]], "final_stage": infos[j]["stage"],
                             "steps_done": steps[j], "n_steps": len(env.targets),
                             "targets": list(env.targets), "nearest_cube_at_end": nearest,
-                            "on_plate_at_end": [c for c in COLORS if env.on_plate(c)]})
+                            "on_plate_at_end": [c for c in COLORS if env.on_plate(c)],
+                            "off_table_at_end": [c for c in COLORS if off_table(cubes[c])]})
             if record and (kind := "success" if done[j] else "failure") not in clips:
                 clips[kind] = (frames[j], obs[j]["instruction"])
         if progress is not None:
@@ -967,6 +972,11 @@ def write_gif(clips: dict, path: str, scale: int = 3):
                        duration=50, loop=0)
 
 
+def off_table(xyz) -> bool:
+    """A cube below the table's top or beyond its edges: dropped, pushed or thrown off it."""
+    return bool(xyz[2] < 0 or abs(xyz[0]) > TABLE_HALF[0] or abs(xyz[1]) > TABLE_HALF[1])
+
+
 def summarise(results: list) -> dict:
     """rollout's figures of its per-episode dicts (of one rollout, or of several joined)."""
     k, failed = sum(r["success"] for r in results), [r for r in results if not r["success"]]
@@ -974,6 +984,7 @@ def summarise(results: list) -> dict:
     stages["hand_at_another_cube"] = sum(r["nearest_cube_at_end"] != r["target"] for r in failed)
     stages["other_cube_on_plate"] = sum(any(c not in r["targets"][:r["steps_done"] + 1] for c in
                                             r["on_plate_at_end"]) for r in failed)  # not yet due
+    stages["cube_off_table"] = sum(bool(r.get("off_table_at_end")) for r in failed)
     n_steps = max([r.get("n_steps", 1) for r in results], default=1)  # two steps: 2
     return {"success_rate": k / max(len(results), 1), "n_episodes": len(results), "n_success": k,
             "step_success": [sum(r.get("steps_done", r["success"]) >= s for r in results)

@@ -1405,6 +1405,34 @@ def test_two_step_expert_places_both_cubes_in_the_order_named():
         assert all(env.on_plate(c) for c in (first, second))
 
 
+def test_two_step_rollout_stages_are_of_the_step_in_progress_and_cubes_off_the_table_count():
+    """A policy that does step 1 as the expert, then holds still and throws the unnamed cube off
+    the table: the episode ends with 1 step done, the second cube's furthest stage "none" (not
+    the first cube's "lifted"), and the thrown cube in off_table_at_end and cube_off_table."""
+    envs = [sim.PickPlaceEnv(dataclasses.replace(SIM_TWO, max_steps=45))]
+
+    class Policy:
+        def reset(self, n):
+            pass
+
+        def select_actions(self, observations, slots):
+            env = envs[0]
+            if env.steps_done() == 0:
+                return np.array([sim.expert_action(env)])
+            third = next(c for c in sim.COLORS if c not in env.targets)
+            adr = env.model.jnt_qposadr[env.model.body(f"cube_{third}").jntadr[0]]
+            env.data.qpos[adr:adr + 3] = (0.5, 0.0, -0.3)  # off the table, onto the floor
+            return np.array([[0, 0, 0, -1]], np.float32)
+
+    out = sim.rollout(envs, [10_000_000], Policy())
+    (e,) = out["episodes"]
+    assert (e["success"], e["steps_done"], e["best_stage"]) == (False, 1, "none"), e
+    third = next(c for c in sim.COLORS if c not in e["targets"])
+    assert e["off_table_at_end"] == [third] and out["failures_by_stage"]["cube_off_table"] == 1
+    assert out["failures_by_stage"]["none"] == 1 and e["on_plate_at_end"] == [e["targets"][0]]
+    assert sim.off_table((0.0, 0.0, 0.02)) is False and sim.off_table((0.3, 0.0, 0.02)) is True
+
+
 def test_two_step_questions_ask_for_the_cube_of_the_step_in_progress():
     """pretrain.py --task two-step: an instruction question is answered by the first cube named
     until it rests on the plate, then by the second (step_target)."""
@@ -1560,11 +1588,10 @@ def test_rollout_counts_what_an_oracle_policy_does():
     assert all(e["steps"] == 80 and e["best_stage"] == "none" for e in failed), failed
     assert all(e["steps"] < 80 and e["final_stage"] == "placed"
                for e in out["episodes"] if e["success"])
+    at_another = sum(e["nearest_cube_at_end"] != e["target"] for e in failed)
     assert out["failures_by_stage"] == {"none": 2, "reached": 0, "grasped": 0, "lifted": 0,
-                                        "hand_at_another_cube": sum(
-                                            e["nearest_cube_at_end"] != e["target"]
-                                            for e in failed),
-                                        "other_cube_on_plate": 0}, out["failures_by_stage"]
+                                        "hand_at_another_cube": at_another,
+                                        "other_cube_on_plate": 0, "cube_off_table": 0}, out
     assert all(e["on_plate_at_end"] == [] and e["targets"] == [e["target"]] for e in failed)
     assert all(e["on_plate_at_end"] == [e["target"]] for e in out["episodes"] if e["success"])
     assert out["mean_length"] == pytest.approx(np.mean([e["steps"] for e in out["episodes"]]))
@@ -2416,6 +2443,7 @@ def test_evaluation_records_how_far_each_failure_got(trained):
     expect["hand_at_another_cube"] = sum(e["nearest_cube_at_end"] != e["target"] for e in failed)
     expect["other_cube_on_plate"] = sum(any(c != e["target"] for c in e["on_plate_at_end"])
                                         for e in failed)  # one step: any cube but the named one
+    expect["cube_off_table"] = sum(bool(e["off_table_at_end"]) for e in failed)
     assert m["failures_by_stage"] == expect, (m["failures_by_stage"], expect)
     assert sum(expect[st] for st in sim.STAGES[:-1]) == m["n_episodes"] - m["n_success"]
     assert all(e["nearest_cube_at_end"] in sim.COLORS for e in m["episodes"])
