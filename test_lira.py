@@ -2389,15 +2389,16 @@ def test_two_step_task_trains_and_reports_each_step(tmp_path, capsys):
 
 
 def test_two_step_defaults_to_its_own_vlm_unless_a_flag_says_otherwise():
-    """--task two-step reads docs/tinyvlm-two-L{layers}.pt with film_words=attention, in
-    train.py, study.py and pretrain.py alike; a flag given wins; pick-place keeps its own."""
+    """--task two-step reads docs/tinyvlm-two-L{layers}.pt with film_words=attention for 7000
+    steps, in train.py, study.py and pretrain.py alike (pretrain.py: FiLM's words alone); a flag
+    given wins; pick-place keeps its own."""
     def train_parse(*argv):
         cfg, tcfg, _ = train.parse(train.build_parser().parse_args(list(argv)))
-        return cfg.film_words, tcfg.vlm_checkpoint
-    assert train_parse("--task", "two-step") == ("attention", "docs/tinyvlm-two-L{layers}.pt")
-    assert train_parse() == ("mean", "docs/tinyvlm-L{layers}.pt")
+        return cfg.film_words, tcfg.vlm_checkpoint, tcfg.steps
+    assert train_parse("--task", "two-step") == ("attention", "docs/tinyvlm-two-L{layers}.pt", 7000)
+    assert train_parse() == ("mean", "docs/tinyvlm-L{layers}.pt", 3500)
     assert train_parse("--task", "two-step", "--set", "film_words=mean", "--vlm-checkpoint",
-                       "docs/tinyvlm-L4.pt") == ("mean", "docs/tinyvlm-L4.pt")
+                       "docs/tinyvlm-L4.pt", "--steps", "20") == ("mean", "docs/tinyvlm-L4.pt", 20)
     cfg, tcfg, _ = study.parse(study.build_parser().parse_args(["--task", "two-step"]))
     assert (cfg.film_words, tcfg.vlm_checkpoint, cfg.layers) == (
         "attention", "docs/tinyvlm-two-L{layers}.pt", 8)

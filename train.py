@@ -40,9 +40,10 @@ from lira import LiraConfig, LiraPolicy
 from plumbing import Progress, TrainingFailed, log, show
 
 # --task two-step's own defaults, where no flag gives the field: the VLM pretrained on its
-# instructions, whose FiLM reads the words in their order (docs/two-step.md)
+# instructions, whose FiLM reads the words in their order, and twice the steps for its 2.4 times
+# the frames (docs/two-step.md)
 TASK_DEFAULTS = {"two-step": {"vlm_checkpoint": "docs/tinyvlm-two-L{layers}.pt",
-                              "film_words": "attention"}}
+                              "film_words": "attention", "steps": 7000}}
 MAX_SEED = (2**31 - 1) // 100_000 - 1  # the largest --seed whose demo seeds fit in int32
 VLM_MODES = ("cached", "scratch")  # the pretrained VLM frozen, or a VLM trained with the policy
 QUERY_MODES = ("frozen", "tuned", "fresh")  # --vlm cached's LIRA Queries (TrainConfig.lira_queries)
@@ -55,8 +56,9 @@ class TrainConfig:
     # --- seeds and data ---------------------------------------------------------------------
     seed: int = _opt(0, "seeds torch, the sampler and the demos (seed*100000 + j)", "common", 0)
     task: str = _opt("pick-place", "sim's task: pick-place (one cube) or two-step (two, in the "
-                     "order named, on docs/tinyvlm-two-L{layers}.pt with --set film_words=attention "
-                     "unless flags say otherwise: docs/two-step.md)", "common", choices=sim.TASKS)
+                     "order named; unless flags say otherwise on docs/tinyvlm-two-L{layers}.pt, "
+                     "--set film_words=attention, --steps 7000: docs/two-step.md)", "common",
+                     choices=sim.TASKS)
     demos: int = _opt(500, "scripted-expert episodes to train on", "common", 1)
     demo_noise: float = _opt(0.3, "std of the noise on executed demo actions (DART)", low=0,
                              high=1.0)
