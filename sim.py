@@ -49,6 +49,7 @@ import hashlib
 import json
 import math
 import multiprocessing
+import multiprocessing.connection
 import re
 import signal
 import tempfile
@@ -1033,25 +1034,64 @@ def collect_demos(n, seed, cfg=SimConfig(), noise=0.0, workers=1, progress=None,
     seeds = [seed + j for j in range(n)]
     chunk = max(1, min(25, n // (4 * max(1, workers))))  # a few chunks per worker, for progress
     jobs = [(seeds[i:i + chunk], cfg, noise, options) for i in range(0, n, chunk)]
-    episodes, pool = [], None
-    if workers > 1:  # spawn: a fork would inherit the parent's GL contexts. Workers leave Ctrl-C
-        # to this process, which terminates them (a pool would wait forever on a killed one's task).
-        pool = multiprocessing.get_context("spawn").Pool(
-            workers, initializer=signal.signal, initargs=(signal.SIGINT, signal.SIG_IGN))
+    batches = {}
+
+    def done(k, batch):
+        batches[k] = batch
+        if progress is not None:
+            progress(sum(map(len, batches.values())), n)
+    if workers > 1 and len(jobs) > 1:
+        _in_workers(jobs, workers, done)
+    else:
+        for k, job in enumerate(jobs):
+            done(k, _run_episodes(job))
+    return [e for k in sorted(batches) for e in batches[k]]  # in seed order
+
+
+def _in_workers(jobs, workers, done):
+    """done(k, _run_episodes(jobs[k])) as each job finishes in worker processes that each run
+    every workers-th job and send it back over a pipe of their own. No lock is shared: a worker
+    killed at any moment (the whole group's SIGTERM) cannot leave this process waiting, as a
+    multiprocessing.Pool can; on any exception, Ctrl-C included, the workers are killed."""
+    ctx = multiprocessing.get_context("spawn")  # a fork would inherit this process's GL contexts
+    procs, readers = [], {}
     try:
-        for batch in (map if pool is None else pool.imap)(_run_episodes, jobs):
-            episodes.extend(batch)
-            if progress is not None:
-                progress(len(episodes), n)
-    except BaseException:  # Ctrl-C included: stop the workers, do not wait for their chunks
-        if pool is not None:
-            pool.terminate()
-        raise
-    finally:
-        if pool is not None:
-            pool.close()
-            pool.join()
-    return episodes
+        for w in range(min(workers, len(jobs))):
+            reader, writer = ctx.Pipe(duplex=False)
+            mine = [(k, jobs[k]) for k in range(w, len(jobs), workers)]
+            procs.append(ctx.Process(target=_demo_worker, args=(writer, mine), daemon=True))
+            procs[-1].start()
+            writer.close()  # the worker's end: its exit shows here as the end of the pipe
+            readers[reader] = (procs[-1], len(mine))
+        while readers:
+            for reader in multiprocessing.connection.wait(list(readers)):
+                proc, left = readers[reader]
+                try:
+                    k, batch = reader.recv()
+                except EOFError:
+                    del readers[reader]
+                    if left:
+                        proc.join(timeout=5)
+                        raise ChildProcessError(f"a demo worker stopped (exit code "
+                                                f"{proc.exitcode}) with {left} chunks of "
+                                                f"episodes not done") from None
+                    continue
+                readers[reader] = (proc, left - 1)
+                done(k, batch)
+    finally:  # done, failed or interrupted: no worker outlives this
+        for proc in procs:
+            if proc.is_alive():
+                proc.kill()
+            proc.join()
+
+
+def _demo_worker(writer, jobs):
+    """A worker of _in_workers: leaves Ctrl-C to the parent (which kills it), sends each job's
+    (k, episodes) as it finishes."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for k, job in jobs:
+        writer.send((k, _run_episodes(job)))
+    writer.close()
 
 
 # --- Demos on disk: a cache named by all that decides them, shared by runs side by side ------

@@ -10,6 +10,7 @@ import dataclasses
 import errno
 import inspect
 import json
+import multiprocessing
 import os
 import queue
 import re
@@ -1637,6 +1638,18 @@ def test_bad_demo_and_corruption_arguments_are_rejected():
     img = np.zeros((32, 32, 3), np.uint8)
     with pytest.raises(ValueError, match="kind='snow'"):  # an unknown kind used to return the image unchanged
         sim.corrupt(img, sim.PERTURBATIONS["noise"][0], "snow", np.random.default_rng(0))
+
+
+def test_a_demo_worker_that_dies_is_reported_not_waited_for():
+    """A worker killed mid-collection (the OOM killer, a group's SIGTERM) ends collect_demos at
+    once with ChildProcessError naming its exit code, and no worker is left running."""
+    def kill_the_workers(done, total):
+        for p in multiprocessing.active_children():
+            os.kill(p.pid, signal.SIGKILL)
+    t0 = time.monotonic()
+    with pytest.raises(ChildProcessError, match=r"a demo worker stopped \(exit code -9\)"):
+        sim.collect_demos(16, 0, SIM_FAST, workers=2, progress=kill_the_workers)
+    assert time.monotonic() - t0 < 60 and not multiprocessing.active_children()
 
 
 def test_ctrl_c_during_collect_demos_exits_and_leaves_no_workers():
