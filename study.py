@@ -1024,16 +1024,15 @@ WRITE_CLI = "python study.py --write-cli docs/cli.md"
 STUDY_FLAGS = {  # study.py's flags that are not config fields
     "configs": dict(nargs="+", metavar="NAME", help=f"configurations to run: "
                     f"{' '.join(study_configs(1))} (default all)"),
-    "seeds": dict(type=int, nargs="+", metavar="K", help="training seeds of one-to-one and lira "
+    "seeds": dict(type=int, nargs="+", metavar="K", help="seeds of one-to-one and lira "
                   f"(default {plumbing.show(StudyOptions.seeds)})"),
-    "other_seeds": dict(type=int, nargs="+", metavar="K", help="training seeds of the other "
+    "other_seeds": dict(type=int, nargs="+", metavar="K", help="seeds of the other "
                         f"configurations (default {plumbing.show(StudyOptions.other_seeds)})"),
-    "report": dict(metavar="DIR", help="where study.json, study.md, study.png and the heatmaps go "
-                   "(default OUT)"),
+    "report": dict(metavar="DIR", help="the report's folder: study.json, .md, .png"
+                   " (default OUT)"),
     "report_only": dict(action="store_true", help="rewrite the report from the finished runs "
                         "and the report's study.json; run nothing"),
-    "smoke": dict(action="store_true", help="tiny sizes, steps and episode counts, for tests; "
-                  "explicit flags win"),
+    "smoke": dict(action="store_true", help="tiny sizes and counts for tests; flags win"),
     "levels": dict(type=int, nargs="+", metavar="K", help="perturbation levels of every run "
                    f"(default {plumbing.show(StudyOptions.levels)})"),
     "suite_episodes": dict(type=int, metavar="N", help="episodes per suite cell, the first of "

@@ -55,17 +55,15 @@ class TrainConfig:
     """Demos, training, evaluation. Class defaults are the tiny preset (TrainConfig.tiny())."""
     # --- seeds and data ---------------------------------------------------------------------
     seed: int = _opt(0, "seeds torch, the sampler and the demos (seed*100000 + j)", "common", 0)
-    task: str = _opt("pick-place", "sim's task: pick-place (one cube) or two-step (two, in the "
-                     "order named; unless flags say otherwise on docs/tinyvlm-two-L{layers}.pt, "
-                     "--set film_words=attention, --steps 7000: docs/two-step.md)", "common",
-                     choices=sim.TASKS)
+    task: str = _opt("pick-place", "pick-place (one cube), or two-step (two, in order; its own "
+                     "defaults: docs/two-step.md)", "common", choices=sim.TASKS)
     demos: int = _opt(500, "scripted-expert episodes to train on", "common", 1)
     demo_noise: float = _opt(0.3, "std of the noise on executed demo actions (DART)", low=0,
                              high=1.0)
     workers: int = _opt(2, "processes collecting demos", low=0)
     cache: str = _opt(".cache/demos", "demo cache directory")
     # --- optimisation -----------------------------------------------------------------------
-    steps: int = _opt(3500, "training steps", "common", 1)
+    steps: int = _opt(3500, "training steps (--task two-step: 7000)", "common", 1)
     batch_size: int = _opt(64, "frames per batch, all processes together", low=1)
     lr: float = _opt(3e-3, "peak AdamW learning rate")
     weight_decay: float = _opt(0.01, "AdamW weight decay of the matrices", low=0)
