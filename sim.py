@@ -1054,34 +1054,29 @@ def _in_workers(jobs, workers, done):
     killed at any moment (the whole group's SIGTERM) cannot leave this process waiting, as a
     multiprocessing.Pool can; on any exception, Ctrl-C included, the workers are killed."""
     ctx = multiprocessing.get_context("spawn")  # a fork would inherit this process's GL contexts
-    procs, readers = [], {}
+    procs, pipes = [], {}  # pipes: reader -> (its worker, the jobs it has still to send)
     try:
         for w in range(min(workers, len(jobs))):
             reader, writer = ctx.Pipe(duplex=False)
             mine = [(k, jobs[k]) for k in range(w, len(jobs), workers)]
             procs.append(ctx.Process(target=_demo_worker, args=(writer, mine), daemon=True))
             procs[-1].start()
-            writer.close()  # the worker's end: its exit shows here as the end of the pipe
-            readers[reader] = (procs[-1], len(mine))
-        while readers:
-            for reader in multiprocessing.connection.wait(list(readers)):
-                proc, left = readers[reader]
-                try:
-                    k, batch = reader.recv()
-                except EOFError:
-                    del readers[reader]
-                    if left:
-                        proc.join(timeout=5)
-                        raise ChildProcessError(f"a demo worker stopped (exit code "
-                                                f"{proc.exitcode}) with {left} chunks of "
-                                                f"episodes not done") from None
-                    continue
-                readers[reader] = (proc, left - 1)
-                done(k, batch)
+            writer.close()  # the worker's end alone: its exit shows here as the pipe's end
+            pipes[reader] = (procs[-1], len(mine))
+        for _ in jobs:
+            reader = multiprocessing.connection.wait(list(pipes))[0]
+            proc, left = pipes.pop(reader)
+            try:
+                done(*reader.recv())
+            except EOFError:
+                proc.join(timeout=5)
+                raise ChildProcessError(f"a demo worker stopped (exit code {proc.exitcode}) "
+                                        f"before its episodes were done") from None
+            if left > 1:
+                pipes[reader] = (proc, left - 1)
     finally:  # done, failed or interrupted: no worker outlives this
         for proc in procs:
-            if proc.is_alive():
-                proc.kill()
+            proc.kill()
             proc.join()
 
 
