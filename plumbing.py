@@ -162,8 +162,8 @@ def configs_from_args(args, presets: tuple, implied: dict = None):
     """The preset dataclasses (e.g. LiraConfig.tiny(), TrainConfig.tiny()) with the flags given,
     and implied's values (a task's own defaults) for fields that no flag gives; a value a config
     refuses is reported by its flag (flag_error)."""
-    value = lambda k: implied.get(k) if getattr(args, k, None) is None else getattr(args, k)
     implied = implied or {}
+    value = lambda k: implied.get(k) if getattr(args, k, None) is None else getattr(args, k)
     try:
         return tuple(replace(p, **{f.name: value(f.name) for f in fields(p)
                                    if value(f.name) is not None}) for p in presets)

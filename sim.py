@@ -900,8 +900,10 @@ def rollout(envs, seeds, policy, options_for=None, record=False, progress=None):
     slots) -> actions (len(slots), ACTION_DIM) for the live envs (slot j = envs[j]).
     options_for(seed, env) -> reset options; progress(done, successes) after each wave. Returns
     {"success_rate", "n_success", "n_episodes", "mean_length", "failures_by_stage", "episodes": a
-    dict per seed (its stages, steps done, the cube nearest the hand and those on the plate at
-    the end), "clips": with record, a success's and a failure's frames}."""
+    dict per seed (its stages, steps done, the cube nearest the hand, those on the plate and
+    those off the table at the end), "clips": with record, a success's and a failure's frames}.
+    best_stage is of the step after the furthest done; target, that of the step in progress at
+    the end (the first cube again if it has left the plate)."""
     results, clips = [], {}
     for w0 in range(0, len(seeds), len(envs)):
         wave = [int(s) for s in seeds[w0:w0 + len(envs)]]
@@ -1067,25 +1069,32 @@ def _in_workers(jobs, workers, done):
             reader = multiprocessing.connection.wait(list(pipes))[0]
             proc, left = pipes.pop(reader)
             try:
-                done(*reader.recv())
-            except EOFError:
+                k, batch = reader.recv()
+            except (EOFError, OSError):  # the pipe ended, or ended within a message
                 proc.join(timeout=5)
                 raise ChildProcessError(f"a demo worker stopped (exit code {proc.exitcode}) "
                                         f"before its episodes were done") from None
+            if k is None:  # the worker's own error, raised here as Pool would
+                raise batch
+            done(k, batch)
             if left > 1:
                 pipes[reader] = (proc, left - 1)
     finally:  # done, failed or interrupted: no worker outlives this
         for proc in procs:
-            proc.kill()
-            proc.join()
+            if proc.pid is not None:  # started
+                proc.kill()
+                proc.join()
 
 
 def _demo_worker(writer, jobs):
     """A worker of _in_workers: leaves Ctrl-C to the parent (which kills it), sends each job's
-    (k, episodes) as it finishes."""
+    (k, episodes) as it finishes, or (None, the exception) that stopped it."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    for k, job in jobs:
-        writer.send((k, _run_episodes(job)))
+    try:
+        for k, job in jobs:
+            writer.send((k, _run_episodes(job)))
+    except Exception as e:  # noqa: BLE001 (the parent raises it)
+        writer.send((None, e))
     writer.close()
 
 

@@ -325,10 +325,13 @@ def study_plan(names, seeds, other_seeds) -> list:
 
 
 def command_flags(cfg: LiraConfig, tcfg: TrainConfig, groups=None) -> list:
-    """The flags that turn the tiny presets into (cfg, tcfg), as train.build_parser reads them
-    (with groups, a parser of those flag groups): a run's command in the study's records."""
+    """The flags that turn the tiny presets, with tcfg.task's defaults, into (cfg, tcfg), as
+    train.build_parser reads them (with groups, a parser of those flag groups): a run's command
+    in the study's records."""
     own, out = {n for _, names in groups or train.FLAGS for n in names}, []
+    implied = train.TASK_DEFAULTS.get(tcfg.task, {})  # what --task alone already sets
     for obj, base in ((cfg, LiraConfig.tiny()), (tcfg, TrainConfig.tiny())):
+        base = replace(base, **{k: v for k, v in implied.items() if hasattr(base, k)})
         for f in fields(obj):
             v, b = getattr(obj, f.name), getattr(base, f.name)
             flag = "--" + f.name.replace("_", "-")
@@ -1175,8 +1178,9 @@ def parse(args):
 
 
 def parse_flags(args):
-    cfg, tcfg = plumbing.configs_from_args(args, presets(args.smoke),
-                                           train.TASK_DEFAULTS.get(args.task, {}))
+    implied = {k: v for k, v in train.TASK_DEFAULTS.get(args.task, {}).items()
+               if not (args.smoke and k in SMOKE)}  # --smoke's sizes and steps stay
+    cfg, tcfg = plumbing.configs_from_args(args, presets(args.smoke), implied)
     names = list(study_configs(cfg.queries))
     unknown = [n for n in args.configs or () if n not in names]
     if unknown:

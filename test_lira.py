@@ -1642,14 +1642,29 @@ def test_bad_demo_and_corruption_arguments_are_rejected():
 
 def test_a_demo_worker_that_dies_is_reported_not_waited_for():
     """A worker killed mid-collection (the OOM killer, a group's SIGTERM) ends collect_demos at
-    once with ChildProcessError naming its exit code, and no worker is left running."""
+    once with ChildProcessError naming its exit code, and no worker is left running; an error
+    in a worker is raised in the parent as it is."""
     def kill_the_workers(done, total):
         for p in multiprocessing.active_children():
             os.kill(p.pid, signal.SIGKILL)
-    t0 = time.monotonic()
-    with pytest.raises(ChildProcessError, match=r"a demo worker stopped \(exit code -9\)"):
-        sim.collect_demos(16, 0, SIM_FAST, workers=2, progress=kill_the_workers)
-    assert time.monotonic() - t0 < 60 and not multiprocessing.active_children()
+    raised = []
+
+    def collect():
+        try:
+            sim.collect_demos(16, 0, SIM_FAST, workers=2, progress=kill_the_workers)
+        except ChildProcessError as e:
+            raised.append(str(e))
+    waiting = threading.Thread(target=collect, daemon=True)
+    waiting.start()
+    waiting.join(timeout=60)
+    assert not waiting.is_alive(), "collect_demos still waits for a dead worker"
+    assert raised and "a demo worker stopped (exit code -9)" in raised[0], raised
+    assert not multiprocessing.active_children()
+    with pytest.raises(ValueError, match="unknown reset options") as in_one:
+        sim.collect_demos(4, 0, SIM_FAST, options={"nonsense": 1})
+    with pytest.raises(ValueError) as in_workers:  # a worker's error is raised here, as it is
+        sim.collect_demos(4, 0, SIM_FAST, workers=2, options={"nonsense": 1})
+    assert str(in_workers.value) == str(in_one.value)
 
 
 def test_ctrl_c_during_collect_demos_exits_and_leaves_no_workers():
@@ -2415,6 +2430,17 @@ def test_two_step_defaults_to_its_own_vlm_unless_a_flag_says_otherwise():
     cfg, tcfg, _ = study.parse(study.build_parser().parse_args(["--task", "two-step"]))
     assert (cfg.film_words, tcfg.vlm_checkpoint, cfg.layers) == (
         "attention", "docs/tinyvlm-two-L{layers}.pt", 8)
+    assert sorted(study.command_flags(cfg, tcfg)) == sorted(
+        ["--layers", "8", "--out", "runs/study", "--task", "two-step"])  # the defaults unsaid
+    cfg, tcfg, _ = study.parse(study.build_parser().parse_args(
+        ["--task", "two-step", "--steps", "3500", "--set", "film_words=mean",
+         "--vlm-checkpoint", "docs/tinyvlm-L{layers}.pt"]))  # each as pick-place's default
+    command = study.command_flags(cfg, tcfg)  # a study's record: the flags that reproduce it
+    parsed = train.build_parser().parse_args(command)
+    assert plumbing.configs_from_args(parsed, (LiraConfig.tiny(), train.TrainConfig.tiny()),
+                                      train.TASK_DEFAULTS[parsed.task]) == (cfg, tcfg), command
+    _, tcfg, _ = study.parse(study.build_parser().parse_args(["--task", "two-step", "--smoke"]))
+    assert tcfg.steps == study.SMOKE["steps"]  # --smoke's steps, not the task's
     cfg, tcfg, _ = pretrain.parse(pretrain.build_parser().parse_args(["--task", "two-step"]))
     assert (cfg.film_words, tcfg.out) == ("attention", "runs/vlm-two-L4")
     with pytest.raises(FileNotFoundError, match="python pretrain.py --task two-step --layers 6 "
