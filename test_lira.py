@@ -3355,14 +3355,19 @@ def documented_commands():
         if n.endswith(".md"))
     for path in paths:
         with open(path) as f:
-            earlier = False
-            for k, line in enumerate(f, 1):
-                if line.startswith("```"):
-                    earlier = False
-                earlier = earlier or line.startswith("git checkout ")
-                for m in ([] if earlier else COMMAND.finditer(line)):
-                    yield (f"{os.path.relpath(path, ROOT)}:{k}", m.group(1),
-                           [t for t in m.group(2).split() if t not in ("...", "--help")])
+            lines, earlier, fenced = f.read().splitlines(), False, False
+        carry = ""  # prose: an inline command wrapped over lines is read whole, at its end
+        for k, line in enumerate(lines, 1):
+            if line.startswith("```"):
+                earlier, fenced, carry = False, not fenced, ""
+            earlier = earlier or line.startswith("git checkout ")
+            if not (fenced or line.startswith("```")):
+                line = f"{carry} {line}" if carry else line
+                cut = line.rindex("`") if line.count("`") % 2 else len(line)
+                line, carry = line[:cut], line[cut:]
+            for m in ([] if earlier else COMMAND.finditer(line)):
+                yield (f"{os.path.relpath(path, ROOT)}:{k}", m.group(1),
+                       [t for t in m.group(2).split() if t not in ("...", "--help")])
 
 
 DOCUMENTED = list(documented_commands())
