@@ -197,13 +197,7 @@ def inspect_queries(policy: LiraPolicy, tcfg: TrainConfig, device, n: int = 200)
     trained ones (1: unmoved); "probe", pretrain.ridge_probe's named-cube error; and "attention",
     AttentionProbe's routed-branch shares on these frames; "tokens_moved", ||Q - Q0|| / ||Q0||."""
     import pretrain
-    env, obs, xy, cubes, named = sim.PickPlaceEnv(train.sim_config(policy.cfg)), [], [], [], []
-    for j in range(n):
-        o, info = env.reset(seed=sim.VQA_SEED + sim.VQA_PROBE + j)
-        obs.append(o), xy.append(info["privileged"][:2])
-        named.append(sim.COLORS.index(info["target"]))
-        cubes.append(np.stack([p[:2] for p in env.cube_positions().values()]))  # (3, 2)
-    env.close()
+    obs, xy, cubes, named = probe_scenes(train.sim_config(policy.cfg, tcfg), n)
     policy.eval().to(device)
     batch = lira.observation_batch(obs, device)
     probe = AttentionProbe(policy)
@@ -215,12 +209,35 @@ def inspect_queries(policy: LiraPolicy, tcfg: TrainConfig, device, n: int = 200)
     start = policy.features(batch)[1].mean(2).cpu()  # (n, L, D)
     policy.vlm.query.tokens.data.copy_(q)
     L = trained.shape[1]
-    ridge = pretrain.ridge_probe(trained, np.stack(xy), np.stack(cubes), np.array(named),
-                                 3 * n // 4)
-    return {"scenes": n, "tokens_moved": float((q - q0).norm() / q0.norm()),
-            "adjacent": [cosine_rows(trained[:, l], trained[:, l + 1]) for l in range(L - 1)],
-            "kept": [cosine_rows(trained[:, l], start[:, l]) for l in range(L)],
-            "probe_cm": [p["median_cm"] for p in ridge["layers"]], "attention": attention}
+    ridge = pretrain.ridge_probe(trained, xy, cubes, named, 3 * n // 4)
+    out = {"scenes": n, "tokens_moved": float((q - q0).norm() / q0.norm()),
+           "adjacent": [cosine_rows(trained[:, l], trained[:, l + 1]) for l in range(L - 1)],
+           "kept": [cosine_rows(trained[:, l], start[:, l]) for l in range(L)],
+           "probe_cm": [p["median_cm"] for p in ridge["layers"]], "attention": attention}
+    if tcfg.task == "two-step":  # the second cube, on the frame where step 1 has just been done
+        obs, xy, cubes, named = probe_scenes(train.sim_config(policy.cfg, tcfg), n, 1)
+        feats = policy.features(lira.observation_batch(obs, device))[1].mean(2).cpu()
+        second = pretrain.ridge_probe(feats, xy, cubes, named, 3 * len(xy) // 4)["layers"]
+        out.update(probe_second_cm=[p["median_cm"] for p in second],
+                   probe_second_wrong=[p["wrong_cube"] for p in second])
+    return out
+
+
+def probe_scenes(sim_cfg, n: int, steps_done: int = 0) -> tuple:
+    """(observations, xy (k, 2) of env.target, cubes (k, 3, 2), the target's colour index (k,))
+    of probe scenes VQA_SEED + VQA_PROBE + j, j < n: their first frames, or the frame where the
+    expert has just done steps_done steps (k <= n: the scenes where it has)."""
+    env, rows = sim.PickPlaceEnv(sim_cfg), []
+    for j in range(n):
+        o, info = env.reset(seed=sim.VQA_SEED + sim.VQA_PROBE + j)
+        while info["steps_done"] < steps_done and env.t < sim_cfg.step_limit:
+            o, *_, info = env.step(sim.expert_action(env))
+        if info["steps_done"] == steps_done:
+            rows.append((o, info["privileged"][:2], sim.COLORS.index(env.target),
+                         np.stack([p[:2] for p in env.cube_positions().values()])))  # (3, 2)
+    env.close()
+    obs, xy, named, cubes = zip(*rows)
+    return list(obs), np.stack(xy), np.stack(cubes), np.array(named)
 
 
 def format_inspect(name: str, r: dict) -> str:
@@ -228,7 +245,10 @@ def format_inspect(name: str, r: dict) -> str:
     return (f"[inspect] {name}: query tokens moved {r['tokens_moved']:.2f} of their norm; over "
             f"{r['scenes']} probe scenes, pooled R^(l) cosine of layers l, l+1: "
             f"{row(r['adjacent'])}; with the start queries: {row(r['kept'])}; named cube from "
-            f"R^(l) (ridge, cm): {row(r['probe_cm'])}\n" + format_attention(r["attention"]))
+            f"R^(l) (ridge, cm): {row(r['probe_cm'])}" + (
+                f"; the second cube, step 1 just done: {row(r['probe_second_cm'])} cm, "
+                f"{row(r['probe_second_wrong'])} nearer another" if "probe_second_cm" in r else "")
+            + "\n" + format_attention(r["attention"]))
 
 
 def query_drift(cfg: LiraConfig, tcfg: TrainConfig, marks: list) -> int:
