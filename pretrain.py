@@ -255,17 +255,28 @@ def layer_probe(policy: LiraPolicy, sim_cfg, device, n: int = 400) -> dict:
     """What each depth holds: per VLM layer, a ridge probe (ridge_probe) from its LIRA Query
     features, the mean over the M queries, to the named cube's xy, on the first frames of n
     scenes whose seeds no demo or evaluation uses, before the policy acts."""
-    env, obs, xy, cubes, named = sim.PickPlaceEnv(sim_cfg), [], [], [], []
-    for j in range(n):
-        o, info = env.reset(seed=sim.VQA_SEED + sim.VQA_PROBE + j)
-        obs.append(o), xy.append(info["privileged"][:2]), named.append(
-            sim.COLORS.index(info["target"]))
-        cubes.append(np.stack([p[:2] for p in env.cube_positions().values()]))  # (3, 2)
-    env.close()
+    obs, xy, cubes, named = probe_scenes(sim_cfg, n)
     policy.eval()
     feats = torch.cat([policy.features(lira.observation_batch(obs[b:b + 100], device))[1]
                        .mean(2).cpu() for b in range(0, n, 100)])  # (n, L, D)
-    return ridge_probe(feats, np.stack(xy), np.stack(cubes), np.array(named), 3 * n // 4)
+    return ridge_probe(feats, xy, cubes, named, 3 * n // 4)
+
+
+def probe_scenes(sim_cfg, n: int, steps_done: int = 0) -> tuple:
+    """(observations, xy (k, 2) of env.target, cubes (k, 3, 2), the target's colour index (k,))
+    of probe scenes VQA_SEED + VQA_PROBE + j, j < n: their first frames, or the frame where the
+    expert has just done steps_done steps (k <= n: the scenes where it has)."""
+    env, rows = sim.PickPlaceEnv(sim_cfg), []
+    for j in range(n):
+        o, info = env.reset(seed=sim.VQA_SEED + sim.VQA_PROBE + j)
+        while info["steps_done"] < steps_done and env.t < sim_cfg.step_limit:
+            o, *_, info = env.step(sim.expert_action(env))
+        if info["steps_done"] == steps_done:
+            rows.append((o, info["privileged"][:2], sim.COLORS.index(env.target),
+                         np.stack([p[:2] for p in env.cube_positions().values()])))  # (3, 2)
+    env.close()
+    obs, xy, named, cubes = zip(*rows)
+    return list(obs), np.stack(xy), np.stack(cubes), np.array(named)
 
 
 def ridge_probe(feats, xy, cubes, named, fit: int) -> dict:

@@ -197,7 +197,7 @@ def inspect_queries(policy: LiraPolicy, tcfg: TrainConfig, device, n: int = 200)
     trained ones (1: unmoved); "probe", pretrain.ridge_probe's named-cube error; and "attention",
     AttentionProbe's routed-branch shares on these frames; "tokens_moved", ||Q - Q0|| / ||Q0||."""
     import pretrain
-    obs, xy, cubes, named = probe_scenes(train.sim_config(policy.cfg, tcfg), n)
+    obs, xy, cubes, named = pretrain.probe_scenes(train.sim_config(policy.cfg, tcfg), n)
     policy.eval().to(device)
     batch = lira.observation_batch(obs, device)
     probe = AttentionProbe(policy)
@@ -215,29 +215,12 @@ def inspect_queries(policy: LiraPolicy, tcfg: TrainConfig, device, n: int = 200)
            "kept": [cosine_rows(trained[:, l], start[:, l]) for l in range(L)],
            "probe_cm": [p["median_cm"] for p in ridge["layers"]], "attention": attention}
     if tcfg.task == "two-step":  # the second cube, on the frame where step 1 has just been done
-        obs, xy, cubes, named = probe_scenes(train.sim_config(policy.cfg, tcfg), n, 1)
+        obs, xy, cubes, named = pretrain.probe_scenes(train.sim_config(policy.cfg, tcfg), n, 1)
         feats = policy.features(lira.observation_batch(obs, device))[1].mean(2).cpu()
         second = pretrain.ridge_probe(feats, xy, cubes, named, 3 * len(xy) // 4)["layers"]
         out.update(probe_second_cm=[p["median_cm"] for p in second],
                    probe_second_wrong=[p["wrong_cube"] for p in second])
     return out
-
-
-def probe_scenes(sim_cfg, n: int, steps_done: int = 0) -> tuple:
-    """(observations, xy (k, 2) of env.target, cubes (k, 3, 2), the target's colour index (k,))
-    of probe scenes VQA_SEED + VQA_PROBE + j, j < n: their first frames, or the frame where the
-    expert has just done steps_done steps (k <= n: the scenes where it has)."""
-    env, rows = sim.PickPlaceEnv(sim_cfg), []
-    for j in range(n):
-        o, info = env.reset(seed=sim.VQA_SEED + sim.VQA_PROBE + j)
-        while info["steps_done"] < steps_done and env.t < sim_cfg.step_limit:
-            o, *_, info = env.step(sim.expert_action(env))
-        if info["steps_done"] == steps_done:
-            rows.append((o, info["privileged"][:2], sim.COLORS.index(env.target),
-                         np.stack([p[:2] for p in env.cube_positions().values()])))  # (3, 2)
-    env.close()
-    obs, xy, named, cubes = zip(*rows)
-    return list(obs), np.stack(xy), np.stack(cubes), np.array(named)
 
 
 def format_inspect(name: str, r: dict) -> str:
@@ -613,12 +596,13 @@ def study_stats(records: list, names: list) -> dict:
                "nominal_per_seed": [r["nominal"]["successes"] / r["nominal"]["episodes"] for r in runs],
                "suite": [ks, es, *sim.wilson(ks, es)] if es else None,
                "suite_per_seed": [x.count("1") / len(x) for x in suite if x]}
-        if all("nominal_steps" in r for r in runs):  # two-step: Step 1 as the nominal is Step 2
-            k1 = sum(sum(c != "0" for c in r["nominal_steps"]) for r in runs)
+        if all("nominal_steps" in r for r in runs):  # two-step: Step 1 beside the nominal (Step 2)
+            ones = step1_outcomes(runs)
+            k1 = int(sum(x.sum() for x in ones.values()))
             row["step1"] = [k1, e, *sim.wilson(k1, e)]
-            row["step1_per_seed"] = [np.mean([c != "0" for c in r["nominal_steps"]]) for r in runs]
+            row["step1_per_seed"] = [float(x.mean()) for x in ones.values()]
             if n != "one-to-one" and base1:
-                row["diff_step1"] = paired_bootstrap(base1, step1_outcomes(runs))
+                row["diff_step1"] = paired_bootstrap(base1, ones)
         if n != "one-to-one" and base:
             nom = {r["seed"]: np.array([int(c) for c in r["nominal_outcomes"]]) for r in runs}
             sui = {r["seed"]: np.array([int(c) for c in suite_outcomes(r)]) for r in runs}

@@ -2449,15 +2449,15 @@ def test_two_step_defaults_to_its_own_vlm_unless_a_flag_says_otherwise():
 
 
 def test_probe_scenes_after_step_1_hold_the_second_cube_in_progress():
-    """study.probe_scenes(.., 1): the frame where the expert has just put the first cube on the
+    """pretrain.probe_scenes(.., 1): the frame where the expert has just put the first cube on the
     plate; its target, and the xy probed, is the second cube named."""
-    obs, xy, cubes, named = study.probe_scenes(SIM_TWO, 2, 1)
+    obs, xy, cubes, named = pretrain.probe_scenes(SIM_TWO, 2, 1)
     env = sim.PickPlaceEnv(SIM_TWO)
     for j in range(2):
         env.reset(seed=sim.VQA_SEED + sim.VQA_PROBE + j)
         assert sim.COLORS[named[j]] == env.targets[1], (j, env.targets)
         assert np.allclose(xy[j], cubes[j, named[j]], atol=1e-6)
-    first = study.probe_scenes(SIM_TWO, 2)[3]
+    first = pretrain.probe_scenes(SIM_TWO, 2)[3]
     assert [sim.COLORS[k] for k in first] != [sim.COLORS[k] for k in named]
 
 
