@@ -228,18 +228,20 @@ def ranks(world: int, helper, args: tuple, threads: int):
     folder = tempfile.mkdtemp(prefix="lira-ranks-", dir=shm)
     store = os.path.join(folder, "store")  # the rendezvous file; the gradients' slots beside it
     ctx, before = torch.multiprocessing.get_context("spawn"), torch.get_num_threads()
-    helpers = [ctx.Process(target=_rank, args=(rank, world, store, helper, args), daemon=True)
-               for rank in range(1, world)]
-    for h in helpers:
+    pipes = [ctx.Pipe() for _ in range(1, world)]  # _barrier's: rank 0's end, the helper's end
+    helpers = [ctx.Process(target=_rank, args=(rank, world, store, pipes[rank - 1][1], helper,
+                                               args), daemon=True) for rank in range(1, world)]
+    for h, (_, theirs) in zip(helpers, pipes):
         h.start()
+        theirs.close()  # only the helper holds it now: its end closes when it dies (EOFError)
     finished = False
     try:
-        _join(0, world, store)
+        _join(0, world, store, [mine for mine, _ in pipes])
         torch.set_num_threads(threads)
         yield
         torch.distributed.broadcast_object_list([None])  # my_share(): no more work
         finished = True
-    except RuntimeError:  # the group broke: say so in one line if a helper died
+    except (RuntimeError, EOFError, BrokenPipeError):  # the group broke: one line if one died
         time.sleep(0.5)  # its exit code lands a moment after its sockets close
         if dead := [(k + 1, h.exitcode) for k, h in enumerate(helpers) if h.exitcode is not None]:
             raise TrainingFailed(f"data-parallel process {dead[0][0]} of {world} stopped (exit "
@@ -249,6 +251,8 @@ def ranks(world: int, helper, args: tuple, threads: int):
         torch.set_num_threads(before)
         for h in helpers:
             h.join(timeout=30) if finished else h.terminate()
+        for mine, _ in pipes:
+            mine.close()
         if torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
         _SLOTS.clear()
@@ -257,17 +261,17 @@ def ranks(world: int, helper, args: tuple, threads: int):
         raise TrainingFailed(f"a data-parallel process ended with exit code {bad[0]}")
 
 
-def _join(rank: int, world: int, store: str):
+def _join(rank: int, world: int, store: str, pipes: list):
     torch.distributed.init_process_group("gloo", init_method=f"file://{store}", rank=rank,
                                          world_size=world, timeout=datetime.timedelta(hours=2))
-    _SLOTS["folder"] = os.path.dirname(store)
+    _SLOTS.update(folder=os.path.dirname(store), pipes=pipes)
 
 
-def _rank(rank, world, store, helper, args):
+def _rank(rank, world, store, pipe, helper, args):
     torch.set_num_threads(1)
     sys.stdout = sys.stderr = open(os.devnull, "w")
     try:
-        _join(rank, world, store)
+        _join(rank, world, store, [pipe])
         helper(*args)
     except BaseException:  # noqa: BLE001 (rank 0 sees the group break and says what happened)
         os._exit(1)
@@ -307,33 +311,42 @@ def collect() -> list:
     return [r for part in results[1:] for r in part]
 
 
-def average_over_ranks(module, value: float) -> float:
-    """Data-parallel: module's gradients and value summed over the processes (each process's
-    mean over its share; the sum / world is the global batch's mean), then value; without a
-    group, value alone. On a CPU the sum goes through shared memory (_sum_in_slots), elsewhere
-    through one all-reduce: the same floats for two processes (a + b either way)."""
+def zeroed_grads(module) -> torch.Tensor:
+    """One buffer (n + 1,) of zeros: the n gradients of module's trainable parameters (each
+    p.grad a view of it, which backward adds into) and a last slot for the loss. Summing,
+    averaging and clipping the gradients is then one operation each, not one a parameter."""
+    params = [p for p in module.parameters() if p.requires_grad]
+    flat = params[0].grad._base if params[0].grad is not None else None
+    if flat is None or any(p.grad is None or p.grad._base is not flat for p in params):
+        flat = torch.zeros(sum(p.numel() for p in params) + 1, device=params[0].device)
+        for p, g in zip(params, flat[:-1].split([p.numel() for p in params])):
+            p.grad = g.view_as(p)
+    return flat.zero_()
+
+
+def average_over_ranks(flat: torch.Tensor) -> torch.Tensor:
+    """Data-parallel: flat (zeroed_grads: each process's gradients and loss, its share's mean)
+    replaced in place by its mean over the processes, which is the global batch's mean;
+    without a group, flat as it is. On a CPU the sum goes through shared memory
+    (_sum_in_slots), elsewhere through one all-reduce: the same floats for two processes."""
     if not torch.distributed.is_initialized():
-        return value
-    grads = [p.grad for p in module.parameters() if p.grad is not None]
-    flat = torch.cat([g.flatten() for g in grads] + [torch.tensor([value])])  # (n + 1,)
+        return flat
     if flat.device.type == "cpu" and "folder" in _SLOTS:
-        flat = _sum_in_slots(flat)
+        _sum_in_slots(flat)
     else:
         torch.distributed.all_reduce(flat)
-    flat /= torch.distributed.get_world_size()
-    torch._foreach_copy_(grads, [x.view_as(g) for x, g in zip(flat[:-1].split([g.numel() for g in grads]), grads)])
-    return flat[-1].item()
+    return flat.div_(torch.distributed.get_world_size())
 
 
-_SLOTS = {}  # this process's group: its folder, then the shared slots and the next one's index
+_SLOTS = {}  # this process's group: its folder and pipes, then the shared slots, the next index
 
 
 def _sum_in_slots(flat: torch.Tensor) -> torch.Tensor:
-    """The sum over the ranks of flat (n,), through a file in shared memory: each rank writes its
-    row of a slot, one barrier, each adds the rows in rank order, so every rank gets the same
-    floats. Two slots alternate: a rank writing the next step's row cannot overwrite one that
-    another still reads (it passed the barrier after that rank's read). Faster here than gloo's
-    all-reduce of the same floats over loopback (docs/recipe.md, Time)."""
+    """flat (n,) replaced by its sum over the ranks, through a file in shared memory: each rank
+    writes its row of a slot, one barrier, each adds the rows in rank order, so every rank gets
+    the same floats. Two slots alternate: a rank writing the next step's row cannot overwrite one
+    that another still reads (it passed the barrier after that rank's read). Faster here than
+    gloo's all-reduce of the same floats over loopback (docs/recipe.md, Time)."""
     rank, world = rank_and_world()
     n = flat.numel()
     if _SLOTS.get("n") != n:
@@ -347,11 +360,25 @@ def _sum_in_slots(flat: torch.Tensor) -> torch.Tensor:
     slot = _SLOTS["slots"][_SLOTS["next"]]  # (world, n)
     _SLOTS["next"] ^= 1
     slot[rank].copy_(flat)
-    torch.distributed.barrier()
-    total = slot[0].clone()
+    _barrier()
+    flat.copy_(slot[0])
     for row in slot[1:]:
-        total += row
-    return total
+        flat += row
+    return flat
+
+
+def _barrier():
+    """Every rank reaches this line before any goes on: each helper sends rank 0 a byte over its
+    pipe, rank 0 answers them all once it has them. A tenth of gloo's barrier's time here (a
+    millisecond), and a process that died closes its end of the pipe: EOFError, not a hang."""
+    if rank_and_world()[0]:
+        _SLOTS["pipes"][0].send_bytes(b"")
+        _SLOTS["pipes"][0].recv_bytes()
+        return
+    for pipe in _SLOTS["pipes"]:
+        pipe.recv_bytes()
+    for pipe in _SLOTS["pipes"]:
+        pipe.send_bytes(b"")
 
 
 class Terminated(KeyboardInterrupt):

@@ -2306,6 +2306,22 @@ def test_gradients_summed_in_shared_memory_equal_gloos_all_reduce():
     assert not os.path.exists(folder) and not plumbing._SLOTS
 
 
+def _dies_after_one_sum():  # rank 1: one sum with rank 0, then it dies
+    plumbing._sum_in_slots(torch.ones(10))
+    os._exit(3)
+
+
+def test_a_rank_that_dies_mid_training_is_named_not_waited_for():
+    """The barrier of the gradients' sum is a pipe per helper: a helper that dies closes its
+    end, so rank 0's next sum fails at once and ranks() says which process stopped."""
+    t0 = time.monotonic()
+    with pytest.raises(plumbing.TrainingFailed, match=r"process 1 of 2 stopped \(exit code 3\)"):
+        with plumbing.ranks(2, _dies_after_one_sum, (), threads=1):
+            assert torch.equal(plumbing._sum_in_slots(torch.ones(10)), torch.full((10,), 2.0))
+            plumbing._sum_in_slots(torch.ones(10))
+    assert time.monotonic() - t0 < 60 and not plumbing._SLOTS
+
+
 def test_procs_must_divide_the_batch(tmp_path, capsys):
     assert train.main(small_args(tmp_path, "p3", "--procs", "3")) == 2
     one_line_error(capsys, "--procs 3: expected a divisor of --batch-size 4")

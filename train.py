@@ -250,20 +250,22 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
                tcfg: TrainConfig, timer=lambda name: contextlib.nullcontext()) -> dict:
     """One optimisation step (the loop's, and what study.py --profile times): Eq. 3 on the
     batch, backward, (data-parallel) the gradients and loss averaged over the processes, a check
-    that the loss is finite, gradient clipping, AdamW at learning rate lr. timer(name): a
-    context manager around "backward" and "optimizer". Returns forward's info."""
+    that the loss is finite, the gradients' norm clipped at grad_clip (clip_grad_norm_'s rule),
+    AdamW at learning rate lr. The gradients live in one buffer (plumbing.zeroed_grads). timer
+    (name): a context manager around "backward" and "optimizer". Returns forward's info."""
     for group in opt.param_groups:
         group["lr"] = lr * group.get("lr_scale", 1.0)
     loss, info = model(batch)
     with timer("backward"):
-        opt.zero_grad(set_to_none=True)
+        grads = plumbing.zeroed_grads(model)  # (n + 1,): the gradients, then the loss
         loss.backward()
-        info["loss"] = plumbing.average_over_ranks(model, info["loss"])
+        grads[-1] = loss.detach()
+        info["loss"] = plumbing.average_over_ranks(grads)[-1].item()
     if not math.isfinite(info["loss"]):
         raise TrainingFailed(f"the loss is {info['loss']}")
     with timer("optimizer"):
         if tcfg.grad_clip > 0:
-            nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
+            grads[:-1] *= (tcfg.grad_clip / (grads[:-1].norm() + 1e-6)).clamp(max=1.0)
         opt.step()
     return info
 
