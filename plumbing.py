@@ -311,11 +311,10 @@ def collect() -> list:
     return [r for part in results[1:] for r in part]
 
 
-def zeroed_grads(module) -> torch.Tensor:
-    """One buffer (n + 1,) of zeros: the n gradients of module's trainable parameters (each
-    p.grad a view of it, which backward adds into) and a last slot for the loss. Summing,
-    averaging and clipping the gradients is then one operation each, not one a parameter."""
-    params = [p for p in module.parameters() if p.requires_grad]
+def zeroed_grads(params: list) -> torch.Tensor:
+    """One buffer (n + 1,) of zeros: the n gradients of params (each p.grad a view of it, which
+    backward adds into) and a last slot for the loss. Summing, averaging and clipping the
+    gradients is then one operation each, not one a parameter."""
     flat = params[0].grad._base if params[0].grad is not None else None
     if flat is None or any(p.grad is None or p.grad._base is not flat for p in params):
         flat = torch.zeros(sum(p.numel() for p in params) + 1, device=params[0].device)

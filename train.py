@@ -257,7 +257,7 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
         group["lr"] = lr * group.get("lr_scale", 1.0)
     loss, info = model(batch)
     with timer("backward"):
-        grads = plumbing.zeroed_grads(model)  # (n + 1,): the gradients, then the loss
+        grads = plumbing.zeroed_grads([p for g in opt.param_groups for p in g["params"]])
         loss.backward()
         grads[-1] = loss.detach()
         info["loss"] = plumbing.average_over_ranks(grads)[-1].item()
