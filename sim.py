@@ -38,9 +38,12 @@ in progress, `info["steps_done"]` the steps completed (0, 1, 2), the step limit 
 import os
 import sys
 
-# Headless by default; never override what the user set.
+# Headless by default; never override what the user set. Without a GPU, EGL draws with Mesa's
+# llvmpipe, which draws a 64 px frame faster in the calling thread than shared out to its own
+# threads (both cameras 1.24 against 1.53 ms here, the same pixels): LP_NUM_THREADS=0.
 if sys.platform.startswith("linux") and not {"DISPLAY", "MUJOCO_GL"} & set(os.environ):
     os.environ["MUJOCO_GL"] = "egl"
+    os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import argparse
 import contextlib
@@ -996,10 +999,10 @@ def summarise(results: list) -> dict:
             "failures_by_stage": stages, "episodes": results}
 
 
-def _run_episodes(args):
-    """Expert episodes, one per seed, in one env: a worker's chunk of collect_demos."""
+def _run_episodes(args, env):
+    """Expert episodes, one per seed, in env (PickPlaceEnv(cfg)): a chunk of collect_demos."""
     seeds, cfg, noise, options = args
-    env, episodes = PickPlaceEnv(cfg), []
+    episodes = []
     for seed in seeds:
         obs, info = env.reset(seed=seed, options=options)
         noise_rng = np.random.default_rng([seed, 104729])
@@ -1020,7 +1023,6 @@ def _run_episodes(args):
         for k, v in record.items():
             episode[k] = np.stack(v).astype(np.uint8 if k in images else np.float32)
         episodes.append({**episode, "success": bool(terminated), "length": len(record["actions"])})
-    env.close()
     return episodes
 
 
@@ -1045,13 +1047,14 @@ def collect_demos(n, seed, cfg=SimConfig(), noise=0.0, workers=1, progress=None,
     if workers > 1 and len(jobs) > 1:
         _in_workers(jobs, workers, done)
     else:
-        for k, job in enumerate(jobs):
-            done(k, _run_episodes(job))
+        with contextlib.closing(PickPlaceEnv(cfg)) as env:  # one env (and renderer) for all
+            for k, job in enumerate(jobs):
+                done(k, _run_episodes(job, env))
     return [e for k in sorted(batches) for e in batches[k]]  # in seed order
 
 
 def _in_workers(jobs, workers, done):
-    """done(k, _run_episodes(jobs[k])) as each job finishes in worker processes that each run
+    """done(k, _run_episodes(jobs[k], env)) as each job finishes in worker processes that each run
     every workers-th job and send it back over a pipe of their own. No lock is shared: a worker
     killed at any moment (the whole group's SIGTERM) cannot leave this process waiting, as a
     multiprocessing.Pool can; on any exception, Ctrl-C included, the workers are killed."""
@@ -1091,8 +1094,9 @@ def _demo_worker(writer, jobs):
     (k, episodes) as it finishes, or (None, the exception) that stopped it."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
+        env = PickPlaceEnv(jobs[0][1][1])  # one env (and renderer) for all its jobs
         for k, job in jobs:
-            writer.send((k, _run_episodes(job)))
+            writer.send((k, _run_episodes(job, env)))
     except Exception as e:  # noqa: BLE001 (the parent raises it)
         writer.send((None, e))
     writer.close()
