@@ -23,6 +23,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import weakref
 from dataclasses import field, fields, replace
 
 import numpy as np
@@ -311,10 +312,22 @@ def collect() -> list:
     return [r for part in results[1:] for r in part]
 
 
+_TRAINED = weakref.WeakKeyDictionary()  # an optimizer -> its parameters in its module's order
+
+
+def trained(module, opt) -> list:
+    """opt's parameters in module's order (clip_grad_norm_ sums their norms in that order, so
+    the floats are those of clip_grad_norm_(module.parameters())), found once per optimizer."""
+    if opt not in _TRAINED:
+        mine = {id(p) for group in opt.param_groups for p in group["params"]}
+        _TRAINED[opt] = [p for p in module.parameters() if id(p) in mine]
+    return _TRAINED[opt]
+
+
 def zeroed_grads(params: list) -> torch.Tensor:
     """One buffer (n + 1,) of zeros: the n gradients of params (each p.grad a view of it, which
-    backward adds into) and a last slot for the loss. Summing, averaging and clipping the
-    gradients is then one operation each, not one a parameter."""
+    backward adds into) and a last slot for the loss, so that summing and averaging them over
+    the processes is one operation, not one a parameter."""
     flat = params[0].grad._base if params[0].grad is not None else None
     if flat is None or any(p.grad is None or p.grad._base is not flat for p in params):
         flat = torch.zeros(sum(p.numel() for p in params) + 1, device=params[0].device)

@@ -250,14 +250,15 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
                tcfg: TrainConfig, timer=lambda name: contextlib.nullcontext()) -> dict:
     """One optimisation step (the loop's, and what study.py --profile times): Eq. 3 on the
     batch, backward, (data-parallel) the gradients and loss averaged over the processes, a check
-    that the loss is finite, the gradients' norm clipped at grad_clip (clip_grad_norm_'s rule),
-    AdamW at learning rate lr. The gradients live in one buffer (plumbing.zeroed_grads). timer
-    (name): a context manager around "backward" and "optimizer". Returns forward's info."""
+    that the loss is finite, gradient clipping, AdamW at learning rate lr. The gradients live in
+    one buffer (plumbing.zeroed_grads). timer(name): a context manager around "backward" and
+    "optimizer". Returns forward's info."""
     for group in opt.param_groups:
         group["lr"] = lr * group.get("lr_scale", 1.0)
+    params = plumbing.trained(model, opt)
     loss, info = model(batch)
     with timer("backward"):
-        grads = plumbing.zeroed_grads([p for g in opt.param_groups for p in g["params"]])
+        grads = plumbing.zeroed_grads(params)  # (n + 1,): the gradients, then the loss
         loss.backward()
         grads[-1] = loss.detach()
         info["loss"] = plumbing.average_over_ranks(grads)[-1].item()
@@ -265,7 +266,7 @@ def train_step(model: nn.Module, opt, batch: dict, lr: float,
         raise TrainingFailed(f"the loss is {info['loss']}")
     with timer("optimizer"):
         if tcfg.grad_clip > 0:
-            grads[:-1] *= (tcfg.grad_clip / (grads[:-1].norm() + 1e-6)).clamp(max=1.0)
+            nn.utils.clip_grad_norm_(params, tcfg.grad_clip)
         opt.step()
     return info
 
