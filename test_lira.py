@@ -684,6 +684,34 @@ def test_gate_gets_gradient_at_init():
     assert min(grads) > 1e-6, grads
 
 
+def test_train_step_is_the_plain_pytorch_step_bit_for_bit():
+    """train_step's one gradient buffer (plumbing.zeroed_grads) and its clipping over the trained
+    parameters found once per optimizer give, step after step, the floats of the plain loop:
+    zero_grad, backward, clip_grad_norm_(model.parameters()), step; the clip acts (norm > 0.01)."""
+    cfg, tcfg = small_cfg(), train.TrainConfig(grad_clip=0.01)
+    runs = []
+    for plain in (True, False):
+        torch.manual_seed(0)
+        policy = make_policy(cfg)
+        for p in policy.vlm.parameters():
+            p.requires_grad_(False)  # a frozen part: no gradient, no slot in the buffer
+        opt = train.make_optimizer(policy, tcfg, torch.device("cpu"))
+        for step in range(10):
+            batch = fake_batch(cfg, 4, seed=step)
+            if plain:
+                loss, _ = policy(batch)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                assert torch.nn.utils.clip_grad_norm_(policy.parameters(), tcfg.grad_clip) > 0.01
+                opt.step()
+            else:
+                train.train_step(policy, opt, batch, tcfg.lr, tcfg)
+                grads = policy.decoder.head.weight.grad._base
+                assert all(p.grad is None or p.grad._base is grads for p in policy.parameters())
+        runs.append([p.detach().clone() for p in policy.parameters()])
+    assert all(torch.equal(a, b) for a, b in zip(*runs))
+
+
 def overfit(cfg, steps, seed=0):
     torch.manual_seed(seed)
     policy = make_policy(cfg)
