@@ -1119,23 +1119,24 @@ def cached_demos(n, seed, cfg, noise, workers, cache_dir, progress=None, log=pri
     """collect_demos(n, seed, cfg, noise, workers) without its failed episodes, flattened into
     frames (DEMO_KEYS; per episode "lengths", "success", "instructions", "seeds"), and "cache":
     its path. Collected once under a lock while other processes wait; a damaged cache again."""
-    path = demo_cache_path(cache_dir, cfg, seed, n, noise)
+    path, demos = demo_cache_path(cache_dir, cfg, seed, n, noise), None
     if not os.path.exists(path) and (lock := claim_collection(path, log)) is not None:
         try:
             episodes = collect_demos(n, seed, cfg, noise, workers, progress)
-            flat = {k: np.concatenate([e[k] for e in episodes]) for k in DEMO_KEYS}
+            demos = {k: np.concatenate([e[k] for e in episodes]) for k in DEMO_KEYS}
             for key, name in (("lengths", "length"), ("success", "success"),
                               ("instructions", "instruction"), ("seeds", "seed")):
-                flat[key] = np.array([e[name] for e in episodes])
+                demos[key] = np.array([e[name] for e in episodes])
             def save(tmp):
                 with open(tmp, "wb") as f:  # a file object: np.savez would add ".npz" to a name
-                    np.savez(f, **flat)
+                    np.savez(f, **demos)
             write_atomic(path, save, "the demo cache")
         finally:
             lock.release()
     try:
-        with np.load(path) as data:
-            demos = {k: data[k] for k in data.files}
+        if demos is None:  # collected by another process, or earlier: read them
+            with np.load(path) as data:
+                demos = {k: data[k] for k in data.files}
         count, frames = len(demos["lengths"]), int(demos["lengths"].sum())  # KeyError: one missing
         if any(len(demos[k]) != (frames if k in DEMO_KEYS else count)
                for k in (*DEMO_KEYS, "success", "instructions", "seeds")):
