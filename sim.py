@@ -579,6 +579,31 @@ PROPRIO_LOW = np.array([-0.28, -0.28, 0.0, -0.002], np.float32)
 PROPRIO_HIGH = np.array([0.28, 0.28, 0.33, 2 * FINGER_OPEN + 0.002], np.float32)
 
 
+# One renderer (a GL context and its scene) per scene XML and image size in a process, shared by
+# every env of that XML: making one costs ~0.13 s here, 3.3 s for evaluation's 25 envs. An env
+# draws with it from its own model and state (_render), so its perturbed colours, lights and
+# cameras are its own; the textures, the one thing the renderer keeps of a model, are the XML's.
+_RENDERERS = {}  # (xml, image side) -> {"renderer", "users": the envs that hold it}
+_SCENE_OPTION = mujoco.MjvOption()  # mujoco.Renderer's default
+
+
+def _share_renderer(env, size: int):
+    key = (_scene_xml(env.cfg), size)
+    if key not in _RENDERERS:
+        _RENDERERS[key] = {"renderer": mujoco.Renderer(env.model, size, size), "users": set()}
+    _RENDERERS[key]["users"].add(id(env))
+    env._renderer_key = key
+    return _RENDERERS[key]["renderer"]
+
+
+def _release_renderer(env):
+    shared = _RENDERERS[env._renderer_key]
+    shared["users"].discard(id(env))
+    if not shared["users"]:  # the last env that drew with it: free the GL context
+        shared["renderer"].close()
+        del _RENDERERS[env._renderer_key]
+
+
 class PickPlaceEnv:
     """Gymnasium-shaped without gymnasium: reset(seed, options) -> (obs, info), step(action) ->
     (obs, reward, terminated, truncated, info), observation_space, action_space. As in gymnasium,
@@ -599,7 +624,10 @@ class PickPlaceEnv:
         cam.pos[:], cam.quat[:] = _orbit_camera(cfg.camera_lookat, cfg.camera_distance,
                                                 cfg.camera_azimuth_deg, cfg.camera_elevation_deg)
         self._nominal = {k: v.copy() for k, v in self._perturbable().items()}
-        self._renderer = mujoco.Renderer(m, cfg.image_size, cfg.image_size) if cfg.render else None
+        self._renderer = _share_renderer(self, cfg.image_size) if cfg.render else None
+        self._cameras = {name: mujoco.MjvCamera() for name in ("agentview", "wrist")}
+        for name, camera in self._cameras.items():
+            camera.type, camera.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, m.camera(name).id
         self.target = self.instruction = self.seed = self.perturbation = None  # None: no episode
         self.targets = ()  # the cubes named, in order; target is the one of the step in progress
         self.t, self._done, self._seed_rng = 0, True, None  # _seed_rng: for reset(seed=None)
@@ -729,7 +757,7 @@ class PickPlaceEnv:
 
     def close(self):
         if self._renderer is not None:
-            self._renderer.close()
+            _release_renderer(self)
             self._renderer = None
 
     def _require_episode(self):
@@ -811,7 +839,9 @@ class PickPlaceEnv:
         return bool(self.on_plate(color) and not self.finger_contacts(color) and at_rest)
 
     def _render(self, camera):
-        self._renderer.update_scene(self.data, camera=camera)
+        """One camera's image from this env's model and state, drawn by the shared renderer."""
+        mujoco.mjv_updateScene(self.model, self.data, _SCENE_OPTION, None, self._cameras[camera],
+                               mujoco.mjtCatBit.mjCAT_ALL, self._renderer.scene)
         return self._renderer.render()
 
     def _observe(self):

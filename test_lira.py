@@ -1055,6 +1055,29 @@ def test_sim_flags_use_dashes_like_train_py():
         sim.build_parser().parse_args(["--image_size", "32"])
 
 
+def test_envs_share_one_renderer_and_draw_their_own_scenes():
+    """The envs of a process draw with one renderer (sim._RENDERERS), each from its own model and
+    state: an env's images are the same whether another env, perturbed otherwise, draws between
+    its steps or not; closing the last env that holds it frees it."""
+    act = np.array([0.3, -0.2, -0.5, 1.0], np.float32)
+    alone = sim.PickPlaceEnv()
+    first = [alone.reset(seed=3, options={"perturbation": ("camera", 5)})[0], alone.step(act)[0]]
+    alone.close()
+    pair = [sim.PickPlaceEnv(), sim.PickPlaceEnv()]
+    assert pair[0]._renderer is pair[1]._renderer
+    pair[0].reset(seed=4, options={"perturbation": ("light", 5)})  # the renderer's first env
+    again = [pair[1].reset(seed=3, options={"perturbation": ("camera", 5)})[0]]
+    pair[0].step(act)  # draws its own scene in between
+    again.append(pair[1].step(act)[0])
+    for a, b in zip(first, again):
+        assert all(np.array_equal(a[k], b[k]) for k in ("agentview", "wrist"))
+    assert not np.array_equal(again[1]["agentview"], pair[0].step(act)[0]["agentview"])
+    key = pair[0]._renderer_key
+    for env in pair:
+        env.close()
+    assert key not in sim._RENDERERS or not {id(e) for e in pair} & sim._RENDERERS[key]["users"]
+
+
 def test_nothing_to_step_or_read_before_reset():
     env = sim.PickPlaceEnv(SIM_FAST)
     for call in (lambda: sim.expert_action(env), lambda: env.step(np.zeros(4)), env.privileged_state,
