@@ -1003,9 +1003,14 @@ def write_gif(clips: dict, path: str, scale: int = 3):
             draw.text((4, 14), f"{key} (agentview | wrist)",
                       fill=(90, 230, 90) if key == "success" else (240, 90, 90))
             frames.append(canvas)
-    if frames:
-        frames[0].save(path, save_all=True, append_images=frames[1:],
-                       duration=50, loop=0)
+    if frames:  # one palette for every frame, from a sample of them (a tenth of the time of
+        sample = frames[::max(1, len(frames) // 16)]  # PIL's palette per frame)
+        strip = Image.new("RGB", (frames[0].width, frames[0].height * len(sample)))
+        for k, frame in enumerate(sample):
+            strip.paste(frame, (0, k * frame.height))
+        palette = strip.quantize(colors=256)
+        frames = [f.quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
+        frames[0].save(path, save_all=True, append_images=frames[1:], duration=50, loop=0)
 
 
 def off_table(xyz) -> bool:
