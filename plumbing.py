@@ -230,17 +230,10 @@ def ranks(world: int, helper, args: tuple, threads: int):
     store = os.path.join(folder, "store")  # the rendezvous file; the gradients' slots beside it
     ctx, before = torch.multiprocessing.get_context("spawn"), torch.get_num_threads()
     pipes = [ctx.Pipe() for _ in range(1, world)]  # _barrier's: rank 0's end, the helper's end
-    ahead = [_AHEAD.pop(0) for _ in range(1, world)] if len(_AHEAD) >= world - 1 else []
-    jobs = [(rank, world, store, pipes[rank - 1][1], helper, args) for rank in range(1, world)]
-    helpers = [p for p, _ in ahead] or [ctx.Process(target=_rank, args=job, daemon=True)
-                                        for job in jobs]
-    for h, job, (_, theirs) in zip(helpers, jobs, pipes):
-        if ahead:  # started by helpers_ahead: its job goes over its pipe
-            job_pipe = ahead[job[0] - 1][1]
-            job_pipe.send(job)
-            job_pipe.close()
-        else:
-            h.start()
+    helpers = [ctx.Process(target=_rank, args=(rank, world, store, pipes[rank - 1][1], helper,
+                                               args), daemon=True) for rank in range(1, world)]
+    for h, (_, theirs) in zip(helpers, pipes):
+        h.start()
         theirs.close()  # only the helper holds it now: its end closes when it dies (EOFError)
     finished = False
     try:
@@ -284,43 +277,6 @@ def _rank(rank, world, store, pipe, helper, args):
     except BaseException:  # noqa: BLE001 (rank 0 sees the group break and says what happened)
         os._exit(1)
     torch.distributed.destroy_process_group()
-
-
-_AHEAD = []  # helper processes started by helpers_ahead, not yet given a job: (process, pipe)
-
-
-@contextlib.contextmanager
-def helpers_ahead(world: int):
-    """Starts the world - 1 helper processes of a ranks(world, ...) inside the block now, so that
-    their start (importing torch takes seconds) overlaps this process's work until then (the
-    demos, the features); each waits for its job. On leaving, those given none stop."""
-    ctx = torch.multiprocessing.get_context("spawn")
-    for _ in range(world - 1):
-        mine, theirs = ctx.Pipe()
-        _AHEAD.append((ctx.Process(target=_waiting_rank, args=(theirs,), daemon=True), mine))
-        _AHEAD[-1][0].start()
-        theirs.close()
-    try:
-        yield
-    finally:
-        while _AHEAD:
-            proc, mine = _AHEAD.pop()
-            mine.close()  # its recv ends: it stops
-            proc.join(timeout=5)
-            if proc.exitcode is None:
-                proc.kill()
-
-
-def _waiting_rank(jobs):
-    """A helper started by helpers_ahead: _rank on the job ranks() sends; none, it stops."""
-    torch.set_num_threads(1)
-    sys.stdout = sys.stderr = open(os.devnull, "w")
-    try:
-        job = jobs.recv()
-    except BaseException:  # noqa: BLE001 (EOFError: no job came; Ctrl-C)
-        os._exit(0)
-    jobs.close()
-    _rank(*job)
 
 
 def rank_and_world() -> tuple:

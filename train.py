@@ -559,9 +559,8 @@ class RunOptions:
 def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> dict:
     """Demos -> training (continued with opts.resume) -> evaluation, artifacts in tcfg.out,
     which no other run may use meanwhile. Returns metrics."""
-    device, resume, t0 = plumbing.pick_device(tcfg.device), None, time.perf_counter()
-    world = plumbing.procs_for(tcfg, device)  # data-parallel: helpers train and evaluate
-    with plumbing.claim_folder(tcfg.out), plumbing.helpers_ahead(world):
+    with plumbing.claim_folder(tcfg.out):
+        device, resume, t0 = plumbing.pick_device(tcfg.device), None, time.perf_counter()
         if opts.resume is not None:
             policy, resume = load_resume(opts.resume or os.path.join(tcfg.out, "checkpoint.pt"),
                                          cfg, tcfg, opts.finished_ok)
@@ -583,6 +582,7 @@ def run_one(cfg: LiraConfig, tcfg: TrainConfig, opts: RunOptions) -> dict:
             mb = data.cache_features(policy, device, queries=tcfg.lira_queries == "frozen")
             log(f"[features] {data.n} frames through the frozen VLM once, {mb:.0f} MB, "
                 f"{time.perf_counter() - t0:.1f}s")
+        world = plumbing.procs_for(tcfg, device)  # data-parallel: helpers train and evaluate
         with plumbing.ranks(world, train_helper, (cfg, policy.state_dict(), tcfg,
                             data.for_helpers(), resume), max(1, (tcfg.threads or os.cpu_count()
                                                                  or 1) // world)):
