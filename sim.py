@@ -582,13 +582,13 @@ PROPRIO_HIGH = np.array([0.28, 0.28, 0.33, 2 * FINGER_OPEN + 0.002], np.float32)
 # One renderer (a GL context and its scene) per scene XML and image size in a process, shared by
 # every env of that XML: making one costs ~0.13 s here, 3.3 s for evaluation's 25 envs. An env
 # draws with it from its own model and state (_render), so its perturbed colours, lights and
-# cameras are its own; the textures, the one thing the renderer keeps of a model, are the XML's.
+# cameras are its own; the meshes and textures, what the renderer keeps of a model, are the XML's.
 _RENDERERS = {}  # (xml, image side) -> {"renderer", "users": the envs that hold it}
 _SCENE_OPTION = mujoco.MjvOption()  # mujoco.Renderer's default
 
 
-def _share_renderer(env, size: int):
-    key = (_scene_xml(env.cfg), size)
+def _share_renderer(env, xml: str, size: int):
+    key = (xml, size)
     if key not in _RENDERERS:
         _RENDERERS[key] = {"renderer": mujoco.Renderer(env.model, size, size), "users": set()}
     _RENDERERS[key]["users"].add(id(env))
@@ -611,7 +611,8 @@ class PickPlaceEnv:
 
     def __init__(self, cfg: SimConfig = SimConfig()):
         self.cfg = cfg
-        self.model = m = mujoco.MjModel.from_xml_string(_scene_xml(cfg))
+        xml = _scene_xml(cfg)
+        self.model = m = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(m)
         self._hand_body = m.body("hand").id
         self._hand_mocap = m.body("hand_target").mocapid[0]
@@ -624,7 +625,7 @@ class PickPlaceEnv:
         cam.pos[:], cam.quat[:] = _orbit_camera(cfg.camera_lookat, cfg.camera_distance,
                                                 cfg.camera_azimuth_deg, cfg.camera_elevation_deg)
         self._nominal = {k: v.copy() for k, v in self._perturbable().items()}
-        self._renderer = _share_renderer(self, cfg.image_size) if cfg.render else None
+        self._renderer = _share_renderer(self, xml, cfg.image_size) if cfg.render else None
         self._cameras = {name: mujoco.MjvCamera() for name in ("agentview", "wrist")}
         for name, camera in self._cameras.items():
             camera.type, camera.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, m.camera(name).id
